@@ -1,0 +1,462 @@
+r"""The robot model layer: :class:`Robot` over a Pinocchio model and data.
+
+One call of :meth:`Robot.update` per control tick runs one Pinocchio kinematics pass
+(placements, joint Jacobians, the drift :math:`\dot J v` through the accelerations at
+:math:`\ddot q = 0`); the dynamic quantities (mass matrix, nonlinear effects, gravity, centre
+of mass) are computed on first access after an update and cached until the next one, so
+several tasks reading the same quantity never recompute it and a kinematic tick pays for no
+dynamics.
+
+Conventions: twists are [linear; angular]. ``frame`` arguments choose the coordinates:
+``"local_world_aligned"`` (origin at the frame, axes of the world; the default for tracking),
+``"local"`` (the frame's own axes: a body twist) or ``"world"`` (spatial twist at the world
+origin). Units SI.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from taskprio._validation import as_vector
+from taskprio.errors import TaskprioError, UnknownNameError
+
+Array = NDArray[np.float64]
+FrameName = Literal["local_world_aligned", "local", "world"]
+
+_REFERENCE_FRAMES: dict[str, pin.ReferenceFrame] = {
+    "local_world_aligned": pin.LOCAL_WORLD_ALIGNED,
+    "local": pin.LOCAL,
+    "world": pin.WORLD,
+}
+
+#: Tolerance on the norm of a free-flyer quaternion in a configuration.
+QUATERNION_NORM_TOL = 1e-6
+
+
+@dataclass(frozen=True)
+class _ErdEntry:
+    path: str
+    floating_base: bool
+    description: str
+
+
+#: example-robot-data robots known by a short name: path under ``robots/``, default base.
+EXAMPLE_ROBOTS: dict[str, _ErdEntry] = {
+    "panda": _ErdEntry("panda_description/urdf/panda.urdf", False, "Franka Emika Panda, 7 + 2"),
+    "ur3": _ErdEntry("ur_description/urdf/ur3_robot.urdf", False, "Universal Robots UR3"),
+    "ur5": _ErdEntry("ur_description/urdf/ur5_robot.urdf", False, "Universal Robots UR5"),
+    "ur10": _ErdEntry("ur_description/urdf/ur10_robot.urdf", False, "Universal Robots UR10"),
+    "xarm7": _ErdEntry("xarm_description/urdf/xarm7.urdf", False, "UFactory xArm 7"),
+    "kinova": _ErdEntry("kinova_description/robots/kinova.urdf", False, "Kinova arm"),
+    "z1": _ErdEntry("z1_description/urdf/z1.urdf", False, "Unitree Z1 arm"),
+    "talos": _ErdEntry("talos_data/robots/talos_reduced.urdf", True, "PAL Talos humanoid"),
+    "g1": _ErdEntry("g1_description/urdf/g1_29dof_rev_1_0.urdf", True, "Unitree G1 humanoid"),
+    "icub": _ErdEntry("icub_description/robots/icub_reduced.urdf", True, "iCub humanoid"),
+    "romeo": _ErdEntry("romeo_description/urdf/romeo_small.urdf", True, "Aldebaran Romeo"),
+    "solo12": _ErdEntry("solo_description/robots/solo12.urdf", True, "Solo-12 quadruped"),
+    "go2": _ErdEntry("go2_description/urdf/go2.urdf", True, "Unitree Go2 quadruped"),
+    "anymal": _ErdEntry("anymal_c_simple_description/urdf/anymal.urdf", True, "ANYmal C"),
+}
+
+
+def example_robot_data_share() -> Path:
+    """The ``share`` folder of the installed example-robot-data wheel (package:// root).
+
+    Raises:
+        TaskprioError: the distribution is not installed.
+    """
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError as e:
+        raise TaskprioError("example-robot-data is not installed: pip install example-robot-data") from e
+    for f in dist.files or ():
+        if f.name == "package.xml" and f.parent.name == "example-robot-data":
+            return Path(str(dist.locate_file(f))).parent.parent
+    raise TaskprioError("example-robot-data is installed but its robots folder was not found")
+
+
+def example_robot_path(name: str) -> tuple[Path, bool]:
+    """Path of an example-robot-data URDF and whether the robot has a floating base by default."""
+    if name not in EXAMPLE_ROBOTS:
+        raise UnknownNameError("robot", name, EXAMPLE_ROBOTS)
+    entry = EXAMPLE_ROBOTS[name]
+    return example_robot_data_share() / "example-robot-data" / "robots" / entry.path, entry.floating_base
+
+
+class Robot:
+    r"""A robot model with the per-tick cache that tasks and controllers read.
+
+    Build one with :meth:`from_urdf`, :meth:`from_mjcf`, :meth:`from_example_robot_data` or
+    the builders of :mod:`taskprio.models`; or wrap an existing ``pin.Model``.
+
+    Attributes:
+        model: the Pinocchio model (read it, do not modify it after construction).
+        data: the Pinocchio data holding the last :meth:`update`.
+        name: a human-readable name.
+        floating_base: whether the first joint is a free flyer (nq = nv + 1 for it).
+        urdf_path: the file the model came from, if any (used by MuJoCo and the 3-D replay).
+    """
+
+    def __init__(
+        self,
+        model: pin.Model,
+        *,
+        name: str = "robot",
+        urdf_path: Path | None = None,
+        package_dirs: Sequence[str] = (),
+        geometry_model: pin.GeometryModel | None = None,
+    ) -> None:
+        self.model = model
+        self.data = model.createData()
+        self.name = name
+        self.urdf_path = urdf_path
+        self.package_dirs = list(package_dirs)
+        self.visual_model = geometry_model
+        self.floating_base = model.njoints > 1 and model.joints[1].shortname() == "JointModelFreeFlyer"
+        self._frame_ids = {f.name: i for i, f in enumerate(model.frames)}
+        self._zero_v = np.zeros(model.nv)
+        self._q = self.neutral()
+        self._v = np.zeros(model.nv)
+        self._cache: dict[str, object] = {}
+        self._has_mass = bool(sum(inertia.mass for inertia in model.inertias) > 0.0)
+        self.update(self._q)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_urdf(
+        cls,
+        path: str | Path,
+        *,
+        floating_base: bool = False,
+        package_dirs: Sequence[str | Path] = (),
+        name: str | None = None,
+    ) -> Robot:
+        """Load a URDF file; ``floating_base=True`` adds a free-flyer root joint."""
+        p = Path(path)
+        if not p.is_file():
+            raise TaskprioError(f"URDF file {str(p)!r} does not exist")
+        try:
+            if floating_base:
+                model = pin.buildModelFromUrdf(str(p), pin.JointModelFreeFlyer())
+            else:
+                model = pin.buildModelFromUrdf(str(p))
+        except (RuntimeError, ValueError) as e:
+            raise TaskprioError(f"cannot parse URDF {str(p)!r}: {e}") from e
+        return cls(model, name=name or p.stem, urdf_path=p,
+                   package_dirs=[str(d) for d in package_dirs])
+
+    @classmethod
+    def from_mjcf(cls, path: str | Path, *, name: str | None = None) -> Robot:
+        """Load an MJCF file (a ``freejoint`` in it gives a floating base)."""
+        p = Path(path)
+        if not p.is_file():
+            raise TaskprioError(f"MJCF file {str(p)!r} does not exist")
+        try:
+            model = pin.buildModelFromMJCF(str(p))
+        except (RuntimeError, ValueError) as e:
+            raise TaskprioError(f"cannot parse MJCF {str(p)!r}: {e}") from e
+        return cls(model, name=name or p.stem)
+
+    @classmethod
+    def from_example_robot_data(cls, name: str, *, floating_base: bool | None = None) -> Robot:
+        """Load a robot of the installed example-robot-data wheel, offline.
+
+        Args:
+            name: short name, one of :data:`EXAMPLE_ROBOTS` (``panda``, ``ur5``, ``talos``,
+                ``g1``, ...).
+            floating_base: override the robot's default (humanoids and quadrupeds float).
+        """
+        path, default_floating = example_robot_path(name)
+        share = example_robot_data_share()
+        floating = default_floating if floating_base is None else floating_base
+        return cls.from_urdf(path, floating_base=floating, package_dirs=[str(share)], name=name)
+
+    def copy(self) -> Robot:
+        """A robot on the same model with its own data (for a plant beside a controller)."""
+        return Robot(self.model.copy(), name=self.name, urdf_path=self.urdf_path,
+                     package_dirs=self.package_dirs, geometry_model=self.visual_model)
+
+    # ------------------------------------------------------------------ sizes and names
+    @property
+    def nq(self) -> int:
+        """Size of the configuration vector."""
+        return int(self.model.nq)
+
+    @property
+    def nv(self) -> int:
+        """Size of the velocity (tangent) vector."""
+        return int(self.model.nv)
+
+    @property
+    def frame_names(self) -> list[str]:
+        """Names of all frames (bodies, joints, fixed frames) of the model."""
+        return list(self._frame_ids)
+
+    @property
+    def joint_names(self) -> list[str]:
+        """Names of the joints, excluding Pinocchio's "universe" (and the free flyer root)."""
+        start = 2 if self.floating_base else 1
+        return [str(n) for n in self.model.names[start:]]
+
+    def frame_id(self, name: str) -> int:
+        """Index of a frame; raises :class:`UnknownNameError` listing the valid names."""
+        try:
+            return self._frame_ids[name]
+        except KeyError:
+            raise UnknownNameError("frame", name, self._frame_ids) from None
+
+    def joint_id(self, name: str) -> int:
+        """Pinocchio index of a joint; raises :class:`UnknownNameError` listing the valid names."""
+        if name not in self.joint_names:
+            raise UnknownNameError("joint", name, self.joint_names)
+        return int(self.model.getJointId(name))
+
+    def joint_v_index(self, name: str) -> int:
+        """Index of a 1-DoF joint in the velocity vector."""
+        jid = self.joint_id(name)
+        if self.model.joints[jid].nv != 1:
+            raise TaskprioError(f"joint {name!r} has {self.model.joints[jid].nv} DoF, expected 1")
+        return int(self.model.joints[jid].idx_v)
+
+    def joint_q_index(self, name: str) -> int:
+        """Index of a 1-DoF joint in the configuration vector."""
+        jid = self.joint_id(name)
+        if self.model.joints[jid].nq != 1:
+            raise TaskprioError(f"joint {name!r} has {self.model.joints[jid].nq} coordinates")
+        return int(self.model.joints[jid].idx_q)
+
+    # ------------------------------------------------------------------ configurations
+    def neutral(self) -> Array:
+        """The neutral configuration (zero angles, identity base orientation)."""
+        return np.asarray(pin.neutral(self.model), dtype=float).copy()
+
+    def random_configuration(self, rng: np.random.Generator) -> Array:
+        """A configuration drawn uniformly within the joint limits (base position in [-1, 1]^3).
+
+        Unbounded joints are drawn in [-pi, pi]; the free-flyer orientation uniformly on SO(3).
+        """
+        lo = np.array(self.model.lowerPositionLimit, dtype=float)
+        hi = np.array(self.model.upperPositionLimit, dtype=float)
+        lo = np.where(np.isfinite(lo) & (np.abs(lo) < 1e10), lo, -math.pi)
+        hi = np.where(np.isfinite(hi) & (np.abs(hi) < 1e10), hi, math.pi)
+        q = rng.uniform(lo, hi)
+        if self.floating_base:
+            q[:3] = rng.uniform(-1.0, 1.0, 3)
+            quat = rng.normal(size=4)
+            q[3:7] = quat / np.linalg.norm(quat)
+        for j in self.model.joints[1:]:
+            if j.shortname() in ("JointModelRUBX", "JointModelRUBY", "JointModelRUBZ"):
+                angle = rng.uniform(-math.pi, math.pi)
+                q[j.idx_q : j.idx_q + 2] = (math.cos(angle), math.sin(angle))
+        return q
+
+    def integrate(self, q: ArrayLike, v: ArrayLike, dt: float = 1.0) -> Array:
+        r"""Move from q along the tangent vector v for dt seconds: :math:`q \oplus v\,dt`."""
+        qq = self.check_configuration(q)
+        vv = as_vector(v, "v", size=self.nv)
+        return np.asarray(pin.integrate(self.model, qq, vv * dt), dtype=float)
+
+    def difference(self, q0: ArrayLike, q1: ArrayLike) -> Array:
+        r"""Tangent vector from q0 to q1: :math:`q_1 \ominus q_0` (shape nv)."""
+        a = self.check_configuration(q0, "q0")
+        b = self.check_configuration(q1, "q1")
+        return np.asarray(pin.difference(self.model, a, b), dtype=float)
+
+    def check_configuration(self, q: ArrayLike, name: str = "q") -> Array:
+        """Validate a configuration: length nq, finite, unit base quaternion."""
+        qq = as_vector(q, name, size=self.nq)
+        if self.floating_base:
+            norm = float(np.linalg.norm(qq[3:7]))
+            if abs(norm - 1.0) > QUATERNION_NORM_TOL:
+                raise TaskprioError(
+                    f"{name}[3:7] is the base quaternion and must have unit norm, got {norm:.9g}"
+                )
+        return qq
+
+    # ------------------------------------------------------------------ limits
+    @property
+    def position_limits(self) -> tuple[Array, Array]:
+        """Lower and upper joint position limits (shape nq; +-inf where unbounded)."""
+        lo = np.array(self.model.lowerPositionLimit, dtype=float)
+        hi = np.array(self.model.upperPositionLimit, dtype=float)
+        lo[np.abs(lo) >= 1e10] = -np.inf
+        hi[np.abs(hi) >= 1e10] = np.inf
+        if self.floating_base:
+            lo[:7], hi[:7] = -np.inf, np.inf
+        return lo, hi
+
+    @property
+    def velocity_limits(self) -> Array:
+        """Joint speed limits (shape nv; inf where none is given)."""
+        v = np.array(self.model.velocityLimit, dtype=float)
+        v[(v <= 0) | (v >= 1e10)] = np.inf
+        if self.floating_base:
+            v[:6] = np.inf
+        return v
+
+    @property
+    def torque_limits(self) -> Array:
+        """Joint torque limits (shape nv; inf where none is given, and on the free flyer)."""
+        t = np.array(self.model.effortLimit, dtype=float)
+        t[(t <= 0) | (t >= 1e10)] = np.inf
+        if self.floating_base:
+            t[:6] = np.inf
+        return t
+
+    # ------------------------------------------------------------------ the per-tick pass
+    def update(self, q: ArrayLike, v: ArrayLike | None = None) -> None:
+        r"""Run the kinematics pass for state (q, v) and invalidate the dynamics cache.
+
+        Fills frame placements, joint Jacobians, twists and the drift accelerations
+        (:math:`\ddot q = 0`). Inputs are validated first; on error nothing changes.
+        """
+        qq = self.check_configuration(q)
+        vv = self._zero_v if v is None else as_vector(v, "v", size=self.nv)
+        self._q = qq.copy()
+        self._v = vv.copy()
+        model, data = self.model, self.data
+        pin.forwardKinematics(model, data, self._q, self._v, self._zero_v)
+        pin.computeJointJacobians(model, data)
+        pin.updateFramePlacements(model, data)
+        self._cache.clear()
+
+    @property
+    def q(self) -> Array:
+        """Configuration of the last update (read-only view)."""
+        out = self._q.view()
+        out.flags.writeable = False
+        return out
+
+    @property
+    def v(self) -> Array:
+        """Velocity of the last update (read-only view)."""
+        out = self._v.view()
+        out.flags.writeable = False
+        return out
+
+    # ------------------------------------------------------------------ frame quantities
+    def frame_position(self, name: str) -> Array:
+        """Origin of a frame in the world [m], shape (3,)."""
+        return np.array(self.data.oMf[self.frame_id(name)].translation)
+
+    def frame_rotation(self, name: str) -> Array:
+        """Rotation world_R_frame (columns: the frame's axes in the world), shape (3, 3)."""
+        return np.array(self.data.oMf[self.frame_id(name)].rotation)
+
+    def frame_transform(self, name: str) -> pin.SE3:
+        """Placement world_T_frame as a ``pin.SE3`` copy."""
+        return pin.SE3(self.data.oMf[self.frame_id(name)])
+
+    def frame_jacobian(self, name: str, frame: FrameName = "local_world_aligned") -> Array:
+        """Frame Jacobian (6, nv) mapping v to the frame's twist [linear; angular] in ``frame``."""
+        rf = _reference(frame)
+        return np.asarray(pin.getFrameJacobian(self.model, self.data, self.frame_id(name), rf))
+
+    def frame_velocity(self, name: str, frame: FrameName = "local_world_aligned") -> Array:
+        """Twist of a frame [linear; angular] in ``frame``, shape (6,)."""
+        rf = _reference(frame)
+        return np.array(pin.getFrameVelocity(self.model, self.data, self.frame_id(name), rf).vector)
+
+    def frame_drift(self, name: str, frame: FrameName = "local_world_aligned") -> Array:
+        r"""Drift :math:`\dot J v` of :meth:`frame_jacobian` in the same coordinates, shape (6,).
+
+        It is the time derivative of ``frame_jacobian(name, frame) @ v`` at
+        :math:`\ddot q = 0`: in ``local_world_aligned`` the classical acceleration of the
+        frame origin and the angular acceleration; in ``local`` and ``world`` the spatial
+        acceleration in those coordinates.
+        """
+        rf = _reference(frame)
+        fid = self.frame_id(name)
+        if frame == "local_world_aligned":
+            acc = pin.getFrameClassicalAcceleration(self.model, self.data, fid, rf)
+        else:
+            acc = pin.getFrameAcceleration(self.model, self.data, fid, rf)
+        return np.array(acc.vector)
+
+    # ------------------------------------------------------------------ dynamics (lazy)
+    def _require_mass(self) -> None:
+        if not self._has_mass:
+            raise TaskprioError(
+                f"robot {self.name!r} has no inertial parameters (massless links); "
+                "build it with masses for dynamics"
+            )
+
+    @property
+    def mass_matrix(self) -> Array:
+        """Joint-space inertia M(q) (nv, nv), symmetric positive definite (CRBA)."""
+        if "M" not in self._cache:
+            self._require_mass()
+            m = pin.crba(self.model, self.data, self._q)
+            m = np.triu(m) + np.triu(m, 1).T
+            self._cache["M"] = m
+        return self._cache["M"]  # type: ignore[return-value]
+
+    @property
+    def nonlinear_effects(self) -> Array:
+        r"""h(q, v) = C(q, v) v + g(q) (RNEA at zero acceleration), shape (nv,)."""
+        if "h" not in self._cache:
+            self._require_mass()
+            self._cache["h"] = np.array(
+                pin.nonLinearEffects(self.model, self.data, self._q, self._v)
+            )
+        return self._cache["h"]  # type: ignore[return-value]
+
+    @property
+    def gravity(self) -> Array:
+        """Generalized gravity g(q), shape (nv,)."""
+        if "g" not in self._cache:
+            self._require_mass()
+            self._cache["g"] = np.array(
+                pin.computeGeneralizedGravity(self.model, self.data, self._q)
+            )
+        return self._cache["g"]  # type: ignore[return-value]
+
+    def _com_terms(self) -> tuple[Array, Array, Array]:
+        if "com" not in self._cache:
+            self._require_mass()
+            pin.centerOfMass(self.model, self.data, pin.ACCELERATION, True)
+            c = np.array(self.data.com[0])
+            drift = np.array(self.data.acom[0])
+            jac = np.array(pin.jacobianCenterOfMass(self.model, self.data, False))
+            self._cache["com"] = (c, jac, drift)
+        return self._cache["com"]  # type: ignore[return-value]
+
+    @property
+    def com(self) -> Array:
+        """Centre of mass in the world [m], shape (3,)."""
+        return self._com_terms()[0]
+
+    @property
+    def com_jacobian(self) -> Array:
+        """Jacobian of the centre of mass (3, nv), world axes."""
+        return self._com_terms()[1]
+
+    @property
+    def com_drift(self) -> Array:
+        r"""Drift :math:`\dot J_{com} v` of the centre of mass, shape (3,)."""
+        return self._com_terms()[2]
+
+    @property
+    def total_mass(self) -> float:
+        """Total mass of the robot [kg]."""
+        return float(pin.computeTotalMass(self.model))
+
+    def __repr__(self) -> str:
+        base = "floating" if self.floating_base else "fixed"
+        return f"Robot({self.name!r}, nq={self.nq}, nv={self.nv}, {base} base)"
+
+
+def _reference(frame: str) -> pin.ReferenceFrame:
+    try:
+        return _REFERENCE_FRAMES[frame]
+    except KeyError:
+        raise UnknownNameError("reference frame", frame, _REFERENCE_FRAMES) from None
