@@ -40,8 +40,17 @@ from taskprio.errors import TaskprioError
 
 Array = NDArray[np.float64]
 
-_ARRAY_FIELDS = ("t", "q", "v", "command", "tau", "level_error", "sigma_min", "damping",
-                 "controller_us")
+_ARRAY_FIELDS = (
+    "t",
+    "q",
+    "v",
+    "command",
+    "tau",
+    "level_error",
+    "sigma_min",
+    "damping",
+    "controller_us",
+)
 
 
 @dataclass
@@ -90,8 +99,13 @@ class Trajectory:
         p.parent.mkdir(parents=True, exist_ok=True)
         arrays: dict[str, Any] = {name: getattr(self, name) for name in _ARRAY_FIELDS}
         arrays.update({f"extras__{k}": np.asarray(a) for k, a in self.extras.items()})
-        header = {"level_names": self.level_names, "meta": self.meta, "partial": self.partial,
-                  "stop_reason": self.stop_reason, "format": "taskprio-trajectory-1"}
+        header = {
+            "level_names": self.level_names,
+            "meta": self.meta,
+            "partial": self.partial,
+            "stop_reason": self.stop_reason,
+            "format": "taskprio-trajectory-1",
+        }
         arrays["header"] = np.array(json.dumps(header))
         fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
         try:
@@ -110,9 +124,14 @@ class Trajectory:
             with np.load(Path(path), allow_pickle=False) as z:
                 header = json.loads(str(z["header"]))
                 kwargs = {name: z[name] for name in _ARRAY_FIELDS}
-                extras = {k[len("extras__"):]: z[k] for k in z.files if k.startswith("extras__")}
+                extras = {k[len("extras__") :]: z[k] for k in z.files if k.startswith("extras__")}
         except (OSError, KeyError, ValueError) as e:
             raise TaskprioError(f"cannot read trajectory {str(path)!r}: {e}") from e
-        return cls(**kwargs, level_names=list(header["level_names"]), extras=extras,
-                   meta=header["meta"], partial=bool(header["partial"]),
-                   stop_reason=str(header["stop_reason"]))
+        return cls(
+            **kwargs,
+            level_names=list(header["level_names"]),
+            extras=extras,
+            meta=header["meta"],
+            partial=bool(header["partial"]),
+            stop_reason=str(header["stop_reason"]),
+        )

@@ -1,0 +1,243 @@
+r"""Strict task priorities on linear equations: velocity and acceleration level.
+
+Levels are pairs :math:`(J_k, b_k)`, :math:`J_k \in \mathbb{R}^{m_k \times n}`, highest priority
+first; the unknown x is :math:`\dot q` (velocity level, :math:`b_k = \dot x^*_k`) or
+:math:`\ddot q` (acceleration level, :math:`b_k = \ddot x^*_k - \dot J_k \dot q`). With
+:math:`N_0 = I`:
+
+``method="nakamura"`` (Nakamura 1987 Eq. 15, generalized to any number of levels by
+Siciliano and Slotine 1991):
+
+.. math:: x_k = x_{k-1} + (J_k N_{k-1})^\# (b_k - J_k x_{k-1})
+
+``method="chiaverini"`` (singularity-robust, Chiaverini 1997 Eq. 16 generalized as in the
+singularity-robust multiple task-priority literature):
+
+.. math:: x = \sum_k N_{k-1} J_k^\# b_k
+
+:math:`N_{k-1}` is the projector onto the null space of the *stacked* Jacobian
+:math:`[J_1; \dots; J_{k-1}]`, built level by level from the row space of the projected
+Jacobian, :math:`N_k = N_{k-1} - V_k V_k^T` (``V_k``: right singular vectors of
+:math:`J_k N_{k-1}` with nonzero singular values), never as a product of single-level
+projectors. A singular value of :math:`J_k N_{k-1}` below
+:data:`LOST_DIRECTION_TOL` :math:`\|J_k\|_F` counts as zero: that direction of level k is
+already fixed by the higher levels (an algorithmic singularity) and is neither inverted nor
+removed from the null space again. The threshold is per level, so levels of very different
+scales (metres, radians, weighted rows) do not disturb each other.
+
+``projector="damped"`` builds instead :math:`N_k = N_{k-1} - (J_k N_{k-1})^\# J_k N_{k-1}`
+with the level's (damped) inverse, i.e. :math:`N_k = N_{k-1} - V_k \,
+\mathrm{diag}(\sigma_i f(\sigma_i))\, V_k^T`. It is smoother through singularities but not a
+projector: a lower-level contribution :math:`N_k y` then leaks into level k (when the higher
+projector is exact) by :math:`J_k N_k y = U_k\,\mathrm{diag}(\sigma_i \lambda^2 /
+(\sigma_i^2 + \lambda^2))\, V_k^T y`, at most :math:`(\lambda/2) \|y\|`. With ``"exact"`` (the
+default) lower levels never disturb higher ones.
+
+A weight W (SPD, e.g. the mass matrix) makes every inverse the W-weighted one: with
+:math:`W = L L^T` the hierarchy is solved in :math:`z = L^T x` on :math:`J_k L^{-T}` and mapped
+back, so each level minimises :math:`x^T W x` among the solutions left by the higher levels
+and the null spaces are W-orthogonal (dynamically consistent for W = M).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from taskprio._validation import as_matrix, as_spd, as_vector
+from taskprio.errors import TaskprioError
+from taskprio.hierarchy.results import AccelerationResult, LevelDiagnostics, VelocityResult
+from taskprio.inverses import Pinv, _SpectralPolicy
+
+Array = NDArray[np.float64]
+Method = Literal["nakamura", "chiaverini"]
+Projector = Literal["exact", "damped"]
+InverseSpec = str | _SpectralPolicy
+
+#: Relative size (to the level's Frobenius norm) below which a singular value of a projected
+#: Jacobian counts as zero: well above the ~1e-16 round-off of the projection, far below any
+#: physically meaningful direction.
+LOST_DIRECTION_TOL = 1e-10
+
+METHODS = ("nakamura", "chiaverini")
+PROJECTORS = ("exact", "damped")
+
+
+def _policies(inverse: InverseSpec | Sequence[InverseSpec], count: int) -> list[_SpectralPolicy]:
+    """Normalise the ``inverse`` argument to one policy per level."""
+
+    def one(spec: object) -> _SpectralPolicy:
+        if isinstance(spec, _SpectralPolicy):
+            return spec
+        if spec == "pinv":
+            return Pinv()
+        raise TaskprioError(
+            f"inverse {spec!r} not understood: use 'pinv' or a policy from taskprio.inverses "
+            "(Pinv(), Damped(damping=...), VariableDamping(eps=..., lambda_max=...), "
+            "LowIsotropic(eps=..., lambda_max=..., beta=...))"
+        )
+
+    if isinstance(inverse, str | _SpectralPolicy):
+        return [one(inverse)] * count
+    specs = list(inverse)
+    if len(specs) != count:
+        raise TaskprioError(f"inverse has {len(specs)} entries for {count} levels")
+    return [one(s) for s in specs]
+
+
+def validate_levels(
+    levels: Sequence[tuple[ArrayLike, ArrayLike]], name: str = "levels"
+) -> list[tuple[Array, Array]]:
+    """Check a sequence of (J_k, b_k): non-empty, each J_k 2-D with >= 1 row, same columns."""
+    if isinstance(levels, np.ndarray) or len(levels) == 0:
+        raise TaskprioError(f"{name} must be a non-empty sequence of (J, b) pairs")
+    out: list[tuple[Array, Array]] = []
+    n: int | None = None
+    for k, level in enumerate(levels):
+        try:
+            J_raw, b_raw = level
+        except (TypeError, ValueError) as e:
+            raise TaskprioError(f"{name}[{k}] must be a pair (J, b)") from e
+        J = as_matrix(J_raw, f"{name}[{k}] J", cols=n)
+        if J.shape[0] == 0:
+            raise TaskprioError(f"{name}[{k}] has zero rows: drop inactive levels before resolving")
+        n = J.shape[1]
+        b = as_vector(b_raw, f"{name}[{k}] target", size=J.shape[0])
+        out.append((J, b))
+    return out
+
+
+def _svd(a: Array, tol: float) -> tuple[Array, Array, Array]:
+    """Thin SVD with singular values below ``tol`` set to exactly zero."""
+    u, s, vt = np.linalg.svd(a, full_matrices=False)
+    s = np.where(s > tol, s, 0.0)
+    return u, s, vt
+
+
+def _spectral_inverse(
+    u: Array, s: Array, vt: Array, policy: _SpectralPolicy
+) -> tuple[Array, Array, float]:
+    """Return (J^#, f(s), lambda^2) of a decomposed matrix under ``policy``."""
+    if s[0] == 0.0:
+        return np.zeros((vt.shape[1], u.shape[0])), np.zeros_like(s), 0.0
+    f, lam2 = policy.filter(s)
+    return (vt.T * f) @ u.T, f, lam2
+
+
+def _recursion(
+    mats: list[tuple[Array, Array]],
+    method: str,
+    policies: list[_SpectralPolicy],
+    projector: str,
+) -> tuple[Array, list[tuple[float, float, int]]]:
+    """The prioritized recursion on unweighted matrices; returns x and (sigma, lambda, rank)."""
+    n = mats[0][0].shape[1]
+    x = np.zeros(n)
+    N = np.eye(n)
+    diags: list[tuple[float, float, int]] = []
+    for (J, b), policy in zip(mats, policies):
+        tol = LOST_DIRECTION_TOL * max(float(np.linalg.norm(J)), np.finfo(float).tiny)
+        Jp = J @ N
+        u, s, vt = _svd(Jp, tol)
+        inv_p, f_p, lam2_p = _spectral_inverse(u, s, vt, policy)
+        rank = int(np.count_nonzero(s))
+        if method == "nakamura":
+            x = x + inv_p @ (b - J @ x)
+            lam2 = lam2_p
+        else:
+            inv, _, lam2 = _spectral_inverse(*_svd(J, tol), policy)
+            x = x + N @ (inv @ b)
+        diags.append((float(s[-1]), float(np.sqrt(lam2)), rank))
+        if projector == "exact":
+            V = vt[:rank]
+            N = N - V.T @ V
+        else:
+            N = N - (vt.T * (s * f_p)) @ vt
+    return x, diags
+
+
+def _resolve(
+    levels: Sequence[tuple[ArrayLike, ArrayLike]],
+    method: str,
+    inverse: InverseSpec | Sequence[InverseSpec],
+    projector: str,
+    weight: ArrayLike | None,
+) -> tuple[Array, tuple[LevelDiagnostics, ...]]:
+    if method not in METHODS:
+        raise TaskprioError(f"method {method!r} unknown; methods are: {', '.join(METHODS)}")
+    if projector not in PROJECTORS:
+        raise TaskprioError(
+            f"projector {projector!r} unknown; projectors are: {', '.join(PROJECTORS)}"
+        )
+    mats = validate_levels(levels)
+    policies = _policies(inverse, len(mats))
+    n = mats[0][0].shape[1]
+    if weight is None:
+        x, diags = _recursion(mats, method, policies, projector)
+    else:
+        L = as_spd(weight, "weight", size=n)
+        # J L^{-T}: solve L Y = J^T for Y = L^{-1} J^T.
+        zmats = [(np.linalg.solve(L, J.T).T, b) for J, b in mats]
+        z, diags = _recursion(zmats, method, policies, projector)
+        x = np.linalg.solve(L.T, z)
+    levels_out = tuple(
+        LevelDiagnostics(sigma, lam, rank, J @ x - b)
+        for (J, b), (sigma, lam, rank) in zip(mats, diags)
+    )
+    return x, levels_out
+
+
+def resolve_velocity(
+    levels: Sequence[tuple[ArrayLike, ArrayLike]],
+    *,
+    method: Method = "nakamura",
+    inverse: InverseSpec | Sequence[InverseSpec] = "pinv",
+    projector: Projector = "exact",
+    weight: ArrayLike | None = None,
+) -> VelocityResult:
+    r"""Joint velocity for strictly prioritized velocity tasks :math:`J_k \dot q = \dot x_k`.
+
+    Args:
+        levels: sequence of ``(J_k, xdot_k)``, J_k of shape (m_k, n), m_k >= 1, highest
+            priority first.
+        method: ``"nakamura"`` (recursion on the projected Jacobians) or ``"chiaverini"``
+            (singularity-robust sum of projected task solutions); see the module docstring.
+        inverse: ``"pinv"`` or an inverse policy of :mod:`taskprio.inverses`, one for all
+            levels or a sequence with one per level.
+        projector: ``"exact"`` (orthogonal projector of the stacked Jacobian) or ``"damped"``
+            (built from the damped inverse; leaks, see the module docstring).
+        weight: optional SPD metric (n, n) making every inverse the weighted one.
+
+    Returns:
+        :class:`VelocityResult` with ``qdot`` and per-level diagnostics.
+
+    Raises:
+        TaskprioError: empty stack, a level with zero rows, mismatched shapes, non-finite
+            entries, unknown method/projector/inverse. Singular or conflicting levels never
+            raise.
+    """
+    x, diags = _resolve(levels, method, inverse, projector, weight)
+    return VelocityResult(x, diags)
+
+
+def resolve_acceleration(
+    levels: Sequence[tuple[ArrayLike, ArrayLike]],
+    *,
+    method: Method = "nakamura",
+    inverse: InverseSpec | Sequence[InverseSpec] = "pinv",
+    projector: Projector = "exact",
+    weight: ArrayLike | None = None,
+) -> AccelerationResult:
+    r"""Joint acceleration for prioritized tasks :math:`J_k \ddot q = a_k`.
+
+    :math:`a_k = \ddot x^*_k - \dot J_k \dot q` is supplied by the tasks (reference
+    acceleration with feedback, minus the drift). Same hierarchy and arguments as
+    :func:`resolve_velocity`; with ``weight=M`` (the mass matrix) every inverse is
+    M-weighted, which makes the null spaces dynamically consistent and
+    :math:`\tau = M \ddot q + h` the torque-level hierarchy.
+    """
+    x, diags = _resolve(levels, method, inverse, projector, weight)
+    return AccelerationResult(x, diags)
