@@ -1,0 +1,185 @@
+r"""The task interface: residual, Jacobian, drift, reference and gains.
+
+A task is a function :math:`x = f(q)` with Jacobian :math:`J` (:math:`\dot x = J v`) and drift
+:math:`\dot J v`. From the cached :meth:`taskprio.Robot.update` it evaluates
+:class:`TaskTerms`; the targets the resolvers see are
+
+.. math::
+    \dot x^* = \dot x_d + K_p e, \qquad
+    \ddot x^* - \dot J v = \ddot x_d + K_d (\dot x_d - J v) + K_p e - \dot J v,
+
+with the error :math:`e = x_d \ominus x` (a difference on the task's manifold: the SO(3) log
+for orientations). Within a level, rows of several tasks are stacked; ``weight`` scales a
+task's rows (and targets), which matters only where rows of one level conflict.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from taskprio._validation import as_vector, positive
+from taskprio.errors import TaskprioError
+from taskprio.robot import Robot
+
+Array = NDArray[np.float64]
+Reference = Callable[[float], tuple[Array, Array, Array]]
+
+
+@dataclass(frozen=True)
+class TaskTerms:
+    """What a task contributes at the current robot state (m rows).
+
+    Attributes:
+        error: e = x_d - x (or its manifold version), shape (m,).
+        jacobian: J, shape (m, nv).
+        drift: Jdot v, shape (m,).
+        velocity_ref: feed-forward xdot_d, shape (m,).
+        acceleration_ref: feed-forward xddot_d, shape (m,).
+    """
+
+    error: Array
+    jacobian: Array
+    drift: Array
+    velocity_ref: Array
+    acceleration_ref: Array
+
+    @property
+    def dim(self) -> int:
+        """Number of rows."""
+        return int(self.error.shape[0])
+
+
+class Task(ABC):
+    r"""Base class of tasks.
+
+    Subclasses implement :meth:`compute` (error, Jacobian, drift at the current state, in the
+    task's coordinates, without feed-forward); the base class owns gains, the reference
+    feed-forward, the row weight and the assembly into targets.
+
+    Args:
+        name: unique name within a stack.
+        kp: proportional gain [1/s at velocity level, 1/s^2 at acceleration level], scalar or
+            one per row.
+        kd: derivative gain [1/s] (acceleration level); default :math:`2\sqrt{K_p}`
+            (critical damping).
+        weight: scale of the task's rows within its level (> 0).
+    """
+
+    def __init__(
+        self, name: str, *, kp: ArrayLike = 10.0, kd: ArrayLike | None = None, weight: float = 1.0
+    ) -> None:
+        if not isinstance(name, str) or not name:
+            raise TaskprioError(f"task name must be a non-empty string, got {name!r}")
+        self.name = name
+        self.kp = np.asarray(kp, dtype=float)
+        if not np.all(np.isfinite(self.kp)) or np.any(self.kp < 0):
+            raise TaskprioError(f"task {name!r}: kp must be finite and >= 0")
+        self.kd = 2.0 * np.sqrt(self.kp) if kd is None else np.asarray(kd, dtype=float)
+        if not np.all(np.isfinite(self.kd)) or np.any(self.kd < 0):
+            raise TaskprioError(f"task {name!r}: kd must be finite and >= 0")
+        self.weight = positive(weight, f"task {name!r} weight")
+        self._reference: Reference | None = None
+        self._ff_velocity: Array | None = None
+        self._ff_acceleration: Array | None = None
+
+    # -------------------------------------------------------------- reference handling
+    def follow(self, reference: Reference | None) -> None:
+        """Track a time-varying reference ``reference(t) -> (x_d, xdot_d, xddot_d)``.
+
+        :meth:`update_reference` then samples it; ``None`` returns to a fixed target.
+        """
+        self._reference = reference
+
+    def update_reference(self, t: float) -> None:
+        """Sample the followed reference at time t [s] (no-op without one)."""
+        if self._reference is None:
+            return
+        x, xd, xdd = self._reference(t)
+        self.set_target(x, velocity=xd, acceleration=xdd)
+
+    def set_target(
+        self,
+        target: ArrayLike,
+        *,
+        velocity: ArrayLike | None = None,
+        acceleration: ArrayLike | None = None,
+    ) -> None:
+        """Set the target value and optional feed-forward velocity/acceleration (copied)."""
+        self._set_value(target)
+        self._ff_velocity = None if velocity is None else as_vector(velocity, "velocity").copy()
+        self._ff_acceleration = (
+            None if acceleration is None else as_vector(acceleration, "acceleration").copy()
+        )
+
+    @abstractmethod
+    def _set_value(self, target: ArrayLike) -> None:
+        """Validate and store the target value."""
+
+    # -------------------------------------------------------------- evaluation
+    @abstractmethod
+    def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (error, Jacobian, drift) at the robot's cached state, in task coordinates."""
+
+    def _feedforward(self, full: Array | None, m: int) -> Array:
+        """Feed-forward mapped to the task's rows (subclasses with masks override)."""
+        if full is None:
+            return np.zeros(m)
+        if full.shape[0] != m:
+            raise TaskprioError(
+                f"task {self.name!r}: feed-forward has {full.shape[0]} entries, expected {m}"
+            )
+        return full
+
+    def evaluate(self, robot: Robot) -> TaskTerms:
+        """Error, Jacobian, drift and feed-forward at the cached state, scaled by ``weight``."""
+        e, J, drift = self.compute(robot)
+        m = e.shape[0]
+        vref = self._feedforward(self._ff_velocity, m)
+        aref = self._feedforward(self._ff_acceleration, m)
+        w = self.weight
+        if w != 1.0:
+            return TaskTerms(w * e, w * J, w * drift, w * vref, w * aref)
+        return TaskTerms(e, J, drift, vref, aref)
+
+    def _gain(self, gain: Array, m: int) -> Array | float:
+        if gain.ndim == 0:
+            return float(gain)
+        if gain.shape != (m,):
+            raise TaskprioError(f"task {self.name!r}: gain has shape {gain.shape}, expected ({m},)")
+        return gain
+
+    def velocity_target(self, terms: TaskTerms) -> Array:
+        r""":math:`\dot x^* = \dot x_d + K_p e`."""
+        return terms.velocity_ref + self._gain(self.kp, terms.dim) * terms.error
+
+    def acceleration_target(self, terms: TaskTerms, v: Array) -> Array:
+        r""":math:`a = \ddot x_d + K_d(\dot x_d - J v) + K_p e - \dot J v`."""
+        m = terms.dim
+        xdot = terms.jacobian @ v
+        return (
+            terms.acceleration_ref
+            + self._gain(self.kd, m) * (terms.velocity_ref - xdot)
+            + self._gain(self.kp, m) * terms.error
+            - terms.drift
+        )
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r})"
+
+
+def axis_mask(mask: ArrayLike | None, size: int, name: str) -> Array:
+    """Indices of the selected rows of a ``size``-row task (mask of 0/1 or booleans)."""
+    if mask is None:
+        return np.arange(size)
+    m = np.asarray(mask)
+    if m.shape != (size,):
+        raise TaskprioError(f"{name}: mask must have {size} entries, got shape {m.shape}")
+    idx = np.flatnonzero(m.astype(bool))
+    if idx.size == 0:
+        raise TaskprioError(f"{name}: mask selects no axis")
+    return idx

@@ -1,0 +1,286 @@
+r"""Tasks on frames: position, orientation, pose, and the pose of one frame relative to another.
+
+Coordinates. The task equations are those of the frame's world-aligned twist
+(``local_world_aligned``: linear velocity of the frame origin and angular velocity, both in
+world axes), optionally rotated into the axes of ``axes``: ``"world"`` (default), ``"local"``
+(the task frame's own axes) or the name of another frame. The rotation R is applied to the
+error, the Jacobian rows, the drift and the feed-forward alike (it rotates the equation
+:math:`J \ddot q = a`, so the instantaneous rotation needs no derivative term); the axis
+``mask`` then selects rows in those axes.
+
+Orientation error: :math:`e_R = \log_{SO(3)}(R_d R^T)`, the world-axes rotation vector that
+takes R to :math:`R_d`; with :math:`\omega = K_p e_R` the frame follows the geodesic and the
+error decays exactly as :math:`e^{-K_p t}` for a fixed target.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from taskprio._validation import as_matrix, as_vector
+from taskprio.errors import TaskprioError
+from taskprio.robot import Robot
+from taskprio.tasks.base import Task, axis_mask
+
+Array = NDArray[np.float64]
+
+
+def _as_rotation(value: ArrayLike, name: str) -> Array:
+    R = as_matrix(value, name, cols=3)
+    if R.shape != (3, 3):
+        raise TaskprioError(f"{name} must be a 3 x 3 rotation matrix, got shape {R.shape}")
+    if np.max(np.abs(R.T @ R - np.eye(3))) > 1e-6 or np.linalg.det(R) < 0:
+        raise TaskprioError(f"{name} is not a rotation matrix (R^T R != I or det < 0)")
+    return R
+
+
+class _FrameTask(Task):
+    """Shared machinery: frame lookup, axes rotation, masks."""
+
+    _size = 6
+
+    def __init__(
+        self,
+        name: str,
+        frame: str,
+        *,
+        axes: str = "world",
+        mask: ArrayLike | None = None,
+        **gains: float,
+    ) -> None:
+        super().__init__(name, **gains)  # type: ignore[arg-type]
+        self.frame = frame
+        self.axes = axes
+        self._rows = axis_mask(mask, self._size, f"task {name!r}")
+
+    def _axes_rotation(self, robot: Robot) -> Array | None:
+        """R mapping world axes to task axes (None for the world)."""
+        if self.axes == "world":
+            return None
+        if self.axes == "local":
+            return robot.frame_rotation(self.frame).T
+        return robot.frame_rotation(self.axes).T
+
+    def check(self, robot: Robot) -> None:
+        """Raise if the frame names are unknown for ``robot``."""
+        robot.frame_id(self.frame)
+        if self.axes not in ("world", "local"):
+            robot.frame_id(self.axes)
+
+    def _finish(self, robot: Robot, e: Array, J: Array, drift: Array) -> tuple[Array, Array, Array]:
+        R = self._axes_rotation(robot)
+        if R is not None:
+            blocks = self._size // 3
+            Rb = np.kron(np.eye(blocks), R)
+            e, J, drift = Rb @ e, Rb @ J, Rb @ drift
+        r = self._rows
+        return e[r], J[r], drift[r]
+
+    def _feedforward(self, full: Array | None, m: int) -> Array:
+        if full is None:
+            return np.zeros(m)
+        if full.shape[0] == m:
+            return full
+        if full.shape[0] != self._size:
+            raise TaskprioError(
+                f"task {self.name!r}: feed-forward must have {self._size} entries (or {m} "
+                f"for the masked rows), got {full.shape[0]}"
+            )
+        return full[self._rows]
+
+
+class PositionTask(_FrameTask):
+    """Position of a frame's origin in the world [m].
+
+    Args:
+        name: task name.
+        frame: frame whose origin is controlled.
+        target: desired position in the world [m] (default: the origin at neutral is not
+            assumed; call :meth:`set_target` before use).
+        axes: axes of the task equations ("world", "local" or a frame name).
+        mask: 3 booleans selecting rows in those axes.
+    """
+
+    _size = 3
+
+    def __init__(
+        self,
+        name: str,
+        frame: str,
+        target: ArrayLike = (0.0, 0.0, 0.0),
+        *,
+        axes: str = "world",
+        mask: ArrayLike | None = None,
+        **gains: float,
+    ) -> None:
+        super().__init__(name, frame, axes=axes, mask=mask, **gains)
+        self._set_value(target)
+
+    def _set_value(self, target: ArrayLike) -> None:
+        self.target = as_vector(target, f"task {self.name!r} target", size=3).copy()
+
+    def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        fid = robot.frame_id(self.frame)
+        J = robot.frame_jacobian(self.frame)[:3]
+        p = robot.data.oMf[fid].translation
+        drift = robot.frame_drift(self.frame)[:3]
+        return self._finish(robot, self.target - p, J, drift)
+
+
+class OrientationTask(_FrameTask):
+    """Orientation of a frame, error through the SO(3) log (world axes by default).
+
+    Args:
+        name: task name.
+        frame: frame whose orientation is controlled.
+        target: desired rotation world_R_frame (3 x 3).
+        axes, mask: as for :class:`PositionTask`.
+    """
+
+    _size = 3
+
+    def __init__(
+        self,
+        name: str,
+        frame: str,
+        target: ArrayLike | None = None,
+        *,
+        axes: str = "world",
+        mask: ArrayLike | None = None,
+        **gains: float,
+    ) -> None:
+        super().__init__(name, frame, axes=axes, mask=mask, **gains)
+        self._set_value(np.eye(3) if target is None else target)
+
+    def _set_value(self, target: ArrayLike) -> None:
+        self.target = _as_rotation(target, f"task {self.name!r} target").copy()
+
+    def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        R = robot.frame_rotation(self.frame)
+        e = np.asarray(pin.log3(self.target @ R.T))
+        J = robot.frame_jacobian(self.frame)[3:]
+        drift = robot.frame_drift(self.frame)[3:]
+        return self._finish(robot, e, J, drift)
+
+
+class FrameTask(_FrameTask):
+    """Pose of a frame: [position; orientation] (6 rows before masking).
+
+    Args:
+        name: task name.
+        frame: controlled frame.
+        target: desired placement as a ``pin.SE3`` or a 4 x 4 homogeneous matrix.
+        axes, mask: as for :class:`PositionTask`, mask of 6 entries.
+    """
+
+    _size = 6
+
+    def __init__(
+        self,
+        name: str,
+        frame: str,
+        target: pin.SE3 | ArrayLike | None = None,
+        *,
+        axes: str = "world",
+        mask: ArrayLike | None = None,
+        **gains: float,
+    ) -> None:
+        super().__init__(name, frame, axes=axes, mask=mask, **gains)
+        self._set_value(pin.SE3.Identity() if target is None else target)
+
+    def _set_value(self, target: pin.SE3 | ArrayLike) -> None:
+        if isinstance(target, pin.SE3):
+            T = target.homogeneous
+        else:
+            T = as_matrix(target, f"task {self.name!r} target", cols=4)
+            if T.shape != (4, 4):
+                raise TaskprioError(f"task {self.name!r} target must be 4 x 4 or a pin.SE3")
+        self.target_rotation = _as_rotation(T[:3, :3], f"task {self.name!r} target rotation")
+        self.target_position = np.array(T[:3, 3], dtype=float)
+
+    def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        fid = robot.frame_id(self.frame)
+        M = robot.data.oMf[fid]
+        e = np.concatenate(
+            [self.target_position - M.translation, pin.log3(self.target_rotation @ M.rotation.T)]
+        )
+        return self._finish(
+            robot, e, robot.frame_jacobian(self.frame), robot.frame_drift(self.frame)
+        )
+
+
+def _skew(a: Array) -> Array:
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+class RelativeFrameTask(_FrameTask):
+    r"""Pose of frame ``frame`` relative to frame ``reference``, in the reference's axes.
+
+    With :math:`p = R_a^T (p_b - p_a)` and :math:`R = R_a^T R_b` (a: reference, b: frame),
+    the task velocity is :math:`[R_a^T(v_b - v_a) - \omega^a \times p;\;
+    R_a^T(\omega_b - \omega_a)]`, :math:`\omega^a = R_a^T \omega_a`, and the drift follows by
+    differentiating it once more at :math:`\ddot q = 0`. The orientation error is
+    :math:`\log(R_d R^T)` in the reference's axes.
+
+    Args:
+        name: task name.
+        frame: the controlled frame (b).
+        reference: the frame it is measured from (a).
+        target: desired relative placement (``pin.SE3`` or 4 x 4).
+        mask: 6 booleans (rows in the reference's axes).
+    """
+
+    _size = 6
+
+    def __init__(
+        self,
+        name: str,
+        frame: str,
+        reference: str,
+        target: pin.SE3 | ArrayLike | None = None,
+        *,
+        mask: ArrayLike | None = None,
+        **gains: float,
+    ) -> None:
+        super().__init__(name, frame, axes="world", mask=mask, **gains)
+        self.reference = reference
+        self._set_value(pin.SE3.Identity() if target is None else target)
+
+    _set_value = FrameTask._set_value
+
+    def check(self, robot: Robot) -> None:
+        robot.frame_id(self.frame)
+        robot.frame_id(self.reference)
+
+    def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        a, b = (
+            robot.data.oMf[robot.frame_id(self.reference)],
+            robot.data.oMf[robot.frame_id(self.frame)],
+        )
+        Ra_T = a.rotation.T
+        p = Ra_T @ (b.translation - a.translation)
+        R = Ra_T @ b.rotation
+        Ja, Jb = robot.frame_jacobian(self.reference), robot.frame_jacobian(self.frame)
+        Va, Vb = Ja @ robot.v, Jb @ robot.v
+        Aa, Ab = robot.frame_drift(self.reference), robot.frame_drift(self.frame)
+        J = np.vstack(
+            [Ra_T @ (Jb[:3] - Ja[:3]) + _skew(p) @ Ra_T @ Ja[3:], Ra_T @ (Jb[3:] - Ja[3:])]
+        )
+        wa = Ra_T @ Va[3:]
+        dv, dw = Ra_T @ (Vb[:3] - Va[:3]), Ra_T @ (Vb[3:] - Va[3:])
+        pdot = dv - np.cross(wa, p)
+        alpha_a = Ra_T @ Aa[3:]
+        drift = np.concatenate(
+            [
+                -np.cross(wa, dv)
+                + Ra_T @ (Ab[:3] - Aa[:3])
+                - np.cross(alpha_a, p)
+                - np.cross(wa, pdot),
+                -np.cross(wa, dw) + Ra_T @ (Ab[3:] - Aa[3:]),
+            ]
+        )
+        e = np.concatenate([self.target_position - p, pin.log3(self.target_rotation @ R.T)])
+        r = self._rows
+        return e[r], J[r], drift[r]

@@ -1,0 +1,176 @@
+r"""Reference trajectories for task targets: value, velocity and acceleration at time t.
+
+Each trajectory is a callable ``traj(t) -> (x, xdot, xddot)`` with arrays of the
+trajectory's dimension, twice differentiable so acceleration-level controllers get a
+consistent feed-forward. Times in [s], positions in [m] (or the task's unit).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from taskprio._validation import as_matrix, as_vector, positive
+from taskprio.errors import TaskprioError
+
+Array = NDArray[np.float64]
+Sample = tuple[Array, Array, Array]
+
+__all__ = ["Circle", "Constant", "FigureEight", "Linear", "Waypoints", "cosine_blend"]
+
+
+def cosine_blend(t: float, duration: float) -> tuple[float, float, float]:
+    r"""Cosine time-law s(t) = (1 - cos(pi t / T)) / 2 on [0, T], clamped outside.
+
+    Returns:
+        (s, ds/dt, d2s/dt2).
+    """
+    if t <= 0.0:
+        return 0.0, 0.0, 0.0
+    if t >= duration:
+        return 1.0, 0.0, 0.0
+    w = math.pi / duration
+    return 0.5 * (1 - math.cos(w * t)), 0.5 * w * math.sin(w * t), 0.5 * w * w * math.cos(w * t)
+
+
+@dataclass(frozen=True)
+class Constant:
+    """A fixed target."""
+
+    value: Array
+
+    def __init__(self, value: ArrayLike) -> None:
+        object.__setattr__(self, "value", as_vector(value, "value"))
+
+    def __call__(self, t: float) -> Sample:
+        z = np.zeros_like(self.value)
+        return self.value.copy(), z, z.copy()
+
+
+@dataclass(frozen=True)
+class Linear:
+    """From ``start`` to ``end`` over ``duration`` seconds with a cosine time-law, then still."""
+
+    start: Array
+    end: Array
+    duration: float
+    t0: float = 0.0
+
+    def __init__(self, start: ArrayLike, end: ArrayLike, duration: float, t0: float = 0.0) -> None:
+        a = as_vector(start, "start")
+        object.__setattr__(self, "start", a)
+        object.__setattr__(self, "end", as_vector(end, "end", size=a.size))
+        object.__setattr__(self, "duration", positive(duration, "duration"))
+        object.__setattr__(self, "t0", float(t0))
+
+    def __call__(self, t: float) -> Sample:
+        s, ds, dds = cosine_blend(t - self.t0, self.duration)
+        d = self.end - self.start
+        return self.start + s * d, ds * d, dds * d
+
+
+def _plane_axes(normal: ArrayLike) -> tuple[Array, Array]:
+    n = as_vector(normal, "normal", size=3)
+    norm = float(np.linalg.norm(n))
+    if norm == 0.0:
+        raise TaskprioError("normal must be a nonzero 3-vector")
+    n = n / norm
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, helper)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n, e1)
+
+
+@dataclass(frozen=True)
+class Circle:
+    r"""A circle :math:`c + r(\cos\omega t\, e_1 + \sin\omega t\, e_2)` in the plane normal to
+    ``normal``, starting at phase 0 (the point c + r e_1)."""
+
+    center: Array
+    radius: float
+    period: float
+    e1: Array
+    e2: Array
+
+    def __init__(
+        self, center: ArrayLike, radius: float, period: float, normal: ArrayLike = (0, 0, 1)
+    ) -> None:
+        object.__setattr__(self, "center", as_vector(center, "center", size=3))
+        object.__setattr__(self, "radius", positive(radius, "radius"))
+        object.__setattr__(self, "period", positive(period, "period"))
+        e1, e2 = _plane_axes(normal)
+        object.__setattr__(self, "e1", e1)
+        object.__setattr__(self, "e2", e2)
+
+    def __call__(self, t: float) -> Sample:
+        w = 2 * math.pi / self.period
+        c, s = math.cos(w * t), math.sin(w * t)
+        r = self.radius
+        x = self.center + r * (c * self.e1 + s * self.e2)
+        xd = r * w * (-s * self.e1 + c * self.e2)
+        xdd = -r * w * w * (c * self.e1 + s * self.e2)
+        return x, xd, xdd
+
+
+@dataclass(frozen=True)
+class FigureEight:
+    r"""A Gerono lemniscate :math:`c + a \sin\omega t\, e_1 + (a/2) \sin 2\omega t\, e_2`,
+    passing through the centre at t = 0."""
+
+    center: Array
+    size: float
+    period: float
+    e1: Array
+    e2: Array
+
+    def __init__(
+        self, center: ArrayLike, size: float, period: float, normal: ArrayLike = (1, 0, 0)
+    ) -> None:
+        object.__setattr__(self, "center", as_vector(center, "center", size=3))
+        object.__setattr__(self, "size", positive(size, "size"))
+        object.__setattr__(self, "period", positive(period, "period"))
+        e1, e2 = _plane_axes(normal)
+        object.__setattr__(self, "e1", e1)
+        object.__setattr__(self, "e2", e2)
+
+    def __call__(self, t: float) -> Sample:
+        w = 2 * math.pi / self.period
+        a = self.size
+        s1, c1 = math.sin(w * t), math.cos(w * t)
+        s2, c2 = math.sin(2 * w * t), math.cos(2 * w * t)
+        x = self.center + a * s1 * self.e1 + 0.5 * a * s2 * self.e2
+        xd = a * w * c1 * self.e1 + a * w * c2 * self.e2
+        xdd = -a * w * w * s1 * self.e1 - 2 * a * w * w * s2 * self.e2
+        return x, xd, xdd
+
+
+@dataclass(frozen=True)
+class Waypoints:
+    """Through ``points`` at ``times``, a cosine-blended segment between consecutive points
+    (zero velocity at every waypoint), holding the last point afterwards."""
+
+    points: Array
+    times: Array
+
+    def __init__(self, points: ArrayLike, times: ArrayLike) -> None:
+        p = as_matrix(points, "points")
+        ts = as_vector(times, "times", size=p.shape[0])
+        if p.shape[0] < 2:
+            raise TaskprioError("points must hold at least two waypoints")
+        if np.any(np.diff(ts) <= 0):
+            raise TaskprioError("times must be strictly increasing")
+        object.__setattr__(self, "points", p)
+        object.__setattr__(self, "times", ts)
+
+    def __call__(self, t: float) -> Sample:
+        ts, p = self.times, self.points
+        if t <= ts[0]:
+            z = np.zeros(p.shape[1])
+            return p[0].copy(), z, z.copy()
+        i = min(int(np.searchsorted(ts, t, side="right")) - 1, len(ts) - 2)
+        s, ds, dds = cosine_blend(t - ts[i], float(ts[i + 1] - ts[i]))
+        d = p[i + 1] - p[i]
+        return p[i] + s * d, ds * d, dds * d
