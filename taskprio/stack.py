@@ -268,8 +268,8 @@ class Stack:
                     inverse=self._level_inverse(index),
                     projector=self._projector,
                     weight=weight,
-                )  # type: ignore[arg-type]
-                x = res.qddot if acceleration else res.qdot  # type: ignore[union-attr]
+                )
+                x = res.qddot if isinstance(res, AccelerationResult) else res.qdot
                 diags = res.levels
             if not self._activate(robot, limit_tasks, x, acceleration):
                 break
@@ -287,14 +287,14 @@ class Stack:
             cand = t.candidates(robot)
             if not cand.any():
                 continue
-            before = t.active
+            before: NDArray[np.bool_] = t.active
             t.set_active(cand)
             terms = t.evaluate(robot)
             target = t.acceleration_target(terms, v) if acceleration else t.velocity_target(terms)
             rows = np.flatnonzero(cand)
             sign = t.outward(robot)[rows]
             moving = sign * (x[t.guarded_v_indices[rows]] - target) > ACTIVATION_TOL
-            after = before.copy()
+            after: NDArray[np.bool_] = before.copy()
             after[rows[moving]] = True
             t.set_active(after)
             grew = grew or bool(np.any(after & ~before))

@@ -42,7 +42,6 @@ and the null spaces are W-orthogonal (dynamically consistent for W = M).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -53,8 +52,9 @@ from taskprio.hierarchy.results import AccelerationResult, LevelDiagnostics, Vel
 from taskprio.inverses import Pinv, _SpectralPolicy
 
 Array = NDArray[np.float64]
-Method = Literal["nakamura", "chiaverini"]
-Projector = Literal["exact", "damped"]
+#: Names accepted by ``method`` and ``projector`` (checked at run time).
+Method = str
+Projector = str
 InverseSpec = str | _SpectralPolicy
 
 #: Relative size (to the level's Frobenius norm) below which a singular value of a projected
@@ -180,9 +180,9 @@ def _resolve(
     else:
         L = as_spd(weight, "weight", size=n)
         # J L^{-T}: solve L Y = J^T for Y = L^{-1} J^T.
-        zmats = [(np.linalg.solve(L, J.T).T, b) for J, b in mats]
+        zmats = [(np.asarray(np.linalg.solve(L, J.T).T, dtype=float), b) for J, b in mats]
         z, diags = _recursion(zmats, method, policies, projector)
-        x = np.linalg.solve(L.T, z)
+        x = np.asarray(np.linalg.solve(L.T, z), dtype=float)
     levels_out = tuple(
         LevelDiagnostics(sigma, lam, rank, J @ x - b)
         for (J, b), (sigma, lam, rank) in zip(mats, diags)

@@ -172,7 +172,7 @@ class Task(ABC):
         return f"{type(self).__name__}({self.name!r})"
 
 
-def axis_mask(mask: ArrayLike | None, size: int, name: str) -> Array:
+def axis_mask(mask: ArrayLike | None, size: int, name: str) -> NDArray[np.intp]:
     """Indices of the selected rows of a ``size``-row task (mask of 0/1 or booleans)."""
     if mask is None:
         return np.arange(size)

@@ -50,7 +50,7 @@ class _FrameTask(Task):
         mask: ArrayLike | None = None,
         **gains: float,
     ) -> None:
-        super().__init__(name, **gains)  # type: ignore[arg-type]
+        super().__init__(name, **gains)
         self.frame = frame
         self.axes = axes
         self._rows = axis_mask(mask, self._size, f"task {name!r}")
@@ -191,14 +191,7 @@ class FrameTask(_FrameTask):
         self._set_value(pin.SE3.Identity() if target is None else target)
 
     def _set_value(self, target: pin.SE3 | ArrayLike) -> None:
-        if isinstance(target, pin.SE3):
-            T = target.homogeneous
-        else:
-            T = as_matrix(target, f"task {self.name!r} target", cols=4)
-            if T.shape != (4, 4):
-                raise TaskprioError(f"task {self.name!r} target must be 4 x 4 or a pin.SE3")
-        self.target_rotation = _as_rotation(T[:3, :3], f"task {self.name!r} target rotation")
-        self.target_position = np.array(T[:3, 3], dtype=float)
+        self.target_rotation, self.target_position = _parse_pose(target, self.name)
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
         fid = robot.frame_id(self.frame)
@@ -209,6 +202,17 @@ class FrameTask(_FrameTask):
         return self._finish(
             robot, e, robot.frame_jacobian(self.frame), robot.frame_drift(self.frame)
         )
+
+
+def _parse_pose(target: pin.SE3 | ArrayLike, task: str) -> tuple[Array, Array]:
+    """(rotation, position) of a pose target given as ``pin.SE3`` or a 4 x 4 matrix."""
+    if isinstance(target, pin.SE3):
+        T = np.asarray(target.homogeneous)
+    else:
+        T = as_matrix(target, f"task {task!r} target", cols=4)
+        if T.shape != (4, 4):
+            raise TaskprioError(f"task {task!r} target must be 4 x 4 or a pin.SE3")
+    return _as_rotation(T[:3, :3], f"task {task!r} target rotation"), np.array(T[:3, 3], float)
 
 
 def _skew(a: Array) -> Array:
@@ -248,7 +252,8 @@ class RelativeFrameTask(_FrameTask):
         self.reference = reference
         self._set_value(pin.SE3.Identity() if target is None else target)
 
-    _set_value = FrameTask._set_value
+    def _set_value(self, target: pin.SE3 | ArrayLike) -> None:
+        self.target_rotation, self.target_position = _parse_pose(target, self.name)
 
     def check(self, robot: Robot) -> None:
         robot.frame_id(self.frame)

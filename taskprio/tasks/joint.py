@@ -39,7 +39,7 @@ class ComTask(Task):
         mask: ArrayLike | None = None,
         **gains: float,
     ) -> None:
-        super().__init__(name, **gains)  # type: ignore[arg-type]
+        super().__init__(name, **gains)
         self._rows = axis_mask(mask, 3, f"task {name!r}")
         self._set_value(target)
 
@@ -70,7 +70,7 @@ class PostureTask(Task):
     """
 
     def __init__(self, name: str, target: ArrayLike, **gains: float) -> None:
-        super().__init__(name, **gains)  # type: ignore[arg-type]
+        super().__init__(name, **gains)
         self._set_value(target)
 
     def _set_value(self, target: ArrayLike) -> None:
@@ -105,7 +105,7 @@ class JointTask(Task):
     """
 
     def __init__(self, name: str, joint: str, target: float = 0.0, **gains: float) -> None:
-        super().__init__(name, **gains)  # type: ignore[arg-type]
+        super().__init__(name, **gains)
         self.joint = joint
         self._set_value(target)
 
@@ -136,7 +136,7 @@ class JointLimitTask(Task):
     """
 
     def __init__(self, name: str, robot: Robot, *, band: float = 0.05, **gains: float) -> None:
-        super().__init__(name, **gains)  # type: ignore[arg-type]
+        super().__init__(name, **gains)
         self.band = positive(band, f"task {name!r} band")
         lo, hi = robot.position_limits
         iq, _ = _actuated_slices(robot)
@@ -158,7 +158,7 @@ class JointLimitTask(Task):
     def _set_value(self, target: ArrayLike) -> None:
         raise TaskprioError(f"task {self.name!r}: joint limits have no target to set")
 
-    def candidates(self, robot: Robot) -> Array:
+    def candidates(self, robot: Robot) -> NDArray[np.bool_]:
         """Boolean per guarded joint: inside a safety band (may need to become active)."""
         q = robot.q[self._q_index]
         return (q >= self._upper) | (q <= self._lower)
@@ -168,17 +168,17 @@ class JointLimitTask(Task):
         q = robot.q[self._q_index]
         return np.where(q >= self._upper, 1.0, np.where(q <= self._lower, -1.0, 0.0))
 
-    def set_active(self, active: Array) -> None:
+    def set_active(self, active: ArrayLike) -> None:
         """Choose which guarded joints are active equality rows (used by the Stack)."""
         self._active = np.asarray(active, dtype=bool).copy()
 
     @property
-    def active(self) -> Array:
+    def active(self) -> NDArray[np.bool_]:
         """Boolean per guarded joint: currently an active row."""
         return self._active.copy()
 
     @property
-    def guarded_v_indices(self) -> Array:
+    def guarded_v_indices(self) -> NDArray[np.intp]:
         """Velocity indices of the guarded joints."""
         return self._v_index.copy()
 
