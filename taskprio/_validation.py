@@ -10,6 +10,8 @@ from taskprio.errors import TaskprioError
 
 def as_matrix(value: ArrayLike, name: str, *, cols: int | None = None) -> NDArray[np.float64]:
     """Return ``value`` as a finite 2-D float array, or raise naming ``name``."""
+    if np.iscomplexobj(value):
+        raise TaskprioError(f"{name} must be a real matrix, got complex entries")
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as e:
@@ -25,6 +27,8 @@ def as_matrix(value: ArrayLike, name: str, *, cols: int | None = None) -> NDArra
 
 def as_vector(value: ArrayLike, name: str, *, size: int | None = None) -> NDArray[np.float64]:
     """Return ``value`` as a finite 1-D float array of length ``size``, or raise naming ``name``."""
+    if np.iscomplexobj(value):
+        raise TaskprioError(f"{name} must be a real vector, got complex entries")
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as e:
@@ -49,7 +53,7 @@ def as_spd(value: ArrayLike, name: str, *, size: int) -> NDArray[np.float64]:
     if np.max(np.abs(w - w.T)) > 1e-9 * scale:
         raise TaskprioError(f"{name} must be symmetric")
     try:
-        return np.linalg.cholesky(0.5 * (w + w.T))
+        return np.asarray(np.linalg.cholesky(0.5 * (w + w.T)), dtype=np.float64)
     except np.linalg.LinAlgError as e:
         raise TaskprioError(f"{name} must be positive definite") from e
 

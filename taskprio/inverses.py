@@ -10,7 +10,8 @@ with, for :math:`J \in \mathbb{R}^{m \times n}` of any rank and either shape, th
 ============================  ==================================================================
 policy                        :math:`f(\sigma_i)`
 ============================  ==================================================================
-:class:`Pinv` (Eq. 19)        :math:`1/\sigma_i` if :math:`\sigma_i > \mathrm{rcond}\,\sigma_1`, else 0
+:class:`Pinv` (Eq. 19)        :math:`1/\sigma_i` if :math:`\sigma_i > r\,\sigma_1`, else 0
+                              (r = ``rcond``)
 :class:`Damped` (Eq. 20)      :math:`\sigma_i / (\sigma_i^2 + \lambda^2)`
 :class:`VariableDamping`      as :class:`Damped` with Chiaverini's (1997) law
                               :math:`\lambda^2 = (1 - (\sigma_m/\epsilon)^2)\lambda_{max}^2` if
@@ -77,7 +78,8 @@ class Inverse:
             when a weight was given).
         sigma_min: smallest singular value :math:`\sigma_m` (0.0 for an empty matrix).
         damping_sq: :math:`\lambda^2` applied to the smallest direction (0.0 for Pinv).
-        rank: numerical rank: singular values above ``rcond * sigma_max`` (rcond = 1e-12).
+        rank: numerical rank: singular values above ``rcond * sigma_max``, with the policy's
+            ``rcond`` for :class:`Pinv` (the values it inverts) and 1e-12 for the others.
     """
 
     matrix: Array
@@ -132,23 +134,29 @@ class _SpectralPolicy:
         chol = None if weight is None else as_spd(weight, "weight", size=a.shape[1])
         return self._compute(a, chol)
 
+    def _rank_rcond(self) -> float:
+        """Relative threshold of the reported numerical rank."""
+        return DEFAULT_RCOND
+
     def _compute(self, a: Array, chol: Array | None) -> Inverse:
         """``compute`` on validated input; ``chol`` is the lower Cholesky factor of the weight."""
         m, n = a.shape
         if chol is not None:
             # A = J L^{-T}: solve L X = J^T for X = L^{-1} J^T, then A = X^T.
-            a = np.linalg.solve(chol, a.T).T
+            a = np.asarray(np.linalg.solve(chol, a.T).T, dtype=np.float64)
         if m == 0 or n == 0:
             k = min(m, n)
-            return Inverse(np.zeros((n, m)), np.zeros((m, k)), np.zeros(k), np.zeros((k, n)),
-                           0.0, 0.0, 0)
+            return Inverse(
+                np.zeros((n, m)), np.zeros((m, k)), np.zeros(k), np.zeros((k, n)), 0.0, 0.0, 0
+            )
         u, s, vt = np.linalg.svd(a, full_matrices=False)
         f, damping_sq = self.filter(s)
         x = (vt.T * f) @ u.T
         if chol is not None:
             x = np.linalg.solve(chol.T, x)
-        return Inverse(x, u, s, vt, float(s[-1]), float(damping_sq),
-                       _numerical_rank(s, DEFAULT_RCOND))
+        return Inverse(
+            x, u, s, vt, float(s[-1]), float(damping_sq), _numerical_rank(s, self._rank_rcond())
+        )
 
 
 @dataclass(frozen=True)
@@ -164,6 +172,9 @@ class Pinv(_SpectralPolicy):
     def __post_init__(self) -> None:
         if not 0.0 <= self.rcond < 1.0 or not np.isfinite(self.rcond):
             raise TaskprioError(f"rcond must be in [0, 1), got {self.rcond!r}")
+
+    def _rank_rcond(self) -> float:
+        return float(self.rcond)
 
     def filter(self, s: Array) -> tuple[Array, float]:
         keep = s > self.rcond * s[0] if s[0] > 0 else np.zeros(s.shape, dtype=bool)
@@ -224,8 +235,16 @@ class VariableDamping(_SpectralPolicy):
 
     The damping :math:`\lambda^2` of :func:`variable_damping_sq` applies to every direction,
     so away from the singular region (:math:`\sigma_m \ge \epsilon`) this is the exact
-    pseudo-inverse and the joint speed is bounded by
-    :math:`\|\dot x\| \max(1/\epsilon, 1/(2\lambda_{max}))`.
+    pseudo-inverse. The joint speed :math:`\|J^\circ \dot x\|` is bounded by
+    :math:`B \|\dot x\|`, the largest filter value over all :math:`\sigma_i \ge \sigma_m`:
+
+    .. math:: B = \begin{cases} 1/\epsilon & \epsilon^2 \le 2\lambda_{max}^2 \\
+              \dfrac{\epsilon}{2\lambda_{max}\sqrt{\epsilon^2 - \lambda_{max}^2}} &
+              \text{otherwise} \end{cases}
+
+    (reached at :math:`\sigma_m = \epsilon\lambda_{max}/\sqrt{\epsilon^2-\lambda_{max}^2}`);
+    for :math:`\epsilon \gg \lambda_{max}` it is about :math:`1/(2\lambda_{max})`, slightly
+    above it, because :math:`\lambda < \lambda_{max}` where the bound is reached.
 
     Args:
         eps: size of the singular region :math:`\epsilon` (> 0).
@@ -316,8 +335,12 @@ def weighted_pinv(J: ArrayLike, W: ArrayLike, *, rcond: float = DEFAULT_RCOND) -
     Args:
         J: matrix (m, n), any rank.
         W: symmetric positive definite (n, n).
+
+    Raises:
+        TaskprioError: J or W has the wrong shape, is non-finite, or W is not SPD.
     """
-    return Pinv(rcond=rcond).compute(J, W).matrix
+    a = as_matrix(J, "J")
+    return Pinv(rcond=rcond)._compute(a, as_spd(W, "W", size=a.shape[1])).matrix
 
 
 def dynamically_consistent(J: ArrayLike, M: ArrayLike, *, rcond: float = DEFAULT_RCOND) -> Array:
@@ -330,8 +353,12 @@ def dynamically_consistent(J: ArrayLike, M: ArrayLike, *, rcond: float = DEFAULT
     Args:
         J: task Jacobian (m, n).
         M: joint-space inertia (n, n), symmetric positive definite.
+
+    Raises:
+        TaskprioError: J or M has the wrong shape, is non-finite, or M is not SPD.
     """
-    return Pinv(rcond=rcond).compute(J, M).matrix
+    a = as_matrix(J, "J")
+    return Pinv(rcond=rcond)._compute(a, as_spd(M, "M", size=a.shape[1])).matrix
 
 
 _POLICY_NAMES = ("pinv", "dls", "variable_damping", "low_isotropic")

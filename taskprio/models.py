@@ -50,15 +50,22 @@ def _add_chain(
         k = first_index + i
         lo, hi = limits[i] if limits is not None else (-math.pi, math.pi)
         jid = model.addJoint(
-            parent, _AXIS_JOINTS[axis](), pin.SE3(np.eye(3), np.asarray(off, float)),
-            f"joint{k}", np.array([50.0]), np.array([5.0]), np.array([lo]), np.array([hi]),
+            parent,
+            _AXIS_JOINTS[axis](),
+            pin.SE3(np.eye(3), np.asarray(off, float)),
+            f"joint{k}",
+            np.array([50.0]),
+            np.array([5.0]),
+            np.array([lo]),
+            np.array([hi]),
         )
         model.appendBodyToJoint(jid, inertia, pin.SE3.Identity())
         model.addJointFrame(jid)
         model.addBodyFrame(f"link{k}", jid, pin.SE3.Identity(), -1)
         parent = jid
-    model.addFrame(pin.Frame("ee", parent, pin.SE3(np.eye(3), np.asarray(tip, float)),
-                             pin.FrameType.OP_FRAME))
+    model.addFrame(
+        pin.Frame("ee", parent, pin.SE3(np.eye(3), np.asarray(tip, float)), pin.FrameType.OP_FRAME)
+    )
 
 
 def planar(
@@ -80,7 +87,9 @@ def planar(
     """
     ls = as_vector(lengths, "lengths")
     if ls.size == 0 or np.any(ls <= 0):
-        raise TaskprioError(f"lengths must be a non-empty list of positive lengths, got {lengths!r}")
+        raise TaskprioError(
+            f"lengths must be a non-empty list of positive lengths, got {lengths!r}"
+        )
     if masses is None:
         ms = np.zeros(ls.size)
     else:
@@ -107,29 +116,41 @@ def anthropomorphic7(*, name: str = "anthropomorphic7") -> Robot:
     r"""A 7-DoF anthropomorphic arm: spherical shoulder (z-y-z), elbow (y), spherical wrist (z-y-z).
 
     The kinematic layout of the KUKA LBR / Robotics Research arms that Chiaverini (1997) used:
-    shoulder and wrist are spherical, so the arm is singular with the elbow stretched
-    (``joint4 = 0``) and with the wrist aligned (``joint6 = 0``), where the axes of joints 5 and 7
-    coincide. Links are aluminium-like cylinders (radius 5 cm) with masses 4, 4, 3, 2.7, 1.7, 1.8,
-    0.3 kg; joint limits +-170 deg (+-120 deg on joints 2, 4, 6). Frames ``elbow`` (at joint 4)
-    and ``wrist`` (at joints 5-7) are added for elbow and wrist tasks.
+    shoulder and wrist are spherical. With the elbow stretched (``joint4 = 0``) the wrist
+    cannot move along the shoulder-wrist line: the 6 x 7 end-effector Jacobian drops to rank 5
+    and the position Jacobian of ``wrist`` to rank 2. With ``joint2 = 0`` (or ``joint6 = 0``)
+    the axes of joints 1 and 3 (5 and 7) coincide; either alone only removes the redundancy
+    (six independent columns remain, rank 6), both together give rank 5. The arm is stretched
+    along the world z axis at the neutral configuration. Links are aluminium-like cylinders
+    (radius 5 cm) with masses 4, 4, 3, 2.7, 1.7, 1.8, 0.3 kg; joint limits +-170 deg (+-120 deg
+    on joints 2, 4, 6). Frames ``elbow`` (at joint 4) and ``wrist`` (at joints 5-7) are added
+    for elbow and wrist tasks.
     """
     d0, d1, d2, d3 = ANTHROPOMORPHIC_LENGTHS
     model = pin.Model()
     model.name = name
     axes = ["z", "y", "z", "y", "z", "y", "z"]
-    offsets = [np.array([0.0, 0.0, d0]), np.zeros(3), np.array([0.0, 0.0, d1 / 2]),
-               np.array([0.0, 0.0, d1 / 2]), np.array([0.0, 0.0, d2 / 2]),
-               np.array([0.0, 0.0, d2 / 2]), np.zeros(3)]
+    offsets = [
+        np.array([0.0, 0.0, d0]),
+        np.zeros(3),
+        np.array([0.0, 0.0, d1 / 2]),
+        np.array([0.0, 0.0, d1 / 2]),
+        np.array([0.0, 0.0, d2 / 2]),
+        np.array([0.0, 0.0, d2 / 2]),
+        np.zeros(3),
+    ]
     seg = [d1 / 2, d1 / 2, d2 / 2, d2 / 2, 0.05, 0.05, d3]
     masses = [4.0, 4.0, 3.0, 2.7, 1.7, 1.8, 0.3]
     inertias = [_rod_inertia(m, s, 0.05, "z") for m, s in zip(masses, seg)]
     wide, narrow = math.radians(170), math.radians(120)
     limits = [(-wide, wide), (-narrow, narrow)] * 3 + [(-wide, wide)]
     _add_chain(model, 0, axes, offsets, inertias, np.array([0.0, 0.0, d3]), limits)
-    model.addFrame(pin.Frame("elbow", model.getJointId("joint4"), pin.SE3.Identity(),
-                             pin.FrameType.OP_FRAME))
-    model.addFrame(pin.Frame("wrist", model.getJointId("joint6"), pin.SE3.Identity(),
-                             pin.FrameType.OP_FRAME))
+    model.addFrame(
+        pin.Frame("elbow", model.getJointId("joint4"), pin.SE3.Identity(), pin.FrameType.OP_FRAME)
+    )
+    model.addFrame(
+        pin.Frame("wrist", model.getJointId("joint6"), pin.SE3.Identity(), pin.FrameType.OP_FRAME)
+    )
     return Robot(model, name=name)
 
 
@@ -161,8 +182,9 @@ def snake(
     head_offset = np.zeros(3)
     if floating_base:
         parent = model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "base")
-        model.appendBodyToJoint(parent, _rod_inertia(link_mass, link_length, radius, "x"),
-                                pin.SE3.Identity())
+        model.appendBodyToJoint(
+            parent, _rod_inertia(link_mass, link_length, radius, "x"), pin.SE3.Identity()
+        )
         model.addJointFrame(parent)
         model.addBodyFrame("head", parent, pin.SE3.Identity(), -1)
         head_offset = np.array([link_length, 0.0, 0.0])

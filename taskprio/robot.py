@@ -41,6 +41,46 @@ _REFERENCE_FRAMES: dict[str, pin.ReferenceFrame] = {
 #: Tolerance on the norm of a free-flyer quaternion in a configuration.
 QUATERNION_NORM_TOL = 1e-6
 
+#: Joints whose configuration holds a unit-norm block: shortname -> (offset in the joint's q,
+#: length, what it is). Pinocchio builds a non-rigid transform from a non-unit block.
+_UNIT_BLOCKS: dict[str, tuple[int, int, str]] = {
+    "JointModelFreeFlyer": (3, 4, "quaternion"),
+    "JointModelSpherical": (0, 4, "quaternion"),
+    "JointModelPlanar": (2, 2, "(cos, sin) pair"),
+    "JointModelRUBX": (0, 2, "(cos, sin) pair"),
+    "JointModelRUBY": (0, 2, "(cos, sin) pair"),
+    "JointModelRUBZ": (0, 2, "(cos, sin) pair"),
+    "JointModelRevoluteUnboundedUnaligned": (0, 2, "(cos, sin) pair"),
+}
+
+
+@dataclass(frozen=True)
+class _UnitBlock:
+    start: int
+    stop: int
+    joint: str
+    kind: str
+    root_free_flyer: bool
+
+
+def _unit_blocks(model: pin.Model) -> list[_UnitBlock]:
+    blocks = []
+    for jid in range(1, model.njoints):
+        joint = model.joints[jid]
+        spec = _UNIT_BLOCKS.get(joint.shortname())
+        if spec is None:
+            continue
+        offset, length, kind = spec
+        start = int(joint.idx_q) + offset
+        root_ff = jid == 1 and joint.shortname() == "JointModelFreeFlyer"
+        blocks.append(_UnitBlock(start, start + length, str(model.names[jid]), kind, root_ff))
+    return blocks
+
+
+def _read_only(a: Array) -> Array:
+    a.flags.writeable = False
+    return a
+
 
 @dataclass(frozen=True)
 class _ErdEntry:
@@ -77,7 +117,9 @@ def example_robot_data_share() -> Path:
     try:
         dist = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError as e:
-        raise TaskprioError("example-robot-data is not installed: pip install example-robot-data") from e
+        raise TaskprioError(
+            "example-robot-data is not installed: pip install example-robot-data"
+        ) from e
     for f in dist.files or ():
         if f.name == "package.xml" and f.parent.name == "example-robot-data":
             return Path(str(dist.locate_file(f))).parent.parent
@@ -89,7 +131,10 @@ def example_robot_path(name: str) -> tuple[Path, bool]:
     if name not in EXAMPLE_ROBOTS:
         raise UnknownNameError("robot", name, EXAMPLE_ROBOTS)
     entry = EXAMPLE_ROBOTS[name]
-    return example_robot_data_share() / "example-robot-data" / "robots" / entry.path, entry.floating_base
+    return (
+        example_robot_data_share() / "example-robot-data" / "robots" / entry.path,
+        entry.floating_base,
+    )
 
 
 class Robot:
@@ -121,8 +166,11 @@ class Robot:
         self.urdf_path = urdf_path
         self.package_dirs = list(package_dirs)
         self.visual_model = geometry_model
-        self.floating_base = model.njoints > 1 and model.joints[1].shortname() == "JointModelFreeFlyer"
+        self.floating_base = (
+            model.njoints > 1 and model.joints[1].shortname() == "JointModelFreeFlyer"
+        )
         self._frame_ids = {f.name: i for i, f in enumerate(model.frames)}
+        self._unit_blocks = _unit_blocks(model)
         self._zero_v = np.zeros(model.nv)
         self._q = self.neutral()
         self._v = np.zeros(model.nv)
@@ -151,8 +199,9 @@ class Robot:
                 model = pin.buildModelFromUrdf(str(p))
         except (RuntimeError, ValueError) as e:
             raise TaskprioError(f"cannot parse URDF {str(p)!r}: {e}") from e
-        return cls(model, name=name or p.stem, urdf_path=p,
-                   package_dirs=[str(d) for d in package_dirs])
+        return cls(
+            model, name=name or p.stem, urdf_path=p, package_dirs=[str(d) for d in package_dirs]
+        )
 
     @classmethod
     def from_mjcf(cls, path: str | Path, *, name: str | None = None) -> Robot:
@@ -182,8 +231,13 @@ class Robot:
 
     def copy(self) -> Robot:
         """A robot on the same model with its own data (for a plant beside a controller)."""
-        return Robot(self.model.copy(), name=self.name, urdf_path=self.urdf_path,
-                     package_dirs=self.package_dirs, geometry_model=self.visual_model)
+        return Robot(
+            self.model.copy(),
+            name=self.name,
+            urdf_path=self.urdf_path,
+            package_dirs=self.package_dirs,
+            geometry_model=self.visual_model,
+        )
 
     # ------------------------------------------------------------------ sizes and names
     @property
@@ -242,7 +296,8 @@ class Robot:
     def random_configuration(self, rng: np.random.Generator) -> Array:
         """A configuration drawn uniformly within the joint limits (base position in [-1, 1]^3).
 
-        Unbounded joints are drawn in [-pi, pi]; the free-flyer orientation uniformly on SO(3).
+        Unbounded coordinates are drawn in [-pi, pi]; quaternions (free flyers, spherical
+        joints) uniformly on SO(3), unbounded revolute joints uniformly on the circle.
         """
         lo = np.array(self.model.lowerPositionLimit, dtype=float)
         hi = np.array(self.model.upperPositionLimit, dtype=float)
@@ -251,12 +306,13 @@ class Robot:
         q = rng.uniform(lo, hi)
         if self.floating_base:
             q[:3] = rng.uniform(-1.0, 1.0, 3)
-            quat = rng.normal(size=4)
-            q[3:7] = quat / np.linalg.norm(quat)
-        for j in self.model.joints[1:]:
-            if j.shortname() in ("JointModelRUBX", "JointModelRUBY", "JointModelRUBZ"):
+        for block in self._unit_blocks:
+            if block.stop - block.start == 4:
+                quat = rng.normal(size=4)  # isotropic on S^3: uniform rotation
+                q[block.start : block.stop] = quat / np.linalg.norm(quat)
+            else:
                 angle = rng.uniform(-math.pi, math.pi)
-                q[j.idx_q : j.idx_q + 2] = (math.cos(angle), math.sin(angle))
+                q[block.start : block.stop] = (math.cos(angle), math.sin(angle))
         return q
 
     def integrate(self, q: ArrayLike, v: ArrayLike, dt: float = 1.0) -> Array:
@@ -272,26 +328,41 @@ class Robot:
         return np.asarray(pin.difference(self.model, a, b), dtype=float)
 
     def check_configuration(self, q: ArrayLike, name: str = "q") -> Array:
-        """Validate a configuration: length nq, finite, unit base quaternion."""
+        """Validate a configuration: length nq, finite, unit quaternions and (cos, sin) pairs.
+
+        Raises:
+            TaskprioError: naming ``name`` and, for a unit-norm block, its slice and joint.
+        """
         qq = as_vector(q, name, size=self.nq)
-        if self.floating_base:
-            norm = float(np.linalg.norm(qq[3:7]))
+        for block in self._unit_blocks:
+            norm = float(np.linalg.norm(qq[block.start : block.stop]))
             if abs(norm - 1.0) > QUATERNION_NORM_TOL:
-                raise TaskprioError(
-                    f"{name}[3:7] is the base quaternion and must have unit norm, got {norm:.9g}"
+                where = f"{name}[{block.start}:{block.stop}]"
+                what = (
+                    "the base quaternion"
+                    if block.root_free_flyer
+                    else f"the {block.kind} of joint {block.joint!r}"
                 )
+                raise TaskprioError(f"{where} is {what} and must have unit norm, got {norm:.9g}")
         return qq
 
     # ------------------------------------------------------------------ limits
     @property
     def position_limits(self) -> tuple[Array, Array]:
-        """Lower and upper joint position limits (shape nq; +-inf where unbounded)."""
+        """Lower and upper joint position limits (shape nq; +-inf where unbounded).
+
+        The coordinates of free flyers, quaternions and the (cos, sin) pairs of unbounded
+        revolute joints are unbounded.
+        """
         lo = np.array(self.model.lowerPositionLimit, dtype=float)
         hi = np.array(self.model.upperPositionLimit, dtype=float)
         lo[np.abs(lo) >= 1e10] = -np.inf
         hi[np.abs(hi) >= 1e10] = np.inf
         if self.floating_base:
             lo[:7], hi[:7] = -np.inf, np.inf
+        for block in self._unit_blocks:
+            lo[block.start : block.stop] = -np.inf
+            hi[block.start : block.stop] = np.inf
         return lo, hi
 
     @property
@@ -392,12 +463,17 @@ class Robot:
 
     @property
     def mass_matrix(self) -> Array:
-        """Joint-space inertia M(q) (nv, nv), symmetric positive definite (CRBA)."""
+        """Joint-space inertia M(q) (nv, nv), symmetric positive definite (CRBA).
+
+        The cached dynamic quantities (this, :attr:`nonlinear_effects`, :attr:`gravity` and the
+        centre-of-mass terms) are read-only arrays shared by every reader until the next
+        :meth:`update`; copy one before modifying it.
+        """
         if "M" not in self._cache:
             self._require_mass()
             m = pin.crba(self.model, self.data, self._q)
             m = np.triu(m) + np.triu(m, 1).T
-            self._cache["M"] = m
+            self._cache["M"] = _read_only(m)
         return self._cache["M"]  # type: ignore[return-value]
 
     @property
@@ -405,8 +481,8 @@ class Robot:
         r"""h(q, v) = C(q, v) v + g(q) (RNEA at zero acceleration), shape (nv,)."""
         if "h" not in self._cache:
             self._require_mass()
-            self._cache["h"] = np.array(
-                pin.nonLinearEffects(self.model, self.data, self._q, self._v)
+            self._cache["h"] = _read_only(
+                np.array(pin.nonLinearEffects(self.model, self.data, self._q, self._v))
             )
         return self._cache["h"]  # type: ignore[return-value]
 
@@ -415,8 +491,8 @@ class Robot:
         """Generalized gravity g(q), shape (nv,)."""
         if "g" not in self._cache:
             self._require_mass()
-            self._cache["g"] = np.array(
-                pin.computeGeneralizedGravity(self.model, self.data, self._q)
+            self._cache["g"] = _read_only(
+                np.array(pin.computeGeneralizedGravity(self.model, self.data, self._q))
             )
         return self._cache["g"]  # type: ignore[return-value]
 
@@ -427,7 +503,7 @@ class Robot:
             c = np.array(self.data.com[0])
             drift = np.array(self.data.acom[0])
             jac = np.array(pin.jacobianCenterOfMass(self.model, self.data, False))
-            self._cache["com"] = (c, jac, drift)
+            self._cache["com"] = (_read_only(c), _read_only(jac), _read_only(drift))
         return self._cache["com"]  # type: ignore[return-value]
 
     @property

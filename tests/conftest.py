@@ -1,0 +1,36 @@
+"""Shared test configuration: reproducible hypothesis profiles, seeded RNG, offline robots.
+
+Hypothesis profiles (select with ``HYPOTHESIS_PROFILE=<name>``):
+
+- ``ci`` (default): derandomized, so every run draws the same examples; no deadline (a
+  shared CI machine is noisy); 50 examples unless a test asks for more.
+- ``dev``: random examples (new ones each run), for local bug hunting.
+- ``fuzz``: random and 10 000 examples, used with ``pytest -m fuzz``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, settings
+
+# tests/ on sys.path whatever the import mode, so test modules can `import helpers`.
+_TESTS_DIR = str(Path(__file__).resolve().parent)
+if _TESTS_DIR not in sys.path:
+    sys.path.insert(0, _TESTS_DIR)
+
+_COMMON = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow]}
+settings.register_profile("ci", derandomize=True, max_examples=50, print_blob=True, **_COMMON)
+settings.register_profile("dev", max_examples=50, **_COMMON)
+settings.register_profile("fuzz", max_examples=10_000, **_COMMON)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    """A fresh generator with a fixed seed for each test."""
+    return np.random.default_rng(0)
