@@ -171,13 +171,16 @@ class OperationalSpaceController(TorqueStackController):
         self.frame = frame
         self._hold = reference is None
         self._posture_given = posture is not None
+        # Critical damping by default, as the tasks' own default.
+        kd_ = 2.0 * float(np.sqrt(kp)) if kd is None else float(kd)
+        pkd_ = 2.0 * float(np.sqrt(posture_kp)) if posture_kd is None else float(posture_kd)
         task: FrameTask | PositionTask
         if position_only:
-            task = PositionTask("frame", frame, robot.frame_position(frame), kp=kp, kd=kd)
+            task = PositionTask("frame", frame, robot.frame_position(frame), kp=kp, kd=kd_)
         else:
-            task = FrameTask("frame", frame, robot.frame_transform(frame), kp=kp, kd=kd)
+            task = FrameTask("frame", frame, robot.frame_transform(frame), kp=kp, kd=kd_)
         q_post = robot.neutral() if posture is None else robot.check_configuration(posture)
-        self.posture = PostureTask("posture", q_post, kp=posture_kp, kd=posture_kd)
+        self.posture = PostureTask("posture", q_post, kp=posture_kp, kd=pkd_)
         self.task = task
         if reference is not None:
             task.follow(reference)  # type: ignore[arg-type]
