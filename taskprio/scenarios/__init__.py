@@ -1,0 +1,1 @@
+"""Reproducible experiments: the papers' case studies and the built-in scenario files."""
