@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import pinocchio as pin
+from numpy.typing import ArrayLike
 
 from taskprio._validation import as_vector
 from taskprio.errors import TaskprioError
@@ -69,8 +70,8 @@ def _add_chain(
 
 
 def planar(
-    lengths: Sequence[float],
-    masses: Sequence[float] | None = None,
+    lengths: ArrayLike,
+    masses: ArrayLike | None = None,
     *,
     gravity: Sequence[float] = (0.0, -9.81, 0.0),
     name: str | None = None,

@@ -430,7 +430,9 @@ class Robot:
     def frame_jacobian(self, name: str, frame: FrameName = "local_world_aligned") -> Array:
         """Frame Jacobian (6, nv) mapping v to the frame's twist [linear; angular] in ``frame``."""
         rf = _reference(frame)
-        return np.asarray(pin.getFrameJacobian(self.model, self.data, self.frame_id(name), rf))
+        jac = pin.getFrameJacobian(self.model, self.data, self.frame_id(name), rf)
+        # Pinocchio hands a 6 x 1 Jacobian back as a vector: keep the matrix shape
+        return np.asarray(jac, dtype=float).reshape(6, self.nv)
 
     def frame_velocity(self, name: str, frame: FrameName = "local_world_aligned") -> Array:
         """Twist of a frame [linear; angular] in ``frame``, shape (6,)."""
@@ -471,7 +473,7 @@ class Robot:
         """
         if "M" not in self._cache:
             self._require_mass()
-            m = pin.crba(self.model, self.data, self._q)
+            m = np.asarray(pin.crba(self.model, self.data, self._q)).reshape(self.nv, self.nv)
             m = np.triu(m) + np.triu(m, 1).T
             self._cache["M"] = _read_only(m)
         return self._cache["M"]  # type: ignore[return-value]
@@ -502,7 +504,8 @@ class Robot:
             pin.centerOfMass(self.model, self.data, pin.ACCELERATION, True)
             c = np.array(self.data.com[0])
             drift = np.array(self.data.acom[0])
-            jac = np.array(pin.jacobianCenterOfMass(self.model, self.data, False))
+            jac = np.array(pin.jacobianCenterOfMass(self.model, self.data, False), dtype=float)
+            jac = jac.reshape(3, self.nv)  # a 3 x 1 Jacobian comes back as a vector
             self._cache["com"] = (_read_only(c), _read_only(jac), _read_only(drift))
         return self._cache["com"]  # type: ignore[return-value]
 

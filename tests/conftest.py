@@ -23,10 +23,10 @@ _TESTS_DIR = str(Path(__file__).resolve().parent)
 if _TESTS_DIR not in sys.path:
     sys.path.insert(0, _TESTS_DIR)
 
-_COMMON = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow]}
-settings.register_profile("ci", derandomize=True, max_examples=50, print_blob=True, **_COMMON)
-settings.register_profile("dev", max_examples=50, **_COMMON)
-settings.register_profile("fuzz", max_examples=10_000, **_COMMON)
+_NO_DEADLINE = settings(deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("ci", _NO_DEADLINE, derandomize=True, max_examples=50, print_blob=True)
+settings.register_profile("dev", _NO_DEADLINE, max_examples=50)
+settings.register_profile("fuzz", _NO_DEADLINE, max_examples=10_000)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 

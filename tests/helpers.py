@@ -28,13 +28,15 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
+from taskprio.robot import FrameName
+
 Array = NDArray[np.float64]
 
 #: Default step: central differences with h = 1e-6 give errors ~ 1e-12 (truncation) + 1e-10
 #: (round-off) on quantities of order one.
 DEFAULT_STEP = 1e-6
 
-REFERENCE_FRAMES = ("local_world_aligned", "local", "world")
+REFERENCE_FRAMES: tuple[FrameName, ...] = ("local_world_aligned", "local", "world")
 
 
 def _pin_model(model: Any) -> pin.Model:

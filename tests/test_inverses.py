@@ -8,6 +8,7 @@ code under test. Tolerances scale with the condition number where round-off does
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,7 +20,14 @@ import taskprio as tp
 from taskprio import inverses as inv
 from taskprio.errors import TaskprioError
 
-EPS = np.finfo(float).eps
+EPS = float(np.finfo(float).eps)
+
+
+def norm(a: Any, ord: Any = None) -> float:
+    """np.linalg.norm as a Python float."""
+    return float(np.linalg.norm(a, ord))
+
+
 SHAPES = [(1, 1), (1, 5), (3, 7), (6, 7), (6, 6), (7, 3), (9, 4), (2, 9)]
 
 
@@ -48,12 +56,12 @@ def random_spd(rng: np.random.Generator, n: int, cond: float = 1e3) -> np.ndarra
 
 def assert_penrose(J: np.ndarray, X: np.ndarray, tol: float) -> None:
     """The four Penrose conditions, each relative to the size of its terms."""
-    nj, nx = max(np.linalg.norm(J, 2), 1e-300), max(np.linalg.norm(X, 2), 1e-300)
-    assert np.linalg.norm(J @ X @ J - J, 2) <= tol * nj
-    assert np.linalg.norm(X @ J @ X - X, 2) <= tol * nx
+    nj, nx = max(norm(J, 2), 1e-300), max(norm(X, 2), 1e-300)
+    assert norm(J @ X @ J - J, 2) <= tol * nj
+    assert norm(X @ J @ X - X, 2) <= tol * nx
     jx, xj = J @ X, X @ J
-    assert np.linalg.norm(jx - jx.T, 2) <= tol * max(np.linalg.norm(jx, 2), 1.0)
-    assert np.linalg.norm(xj - xj.T, 2) <= tol * max(np.linalg.norm(xj, 2), 1.0)
+    assert norm(jx - jx.T, 2) <= tol * max(norm(jx, 2), 1.0)
+    assert norm(xj - xj.T, 2) <= tol * max(norm(xj, 2), 1.0)
 
 
 # ---------------------------------------------------------------------------- pinv
@@ -87,7 +95,7 @@ def test_pinv_penrose_near_singular(shape: tuple[int, int], smallest: float) -> 
     J = with_singular_values(rng, m, n, s)
     X = inv.pinv(J)
     assert_penrose(J, X, 1e3 * EPS / smallest)
-    np.testing.assert_allclose(np.linalg.norm(X, 2), 1 / smallest, rtol=1e3 * EPS / smallest)
+    np.testing.assert_allclose(norm(X, 2), 1 / smallest, rtol=1e3 * EPS / smallest)
 
 
 def test_pinv_drops_values_below_rcond() -> None:
@@ -97,12 +105,12 @@ def test_pinv_drops_values_below_rcond() -> None:
     J = with_singular_values(rng, 3, 6, s)
     truncated = with_singular_values(np.random.default_rng(2), 3, 6, np.array([2.0, 1.0, 0.0]))
     X = inv.pinv(J)
-    assert np.linalg.norm(X, 2) == pytest.approx(1.0, rel=1e-9)
+    assert norm(X, 2) == pytest.approx(1.0, rel=1e-9)
     np.testing.assert_allclose(X, np.linalg.pinv(truncated, rcond=1e-10), atol=1e-12)
     assert_penrose(truncated, X, 1e-12)
     # a larger rcond drops more
     X2 = inv.pinv(J, rcond=0.6)
-    np.testing.assert_allclose(np.linalg.norm(X2, 2), 0.5, rtol=1e-12)
+    np.testing.assert_allclose(norm(X2, 2), 0.5, rtol=1e-12)
 
 
 @pytest.mark.parametrize("shape", [(0, 4), (4, 0), (0, 0)])
@@ -144,8 +152,8 @@ def test_dls_three_forms_and_normal_equations(
     tall_form = np.linalg.solve(J.T @ J + lam2 * np.eye(n), J.T)
     u, s, vt = np.linalg.svd(J, full_matrices=False)
     svd_form = (vt.T * (s / (s**2 + lam2))) @ u.T
-    scale = np.linalg.norm(svd_form, 2) + 1.0
-    cond = (np.linalg.norm(J, 2) ** 2 + lam2) / lam2  # of the damped Gram matrices
+    scale = norm(svd_form, 2) + 1.0
+    cond = (norm(J, 2) ** 2 + lam2) / lam2  # of the damped Gram matrices
     tol = 1e2 * EPS * cond * scale
     np.testing.assert_allclose(X, fat_form, atol=tol)
     np.testing.assert_allclose(X, tall_form, atol=tol)
@@ -154,7 +162,7 @@ def test_dls_three_forms_and_normal_equations(
     y = rng.normal(size=(m, 3))
     x = X @ y
     residual = (J.T @ J + lam2 * np.eye(n)) @ x - J.T @ y
-    assert np.linalg.norm(residual) <= 1e3 * EPS * cond * (np.linalg.norm(J.T @ y) + 1)
+    assert norm(residual) <= 1e3 * EPS * cond * (norm(J.T @ y) + 1)
 
 
 def test_dls_speed_bound_and_zero_damping() -> None:
@@ -162,10 +170,10 @@ def test_dls_speed_bound_and_zero_damping() -> None:
     rng = np.random.default_rng(4)
     lam = 0.05
     J = with_singular_values(rng, 3, 7, np.array([1.0, 0.3, lam]))
-    assert np.linalg.norm(inv.dls(J, damping=lam), 2) == pytest.approx(1 / (2 * lam), rel=1e-10)
+    assert norm(inv.dls(J, damping=lam), 2) == pytest.approx(1 / (2 * lam), rel=1e-10)
     for _ in range(20):
         J = random_matrix(rng, 4, 6) * rng.uniform(0, 0.2)
-        assert np.linalg.norm(inv.dls(J, damping=lam), 2) <= 1 / (2 * lam) * (1 + 1e-12)
+        assert norm(inv.dls(J, damping=lam), 2) <= 1 / (2 * lam) * (1 + 1e-12)
     # zero damping on a full-rank matrix is the pseudo-inverse
     J = random_matrix(rng, 4, 6)
     np.testing.assert_allclose(inv.dls(J, damping=0.0), np.linalg.pinv(J), atol=1e-12)
@@ -230,15 +238,15 @@ def test_variable_damping_joint_speed_bound(eps: float, lambda_max: float) -> No
     worst = 0.0
     for sigma_m in np.concatenate([np.linspace(0, 2 * eps, 401), rng.uniform(0, eps, 100)]):
         J = with_singular_values(rng, 3, 6, np.array([1.5, max(sigma_m, 0.3), sigma_m]))
-        norm = np.linalg.norm(inv.variable_damping(J, eps=eps, lambda_max=lambda_max), 2)
-        assert norm <= bound * (1 + 1e-9)
-        worst = max(worst, norm)
+        size = norm(inv.variable_damping(J, eps=eps, lambda_max=lambda_max), 2)
+        assert size <= bound * (1 + 1e-9)
+        worst = max(worst, size)
     assert worst == pytest.approx(bound, rel=1e-3)  # the bound is tight
     if eps**2 > 2 * lambda_max**2:
         at = eps * lambda_max / math.sqrt(eps**2 - lambda_max**2)
         J = with_singular_values(rng, 3, 6, np.array([1.5, 0.3, at]))
-        norm = np.linalg.norm(inv.variable_damping(J, eps=eps, lambda_max=lambda_max), 2)
-        assert norm == pytest.approx(bound, rel=1e-10)
+        size = norm(inv.variable_damping(J, eps=eps, lambda_max=lambda_max), 2)
+        assert size == pytest.approx(bound, rel=1e-10)
 
 
 @pytest.mark.parametrize("shape", [(3, 7), (6, 7), (7, 4), (5, 5)])
@@ -264,7 +272,7 @@ def test_low_isotropic_is_eq23(shape: tuple[int, int], sigma_m: float, beta: flo
     d = inv.LowIsotropic(eps=eps, lambda_max=lambda_max, beta=beta).compute(J)
     assert d.damping_sq == pytest.approx(beta**2 + lam2, abs=1e-14)
     if beta > 0:  # every direction is damped: ||J◇|| <= 1 / (2 beta)
-        assert np.linalg.norm(X, 2) <= 1 / (2 * beta) * (1 + 1e-12)
+        assert norm(X, 2) <= 1 / (2 * beta) * (1 + 1e-12)
 
 
 # ---------------------------------------------------------------------------- weighted
@@ -281,7 +289,7 @@ def test_weighted_pinv_solves_the_kkt_system(shape: tuple[int, int]) -> None:
         x_kkt = np.linalg.solve(kkt, np.concatenate([np.zeros(n), y]))[:n]
         X = inv.weighted_pinv(J, W)
         assert X.shape == (n, m)
-        np.testing.assert_allclose(X @ y, x_kkt, atol=1e-9 * np.linalg.norm(x_kkt))
+        np.testing.assert_allclose(X @ y, x_kkt, atol=1e-9 * norm(x_kkt))
         Wi = np.linalg.inv(W)
         np.testing.assert_allclose(X, Wi @ J.T @ np.linalg.inv(J @ Wi @ J.T), atol=1e-9)
         np.testing.assert_allclose(J @ X, np.eye(m), atol=1e-10)
@@ -310,7 +318,7 @@ def test_weighted_pinv_rank_deficient_is_weighted_min_norm_least_squares(
         z = -np.linalg.solve(Z.T @ W @ Z, Z.T @ W @ x_ls)
         expected = x_ls + Z @ z
         x = X @ y
-        np.testing.assert_allclose(x, expected, atol=1e-8 * (1 + np.linalg.norm(expected)))
+        np.testing.assert_allclose(x, expected, atol=1e-8 * (1 + norm(expected)))
         # optimality conditions: J^T (J x - y) = 0 and W x orthogonal to null(J)
         np.testing.assert_allclose(J.T @ (J @ x - y), 0, atol=1e-9)
         np.testing.assert_allclose(Z.T @ W @ x, 0, atol=1e-9)
@@ -332,14 +340,14 @@ def assert_dynamic_consistency(J: np.ndarray, M: np.ndarray, Jbar: np.ndarray) -
     n = M.shape[0]
     Mi = np.linalg.inv(M)
     N = np.eye(n) - Jbar @ J
-    scale = np.linalg.norm(Mi, 2)
+    scale = norm(Mi, 2)
     np.testing.assert_allclose(N @ N, N, atol=1e-9)  # projector
-    np.testing.assert_allclose(J @ N, 0, atol=1e-9 * np.linalg.norm(J))
+    np.testing.assert_allclose(J @ N, 0, atol=1e-9 * norm(J))
     np.testing.assert_allclose(N @ Mi, (N @ Mi).T, atol=1e-9 * scale)  # N M^-1 = M^-1 N^T
     MN = M @ N
-    np.testing.assert_allclose(MN, MN.T, atol=1e-9 * np.linalg.norm(M, 2))  # M N = N^T M
+    np.testing.assert_allclose(MN, MN.T, atol=1e-9 * norm(M, 2))  # M N = N^T M
     # null-space torques N^T tau produce no task acceleration: J M^-1 N^T = 0
-    np.testing.assert_allclose(J @ Mi @ N.T, 0, atol=1e-9 * scale * np.linalg.norm(J))
+    np.testing.assert_allclose(J @ Mi @ N.T, 0, atol=1e-9 * scale * norm(J))
 
 
 @pytest.mark.parametrize("shape", [(1, 7), (3, 7), (6, 7), (6, 9)])
@@ -466,7 +474,7 @@ BAD_MATRICES = [
 
 
 @pytest.mark.parametrize("J, message", BAD_MATRICES)
-def test_bad_matrix_raises_a_value_error_naming_j(J: object, message: str) -> None:
+def test_bad_matrix_raises_a_value_error_naming_j(J: Any, message: str) -> None:
     calls = [
         lambda: inv.pinv(J),
         lambda: inv.dls(J, damping=0.1),
@@ -538,7 +546,8 @@ def test_integer_and_list_input_is_accepted() -> None:
     """ArrayLike input is normalised first (no isinstance(x, float) checks)."""
     np.testing.assert_allclose(inv.pinv([[2, 0], [0, 4]]), [[0.5, 0], [0, 0.25]])
     np.testing.assert_allclose(inv.dls([[1, 0]], damping=1), [[0.5], [0.0]])
-    assert inv.Damped(damping=np.float32(0.5)).compute([[1.0]]).damping == pytest.approx(0.5)
+    numpy_scalar: Any = np.float32(0.5)
+    assert inv.Damped(damping=numpy_scalar).compute([[1.0]]).damping == pytest.approx(0.5)
 
 
 def test_input_is_not_modified() -> None:

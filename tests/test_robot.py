@@ -30,7 +30,7 @@ from helpers import (
 
 import taskprio as tp
 from taskprio.errors import TaskprioError, UnknownNameError
-from taskprio.robot import EXAMPLE_ROBOTS, QUATERNION_NORM_TOL, Robot
+from taskprio.robot import EXAMPLE_ROBOTS, QUATERNION_NORM_TOL, FrameName, Robot
 
 
 def sample_humanoid() -> Robot:
@@ -74,7 +74,7 @@ def test_fixture_bases(robot: Robot) -> None:
 
 
 @pytest.mark.parametrize("frame", REFERENCE_FRAMES)
-def test_frame_jacobians_match_finite_differences(robot: Robot, frame: str) -> None:
+def test_frame_jacobians_match_finite_differences(robot: Robot, frame: FrameName) -> None:
     q, _ = state(robot)
     robot.update(q)
     analytic = np.stack([robot.frame_jacobian(name, frame) for name in robot.frame_names])
@@ -84,7 +84,7 @@ def test_frame_jacobians_match_finite_differences(robot: Robot, frame: str) -> N
 
 
 @pytest.mark.parametrize("frame", REFERENCE_FRAMES)
-def test_frame_velocity_matches_finite_differences(robot: Robot, frame: str) -> None:
+def test_frame_velocity_matches_finite_differences(robot: Robot, frame: FrameName) -> None:
     q, v = state(robot, 1)
     robot.update(q, v)
     analytic = np.stack([robot.frame_velocity(name, frame) for name in robot.frame_names])
@@ -93,7 +93,7 @@ def test_frame_velocity_matches_finite_differences(robot: Robot, frame: str) -> 
 
 
 @pytest.mark.parametrize("frame", REFERENCE_FRAMES)
-def test_frame_drift_is_time_derivative_of_jacobian_times_v(robot: Robot, frame: str) -> None:
+def test_frame_drift_is_time_derivative_of_jacobian_times_v(robot: Robot, frame: FrameName) -> None:
     r"""frame_drift = d/dt (J(q(t)) v) along q(t) = q \oplus t v (constant v: qddot = 0)."""
     q, v = state(robot, 2)
     robot.update(q, v)
@@ -518,3 +518,18 @@ def test_load_errors(tmp_path: Path) -> None:
     garbage.write_text("<robot name='x'><link name='a'/><joint name='j' type='revolute'>")
     with pytest.raises(TaskprioError, match="cannot parse URDF"):
         Robot.from_urdf(garbage)
+
+
+def test_single_dof_robot_keeps_matrix_shapes() -> None:
+    """Pinocchio returns 6 x 1 and 3 x 1 Jacobians as vectors; the wrapper must not."""
+    robot = tp.models.planar([1.0], [2.0])
+    robot.update([0.3], [0.2])
+    assert robot.frame_jacobian("ee").shape == (6, 1)
+    for frame in REFERENCE_FRAMES:
+        assert robot.frame_jacobian("ee", frame).shape == (6, 1)
+        assert robot.frame_drift("ee", frame).shape == (6,)
+    assert robot.com_jacobian.shape == (3, 1)
+    assert robot.mass_matrix.shape == (1, 1)
+    assert robot.nonlinear_effects.shape == robot.gravity.shape == (1,)
+    # uniform rod about its end: I = m (3 r^2 + L^2) / 12 + m (L/2)^2 (radius r = 1 cm)
+    assert robot.mass_matrix[0, 0] == pytest.approx(2.0 * (3e-4 + 1.0) / 12 + 2.0 * 0.25)
