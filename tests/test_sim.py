@@ -20,9 +20,8 @@ from taskprio.sim.mujoco_plant import MujocoPlant, mjcf_from_model
 class Constant:
     """A tiny controller: a constant command of one kind, one dummy level."""
 
-    level_names = ["dummy"]
-
     def __init__(self, kind: str, command, *, stop_at: float | None = None) -> None:
+        self.level_names = ["dummy"]
         self.command_kind = kind
         self.command = np.asarray(command, dtype=float)
         self.stop_at = stop_at
