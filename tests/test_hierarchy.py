@@ -39,6 +39,8 @@ REF_RANK_TOL = 1e-9
 PROPERTY = settings(derandomize=True, max_examples=200, deadline=None)
 
 METHODS = ("nakamura", "chiaverini")
+#: Method x projector pairs the resolvers accept (nakamura refuses the damped projector).
+VALID_COMBINATIONS = [("nakamura", "exact"), ("chiaverini", "exact"), ("chiaverini", "damped")]
 
 
 # --------------------------------------------------------------------------------------------
@@ -572,7 +574,7 @@ def _posture_case(lam: float, lower: str = "pinv"):
 
 
 @pytest.mark.parametrize("lam", [0.3, 0.1, 1e-2, 1e-3])
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", ["chiaverini"])
 def test_damped_projector_leak_bounded_by_lambda_over_two(method, lam):
     r"""The docstring's promise read as a property of the resolver: level 2 (a posture, pinv,
     asking for :math:`y` on its own) moves level 1 by at most
@@ -587,8 +589,18 @@ def test_damped_projector_leak_bounded_by_lambda_over_two(method, lam):
     assert leak <= lam / 2 * np.linalg.norm(y) * (1 + 1e-9), (leak, lam / 2 * np.linalg.norm(y))
 
 
+def test_nakamura_rejects_the_damped_projector():
+    """In Nakamura's recursion a damped projector keeps directions of order lambda^2 that the
+    next inverse amplifies (level 1 moved by 5.6e3 at lambda = 0.1 in the posture case):
+    the combination is refused with the documented message."""
+    levels, inv = _posture_case(0.1)
+    for resolve in (resolve_velocity, resolve_acceleration):
+        with pytest.raises(TaskprioError, match="projector 'damped' is defined for method"):
+            resolve(levels, method="nakamura", inverse=inv, projector="damped")
+
+
 @pytest.mark.parametrize("lower", ["pinv", "damped"])
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", ["chiaverini"])
 def test_damped_projector_tends_to_exact_as_damping_vanishes(method, lower):
     """Damping lambda -> 0 must give back the exact hierarchy (continuity in lambda); the lower
     level inverted with pinv or with the same damping."""
@@ -684,8 +696,7 @@ def test_weighted_null_space_motion_is_w_orthogonal_to_w_inverse_jt():
     )
 
 
-@pytest.mark.parametrize("method", METHODS)
-@pytest.mark.parametrize("projector", ["exact", "damped"])
+@pytest.mark.parametrize(("method", "projector"), VALID_COMBINATIONS)
 def test_identity_weight_is_unweighted_and_acceleration_is_velocity(method, projector):
     rng = np.random.default_rng(11)
     levels = [(rng.standard_normal((m, 5)), rng.standard_normal(m)) for m in (2, 2, 3)]
@@ -916,23 +927,18 @@ DEGENERATE_STACKS = {
 def test_singular_stacks_never_raise_nor_nan(name):
     levels = DEGENERATE_STACKS[name]
     W = random_spd(np.random.default_rng(15), 4)
-    for method in METHODS:
-        for projector in ("exact", "damped"):
-            for inverse in ALL_INVERSES:
-                for weight in (None, W):
-                    for resolve in (resolve_velocity, resolve_acceleration):
-                        res = resolve(
-                            levels,
-                            method=method,
-                            inverse=inverse,
-                            projector=projector,
-                            weight=weight,
-                        )
-                        x = res.qdot if resolve is resolve_velocity else res.qddot
-                        assert np.all(np.isfinite(x))
-                        for d in res.levels:
-                            assert np.isfinite(d.sigma_min) and np.isfinite(d.damping)
-                            assert np.all(np.isfinite(d.residual))
+    for method, projector in VALID_COMBINATIONS:
+        for inverse in ALL_INVERSES:
+            for weight in (None, W):
+                for resolve in (resolve_velocity, resolve_acceleration):
+                    res = resolve(
+                        levels, method=method, inverse=inverse, projector=projector, weight=weight
+                    )
+                    x = res.qdot if resolve is resolve_velocity else res.qddot
+                    assert np.all(np.isfinite(x))
+                    for d in res.levels:
+                        assert np.isfinite(d.sigma_min) and np.isfinite(d.damping)
+                        assert np.all(np.isfinite(d.residual))
 
 
 def test_degenerate_stacks_exact_values():
@@ -952,12 +958,12 @@ def test_degenerate_stacks_exact_values():
 @PROPERTY
 @given(
     levels=stacks(),
-    method=st.sampled_from(METHODS),
-    projector=st.sampled_from(("exact", "damped")),
+    combination=st.sampled_from(VALID_COMBINATIONS),
     inverse=st.sampled_from(ALL_INVERSES),
     weighted=st.booleans(),
 )
-def test_random_degenerate_stacks_never_nan(levels, method, projector, inverse, weighted):
+def test_random_degenerate_stacks_never_nan(levels, combination, inverse, weighted):
+    method, projector = combination
     n = levels[0][0].shape[1]
     W = random_spd(np.random.default_rng(n), n) if weighted else None
     res = resolve_acceleration(

@@ -19,7 +19,8 @@ class LevelDiagnostics:
             :math:`J_k N_{k-1}` (in the weighted metric when a weight is used); 0.0 when the
             level has lost every direction.
         damping: damping factor :math:`\lambda` applied to the level's smallest direction.
-        rank: numerical rank of :math:`J_k N_{k-1}` (relative threshold 1e-12 unless stated).
+        rank: numerical rank of :math:`J_k N_{k-1}`: singular values above
+            ``LOST_DIRECTION_TOL * ||J_k||_F`` (see :mod:`taskprio.hierarchy.velocity`).
         residual: :math:`J_k x - b_k` for the final solution x (velocity, acceleration), shape
             (m_k,): how far the level is from its target.
     """

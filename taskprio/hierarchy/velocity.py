@@ -25,13 +25,15 @@ already fixed by the higher levels (an algorithmic singularity) and is neither i
 removed from the null space again. The threshold is per level, so levels of very different
 scales (metres, radians, weighted rows) do not disturb each other.
 
-``projector="damped"`` builds instead :math:`N_k = N_{k-1} - (J_k N_{k-1})^\# J_k N_{k-1}`
+``projector="damped"`` (with ``method="chiaverini"`` only) builds instead :math:`N_k = N_{k-1} - (J_k N_{k-1})^\# J_k N_{k-1}`
 with the level's (damped) inverse, i.e. :math:`N_k = N_{k-1} - V_k \,
 \mathrm{diag}(\sigma_i f(\sigma_i))\, V_k^T`. It is smoother through singularities but not a
 projector: a lower-level contribution :math:`N_k y` then leaks into level k (when the higher
 projector is exact) by :math:`J_k N_k y = U_k\,\mathrm{diag}(\sigma_i \lambda^2 /
 (\sigma_i^2 + \lambda^2))\, V_k^T y`, at most :math:`(\lambda/2) \|y\|`. With ``"exact"`` (the
-default) lower levels never disturb higher ones.
+default) lower levels never disturb higher ones. Nakamura's recursion rejects the damped
+projector: :math:`J_{k+1} N_k` would keep directions of level k with singular values of order
+:math:`\lambda^2`, which the next level's inverse amplifies by up to :math:`1/\lambda^2`.
 
 A weight W (SPD, e.g. the mass matrix) makes every inverse the W-weighted one: with
 :math:`W = L L^T` the hierarchy is solved in :math:`z = L^T x` on :math:`J_k L^{-T}` and mapped
@@ -171,6 +173,12 @@ def _resolve(
     if projector not in PROJECTORS:
         raise TaskprioError(
             f"projector {projector!r} unknown; projectors are: {', '.join(PROJECTORS)}"
+        )
+    if method == "nakamura" and projector == "damped":
+        raise TaskprioError(
+            "projector 'damped' is defined for method 'chiaverini' only: in the nakamura "
+            "recursion a damped projector leaves directions of order lambda^2 that the next "
+            "level's inverse amplifies; use projector 'exact'"
         )
     mats = validate_levels(levels)
     policies = _policies(inverse, len(mats))

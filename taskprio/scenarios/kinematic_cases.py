@@ -275,7 +275,7 @@ def arm7_singularity(
         T[:3, :3], T[:3, 3] = rotation, p
         return T, np.concatenate([v, np.zeros(3)]), np.concatenate([a, np.zeros(3)])
 
-    pose.follow(reference)  # type: ignore[arg-type]
+    pose.follow(reference)
     ctrl = _Recording(CLIK(robot, stack), pose)
     traj = simulate(
         robot,
