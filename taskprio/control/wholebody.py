@@ -1,0 +1,979 @@
+r"""Whole-body control of floating-base robots in contact (Khatib et al. 2004; Sentis 2005).
+
+**Model.** A floating-base robot with generalized coordinates :math:`q` (free-flyer first,
+:math:`n_b = 6` velocity coordinates, then :math:`n_a` actuated joints, :math:`n = n_b + n_a`)
+supported by contacts obeys
+
+.. math::
+    A \ddot q + h = S^T \Gamma + J_s^T f, \qquad J_s \ddot q = c_s,
+
+with :math:`A = M(q)` the joint-space inertia, :math:`h = C \dot q + g`,
+:math:`S = [0_{n_a \times 6}\; I_{n_a}]` the selection of the actuated joints (underactuation:
+no torque reaches the six base coordinates), :math:`\Gamma \in \mathbb{R}^{n_a}` the joint
+torques, :math:`J_s` the support (contact) Jacobian stacking every contact's rows and
+:math:`f` the contact forces the floor exerts on the robot, in the same coordinates.
+For a contact that holds, :math:`c_s = -\dot J_s \dot q` (zero contact acceleration); the
+controller uses :math:`c_s = -\dot J_s \dot q - K_c J_s \dot q` (``contact_damping``
+:math:`K_c`), which also damps any measured contact velocity out (a simulator's soft contacts).
+
+**Contacts** (:class:`Contact`). A 6-D flat-foot contact contributes the 6 rows of the frame
+Jacobian in ``local_world_aligned`` coordinates (linear velocity of the frame origin and angular
+velocity, world axes; :math:`f` is then the wrench [force; moment about the frame origin], world
+axes, [N; N m]); a point contact contributes 3 rows per point :math:`r_i` (frame coordinates),
+:math:`J_{p_i} = J_v - [R r_i]_\times J_\omega`, with force [N] in world axes.
+
+**Support-consistent dynamics** (Sentis and Khatib 2005). Eliminating :math:`f`,
+
+.. math::
+    \Lambda_s &= (J_s A^{-1} J_s^T)^{+}, \quad \bar J_s = A^{-1} J_s^T \Lambda_s, \quad
+    N_s = I - \bar J_s J_s, \\
+    f &= \Lambda_s\bigl(c_s - J_s A^{-1}(S^T\Gamma - h)\bigr), \\
+    \ddot q &= A^{-1} N_s^T (S^T \Gamma - h) + \bar J_s c_s,
+
+so every torque keeps the contacts (:math:`J_s \ddot q = c_s` whatever :math:`\Gamma`). The
+torques act on the motion through :math:`\Phi = S N_s A^{-1} N_s^T S^T` (:math:`n_a \times n_a`,
+positive semi-definite, singular by the number of redundant contact constraints) and the
+dynamically consistent generalized inverse of :math:`S N_s`,
+
+.. math::
+    \overline{S N_s} = A^{-1} N_s^T S^T \Phi^{+}.
+
+A task :math:`\ddot x_k = J_k \ddot q + \dot J_k \dot q` has the contact-consistent Jacobian
+:math:`J_k^* = J_k \overline{S N_s}` and, since :math:`J_k A^{-1} N_s^T S^T = J^*_k \Phi`,
+:math:`\ddot x_k = J_k^* \Phi\,\Gamma + J_k \ddot q_0 + \dot J_k \dot q` with
+:math:`\ddot q_0` the acceleration at :math:`\Gamma = 0`. The hierarchy of levels (highest
+first) is the Sentis recursion in torque space with the metric :math:`\Phi`:
+
+.. math::
+    J^*_{k|p} &= J^*_k N^*_{p(k)}, \quad \Lambda^*_{k|p} = (J^*_{k|p} \Phi J^{*T}_{k|p})^{+},
+    \quad \bar J^*_{k|p} = \Phi J^{*T}_{k|p} \Lambda^*_{k|p}, \\
+    \Gamma_k &= \Gamma_{k-1} + J^{*T}_{k|p} \Lambda^*_{k|p}
+      \bigl(a_k - J_k \ddot q_0 - J^*_k \Phi \Gamma_{k-1}\bigr), \qquad
+    N^*_{p(k+1)} = N^*_{p(k)} - \bar J^*_{k|p} J^*_{k|p},
+
+with :math:`a_k = \ddot x^*_k - \dot J_k \dot q`: every level whose restricted Jacobian has full
+row rank gets exactly :math:`\ddot x_k = \ddot x^*_k` under the contacts, lower levels act
+only in the dynamically consistent null spaces, and :math:`\tau = S^T \Gamma` is zero on the
+base coordinates.
+
+**Computation.** With :math:`A = L L^T`, :math:`z = L^T \ddot q` and
+:math:`W = J_s L^{-T} = U_w \Sigma_w V_w^T`, :math:`L^{-1} N_s^T = P_s L^{-1}` where
+:math:`P_s = I - V_w V_w^T` is an orthogonal projector, so
+
+.. math::
+    z = z_0 + C\,\Gamma, \qquad C = P_s L^{-1} S^T, \qquad
+    z_0 = -P_s L^{-1} h + W^{+} c_s, \qquad \Phi = C^T C.
+
+The recursion above is then the Euclidean one on :math:`z` restricted to the range of
+:math:`C` (the accelerations torques can produce under the contacts): start from
+:math:`z = z_0` and the projector :math:`P_0 = C C^+`, and per level, with
+:math:`B_k = J_k L^{-T}` and one SVD of :math:`B_k P_{k-1} = U \Sigma V^T`,
+:math:`z \mathrel{+}= V f(\Sigma) U^T (a_k - B_k z)`, :math:`P_k = P_{k-1} - V_r V_r^T`;
+finally :math:`\Gamma = C^{+}(z - z_0)` (the minimum-norm torque, which is Sentis'
+:math:`\sum_k J^{*T}_{k|p} F_k`), :math:`\ddot q = L^{-T} z`. :math:`A^{-1}` and :math:`\Phi^+`
+are never formed; :func:`support_consistent_dynamics` gives the explicit matrices for
+inspection and tests.
+
+**Internal forces.** Torques in the null space of :math:`C` (that of :math:`\Phi`) move nothing
+and only change :math:`f`: with two feet on the ground they squeeze or twist the feet against
+each other. ``distribute_forces=True`` (default) adds a last least-squares level there that
+minimizes the weighted contact forces :math:`\|D f\|^2` (tangential forces and foot moments
+weighted up), which keeps the solution away from the friction-cone and centre-of-pressure
+bounds without changing the motion; violations are still checked and reported.
+
+**Task switching.** A task whose activation :math:`\alpha \in [0, 1]` is ramped over a set time
+(:meth:`WholeBodyController.switch`, a smoothstep) contributes
+:math:`\Gamma = \Gamma_{\text{without}} + \alpha(\Gamma_{\text{with}} - \Gamma_{\text{without}})`,
+so the torque changes continuously, at a rate bounded by
+:math:`\tfrac{3}{2}\|\Gamma_{\text{with}} - \Gamma_{\text{without}}\| / T_{\text{ramp}}`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike, NDArray
+
+from taskprio._validation import as_matrix, as_vector, positive
+from taskprio.errors import TaskprioError, UnknownNameError
+from taskprio.hierarchy.results import LevelDiagnostics
+from taskprio.hierarchy.velocity import LOST_DIRECTION_TOL
+from taskprio.inverses import InversePolicy, Pinv
+from taskprio.robot import Robot
+from taskprio.sim.base import CommandKind, ControlOutput
+from taskprio.stack import Stack
+from taskprio.tasks.joint import JointLimitTask
+
+__all__ = [
+    "FOOT_CONTACTS",
+    "Contact",
+    "ContactReport",
+    "WholeBodyController",
+    "WholeBodyResult",
+    "contact_report",
+    "foot_contacts",
+    "resolve_wholebody",
+    "support_consistent_dynamics",
+    "support_jacobian",
+    "support_margin",
+    "support_polygon",
+]
+
+Array = NDArray[np.float64]
+ContactKind = Literal["6d", "point"]
+
+#: Number of velocity coordinates of a free-flyer base (unactuated).
+BASE_DOF = 6
+
+#: Relative threshold below which a singular value of :math:`C` or :math:`W` counts as zero:
+#: far above round-off of the Cholesky solves, far below any physical singular value.
+RANK_RCOND = 1e-10
+
+#: Default contact damping :math:`K_c` [1/s]: decays a measured contact velocity in ~ 20 ms.
+CONTACT_DAMPING = 50.0
+
+#: Default friction coefficient of the contacts (rubber soles on a floor).
+FRICTION = 0.8
+
+#: Tolerance [N] below which a normal force counts as zero for the CoP computation.
+NORMAL_FORCE_TOL = 1e-6
+
+#: Weights of :math:`\|D f\|^2` in the internal-force distribution: tangential force and foot
+#: moments are what the friction cone and the CoP bound limit, the normal force is free.
+TANGENTIAL_WEIGHT = 1.0
+NORMAL_WEIGHT = 0.05
+MOMENT_WEIGHT = 10.0  # [1/m]: a moment of 0.1 N m counts as a 1 N tangential force.
+
+
+# ---------------------------------------------------------------------------------- contacts
+@dataclass(frozen=True)
+class Contact:
+    r"""A contact of the robot with the floor.
+
+    Args:
+        name: unique name (used in reports).
+        frame: the robot frame the contact is attached to (a foot or sole link).
+        kind: ``"6d"`` (flat foot: the frame's full twist is constrained, 6 rows, wrench
+            reported at the sole centre) or ``"point"`` (3 rows per point in :attr:`points`).
+        points: contact points in the frame's coordinates [m], shape (k, 3): for a point
+            contact, the points constrained; for a 6-D contact, the corners of the sole (its
+            support polygon and the CoP bound). At least one point.
+        friction: Coulomb friction coefficient :math:`\mu` (> 0).
+        normal: the floor normal in world axes (unit; default +z).
+    """
+
+    name: str
+    frame: str
+    kind: ContactKind = "6d"
+    points: Array = field(default_factory=lambda: np.zeros((1, 3)))
+    friction: float = FRICTION
+    normal: Array = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("6d", "point"):
+            raise TaskprioError(
+                f"contact {self.name!r}: kind {self.kind!r} unknown; kinds are: 6d, point"
+            )
+        pts = np.atleast_2d(
+            as_matrix(np.atleast_2d(self.points), f"contact {self.name!r} points", cols=3)
+        )
+        if pts.shape[0] == 0:
+            raise TaskprioError(f"contact {self.name!r}: needs at least one point")
+        object.__setattr__(self, "points", pts.copy())
+        positive(self.friction, f"contact {self.name!r} friction")
+        n = as_vector(self.normal, f"contact {self.name!r} normal", size=3)
+        if abs(np.linalg.norm(n) - 1.0) > 1e-9:
+            raise TaskprioError(f"contact {self.name!r}: normal must be a unit vector")
+        object.__setattr__(self, "normal", n.copy())
+
+    @property
+    def dim(self) -> int:
+        """Rows of the contact in the support Jacobian."""
+        return 6 if self.kind == "6d" else 3 * self.points.shape[0]
+
+    @property
+    def sole_centre(self) -> Array:
+        """Mean of :attr:`points` in frame coordinates [m] (where a 6-D wrench is reported)."""
+        return np.asarray(self.points.mean(axis=0))
+
+    def rows(self, robot: Robot) -> tuple[Array, Array]:
+        r"""Jacobian rows (dim, nv) and drift :math:`\dot J v` (dim,) at the robot's state.
+
+        6-D: ``local_world_aligned`` frame Jacobian and classical acceleration. Point
+        :math:`p = o + R r`: :math:`\dot p = v_o + \omega \times R r`, drift
+        :math:`a_o + \dot\omega \times R r + \omega \times (\omega \times R r)`.
+        """
+        J = robot.frame_jacobian(self.frame, "local_world_aligned")
+        drift = robot.frame_drift(self.frame, "local_world_aligned")
+        if self.kind == "6d":
+            return J, drift
+        R = robot.frame_rotation(self.frame)
+        w = J[3:] @ robot.v
+        rows, drifts = [], []
+        for r in self.points:
+            rw = R @ r
+            rows.append(J[:3] - _skew(rw) @ J[3:])
+            drifts.append(drift[:3] + np.cross(drift[3:], rw) + np.cross(w, np.cross(w, rw)))
+        return np.vstack(rows), np.concatenate(drifts)
+
+    def world_points(self, robot: Robot) -> Array:
+        """The contact points in the world [m], shape (k, 3)."""
+        T = robot.data.oMf[robot.frame_id(self.frame)]
+        return np.asarray(self.points @ np.asarray(T.rotation).T + np.asarray(T.translation))
+
+
+def _skew(a: Array) -> Array:
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+def _rectangle(x_back: float, x_front: float, half_width: float, z: float) -> Array:
+    return np.array(
+        [
+            [x_front, half_width, z],
+            [x_front, -half_width, z],
+            [x_back, -half_width, z],
+            [x_back, half_width, z],
+        ]
+    )
+
+
+#: Foot contacts of the example-robot-data humanoids: robot -> ((name, frame, sole corners in
+#: the frame [m]), ...). Talos: the ``*_sole_link`` frames lie on the sole, 0.21 x 0.138 m
+#: (PAL's dimensions, as used by TSID). G1: no sole frame; the ankle-roll link with the four
+#: corner spheres of its URDF collision model (radius 5 mm, centres 30 mm below the link).
+FOOT_CONTACTS: dict[str, tuple[tuple[str, str, Array], ...]] = {
+    "talos": (
+        ("left_foot", "left_sole_link", _rectangle(-0.11, 0.10, 0.069, 0.0)),
+        ("right_foot", "right_sole_link", _rectangle(-0.11, 0.10, 0.069, 0.0)),
+    ),
+    "g1": (
+        (
+            "left_foot",
+            "left_ankle_roll_link",
+            np.array(
+                [
+                    [0.12, 0.03, -0.035],
+                    [0.12, -0.03, -0.035],
+                    [-0.05, -0.025, -0.035],
+                    [-0.05, 0.025, -0.035],
+                ]
+            ),
+        ),
+        (
+            "right_foot",
+            "right_ankle_roll_link",
+            np.array(
+                [
+                    [0.12, 0.03, -0.035],
+                    [0.12, -0.03, -0.035],
+                    [-0.05, -0.025, -0.035],
+                    [-0.05, 0.025, -0.035],
+                ]
+            ),
+        ),
+    ),
+}
+
+
+def foot_contacts(
+    robot: str, *, kind: ContactKind = "6d", friction: float = FRICTION
+) -> list[Contact]:
+    """The two foot contacts of a known humanoid (``"talos"`` or ``"g1"``).
+
+    Args:
+        robot: robot short name, a key of :data:`FOOT_CONTACTS`.
+        kind: ``"6d"`` flat feet, or ``"point"`` contacts at the four sole corners.
+        friction: friction coefficient.
+    """
+    if robot not in FOOT_CONTACTS:
+        raise UnknownNameError("humanoid", robot, FOOT_CONTACTS)
+    return [Contact(n, f, kind, pts, friction) for n, f, pts in FOOT_CONTACTS[robot]]
+
+
+def support_jacobian(robot: Robot, contacts: Sequence[Contact]) -> tuple[Array, Array]:
+    r"""Support Jacobian :math:`J_s` (m_s, nv) and drift :math:`\dot J_s v` (m_s,), stacked."""
+    if not contacts:
+        return np.zeros((0, robot.nv)), np.zeros(0)
+    parts = [c.rows(robot) for c in contacts]
+    return np.vstack([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+# ---------------------------------------------------------------------------------- dynamics
+@dataclass(frozen=True)
+class SupportConsistentDynamics:
+    r"""The explicit support-consistent matrices (for inspection and tests; n = nv).
+
+    Attributes:
+        support_inertia: :math:`\Lambda_s = (J_s A^{-1} J_s^T)^+` (m_s, m_s).
+        support_inverse: :math:`\bar J_s = A^{-1} J_s^T \Lambda_s` (n, m_s).
+        null_space: :math:`N_s = I - \bar J_s J_s` (n, n).
+        phi: :math:`\Phi = S N_s A^{-1} N_s^T S^T` (n_a, n_a).
+        sn_inverse: :math:`\overline{S N_s} = A^{-1} N_s^T S^T \Phi^+` (n, n_a).
+        free_acceleration: :math:`\ddot q_0 = -A^{-1} N_s^T h + \bar J_s c_s` (n,), the
+            acceleration at zero torque.
+        selection: :math:`S` (n_a, n).
+    """
+
+    support_inertia: Array
+    support_inverse: Array
+    null_space: Array
+    phi: Array
+    sn_inverse: Array
+    free_acceleration: Array
+    selection: Array
+
+
+def selection_matrix(nv: int, n_base: int = BASE_DOF) -> Array:
+    """:math:`S = [0\\; I]` (nv - n_base, nv) selecting the actuated coordinates."""
+    S = np.zeros((nv - n_base, nv))
+    S[:, n_base:] = np.eye(nv - n_base)
+    return S
+
+
+def support_consistent_dynamics(
+    mass_matrix: ArrayLike,
+    bias: ArrayLike,
+    support: ArrayLike,
+    support_acceleration: ArrayLike,
+    *,
+    n_base: int = BASE_DOF,
+    rcond: float = RANK_RCOND,
+) -> SupportConsistentDynamics:
+    r"""The support-consistent matrices, formed explicitly with :math:`A^{-1}` (naive reference).
+
+    Args:
+        mass_matrix: A (n, n) [kg, kg m^2].
+        bias: h = C qdot + g (n,) [N, N m].
+        support: J_s (m_s, n).
+        support_acceleration: :math:`c_s` (m_s,), the commanded :math:`J_s \ddot q`.
+        n_base: number of unactuated (base) coordinates, first in q's tangent.
+        rcond: relative threshold of the pseudo-inverses.
+    """
+    A = as_matrix(mass_matrix, "mass_matrix")
+    n = A.shape[0]
+    h = as_vector(bias, "bias", size=n)
+    Js = as_matrix(support, "support", cols=n)
+    cs = as_vector(support_acceleration, "support_acceleration", size=Js.shape[0])
+    Ainv: Array = np.asarray(np.linalg.inv(A), dtype=float)
+    Lam: Array = np.asarray(np.linalg.pinv(Js @ Ainv @ Js.T, rcond=rcond, hermitian=True), float)
+    Jbar = Ainv @ Js.T @ Lam
+    Ns = np.eye(n) - Jbar @ Js
+    S = selection_matrix(n, n_base)
+    phi = S @ Ns @ Ainv @ Ns.T @ S.T
+    phi = 0.5 * (phi + phi.T)
+    sn: Array = (
+        Ainv @ Ns.T @ S.T @ np.asarray(np.linalg.pinv(phi, rcond=rcond, hermitian=True), float)
+    )
+    qdd0 = -Ainv @ Ns.T @ h + Jbar @ cs
+    return SupportConsistentDynamics(Lam, Jbar, Ns, phi, sn, qdd0, S)
+
+
+@dataclass(frozen=True)
+class WholeBodyResult:
+    r"""Result of :func:`resolve_wholebody`.
+
+    Attributes:
+        tau: generalized forces (n,), :math:`S^T \Gamma`: exactly zero on the base coordinates.
+        qddot: the joint acceleration these torques produce under the model and the contacts.
+        contact_forces: :math:`f` (m_s,), the forces the floor exerts, in the support
+            Jacobian's coordinates (see :class:`Contact`).
+        levels: one :class:`~taskprio.hierarchy.LevelDiagnostics` per level (residual
+            :math:`J_k \ddot q - a_k`).
+        support_rank: rank of :math:`J_s` (independent contact constraints).
+        torque_rank: rank of :math:`\Phi` (independent accelerations the torques produce).
+    """
+
+    tau: Array
+    qddot: Array
+    contact_forces: Array
+    levels: tuple[LevelDiagnostics, ...]
+    support_rank: int
+    torque_rank: int
+
+
+def _svd_rank(a: Array, rcond: float) -> tuple[Array, Array, Array, int]:
+    if a.size == 0:
+        k = min(a.shape)
+        return np.zeros((a.shape[0], k)), np.zeros(k), np.zeros((k, a.shape[1])), 0
+    u, s, vt = np.linalg.svd(a, full_matrices=False)
+    rank = int(np.count_nonzero(s > rcond * s[0])) if s[0] > 0 else 0
+    return u, s, vt, rank
+
+
+def resolve_wholebody(
+    levels: Sequence[tuple[ArrayLike, ArrayLike]],
+    *,
+    mass_matrix: ArrayLike,
+    bias: ArrayLike,
+    support: ArrayLike,
+    support_acceleration: ArrayLike,
+    n_base: int = BASE_DOF,
+    inverse: InversePolicy | Sequence[InversePolicy] | None = None,
+    force_weights: ArrayLike | None = None,
+) -> WholeBodyResult:
+    r"""Actuated torques for prioritized task accelerations under contacts (Sentis 2005).
+
+    See the module docstring for the recursion. Pure numerics: matrices in, result out.
+
+    Args:
+        levels: ``(J_k, a_k)`` highest priority first: J_k (m_k, n), :math:`a_k = \ddot x^*_k -
+            \dot J_k \dot q` (m_k,) in the task's units (m/s^2, rad/s^2). May be empty (the
+            torque then only keeps the contacts, :math:`\Gamma = 0` up to internal forces).
+        mass_matrix: A (n, n), symmetric positive definite [kg, kg m^2].
+        bias: h = C qdot + g (n,) [N, N m].
+        support: :math:`J_s` (m_s, n), from :func:`support_jacobian` (m_s may be 0: flight).
+        support_acceleration: :math:`c_s` (m_s,), the commanded :math:`J_s \ddot q`
+            (:math:`-\dot J_s \dot q` for contacts that hold).
+        n_base: unactuated coordinates, first in the tangent (6 for a free flyer).
+        inverse: policy for each level's :math:`(J^*_{k|p}\Phi J^{*T}_{k|p})` (default exact
+            :class:`~taskprio.inverses.Pinv` with the pseudo-inverse fallback); one or one per
+            level.
+        force_weights: diagonal of D (m_s,) for the internal-force distribution
+            :math:`\min \|D f\|^2` in the null space of :math:`\Phi`; None: no distribution
+            (minimum-norm torque).
+
+    Returns:
+        :class:`WholeBodyResult`.
+
+    Raises:
+        TaskprioError: bad shapes, non-finite entries, a mass matrix that is not SPD.
+    """
+    A = as_matrix(mass_matrix, "mass_matrix")
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise TaskprioError(f"mass_matrix must be square, got shape {A.shape}")
+    if not 0 <= n_base < n:
+        raise TaskprioError(f"n_base must be in [0, {n}), got {n_base}")
+    h = as_vector(bias, "bias", size=n)
+    Js = as_matrix(np.reshape(np.asarray(support, dtype=float), (-1, n)), "support", cols=n)
+    cs = as_vector(support_acceleration, "support_acceleration", size=Js.shape[0])
+    mats = [
+        (
+            as_matrix(J, f"levels[{k}] Jacobian", cols=n),
+            as_vector(a, f"levels[{k}] target"),
+        )
+        for k, (J, a) in enumerate(levels)
+    ]
+    for k, (J, a) in enumerate(mats):
+        if J.shape[0] != a.shape[0]:
+            raise TaskprioError(f"levels[{k}]: Jacobian has {J.shape[0]} rows, target {a.shape[0]}")
+    if inverse is None:
+        policies: list[InversePolicy] = [Pinv()] * len(mats)
+    elif isinstance(inverse, Sequence):
+        if len(inverse) != len(mats):
+            raise TaskprioError(f"inverse has {len(inverse)} entries for {len(mats)} levels")
+        policies = list(inverse)
+    else:
+        policies = [inverse] * len(mats)
+    try:
+        L = np.linalg.cholesky(0.5 * (A + A.T))
+    except np.linalg.LinAlgError as e:
+        raise TaskprioError("mass_matrix must be symmetric positive definite") from e
+
+    def lsolve(b: Array) -> Array:
+        return np.asarray(scipy.linalg.solve_triangular(L, b, lower=True, check_finite=False))
+
+    # W = J_s L^{-T}; P_s = I - V_w V_w^T projects z onto the contact-consistent subspace.
+    uw, sw, vwt, rs = (
+        _svd_rank(lsolve(Js.T).T, RANK_RCOND)
+        if Js.shape[0]
+        else (np.zeros((0, 0)), np.zeros(0), np.zeros((0, n)), 0)
+    )
+    Vw = vwt[:rs]
+    Uw = uw[:, :rs]
+    sw = sw[:rs]
+    Linv_S = lsolve(np.eye(n)[:, n_base:])  # L^{-1} S^T
+    Linv_h = lsolve(h)
+    C = Linv_S - Vw.T @ (Vw @ Linv_S)
+    z0 = -(Linv_h - Vw.T @ (Vw @ Linv_h)) + Vw.T @ ((Uw.T @ cs) / sw)
+    uc, sc, vct, rc = _svd_rank(C, RANK_RCOND)
+    Uc = uc[:, :rc]
+    P = Uc @ Uc.T
+    z = z0.copy()
+    diags: list[tuple[float, float, int]] = []
+    if mats:
+        B_all = lsolve(np.vstack([J for J, _ in mats]).T).T
+    row = 0
+    for (J, target), policy in zip(mats, policies):
+        m = J.shape[0]
+        B = B_all[row : row + m]
+        row += m
+        tol = LOST_DIRECTION_TOL * max(float(np.linalg.norm(B)), np.finfo(float).tiny)
+        u, s, vt = np.linalg.svd(B @ P, full_matrices=False)
+        rank = int(np.count_nonzero(s > tol))
+        lam2 = 0.0
+        if rank > 0:
+            f, lam2 = policy.filter(s[:rank])
+            z = z + vt[:rank].T @ (f * (u[:, :rank].T @ (target - B @ z)))
+            V = vt[:rank]
+            P = P - V.T @ V
+        sigma = float(s[-1]) if rank == s.size and rank == m else 0.0
+        diags.append((sigma, float(np.sqrt(lam2)), rank))
+    # Gamma = C^+ (z - z0): the minimum-norm torque giving the accelerations.
+    dz = z - z0
+    gamma = vct[:rc].T @ ((Uc.T @ dz) / sc[:rc])
+
+    def forces(g: Array) -> Array:
+        y = W_apply(Linv_S @ g - Linv_h)
+        return np.asarray(Uw @ ((Uw.T @ (cs - y)) / sw**2))
+
+    def W_apply(x: Array) -> Array:
+        # W x = U_w S_w V_w^T x
+        wx = Vw @ x
+        return np.asarray(Uw @ ((sw[:, None] if wx.ndim == 2 else sw) * wx))
+
+    f = forces(gamma) if Js.shape[0] else np.zeros(0)
+    if force_weights is not None and Js.shape[0] and rc < C.shape[1]:
+        d = as_vector(force_weights, "force_weights", size=Js.shape[0])
+        Nc = vct[rc:].T  # torques that move nothing (internal forces)
+        # f(gamma + Nc y) = f + K y with K = -Lambda_s W L^{-1} S^T Nc.
+        K = -(Uw @ ((Uw.T @ W_apply(Linv_S @ Nc)) / sw[:, None] ** 2))
+        y, *_ = np.linalg.lstsq(d[:, None] * K, -(d * f), rcond=RANK_RCOND)
+        gamma = gamma + Nc @ y
+        f = forces(gamma)
+    qddot = np.asarray(scipy.linalg.solve_triangular(L.T, z, lower=False, check_finite=False))
+    tau = np.zeros(n)
+    tau[n_base:] = gamma
+    if not np.all(np.isfinite(tau)):
+        raise TaskprioError("resolve_wholebody produced non-finite torques: ill-conditioned model")
+    out = tuple(
+        LevelDiagnostics(sigma, lam, rank, J @ qddot - target)
+        for (J, target), (sigma, lam, rank) in zip(mats, diags)
+    )
+    return WholeBodyResult(tau, qddot, f, out, rs, rc)
+
+
+# ---------------------------------------------------------------------------------- reports
+@dataclass(frozen=True)
+class ContactReport:
+    r"""Contact forces of a solution and their checks, one entry per contact.
+
+    Attributes:
+        wrench: (n_c, 6) total wrench each contact receives from the floor, [force; moment
+            about the sole centre], world axes [N; N m] (point forces summed).
+        normal_force: (n_c,) :math:`f_n = n^T f` [N] (> 0 pushes the robot up).
+        unilateral_violation: (n_c,) :math:`\max(0, -f_n)` [N] (for point contacts the worst
+            point).
+        friction_violation: (n_c,) :math:`\max(0, \|f_t\| - \mu f_n)` [N] (worst point).
+        cop: (n_c, 2) centre of pressure in the sole's frame coordinates (x, y) [m] (NaN when
+            :math:`f_n \le 0`).
+        cop_violation: (n_c,) distance of the CoP outside the sole polygon [m] (0 inside; 0 for
+            point contacts, whose unilateral forces keep it inside).
+    """
+
+    wrench: Array
+    normal_force: Array
+    unilateral_violation: Array
+    friction_violation: Array
+    cop: Array
+    cop_violation: Array
+
+    @property
+    def violated(self) -> bool:
+        """True when any contact leaves its cone or its sole (beyond 1e-9 N / 1e-9 m)."""
+        worst = max(
+            float(np.max(self.unilateral_violation, initial=0.0)),
+            float(np.max(self.friction_violation, initial=0.0)),
+            float(np.max(self.cop_violation, initial=0.0)),
+        )
+        return worst > 1e-9
+
+
+def convex_hull(points: ArrayLike) -> Array:
+    """Convex hull of 2-D points, counter-clockwise, shape (k, 2) (Andrew's monotone chain)."""
+    pts = np.unique(np.asarray(points, dtype=float).reshape(-1, 2), axis=0)
+    if len(pts) <= 2:
+        return pts
+
+    def cross(o: Array, a: Array, b: Array) -> float:
+        return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+
+    lower: list[Array] = []
+    for p in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
+            lower.pop()
+        lower.append(p)
+    upper: list[Array] = []
+    for p in pts[::-1]:
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
+            upper.pop()
+        upper.append(p)
+    return np.array(lower[:-1] + upper[:-1])
+
+
+def support_margin(point: ArrayLike, polygon: ArrayLike) -> float:
+    """Signed distance [m] of a 2-D point to a convex CCW polygon: > 0 inside, < 0 outside."""
+    p = np.asarray(point, dtype=float)[:2]
+    poly = np.asarray(polygon, dtype=float)
+    if len(poly) < 3:
+        return -math.inf
+    margin = math.inf
+    outside = 0.0
+    for i in range(len(poly)):
+        a, b = poly[i], poly[(i + 1) % len(poly)]
+        e = b - a
+        length = float(np.hypot(e[0], e[1]))
+        inward = np.array([-e[1], e[0]]) / length  # CCW: the interior is on the left
+        d = float(inward @ (p - a))
+        margin = min(margin, d)
+        # Distance to the edge segment, for the exact outside distance.
+        s = float(np.clip((p - a) @ e / length**2, 0.0, 1.0))
+        if d < 0:
+            outside = max(outside, float(np.linalg.norm(p - (a + s * e))))
+    return margin if margin >= 0 else -outside
+
+
+def support_polygon(robot: Robot, contacts: Sequence[Contact]) -> Array:
+    """Convex hull (k, 2) of every contact point's world (x, y) at the robot's state [m]."""
+    pts = np.vstack([c.world_points(robot)[:, :2] for c in contacts])
+    return convex_hull(pts)
+
+
+def contact_report(robot: Robot, contacts: Sequence[Contact], forces: ArrayLike) -> ContactReport:
+    """Wrenches, normal forces, cone and CoP checks of contact forces at the robot's state.
+
+    Args:
+        robot: updated at the state the forces belong to.
+        contacts: the contacts, in the order of the support Jacobian.
+        forces: f (m_s,) in the support Jacobian's coordinates.
+    """
+    f = as_vector(forces, "forces", size=sum(c.dim for c in contacts))
+    nc = len(contacts)
+    wrench = np.zeros((nc, 6))
+    fn = np.zeros(nc)
+    uni = np.zeros(nc)
+    fric = np.zeros(nc)
+    cop = np.full((nc, 2), np.nan)
+    copv = np.zeros(nc)
+    row = 0
+    for i, c in enumerate(contacts):
+        T = robot.data.oMf[robot.frame_id(c.frame)]
+        R, o = np.asarray(T.rotation), np.asarray(T.translation)
+        centre = o + R @ c.sole_centre
+        n = c.normal
+        fc = f[row : row + c.dim]
+        row += c.dim
+        if c.kind == "6d":
+            F, Mo = fc[:3], fc[3:]
+            Mc = Mo + np.cross(o - centre, F)
+            fn_i = float(n @ F)
+            ft = float(np.linalg.norm(F - fn_i * n))
+            uni[i] = max(0.0, -fn_i)
+            fric[i] = max(0.0, ft - c.friction * fn_i)
+            if fn_i > NORMAL_FORCE_TOL:
+                cop_w = centre + np.cross(n, Mc) / fn_i
+                local = R.T @ (cop_w - o)
+                cop[i] = local[:2]
+                copv[i] = max(0.0, -support_margin(local[:2], convex_hull(c.points[:, :2])))
+        else:
+            pw = c.world_points(robot)
+            pf = fc.reshape(-1, 3)
+            F = pf.sum(axis=0)
+            Mc = np.sum(np.cross(pw - centre, pf), axis=0)
+            fn_pts = pf @ n
+            ft_pts = np.linalg.norm(pf - fn_pts[:, None] * n, axis=1)
+            fn_i = float(fn_pts.sum())
+            uni[i] = float(np.max(np.maximum(0.0, -fn_pts)))
+            fric[i] = float(np.max(np.maximum(0.0, ft_pts - c.friction * fn_pts)))
+            if fn_i > NORMAL_FORCE_TOL:
+                cop_w = centre + np.cross(n, Mc) / fn_i
+                cop[i] = (R.T @ (cop_w - o))[:2]
+        wrench[i] = np.concatenate([F, Mc])
+        fn[i] = fn_i
+    return ContactReport(wrench, fn, uni, fric, cop, copv)
+
+
+def force_weights(contacts: Sequence[Contact]) -> Array:
+    """Diagonal of D for the internal-force distribution (module docstring), shape (m_s,)."""
+    out = []
+    for c in contacts:
+        if c.kind == "6d":
+            # Rows [F; M] in world axes; the normal is taken as z for the weighting.
+            w = np.full(6, TANGENTIAL_WEIGHT)
+            w[:3] -= (TANGENTIAL_WEIGHT - NORMAL_WEIGHT) * np.abs(c.normal)
+            w[3:] = MOMENT_WEIGHT
+        else:
+            w3 = np.full(3, TANGENTIAL_WEIGHT) - (TANGENTIAL_WEIGHT - NORMAL_WEIGHT) * np.abs(
+                c.normal
+            )
+            w = np.tile(w3, c.points.shape[0])
+        out.append(w)
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+# ---------------------------------------------------------------------------------- controller
+@dataclass
+class _Ramp:
+    start: float
+    duration: float
+    begin: float
+    end: float
+
+    def value(self, t: float) -> float:
+        if self.duration <= 0.0 or t >= self.start + self.duration:
+            return self.end
+        if t <= self.start:
+            return self.begin
+        s = (t - self.start) / self.duration
+        smooth = s * s * (3.0 - 2.0 * s)  # C^1 smoothstep: zero rate at both ends
+        return self.begin + (self.end - self.begin) * smooth
+
+
+class WholeBodyController:
+    r"""Whole-body torque controller of a floating-base robot on its contacts.
+
+    Every tick: :meth:`Robot.update` at the measured (q, v), the support Jacobian of
+    ``contacts``, the stack's levels (tasks weighted by their activation), then
+    :func:`resolve_wholebody`. Implements the :class:`~taskprio.sim.base.Controller` protocol
+    with ``command_kind = "torque"``: the command is the (nv,) generalized force with zeros on
+    the 6 base coordinates.
+
+    Suggested stack (highest first): joint limits; balance (:class:`~taskprio.tasks.ComTask`,
+    optionally a trunk orientation); operational tasks (hands, head); posture. The contacts are
+    above all of them: they are built into :math:`N_s`.
+
+    Args:
+        robot: the controller's model (floating base); it is updated every tick.
+        stack: the :class:`~taskprio.stack.Stack` of levels (the same object as for fixed-base
+            robots; its ``inverse`` setting is not used, see ``inverse``).
+        contacts: the contacts that hold (at least one for a standing robot).
+        contact_damping: :math:`K_c` [1/s] in :math:`c_s = -\dot J_s v - K_c J_s v`.
+        inverse: inverse policy per level (default exact pseudo-inverse).
+        distribute_forces: minimize the weighted contact forces in the internal-force null
+            space (module docstring).
+        torque_limits: (nv,) symmetric bounds [N m]; default the robot's (``inf`` where none);
+            the command is clipped and the clipped joints counted in ``extras["saturated"]``.
+        inactive: names of tasks that start switched off (activation 0).
+
+    Extras recorded per tick: ``com`` (3,) [m]; ``contact_wrench`` (n_c, 6); ``normal_force``,
+    ``unilateral_violation``, ``friction_violation`` [N], ``cop_violation`` [m] (n_c,)
+    (:class:`ContactReport`); ``support_margin`` (1,) [m] signed distance of the CoM's ground
+    projection to the support polygon (> 0 inside); ``contact_speed`` (1,) [m/s, rad/s]
+    :math:`\|J_s v\|`; ``saturated`` (1,) number of clipped joints; ``activation``
+    (n_tasks,) in the order of ``stack.tasks``.
+    """
+
+    command_kind: CommandKind = "torque"
+
+    def __init__(
+        self,
+        robot: Robot,
+        stack: Stack,
+        contacts: Sequence[Contact],
+        *,
+        contact_damping: float = CONTACT_DAMPING,
+        inverse: InversePolicy | Sequence[InversePolicy] | None = None,
+        distribute_forces: bool = True,
+        torque_limits: ArrayLike | None = None,
+        inactive: Sequence[str] = (),
+    ) -> None:
+        if not robot.floating_base:
+            raise TaskprioError(
+                f"robot {robot.name!r} has a fixed base; the whole-body controller needs a "
+                "free-flyer root (Robot.from_example_robot_data(name, floating_base=True))"
+            )
+        if len(stack) == 0:
+            raise TaskprioError("the stack is empty: add at least one level")
+        stack.check(robot)
+        for c in contacts:
+            robot.frame_id(c.frame)
+        names = [c.name for c in contacts]
+        if len(set(names)) != len(names):
+            raise TaskprioError(f"contact names must be unique, got {names}")
+        self.robot = robot
+        self.stack = stack
+        self.contacts = list(contacts)
+        self.contact_damping = positive(contact_damping, "contact_damping", allow_zero=True)
+        self.inverse = inverse
+        self.distribute_forces = distribute_forces
+        lim = (
+            robot.torque_limits
+            if torque_limits is None
+            else as_vector(torque_limits, "torque_limits", size=robot.nv)
+        )
+        self.torque_limits = np.array(lim, dtype=float)
+        self.torque_limits[:BASE_DOF] = np.inf
+        self._force_weights = force_weights(self.contacts)
+        task_names = [t.name for t in stack.tasks]
+        self._ramps: dict[str, _Ramp] = {n: _Ramp(0.0, 0.0, 1.0, 1.0) for n in task_names}
+        for name in inactive:
+            if name not in self._ramps:
+                raise UnknownNameError("task", name, task_names)
+            self._ramps[name] = _Ramp(0.0, 0.0, 0.0, 0.0)
+        self.last_result: WholeBodyResult | None = None
+        self.last_report: ContactReport | None = None
+
+    @property
+    def level_names(self) -> list[str]:
+        """Names of the stack's levels."""
+        return self.stack.level_names
+
+    # ------------------------------------------------------------------ activation
+    def activation(self, name: str, t: float) -> float:
+        """Activation in [0, 1] of task ``name`` at time t [s]."""
+        if name not in self._ramps:
+            raise UnknownNameError("task", name, self._ramps)
+        return self._ramps[name].value(t)
+
+    def switch(self, name: str, on: bool, *, start: float, duration: float = 0.5) -> None:
+        """Ramp task ``name`` on (to 1) or off (to 0) from time ``start`` over ``duration`` [s].
+
+        The ramp is a smoothstep from the activation the task has at ``start``.
+        """
+        if name not in self._ramps:
+            raise UnknownNameError("task", name, self._ramps)
+        duration = positive(duration, "duration", allow_zero=True)
+        begin = self._ramps[name].value(start)
+        self._ramps[name] = _Ramp(float(start), duration, begin, 1.0 if on else 0.0)
+
+    # ------------------------------------------------------------------ solve
+    def _levels(self, active: set[str]) -> tuple[list[tuple[Array, Array]], list[int], list[Array]]:
+        robot, v = self.robot, self.robot.v
+        mats: list[tuple[Array, Array]] = []
+        index: list[int] = []
+        errors: list[Array] = []
+        for k, level in enumerate(self.stack.levels):
+            Js, targets, es = [], [], []
+            for task in level:
+                if task.name not in active:
+                    continue
+                terms = task.evaluate(robot)
+                if terms.dim == 0:
+                    continue
+                Js.append(terms.jacobian)
+                targets.append(task.acceleration_target(terms, v))
+                es.append(terms.error)
+            errors.append(np.concatenate(es) if es else np.zeros(0))
+            if Js:
+                mats.append((np.vstack(Js), np.concatenate(targets)))
+                index.append(k)
+        return mats, index, errors
+
+    def _solve_once(
+        self, active: set[str], Js: Array, cs: Array
+    ) -> tuple[WholeBodyResult, list[int], list[Array]]:
+        robot = self.robot
+        mats, index, errors = self._levels(active)
+        inv = self.inverse
+        if inv is not None and isinstance(inv, Sequence):
+            inv = [inv[k] for k in index]
+        res = resolve_wholebody(
+            mats,
+            mass_matrix=robot.mass_matrix,
+            bias=robot.nonlinear_effects,
+            support=Js,
+            support_acceleration=cs,
+            inverse=inv,
+            force_weights=self._force_weights if self.distribute_forces else None,
+        )
+        return res, index, errors
+
+    def _solve(
+        self, active: set[str], Js: Array, cs: Array
+    ) -> tuple[WholeBodyResult, list[int], list[Array]]:
+        """Solve with set-based joint limits activated as the Stack does (Moe et al. 2016)."""
+        limits = [t for t in self.stack.tasks if isinstance(t, JointLimitTask) and t.name in active]
+        for t in limits:
+            t.set_active(np.zeros_like(t.active))
+        guarded = sum(t.active.size for t in limits)
+        robot, v = self.robot, self.robot.v
+        for _ in range(guarded + 1):
+            res, index, errors = self._solve_once(active, Js, cs)
+            grew = False
+            for t in limits:
+                cand = t.candidates(robot)
+                if not cand.any():
+                    continue
+                before = t.active
+                t.set_active(cand)
+                target = t.acceleration_target(t.evaluate(robot), v)
+                rows = np.flatnonzero(cand)
+                sign = t.outward(robot)[rows]
+                moving = sign * (res.qddot[t.guarded_v_indices[rows]] - target) > 1e-9
+                after = before.copy()
+                after[rows[moving]] = True
+                t.set_active(after)
+                grew = grew or bool(np.any(after & ~before))
+            if not grew:
+                break
+        return res, index, errors
+
+    def solve(self, t: float) -> tuple[WholeBodyResult, list[int], list[Array]]:
+        """Solve at the robot's current (updated) state for time t, activations blended.
+
+        Returns:
+            The blended :class:`WholeBodyResult` (its ``levels`` are those of the solve with
+            every task of nonzero activation), the stack indices of its levels, and every
+            stack level's errors.
+        """
+        robot = self.robot
+        Js, drift = support_jacobian(robot, self.contacts)
+        cs = -drift - self.contact_damping * (Js @ robot.v)
+        alpha = {name: r.value(t) for name, r in self._ramps.items()}
+        full = {n for n, a in alpha.items() if a > 0.0}
+        partial = [n for n, a in alpha.items() if 0.0 < a < 1.0]
+        res, index, errors = self._solve(full, Js, cs)
+        if partial:
+            base = {n for n, a in alpha.items() if a >= 1.0}
+            r0, _, _ = self._solve(base, Js, cs)
+            if len(partial) == 1:
+                r_all = [res]
+            else:
+                r_all = [self._solve(base | {n}, Js, cs)[0] for n in partial]
+            w = [alpha[n] for n in partial]
+            tau = r0.tau + sum((a * (r.tau - r0.tau) for a, r in zip(w, r_all)), np.zeros(robot.nv))
+            qdd = r0.qddot + sum(
+                (a * (r.qddot - r0.qddot) for a, r in zip(w, r_all)), np.zeros(robot.nv)
+            )
+            f = r0.contact_forces + sum(
+                (a * (r.contact_forces - r0.contact_forces) for a, r in zip(w, r_all)),
+                np.zeros_like(r0.contact_forces),
+            )
+            res = WholeBodyResult(tau, qdd, f, res.levels, res.support_rank, res.torque_rank)
+        return res, index, errors
+
+    def __call__(self, t: float, q: Array, v: Array) -> ControlOutput:
+        """One tick: torques (nv,) with zeros on the base, diagnostics and extras."""
+        robot = self.robot
+        robot.update(q, v)
+        self.stack.update_references(t)
+        res, index, errors = self.solve(t)
+        report = contact_report(robot, self.contacts, res.contact_forces)
+        self.last_result, self.last_report = res, report
+        tau = np.clip(res.tau, -self.torque_limits, self.torque_limits)
+        saturated = int(np.count_nonzero(np.abs(res.tau) > self.torque_limits))
+        L = len(self.stack)
+        level_error = np.full(L, np.nan)
+        sigma = np.full(L, np.inf)
+        damping = np.zeros(L)
+        for k, e in enumerate(errors):
+            if e.size:
+                level_error[k] = float(np.linalg.norm(e))
+        for k, d in zip(index, res.levels):
+            sigma[k] = d.sigma_min
+            damping[k] = d.damping
+        com = np.array(robot.com)
+        Js, _ = support_jacobian(robot, self.contacts)
+        margin = (
+            support_margin(com[:2], support_polygon(robot, self.contacts))
+            if self.contacts
+            else -math.inf
+        )
+        extras = {
+            "com": com,
+            "contact_wrench": report.wrench,
+            "normal_force": report.normal_force,
+            "unilateral_violation": report.unilateral_violation,
+            "friction_violation": report.friction_violation,
+            "cop_violation": report.cop_violation,
+            "support_margin": np.array([margin]),
+            "contact_speed": np.array([float(np.linalg.norm(Js @ robot.v))]),
+            "saturated": np.array([float(saturated)]),
+            "activation": np.array([self._ramps[tk.name].value(t) for tk in self.stack.tasks]),
+        }
+        return ControlOutput(tau, level_error, sigma, damping, extras)
