@@ -1,4 +1,4 @@
-"""The README's Python examples run as written, and its two commands are where .ci/run reads them."""
+"""The README: its Python examples run as written; its two set-up commands are in place."""
 
 from __future__ import annotations
 
