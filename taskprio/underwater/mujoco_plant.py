@@ -280,7 +280,7 @@ class MujocoFluidPlant:
                 body, pos, rot = self._world_pose(t.frame)
                 self._apply(body, pos + rot @ t.position, rot @ t.direction * u, np.zeros(3))
         elif nb:
-            body, pos, rot = self._body_of_joint[1], None, None
+            body = self._body_of_joint[1]
             rot_b = np.array(d.xmat[body]).reshape(3, 3)
             self._apply(body, np.array(d.xpos[body]), rot_b @ command[:3], rot_b @ command[3:6])
         d.qfrc_applied[nb:] = command[nb:]
