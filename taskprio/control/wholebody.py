@@ -475,8 +475,14 @@ def resolve_wholebody(
     except np.linalg.LinAlgError as e:
         raise TaskprioError("mass_matrix must be symmetric positive definite") from e
 
+    # L^{-1} once (LAPACK trtri, a few microseconds); every solve is then a product, which
+    # is far cheaper than repeated triangular solves at these sizes.
+    Linv, info = scipy.linalg.lapack.dtrtri(L, lower=1)
+    if info != 0:
+        raise TaskprioError("mass_matrix must be symmetric positive definite")
+
     def lsolve(b: Array) -> Array:
-        return np.asarray(scipy.linalg.solve_triangular(L, b, lower=True, check_finite=False))
+        return np.asarray(Linv @ b)
 
     # W = J_s L^{-T}; P_s = I - V_w V_w^T projects z onto the contact-consistent subspace.
     uw, sw, vwt, rs = (
@@ -487,7 +493,7 @@ def resolve_wholebody(
     Vw = vwt[:rs]
     Uw = uw[:, :rs]
     sw = sw[:rs]
-    Linv_S = lsolve(np.eye(n)[:, n_base:])  # L^{-1} S^T
+    Linv_S = np.array(Linv[:, n_base:])  # L^{-1} S^T
     Linv_h = lsolve(h)
     C = Linv_S - Vw.T @ (Vw @ Linv_S)
     z0 = -(Linv_h - Vw.T @ (Vw @ Linv_h)) + Vw.T @ ((Uw.T @ cs) / sw)
@@ -536,7 +542,7 @@ def resolve_wholebody(
         y, *_ = np.linalg.lstsq(d[:, None] * K, -(d * f), rcond=RANK_RCOND)
         gamma = gamma + Nc @ y
         f = forces(gamma)
-    qddot = np.asarray(scipy.linalg.solve_triangular(L.T, z, lower=False, check_finite=False))
+    qddot = np.asarray(Linv.T @ z)
     tau = np.zeros(n)
     tau[n_base:] = gamma
     if not np.all(np.isfinite(tau)):
