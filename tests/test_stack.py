@@ -180,11 +180,15 @@ def test_variable_damping_speed_bound_in_the_planar_case():
     assert np.all(np.linalg.norm(traj.command, axis=1) <= bound + 1e-9)
 
 
-def test_arm7_case_runs_and_damped_inverses_stay_bounded():
-    pinv = cases.arm7_singularity("anthropomorphic7", "pinv", duration=4.0)[1]
-    vd = cases.arm7_singularity("anthropomorphic7", "variable_damping", duration=4.0)[1]
-    assert vd["peak_joint_speed"] < pinv["peak_joint_speed"]
-    assert vd["peak_joint_speed"] < 20.0
+def test_arm7_case_pinv_saturates_while_variable_damping_recovers():
+    traj, pinv = cases.arm7_singularity("anthropomorphic7", "pinv", duration=4.0)
+    _, vd = cases.arm7_singularity("anthropomorphic7", "variable_damping", duration=4.0)
+    limit = traj.meta.get("velocity_limit", 5.0)
+    assert np.max(np.abs(traj.command)) <= limit + 1e-9
+    assert pinv["saturated_fraction"] > 10 * vd["saturated_fraction"]
+    # Variable damping comes back to the start pose and posture; the pseudo-inverse does not.
+    assert vd["levels"][1]["final_error"] < 1e-3
+    assert vd["levels"][3]["final_error"] < 1e-2 < pinv["levels"][3]["final_error"]
 
 
 def test_acceleration_case_robust_methods_track_the_top_level():

@@ -11,7 +11,8 @@ r"""The kinematic case studies of the singularity comparison (Nakamura 1987, Chi
 2. :func:`arm7_singularity`: a 7-DoF arm (the built-in anthropomorphic arm or the Franka Panda)
    tracking an end-effector pose out to and beyond the edge of its workspace (a kinematic
    singularity: the arm stretched) and back, with set-based joint limits on top, an elbow
-   position task and a posture task below, under the four inverses.
+   position task and a posture task below, under the four inverses; the joint speed limits
+   scale the command (reported as saturation).
 3. :func:`planar_acceleration`: the acceleration-level version of case 1 (kinematic plant
    integrating the commanded acceleration).
 
@@ -31,7 +32,7 @@ from numpy.typing import NDArray
 from taskprio.control.clik import CLIK, AccelerationController
 from taskprio.errors import SimulationDiverged, TaskprioError
 from taskprio.inverses import Damped, LowIsotropic, Pinv, VariableDamping, _SpectralPolicy
-from taskprio.models import anthropomorphic7, planar
+from taskprio.models import ANTHROPOMORPHIC_LENGTHS, anthropomorphic7, planar
 from taskprio.robot import Robot
 from taskprio.sim import Trajectory, simulate
 from taskprio.sim.base import ControlOutput
@@ -104,9 +105,11 @@ def summarize(traj: Trajectory) -> dict[str, Any]:
                 "peak_damping": float(np.max(traj.damping[:, k])),
             }
         )
+    scale = traj.extras.get("velocity_scale")
     return {
         "levels": levels,
         "peak_joint_speed": float(np.max(speed)),
+        "saturated_fraction": 0.0 if scale is None else float(np.mean(scale < 1.0)),
         "controller_us_median": float(np.median(traj.controller_us)),
     }
 
@@ -206,21 +209,24 @@ def planar_acceleration(
 
 
 #: Per 7-DoF robot: (end-effector frame, elbow frame, shoulder frame, start configuration,
-#: a stretched configuration giving the reach).
-_ARMS: dict[str, tuple[str, str, str, Array, Array]] = {
+#: reach [m] = largest distance from the shoulder frame to the end-effector frame). The
+#: anthropomorphic arm reaches d1 + d2 + d3 when stretched; for the Panda, whose offsets keep
+#: it from ever being straight, the largest distance over 20000 random configurations within
+#: its limits is 0.858 m.
+_ARMS: dict[str, tuple[str, str, str, Array, float]] = {
     "anthropomorphic7": (
         "ee",
         "elbow",
         "joint2",
         np.array([0.0, 0.7, 0.0, 1.3, 0.0, 0.7, 0.0]),
-        np.zeros(7),
+        sum(ANTHROPOMORPHIC_LENGTHS[1:]),
     ),
     "panda": (
         "panda_hand",
         "panda_link4",
         "panda_link2",
         np.array([0.0, -0.2, 0.0, -2.0, 0.0, 1.9, 0.785, 0.02, 0.02]),
-        np.array([0.0, 0.0, 0.0, -0.0698, 0.0, 0.0, 0.785, 0.02, 0.02]),
+        0.858,
     ),
 }
 
@@ -249,11 +255,9 @@ def arm7_singularity(
     end-effector pose > elbow position > posture.
     """
     robot = _arm(robot_name)
-    ee_frame, elbow_frame, shoulder_frame, q0, q_stretched = _ARMS[robot_name]
-    robot.update(q_stretched)
-    shoulder = robot.frame_position(shoulder_frame)
-    reach = float(np.linalg.norm(robot.frame_position(ee_frame) - shoulder))
+    ee_frame, elbow_frame, shoulder_frame, q0, reach = _ARMS[robot_name]
     robot.update(q0)
+    shoulder = robot.frame_position(shoulder_frame)
     start = robot.frame_transform(ee_frame)
     u = start.translation - shoulder
     u /= np.linalg.norm(u)
@@ -276,7 +280,10 @@ def arm7_singularity(
         return T, np.concatenate([v, np.zeros(3)]), np.concatenate([a, np.zeros(3)])
 
     pose.follow(reference)
-    ctrl = _Recording(CLIK(robot, stack), pose)
+    # The arm's own joint speed limits scale the command down uniformly (direction and so
+    # priorities kept): the pseudo-inverse's blow-up then shows as saturation and lost
+    # tracking instead of joint speeds no actuator has.
+    ctrl = _Recording(CLIK(robot, stack, velocity_limit=robot.velocity_limits), pose)
     traj = simulate(
         robot,
         ctrl,
