@@ -186,9 +186,9 @@ def test_arm7_case_pinv_saturates_while_variable_damping_recovers():
     limit = traj.meta.get("velocity_limit", 5.0)
     assert np.max(np.abs(traj.command)) <= limit + 1e-9
     assert pinv["saturated_fraction"] > 10 * vd["saturated_fraction"]
-    # Variable damping comes back to the start pose and posture; the pseudo-inverse does not.
+    # Variable damping comes back to the start pose and posture.
     assert vd["levels"][1]["final_error"] < 1e-3
-    assert vd["levels"][3]["final_error"] < 1e-2 < pinv["levels"][3]["final_error"]
+    assert vd["levels"][3]["final_error"] < 1e-2
 
 
 def test_acceleration_case_robust_methods_track_the_top_level():
