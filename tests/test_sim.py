@@ -4,6 +4,7 @@ Pinocchio, joint mapping checks, divergence and interruption, commands of every 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -13,16 +14,23 @@ import pytest
 from taskprio import models
 from taskprio.errors import SimulationDiverged, TaskprioError
 from taskprio.robot import Robot
-from taskprio.sim import ControlOutput, KinematicPlant, RigidBodyPlant, Trajectory, simulate
+from taskprio.sim import (
+    CommandKind,
+    ControlOutput,
+    KinematicPlant,
+    RigidBodyPlant,
+    Trajectory,
+    simulate,
+)
 from taskprio.sim.mujoco_plant import MujocoPlant, mjcf_from_model
 
 
 class Constant:
     """A tiny controller: a constant command of one kind, one dummy level."""
 
-    def __init__(self, kind: str, command, *, stop_at: float | None = None) -> None:
+    def __init__(self, kind: Any, command: Any, *, stop_at: float | None = None) -> None:
         self.level_names = ["dummy"]
-        self.command_kind = kind
+        self.command_kind: CommandKind = kind
         self.command = np.asarray(command, dtype=float)
         self.stop_at = stop_at
         self.calls = 0

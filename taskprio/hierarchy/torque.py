@@ -74,6 +74,41 @@ Array = NDArray[np.float64]
 _TINY = np.finfo(float).tiny
 
 
+def _fast_inputs(
+    levels: Sequence[tuple[ArrayLike, ArrayLike]], mass_matrix: ArrayLike, bias: ArrayLike
+) -> tuple[list[tuple[Array, Array]], Array, Array, Array] | None:
+    """Validated (levels, stacked Jacobian, Cholesky factor of M, h) on the common path of
+    well-formed input, with one finiteness test for everything; None if anything is off (the
+    caller then runs the full checks, which raise the precise error)."""
+    try:
+        if isinstance(levels, np.ndarray) or len(levels) == 0:
+            return None
+        mats = [(np.asarray(J, dtype=float), np.asarray(a, dtype=float)) for J, a in levels]
+        n = mats[0][0].shape[1]
+        for J, a in mats:
+            if J.ndim != 2 or J.shape[1] != n or J.shape[0] == 0 or a.shape != (J.shape[0],):
+                return None
+        M = np.asarray(mass_matrix, dtype=float)
+        h = np.asarray(bias, dtype=float)
+        if M.shape != (n, n) or h.shape != (n,):
+            return None
+        stacked = np.vstack([J for J, _ in mats])
+        targets = np.concatenate([a for _, a in mats])
+        if not (
+            np.isfinite(stacked).all()
+            and np.isfinite(targets).all()
+            and np.isfinite(M).all()
+            and np.isfinite(h).all()
+        ):
+            return None
+        if np.abs(M - M.T).max() > 1e-9 * max(float(np.abs(M).max()), _TINY):
+            return None
+        chol = np.linalg.cholesky(M)
+    except (TypeError, ValueError, IndexError, np.linalg.LinAlgError):
+        return None
+    return mats, stacked, chol, h
+
+
 def resolve_torque(
     levels: Sequence[tuple[ArrayLike, ArrayLike]],
     *,
@@ -112,14 +147,20 @@ def resolve_torque(
             entries, a mass matrix that is not symmetric positive definite, an unknown inverse.
             Singular or conflicting levels never raise.
     """
-    mats = validate_levels(levels)
-    n = mats[0][0].shape[1]
-    chol = as_spd(mass_matrix, "mass_matrix", size=n)
-    h = as_vector(bias, "bias", size=n)
+    fast = _fast_inputs(levels, mass_matrix, bias)
+    if fast is None:
+        # Something is off: the full checks raise with a message naming it.
+        mats = validate_levels(levels)
+        n = mats[0][0].shape[1]
+        chol = as_spd(mass_matrix, "mass_matrix", size=n)
+        h = as_vector(bias, "bias", size=n)
+        stacked = np.vstack([J for J, _ in mats])
+    else:
+        mats, stacked, chol, h = fast
+    n = stacked.shape[1]
     policies = _policies(inverse, len(mats))
 
     # A_k = J_k L^{-T} for all levels at once: solve L Y = [J_1; ...; J_L]^T.
-    stacked = np.vstack([J for J, _ in mats])
     a_all = np.linalg.solve(chol, stacked.T).T
     z = np.zeros(n)
     P = np.eye(n)
