@@ -8,14 +8,23 @@ from numpy.typing import ArrayLike, NDArray
 from taskprio.errors import TaskprioError
 
 
+def _real_array(value: ArrayLike, name: str, what: str) -> NDArray[np.float64]:
+    """``value`` as a float array; ragged, non-numeric or complex input raises naming ``name``."""
+    try:
+        raw = np.asarray(value)
+    except (TypeError, ValueError) as e:  # ragged nested sequences
+        raise TaskprioError(f"{name} must be a real {what}: {e}") from e
+    if np.iscomplexobj(raw):
+        raise TaskprioError(f"{name} must be a real {what}, got complex entries")
+    try:
+        return np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise TaskprioError(f"{name} must be a real {what}: {e}") from e
+
+
 def as_matrix(value: ArrayLike, name: str, *, cols: int | None = None) -> NDArray[np.float64]:
     """Return ``value`` as a finite 2-D float array, or raise naming ``name``."""
-    if np.iscomplexobj(value):
-        raise TaskprioError(f"{name} must be a real matrix, got complex entries")
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as e:
-        raise TaskprioError(f"{name} must be a real matrix: {e}") from e
+    a = _real_array(value, name, "matrix")
     if a.ndim != 2:
         raise TaskprioError(f"{name} must be 2-D, got shape {a.shape}")
     if cols is not None and a.shape[1] != cols:
@@ -27,12 +36,7 @@ def as_matrix(value: ArrayLike, name: str, *, cols: int | None = None) -> NDArra
 
 def as_vector(value: ArrayLike, name: str, *, size: int | None = None) -> NDArray[np.float64]:
     """Return ``value`` as a finite 1-D float array of length ``size``, or raise naming ``name``."""
-    if np.iscomplexobj(value):
-        raise TaskprioError(f"{name} must be a real vector, got complex entries")
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError) as e:
-        raise TaskprioError(f"{name} must be a real vector: {e}") from e
+    a = _real_array(value, name, "vector")
     if a.ndim == 0:
         a = a.reshape(1)
     if a.ndim != 1:
@@ -49,6 +53,8 @@ def as_spd(value: ArrayLike, name: str, *, size: int) -> NDArray[np.float64]:
     w = as_matrix(value, name, cols=size)
     if w.shape[0] != size:
         raise TaskprioError(f"{name} must be {size} x {size}, got shape {w.shape}")
+    if size == 0:
+        return np.zeros((0, 0))
     scale = max(float(np.max(np.abs(w))), np.finfo(float).tiny)
     if np.max(np.abs(w - w.T)) > 1e-9 * scale:
         raise TaskprioError(f"{name} must be symmetric")

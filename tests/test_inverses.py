@@ -117,6 +117,10 @@ def test_pinv_drops_values_below_rcond() -> None:
 def test_pinv_empty(shape: tuple[int, int]) -> None:
     X = inv.pinv(np.zeros(shape))
     assert X.shape == shape[::-1]
+    W = np.eye(shape[1])  # (0, 0) when J has no columns
+    assert inv.weighted_pinv(np.zeros(shape), W).shape == shape[::-1]
+    assert inv.dynamically_consistent(np.zeros(shape), W).shape == shape[::-1]
+    assert inv.Pinv().compute(np.zeros(shape), W).rank == 0
 
 
 @pytest.mark.parametrize("shape", [(3, 5), (5, 3)])
@@ -470,6 +474,7 @@ BAD_MATRICES = [
     (np.ones((2, 2, 2)), "J must be 2-D, got shape (2, 2, 2)"),
     (np.ones((2, 2)) * 1j, "J must be a real matrix, got complex entries"),
     ([["a", "b"]], "J must be a real matrix"),
+    ([[1.0, 2.0], [3.0]], "J must be a real matrix"),  # ragged
 ]
 
 

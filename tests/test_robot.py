@@ -294,6 +294,8 @@ def bad_updates(robot: Robot) -> Iterator[tuple[object, object, str]]:
     yield q[:-1], None, f"q must have length {nq}, got {nq - 1}"
     yield np.append(q, 0.0), None, f"q must have length {nq}, got {nq + 1}"
     yield q.reshape(1, -1), None, "q must be 1-D, got shape"
+    yield [q[:2].tolist(), 1.0], None, "q must be a real vector"  # ragged
+    yield q.astype(complex), None, "q must be a real vector, got complex entries"
     yield q, v[:-1], f"v must have length {nv}, got {nv - 1}"
     yield q, np.full(nv, np.inf), "v contains NaN or infinite entries"
     if robot.floating_base:
