@@ -1,0 +1,777 @@
+r"""Fast path of the velocity/acceleration resolvers, equal to :mod:`taskprio.hierarchy.velocity`.
+
+:func:`resolve_velocity_fast` and :func:`resolve_acceleration_fast` take the same arguments and
+return the same result types as :func:`~taskprio.hierarchy.velocity.resolve_velocity` and
+:func:`~taskprio.hierarchy.velocity.resolve_acceleration`; they compute the same recursion
+(same per-level thresholds :math:`\text{tol}_k = 10^{-10}\|J_k\|_F`, same spectral filters, same
+diagnostics) with three changes of representation that make a control tick cheap:
+
+1. **Rank-sized projectors.** The null-space projector is never an n x n matrix:
+
+   .. math:: N_{k-1} = I - \sum_i w_i\, q_i q_i^T = I - Q^T \mathrm{diag}(w) Q,
+
+   where the rows :math:`q_i` of Q are the right singular vectors removed by the higher
+   levels (:math:`w_i = 1` for ``projector="exact"``, :math:`w_i = \sigma_i f(\sigma_i)` for
+   ``"damped"``). Then :math:`J_k N_{k-1} = J_k - ((J_k Q^T) \mathrm{diag}(w)) Q` costs
+   :math:`O(m_k r n)` instead of :math:`O(m_k n^2)`: the cost grows linearly in n for fixed
+   task dimensions.
+
+2. **A one-sided Jacobi SVD** (Hestenes 1958) of the small projected Jacobians, compiled
+   with numba: rotations :math:`W \leftarrow G^T W` of the rows of :math:`W = J_k N_{k-1}`
+   until they are pairwise orthogonal; then :math:`\sigma_i = \|w_i\|`, :math:`v_i = w_i /
+   \sigma_i`, :math:`U = \prod G`. Unlike an eigen-decomposition of the Gram matrix
+   :math:`J N J^T` (which squares the condition number, so a lost direction shows up as
+   :math:`\sqrt{\epsilon}\,\sigma_1 \approx 10^{-8}\sigma_1` and defeats the
+   :math:`10^{-10}` threshold), it resolves small singular values to
+   :math:`O(\epsilon\,\sigma_1)`, as LAPACK does. Levels with more than
+   :data:`JACOBI_MAX_ROWS` rows use LAPACK's SVD inside the compiled kernel.
+
+3. **Selection levels** (every row :math:`c\,e_j^T` for distinct joints j and one c > 0:
+   posture, joint tasks, identity) with an exact projector, when they are the last level and
+   select more than half of the joints, need no decomposition of their own m x n matrix. With
+   :math:`S` the selection, :math:`S_c` its complement (the unselected coordinates) and
+   :math:`K = S_c N` (few rows), :math:`J N = c S N` has the right singular vectors
+
+   .. math:: F_j \;(\text{rows of the SVD of } K,\ \sigma_j = c\,\|S F_j\|), \qquad
+             \text{the rest of range}(N)\;(\sigma = c), \qquad \text{range}(Q)\;(\sigma = 0),
+
+   because :math:`(JN)^T JN = c^2 (N - K^T K)` and :math:`S^T S + S_c^T S_c = I`. The value
+   :math:`c\|S F_j\|` is computed directly, never as :math:`c\sqrt{1 - \tau_j^2}`, so lost
+   directions come out at round-off level. The inverse applied to y is
+   :math:`h_{rest}\, z + \sum_j (h_j - h_{rest}) F_j F_j^T z` with :math:`z = c N S^T y` and
+   :math:`h = f(\sigma)/\sigma`. A posture level then costs :math:`O(n\,(r + n - m))`.
+
+Equality. Every path is checked against the reference in ``tests/test_fast.py`` on random,
+rank-deficient, conflicting and near-singular stacks and every method x inverse x projector
+combination, to :data:`EQUALITY_RTOL` relative to the solution's scale (``1e-12`` on
+well-conditioned stacks; a near-singular level amplifies round-off by its condition number in
+both implementations alike). Two cases are not bit-for-bit comparable with any SVD and are
+routed to the reference: a user-defined policy class, and :class:`~taskprio.inverses.LowIsotropic`
+on a selection level (its extra damping of "the smallest direction" is arbitrary when the
+smallest singular value is repeated).
+
+Backends. With numba installed the kernel is compiled on first use (``cache=True``: the
+compiled code is stored next to this module and reused by later processes, so a CLI run pays
+the compilation once per install; :func:`warm_up` compiles ahead of the first control tick).
+Without numba the same recursion runs as NumPy code with LAPACK SVDs (``backend="numpy"``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from taskprio._validation import as_spd
+from taskprio.errors import TaskprioError
+from taskprio.hierarchy import velocity as _ref
+from taskprio.hierarchy.results import AccelerationResult, LevelDiagnostics, VelocityResult
+from taskprio.inverses import (
+    DEFAULT_RCOND,
+    Damped,
+    LowIsotropic,
+    Pinv,
+    VariableDamping,
+    _SpectralPolicy,
+)
+
+__all__ = [
+    "BACKEND",
+    "EQUALITY_RTOL",
+    "HAVE_NUMBA",
+    "JACOBI_MAX_ROWS",
+    "resolve_acceleration_fast",
+    "resolve_velocity_fast",
+    "warm_up",
+]
+
+Array = NDArray[np.float64]
+
+try:  # numba is optional (the ``fast`` extra)
+    import numba as _numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised where numba is absent
+    _numba = None  # type: ignore[assignment]
+    HAVE_NUMBA = False
+
+#: Backend used by default: ``"numba"`` when numba imports, else ``"numpy"``.
+BACKEND = "numba" if HAVE_NUMBA else "numpy"
+
+#: Relative agreement with the reference resolver checked by the tests, as
+#: ``|x_fast - x_ref| <= EQUALITY_RTOL * max(1, |x_ref|)`` (well-conditioned stacks).
+EQUALITY_RTOL = 1e-12
+
+#: Largest min(m, n) decomposed by the compiled Jacobi SVD; larger levels call LAPACK (the
+#: Jacobi sweeps cost O(m^2 n) each, LAPACK's fixed overhead is paid back beyond this size).
+JACOBI_MAX_ROWS = 12
+
+#: A right singular vector of K = S_c N whose singular value tau is below this counts as one of
+#: the "rest" directions (sigma = c): it changes sigma by at most c tau^2 / 2 = 5e-17 c.
+_TAU_CUT = 1e-8
+
+#: Off-diagonal tolerance of the Jacobi rotations, relative to the row norms.
+_JACOBI_EPS = 1e-15
+_JACOBI_MAX_SWEEPS = 60
+
+_TINY = float(np.finfo(float).tiny)
+_LOST = float(_ref.LOST_DIRECTION_TOL)
+
+# Policy codes of the kernel: (code, p1, p2, p3).
+_PINV, _DAMPED, _VARIABLE, _LOWISO = 0, 1, 2, 3
+
+
+def _njit(func: Any) -> Any:
+    if _numba is None:
+        return func
+    return _numba.njit(cache=True, nogil=True)(func)
+
+
+# --------------------------------------------------------------------------- numerics kernels
+def _jacobi_rows(a: Array) -> tuple[Array, Array, Array]:
+    """Thin SVD of a (m x n), m <= n, by one-sided Jacobi on the rows: (u, s, vt), s descending."""
+    m, n = a.shape
+    w = a.copy()
+    u = np.eye(m)
+    for _sweep in range(_JACOBI_MAX_SWEEPS):
+        rotated = False
+        for i in range(m - 1):
+            for j in range(i + 1, m):
+                alpha = 0.0
+                beta = 0.0
+                gamma = 0.0
+                for t in range(n):
+                    wi = w[i, t]
+                    wj = w[j, t]
+                    alpha += wi * wi
+                    beta += wj * wj
+                    gamma += wi * wj
+                if gamma == 0.0 or abs(gamma) <= _JACOBI_EPS * math.sqrt(alpha * beta):
+                    continue
+                rotated = True
+                zeta = (beta - alpha) / (2.0 * gamma)
+                tt = math.copysign(1.0, zeta) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
+                cs = 1.0 / math.sqrt(1.0 + tt * tt)
+                sn = cs * tt
+                for t in range(n):
+                    wi = w[i, t]
+                    wj = w[j, t]
+                    w[i, t] = cs * wi - sn * wj
+                    w[j, t] = sn * wi + cs * wj
+                for t in range(m):
+                    ui = u[t, i]
+                    uj = u[t, j]
+                    u[t, i] = cs * ui - sn * uj
+                    u[t, j] = sn * ui + cs * uj
+        if not rotated:
+            break
+    s = np.empty(m)
+    for i in range(m):
+        acc = 0.0
+        for t in range(n):
+            acc += w[i, t] * w[i, t]
+        s[i] = math.sqrt(acc)
+    order = np.argsort(-s, kind="mergesort")
+    s_out = s[order]
+    u_out = u[:, order]
+    vt = np.zeros((m, n))
+    for k in range(m):
+        src = order[k]
+        if s_out[k] > 0.0:
+            inv = 1.0 / s_out[k]
+            for t in range(n):
+                vt[k, t] = w[src, t] * inv
+    return u_out, s_out, vt
+
+
+def _svd_thin(a: Array, lapack: bool) -> tuple[Array, Array, Array]:
+    """Thin SVD (u (m,k), s (k,), vt (k,n)), k = min(m, n), s descending."""
+    m, n = a.shape
+    if lapack or min(m, n) > JACOBI_MAX_ROWS:
+        u, s, vt = np.linalg.svd(a, full_matrices=False)
+        return np.ascontiguousarray(u), s, np.ascontiguousarray(vt)
+    if m <= n:
+        return _jacobi_rows(a)
+    u2, s2, vt2 = _jacobi_rows(np.ascontiguousarray(a.T))
+    return np.ascontiguousarray(vt2.T), s2, np.ascontiguousarray(u2.T)
+
+
+def _vd_sq(sigma_min: float, eps: float, lambda_max: float) -> float:
+    if sigma_min >= eps:
+        return 0.0
+    r = sigma_min / eps
+    return (1.0 - r * r) * lambda_max * lambda_max
+
+
+def _pinv_filter(s: Array, rcond: float) -> Array:
+    f = np.zeros(s.shape[0])
+    if s[0] > 0.0:
+        cut = rcond * s[0]
+        for i in range(s.shape[0]):
+            if s[i] > cut:
+                f[i] = 1.0 / s[i]
+    return f
+
+
+def _damped_filter(s: Array, lam2: float, extra_last: float) -> Array:
+    f = np.zeros(s.shape[0])
+    k = s.shape[0]
+    for i in range(k):
+        den = s[i] * s[i] + lam2
+        if i == k - 1:
+            den += extra_last
+        if den > 0.0:
+            f[i] = s[i] / den
+    return f
+
+
+def _filter(s: Array, pol: Array) -> tuple[Array, float]:
+    """The spectral filter f(s) and lambda^2 of a policy row (code, p1, p2, p3)."""
+    code = int(pol[0])
+    if code == _PINV:
+        return _pinv_filter(s, pol[1]), 0.0
+    if code == _DAMPED:
+        lam2 = pol[1] * pol[1]
+        return _damped_filter(s, lam2, 0.0), lam2
+    lam2 = _vd_sq(s[s.shape[0] - 1], pol[1], pol[2])
+    if code == _VARIABLE:
+        if lam2 == 0.0:
+            return _pinv_filter(s, DEFAULT_RCOND), 0.0
+        return _damped_filter(s, lam2, 0.0), lam2
+    b2 = pol[3] * pol[3]
+    return _damped_filter(s, b2, lam2), b2 + lam2
+
+
+def _spectral(s: Array, pol: Array) -> tuple[Array, float]:
+    """As the reference ``_spectral_inverse``: all-zero filter when the level has no direction."""
+    if s[0] == 0.0:
+        return np.zeros(s.shape[0]), 0.0
+    return _filter(s, pol)
+
+
+def _threshold(s: Array, tol: float) -> None:
+    for i in range(s.shape[0]):
+        if not s[i] > tol:
+            s[i] = 0.0
+
+
+def _frobenius(a: Array) -> float:
+    acc = 0.0
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            acc += a[i, j] * a[i, j]
+    return math.sqrt(acc)
+
+
+def _apply_n(y: Array, Q: Array, wq: Array, r: int) -> Array:
+    """N y = y - Q^T diag(w) Q y over the first r rows of Q."""
+    if r == 0:
+        return y.copy()
+    Qr = Q[:r]
+    return y - Qr.T @ (wq[:r] * (Qr @ y))
+
+
+def _selection_scale(J: Array, cols: NDArray[np.int64]) -> float:
+    """c if every row of J is c e_j^T (distinct j, common c > 0), else -1.0; fills ``cols``."""
+    m, n = J.shape
+    c = -1.0
+    used = np.zeros(n, dtype=np.bool_)
+    for i in range(m):
+        col = -1
+        for j in range(n):
+            v = J[i, j]
+            if v != 0.0:
+                if col >= 0:
+                    return -1.0
+                col = j
+        if col < 0 or used[col]:
+            return -1.0
+        v = J[i, col]
+        if c < 0.0:
+            if v <= 0.0:
+                return -1.0
+            c = v
+        elif v != c:
+            return -1.0
+        used[col] = True
+        cols[i] = col
+    return c
+
+
+def _kernel(
+    J: Array,
+    b: Array,
+    offs: NDArray[np.int64],
+    pols: Array,
+    method: int,
+    damped_projector: bool,
+    lapack: bool,
+    x: Array,
+    diag: Array,
+) -> int:
+    """The prioritized recursion; writes x (n,) and diag (L, 3) = (sigma_min, lambda, rank).
+
+    Returns 0, or 1 if J or b holds a non-finite entry (then nothing is meaningful).
+    """
+    M, n = J.shape
+    for i in range(M):
+        if not math.isfinite(b[i]):
+            return 1
+        for j in range(n):
+            if not math.isfinite(J[i, j]):
+                return 1
+    L = offs.shape[0] - 1
+    Q = np.zeros((max(M, 1), n))
+    wq = np.zeros(max(M, 1))
+    r = 0
+    for t in range(n):
+        x[t] = 0.0
+    cols = np.zeros(n, dtype=np.int64)
+    for k in range(L):
+        Jk = J[offs[k] : offs[k + 1]]
+        bk = b[offs[k] : offs[k + 1]]
+        m = Jk.shape[0]
+        pol = pols[k]
+        tol = _LOST * max(_frobenius(Jk), _TINY)
+        c = -1.0
+        if k == L - 1 and not damped_projector and int(pol[0]) != _LOWISO and 2 * m > n and m <= n:
+            c = _selection_scale(Jk, cols)
+        if c > 0.0:
+            # ----- selection level: J = c S (see the module docstring) -----
+            selected = np.zeros(n, dtype=np.bool_)
+            for i in range(m):
+                selected[cols[i]] = True
+            nc = n - m
+            comp = np.empty(nc, dtype=np.int64)
+            p_i = 0
+            for j in range(n):
+                if not selected[j]:
+                    comp[p_i] = j
+                    p_i += 1
+            # K = S_c N = S_c - (Q[:, comp])^T Q  (nc x n)
+            K = np.zeros((nc, n))
+            for i in range(nc):
+                K[i, comp[i]] = 1.0
+            if r > 0 and nc > 0:
+                K -= Q[:r, comp].T @ Q[:r]
+            nF = 0
+            F = np.zeros((max(nc, 1), n))
+            sF = np.zeros(max(nc, 1))
+            if nc > 0:
+                _, tau, vtK = _svd_thin(K, lapack)
+                for j in range(tau.shape[0]):
+                    if tau[j] > _TAU_CUT:
+                        acc = 0.0
+                        for i in range(m):
+                            acc += vtK[j, cols[i]] * vtK[j, cols[i]]
+                        F[nF] = vtK[j]
+                        sF[nF] = c * math.sqrt(acc)
+                        nF += 1
+            d = n - r
+            n_rest = max(d - nF, 0)
+            # All n singular values with an id: rest (-1), F_j (j), range(Q) (-2); sorted.
+            s_all = np.zeros(n)
+            ids = np.full(n, -2, dtype=np.int64)
+            for i in range(n_rest):
+                s_all[i] = c
+                ids[i] = -1
+            for j in range(nF):
+                s_all[n_rest + j] = sF[j]
+                ids[n_rest + j] = j
+            order = np.argsort(-s_all, kind="mergesort")
+            s = s_all[order][:m].copy()
+            sid = ids[order][:m].copy()
+            _threshold(s, tol)
+            f, lam2_p = _spectral(s, pol)
+            h_rest = 0.0
+            hF = np.zeros(max(nF, 1))
+            for i in range(m):
+                hi = f[i] / s[i] if s[i] > 0.0 else 0.0
+                if sid[i] == -1:
+                    h_rest = hi
+                elif sid[i] >= 0:
+                    hF[sid[i]] = hi
+            rank = 0
+            for i in range(m):
+                if s[i] > 0.0:
+                    rank += 1
+            if method == 0:
+                y = bk - c * x[cols[:m]]
+                w = np.zeros(n)
+                for i in range(m):
+                    w[cols[i]] = c * y[i]
+                z = _apply_n(w, Q, wq, r)
+                dx = h_rest * z
+                for j in range(nF):
+                    dx += (hF[j] - h_rest) * (F[j] @ z) * F[j]
+                x += dx
+                lam2 = lam2_p
+            else:
+                sJ = np.full(m, c)
+                _threshold(sJ, tol)
+                fJ, lam2 = _spectral(sJ, pol)
+                w = np.zeros(n)
+                for i in range(m):
+                    w[cols[i]] = fJ[i] * bk[i]
+                x += _apply_n(w, Q, wq, r)
+            diag[k, 0] = s[m - 1]
+            diag[k, 1] = math.sqrt(lam2)
+            diag[k, 2] = rank
+            continue
+        # ----- generic level -----
+        if r > 0:
+            Jp = Jk - ((Jk @ Q[:r].T) * wq[:r]) @ Q[:r]
+        else:
+            Jp = Jk.copy()
+        u, s, vt = _svd_thin(Jp, lapack)
+        _threshold(s, tol)
+        f, lam2_p = _spectral(s, pol)
+        kk = s.shape[0]
+        rank = 0
+        for i in range(kk):
+            if s[i] > 0.0:
+                rank += 1
+        if method == 0:
+            y = bk - Jk @ x
+            x += vt.T @ (f * (u.T @ y))
+            lam2 = lam2_p
+        else:
+            uJ, sJ, vtJ = _svd_thin(Jk.copy(), lapack)
+            _threshold(sJ, tol)
+            fJ, lam2 = _spectral(sJ, pol)
+            x += _apply_n(vtJ.T @ (fJ * (uJ.T @ bk)), Q, wq, r)
+        diag[k, 0] = s[kk - 1]
+        diag[k, 1] = math.sqrt(lam2)
+        diag[k, 2] = rank
+        if k == L - 1:
+            break
+        if damped_projector:
+            for i in range(kk):
+                wi = s[i] * f[i]
+                if wi != 0.0:
+                    Q[r] = vt[i]
+                    wq[r] = wi
+                    r += 1
+        else:
+            for i in range(rank):
+                Q[r] = vt[i]
+                wq[r] = 1.0
+                r += 1
+    return 0
+
+
+_jacobi_rows = _njit(_jacobi_rows)
+_svd_thin = _njit(_svd_thin)
+_vd_sq = _njit(_vd_sq)
+_pinv_filter = _njit(_pinv_filter)
+_damped_filter = _njit(_damped_filter)
+_filter = _njit(_filter)
+_spectral = _njit(_spectral)
+_threshold = _njit(_threshold)
+_frobenius = _njit(_frobenius)
+_apply_n = _njit(_apply_n)
+_selection_scale = _njit(_selection_scale)
+_kernel_numba = _njit(_kernel)
+
+
+# --------------------------------------------------------------------------- NumPy backend
+def _numpy_recursion(
+    J: Array,
+    b: Array,
+    offs: NDArray[np.int64],
+    pols: Array,
+    method: int,
+    damped_projector: bool,
+    x: Array,
+    diag: Array,
+) -> int:
+    """The recursion with NumPy/LAPACK SVDs and the rank-sized projector (no numba)."""
+    if not (np.isfinite(J).all() and np.isfinite(b).all()):
+        return 1
+    n = J.shape[1]
+    L = offs.shape[0] - 1
+    Q = np.zeros((0, n))
+    wq = np.zeros(0)
+    x[:] = 0.0
+    for k in range(L):
+        Jk = J[offs[k] : offs[k + 1]]
+        bk = b[offs[k] : offs[k + 1]]
+        pol = pols[k]
+        tol = _LOST * max(float(np.linalg.norm(Jk)), _TINY)
+        Jp = Jk - ((Jk @ Q.T) * wq) @ Q if Q.shape[0] else Jk
+        u, s, vt = np.linalg.svd(Jp, full_matrices=False)
+        s = np.where(s > tol, s, 0.0)
+        f, lam2 = _np_spectral(s, pol)
+        rank = int(np.count_nonzero(s))
+        if method == 0:
+            x += vt.T @ (f * (u.T @ (bk - Jk @ x)))
+        else:
+            uJ, sJ, vtJ = np.linalg.svd(Jk, full_matrices=False)
+            sJ = np.where(sJ > tol, sJ, 0.0)
+            fJ, lam2 = _np_spectral(sJ, pol)
+            y = vtJ.T @ (fJ * (uJ.T @ bk))
+            x += y - Q.T @ (wq * (Q @ y)) if Q.shape[0] else y
+        diag[k] = (s[-1], math.sqrt(lam2), rank)
+        if damped_projector:
+            wk = s * f
+            keep = wk != 0.0
+            Q = np.vstack([Q, vt[keep]])
+            wq = np.concatenate([wq, wk[keep]])
+        else:
+            Q = np.vstack([Q, vt[:rank]])
+            wq = np.concatenate([wq, np.ones(rank)])
+    return 0
+
+
+def _np_spectral(s: Array, pol: Array) -> tuple[Array, float]:
+    if s[0] == 0.0:
+        return np.zeros_like(s), 0.0
+    code = int(pol[0])
+    if code == _PINV:
+        return np.where(s > pol[1] * s[0], 1.0 / np.where(s > 0, s, 1.0), 0.0), 0.0
+    if code == _DAMPED:
+        lam2 = float(pol[1]) ** 2
+        return _np_damped(s, lam2, 0.0), lam2
+    lam2 = _vd_sq_py(float(s[-1]), float(pol[1]), float(pol[2]))
+    if code == _VARIABLE:
+        if lam2 == 0.0:
+            return _np_spectral(s, np.array([_PINV, DEFAULT_RCOND, 0.0, 0.0]))[0], 0.0
+        return _np_damped(s, lam2, 0.0), lam2
+    b2 = float(pol[3]) ** 2
+    return _np_damped(s, b2, lam2), b2 + lam2
+
+
+def _vd_sq_py(sigma_min: float, eps: float, lambda_max: float) -> float:
+    if sigma_min >= eps:
+        return 0.0
+    r = sigma_min / eps
+    return (1.0 - r * r) * lambda_max * lambda_max
+
+
+def _np_damped(s: Array, lam2: float, extra_last: float) -> Array:
+    den = s * s + lam2
+    den[-1] += extra_last
+    return np.where(den > 0.0, s / np.where(den > 0.0, den, 1.0), 0.0)
+
+
+# --------------------------------------------------------------------------- front end
+_POLICY_ROWS: dict[Any, Array] = {}
+#: Per (inverse, level sizes): row offsets, policy rows and level slices, reused every tick.
+_PLANS: dict[Any, tuple[NDArray[np.int64], Array, list[slice]]] = {}
+_MAX_PLANS = 256
+
+
+def _policy_row(p: _SpectralPolicy) -> Array | None:
+    """Kernel encoding of a built-in policy, None for a user-defined one (cached)."""
+    try:
+        return _POLICY_ROWS[p]
+    except (KeyError, TypeError):
+        pass
+    t = type(p)
+    if t is Pinv:
+        row = np.array([_PINV, p.rcond, 0.0, 0.0])  # type: ignore[attr-defined]
+    elif t is Damped:
+        row = np.array([_DAMPED, p.damping, 0.0, 0.0])  # type: ignore[attr-defined]
+    elif t is VariableDamping:
+        row = np.array([_VARIABLE, p.eps, p.lambda_max, 0.0])  # type: ignore[attr-defined]
+    elif t is LowIsotropic:
+        row = np.array([_LOWISO, p.eps, p.lambda_max, p.beta])  # type: ignore[attr-defined]
+    else:
+        return None
+    try:
+        _POLICY_ROWS[p] = row
+    except TypeError:  # unhashable policy: no caching
+        pass
+    return row
+
+
+def _as_levels(levels: Sequence[tuple[ArrayLike, ArrayLike]]) -> list[tuple[Array, Array]]:
+    """Fast acceptance of well-formed float64 levels; anything else goes through validation.
+
+    Finiteness is checked by the kernel (an error is raised through the reference then).
+    """
+    if isinstance(levels, np.ndarray) or len(levels) == 0:
+        return _ref.validate_levels(levels)
+    out: list[tuple[Array, Array]] = []
+    n = -1
+    for level in levels:
+        if not (isinstance(level, tuple) and len(level) == 2):
+            return _ref.validate_levels(levels)
+        J, b = level
+        if not (
+            isinstance(J, np.ndarray)
+            and isinstance(b, np.ndarray)
+            and J.dtype == np.float64
+            and b.dtype == np.float64
+            and J.ndim == 2
+            and b.ndim == 1
+            and J.shape[0] >= 1
+            and b.shape[0] == J.shape[0]
+            and (n < 0 or J.shape[1] == n)
+        ):
+            return _ref.validate_levels(levels)
+        n = J.shape[1]
+        out.append((J, b))
+    return out
+
+
+def _resolve_fast(
+    levels: Sequence[tuple[ArrayLike, ArrayLike]],
+    method: str,
+    inverse: _ref.InverseSpec | Sequence[_ref.InverseSpec],
+    projector: str,
+    weight: ArrayLike | None,
+    backend: str | None,
+) -> tuple[Array, tuple[LevelDiagnostics, ...]] | None:
+    """(x, diagnostics), or None when the case must go to the reference implementation."""
+    if method not in _ref.METHODS:
+        raise TaskprioError(f"method {method!r} unknown; methods are: {', '.join(_ref.METHODS)}")
+    if projector not in _ref.PROJECTORS:
+        raise TaskprioError(
+            f"projector {projector!r} unknown; projectors are: {', '.join(_ref.PROJECTORS)}"
+        )
+    if method == "nakamura" and projector == "damped":
+        return None  # the reference rejects this combination, with its own message
+    backend = BACKEND if backend is None else backend
+    if backend not in ("numba", "numpy"):
+        raise TaskprioError(f"backend {backend!r} unknown; backends are: numba, numpy")
+    if backend == "numba" and not HAVE_NUMBA:
+        raise TaskprioError("backend 'numba' needs numba: pip install taskprio[fast]")
+    mats = _as_levels(levels)
+    sizes = tuple(m[0].shape[0] for m in mats)
+    key = (inverse, sizes) if isinstance(inverse, str | _SpectralPolicy) else None
+    plan = _PLANS.get(key) if key is not None else None
+    if plan is None:
+        policies = _ref._policies(inverse, len(mats))
+        rows: list[Array] = []
+        for p in policies:
+            row = _policy_row(p)
+            if row is None:
+                return None
+            rows.append(row)
+        offs = np.zeros(len(mats) + 1, dtype=np.int64)
+        offs[1:] = np.cumsum(sizes)
+        plan = (offs, np.array(rows), [slice(offs[k], offs[k + 1]) for k in range(len(mats))])
+        if key is not None and len(_PLANS) < _MAX_PLANS:
+            _PLANS[key] = plan
+    offs, pols, slices = plan
+    if len(mats) == 1:
+        J_all, b_all = mats[0]
+    else:
+        J_all = np.concatenate([m[0] for m in mats])
+        b_all = np.concatenate([m[1] for m in mats])
+    if not J_all.flags.c_contiguous:
+        J_all = np.ascontiguousarray(J_all)
+    if not b_all.flags.c_contiguous:
+        b_all = np.ascontiguousarray(b_all)
+    n = J_all.shape[1]
+    L = len(mats)
+    Jz = J_all
+    chol: Array | None = None
+    if weight is not None:
+        chol = as_spd(weight, "weight", size=n)
+        Jz = np.ascontiguousarray(np.linalg.solve(chol, J_all.T).T)
+    x = np.empty(n)
+    diag = np.empty((L, 3))
+    m_code = 0 if method == "nakamura" else 1
+    damped = projector == "damped"
+    if backend == "numpy":
+        status = _numpy_recursion(Jz, b_all, offs, pols, m_code, damped, x, diag)
+    else:
+        status = _kernel_numba(Jz, b_all, offs, pols, m_code, damped, False, x, diag)
+    if status != 0:
+        _ref.validate_levels(mats)  # raises, naming the level
+        raise TaskprioError("levels contain NaN or infinite entries")  # pragma: no cover
+    if chol is not None:
+        x = np.asarray(np.linalg.solve(chol.T, x), dtype=float)
+    res = J_all @ x - b_all
+    d = diag.tolist()
+    out = tuple(LevelDiagnostics(dk[0], dk[1], int(dk[2]), res[sl]) for dk, sl in zip(d, slices))
+    return x, out
+
+
+def _resolve(
+    levels: Sequence[tuple[ArrayLike, ArrayLike]],
+    method: str,
+    inverse: _ref.InverseSpec | Sequence[_ref.InverseSpec],
+    projector: str,
+    weight: ArrayLike | None,
+    backend: str | None,
+) -> tuple[Array, tuple[LevelDiagnostics, ...]]:
+    got = _resolve_fast(levels, method, inverse, projector, weight, backend)
+    if got is None:
+        return _ref._resolve(levels, method, inverse, projector, weight)
+    return got
+
+
+def resolve_velocity_fast(
+    levels: Sequence[tuple[ArrayLike, ArrayLike]],
+    *,
+    method: _ref.Method = "nakamura",
+    inverse: _ref.InverseSpec | Sequence[_ref.InverseSpec] = "pinv",
+    projector: _ref.Projector = "exact",
+    weight: ArrayLike | None = None,
+    backend: str | None = None,
+) -> VelocityResult:
+    r"""Same as :func:`taskprio.hierarchy.resolve_velocity`, on the fast path.
+
+    .. math:: x_k = x_{k-1} + (J_k N_{k-1})^\# (b_k - J_k x_{k-1}) \quad \text{(nakamura)},
+              \qquad x = \sum_k N_{k-1} J_k^\# b_k \quad \text{(chiaverini)}
+
+    Args:
+        levels: sequence of ``(J_k, xdot_k)``, J_k of shape (m_k, n), highest priority first.
+        method: ``"nakamura"`` or ``"chiaverini"``.
+        inverse: ``"pinv"`` or a policy of :mod:`taskprio.inverses`, or one per level.
+        projector: ``"exact"`` or ``"damped"``.
+        weight: optional SPD metric (n, n).
+        backend: ``"numba"`` (default when installed) or ``"numpy"`` (no compiled code).
+
+    Returns:
+        :class:`VelocityResult`, equal to the reference to :data:`EQUALITY_RTOL`.
+
+    Raises:
+        TaskprioError: as the reference (empty stack, shapes, non-finite entries, unknown
+            names); ``backend="numba"`` without numba.
+    """
+    x, diags = _resolve(levels, method, inverse, projector, weight, backend)
+    return VelocityResult(x, diags)
+
+
+def resolve_acceleration_fast(
+    levels: Sequence[tuple[ArrayLike, ArrayLike]],
+    *,
+    method: _ref.Method = "nakamura",
+    inverse: _ref.InverseSpec | Sequence[_ref.InverseSpec] = "pinv",
+    projector: _ref.Projector = "exact",
+    weight: ArrayLike | None = None,
+    backend: str | None = None,
+) -> AccelerationResult:
+    r"""Same as :func:`taskprio.hierarchy.resolve_acceleration`, on the fast path.
+
+    Levels :math:`(J_k, a_k)` with :math:`a_k = \ddot x^*_k - \dot J_k \dot q`; ``weight=M``
+    gives the dynamically consistent hierarchy. Arguments as :func:`resolve_velocity_fast`.
+    """
+    x, diags = _resolve(levels, method, inverse, projector, weight, backend)
+    return AccelerationResult(x, diags)
+
+
+def warm_up() -> None:
+    """Compile (or load from the numba cache) every kernel specialisation used by a tick.
+
+    Call it before the first control tick of a real-time loop; a no-op without numba.
+    """
+    if not HAVE_NUMBA:
+        return
+    rng = np.random.default_rng(0)
+    n = 9
+    levels = [
+        (rng.normal(size=(6, n)), rng.normal(size=6)),
+        (rng.normal(size=(3, n)), rng.normal(size=3)),
+        (np.eye(n), rng.normal(size=n)),
+    ]
+    for method in _ref.METHODS:
+        for projector in _ref.PROJECTORS:
+            resolve_velocity_fast(levels, method=method, projector=projector)
