@@ -813,11 +813,8 @@ class WholeBodyController:
             self._ramps[name] = _Ramp(0.0, 0.0, 0.0, 0.0)
         self.last_result: WholeBodyResult | None = None
         self.last_report: ContactReport | None = None
-
-    @property
-    def level_names(self) -> list[str]:
-        """Names of the stack's levels."""
-        return self.stack.level_names
+        #: Names of the stack's levels (refreshed every tick).
+        self.level_names: list[str] = stack.level_names
 
     # ------------------------------------------------------------------ activation
     def activation(self, name: str, t: float) -> float:
@@ -947,6 +944,7 @@ class WholeBodyController:
         """One tick: torques (nv,) with zeros on the base, diagnostics and extras."""
         robot = self.robot
         robot.update(q, v)
+        self.level_names = self.stack.level_names
         self.stack.update_references(t)
         res, index, errors = self.solve(t)
         report = contact_report(robot, self.contacts, res.contact_forces)
