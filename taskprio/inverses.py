@@ -106,7 +106,11 @@ class InversePolicy(Protocol):
     """What a resolver needs from an inverse: a spectral filter of the singular values."""
 
     def filter(self, s: Array) -> tuple[Array, float]:
-        """Return f(s) and the damping lambda^2 applied to the smallest direction."""
+        """Return f(s) and the damping lambda^2 applied to the smallest direction.
+
+        ``s`` holds singular values in descending order and may be empty (no direction left:
+        an empty f and the damping the policy would apply without a smallest value).
+        """
         ...
 
     def compute(self, J: ArrayLike, weight: ArrayLike | None = None) -> Inverse:
@@ -177,6 +181,8 @@ class Pinv(_SpectralPolicy):
         return float(self.rcond)
 
     def filter(self, s: Array) -> tuple[Array, float]:
+        if s.size == 0:
+            return np.zeros(0), 0.0
         keep = s > self.rcond * s[0] if s[0] > 0 else np.zeros(s.shape, dtype=bool)
         f = np.zeros_like(s)
         f[keep] = 1.0 / s[keep]
@@ -259,6 +265,8 @@ class VariableDamping(_SpectralPolicy):
         positive(self.lambda_max, "lambda_max")
 
     def filter(self, s: Array) -> tuple[Array, float]:
+        if s.size == 0:
+            return np.zeros(0), 0.0
         lam2 = variable_damping_sq(float(s[-1]), eps=self.eps, lambda_max=self.lambda_max)
         if lam2 == 0.0:
             return Pinv().filter(s)[0], 0.0
@@ -289,6 +297,8 @@ class LowIsotropic(_SpectralPolicy):
 
     def filter(self, s: Array) -> tuple[Array, float]:
         b2 = float(self.beta) ** 2
+        if s.size == 0:
+            return np.zeros(0), b2
         lam2 = variable_damping_sq(float(s[-1]), eps=self.eps, lambda_max=self.lambda_max)
         den = s * s + b2
         den[-1] += lam2

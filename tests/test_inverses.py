@@ -123,6 +123,21 @@ def test_pinv_empty(shape: tuple[int, int]) -> None:
     assert inv.Pinv().compute(np.zeros(shape), W).rank == 0
 
 
+def test_filters_accept_no_singular_values() -> None:
+    """Resolvers call ``filter`` on what is left of a level, which may be nothing."""
+    empty = np.zeros(0)
+    cases = [
+        (inv.Pinv(), 0.0),
+        (inv.Damped(damping=0.2), 0.04),
+        (inv.VariableDamping(eps=0.1, lambda_max=0.1), 0.0),
+        (inv.LowIsotropic(eps=0.1, lambda_max=0.1, beta=0.1), 0.01),
+    ]
+    for policy, damping_sq in cases:
+        f, lam2 = policy.filter(empty)
+        assert f.shape == (0,)
+        assert lam2 == pytest.approx(damping_sq)
+
+
 @pytest.mark.parametrize("shape", [(3, 5), (5, 3)])
 def test_zero_matrix_is_normal_input(shape: tuple[int, int]) -> None:
     """Singular input never raises: the zero matrix has the zero inverse for every policy."""
