@@ -1,0 +1,577 @@
+r"""Scenario files and the registry of built-in scenarios.
+
+Two kinds of scenario share one registry (:func:`builtin_scenarios`):
+
+- **scenario files** (TOML, see :mod:`taskprio.scenarios.schema`): the ``*.toml`` files shipped
+  in this package, or any file given by path. :func:`read_scenario` parses (``tomllib`` only:
+  files are data, nothing in them is evaluated) and validates; :func:`load_scenario` also
+  loads the robot and checks every frame and joint name, so a bad file fails before anything
+  runs or is written; :func:`run_spec` builds the Stack, the controller and the plant and
+  simulates.
+- **case studies**: Python functions returning ``(Trajectory, metrics)`` (the papers'
+  experiments in :mod:`taskprio.scenarios.kinematic_cases`, ``torque_cases``, ...), added with
+  :func:`register_case` under a name, a one-line description, a robot and a run function.
+
+Every entry runs through the same :class:`RunOptions` (duration, dt, method, inverse, plant,
+seed overrides and a progress callback) and returns a :class:`RunResult`.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from taskprio.errors import TaskprioError, UnknownNameError
+from taskprio.robot import Robot
+from taskprio.scenarios.schema import (
+    INVERSES,
+    MAX_FILE_BYTES,
+    METHODS,
+    PLANTS,
+    ScenarioError,
+    ScenarioSpec,
+    TaskSpec,
+    TrajectorySpec,
+    validate,
+)
+from taskprio.sim.base import ControlOutput
+from taskprio.sim.trajectory import Trajectory
+
+Array = NDArray[np.float64]
+
+__all__ = [
+    "RunOptions",
+    "RunResult",
+    "Scenario",
+    "builtin_scenarios",
+    "find_scenario",
+    "load_scenario",
+    "read_scenario",
+    "register_case",
+    "run_spec",
+]
+
+
+# ----------------------------------------------------------------------------- options
+@dataclass(frozen=True)
+class RunOptions:
+    """Overrides of a scenario's settings (None keeps the scenario's own value).
+
+    Attributes:
+        duration: simulated time [s].
+        dt: control period [s].
+        method: ``nakamura`` or ``chiaverini`` (or the case study's own choices).
+        inverse: ``pinv``, ``dls``, ``variable_damping`` or ``low_isotropic``.
+        plant: ``kinematic``, ``rigid_body`` or ``mujoco``.
+        seed: seed of the scenario's random draws.
+        progress: called as ``progress(t, duration)`` after simulated ticks, when the
+            scenario supports it.
+    """
+
+    duration: float | None = None
+    dt: float | None = None
+    method: str | None = None
+    inverse: str | None = None
+    plant: str | None = None
+    seed: int | None = None
+    progress: Callable[[float, float], None] | None = None
+
+
+@dataclass
+class RunResult:
+    """What a scenario run gives the CLI and the report.
+
+    Attributes:
+        trajectory: the recorded run (``partial`` if it was interrupted or diverged).
+        robot: the robot (model and visual geometry) for figures and the 3-D replay.
+        extra: the scenario's own metrics (kept under ``extra`` in ``metrics.json``).
+        settings: the settings shown in the report.
+    """
+
+    trajectory: Trajectory
+    robot: Robot
+    extra: dict[str, Any] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+RunFunction = Callable[[RunOptions], RunResult]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """An entry of the registry.
+
+    Attributes:
+        name: the name ``taskprio run`` takes.
+        description: one line for ``taskprio list``.
+        robot: the robot's name.
+        run: the function that runs it.
+        options: which :class:`RunOptions` fields it honours.
+        choices: allowed values of the choice options it honours (by option name).
+        source: the scenario file, for file scenarios.
+    """
+
+    name: str
+    description: str
+    robot: str
+    run: RunFunction
+    options: frozenset[str] = frozenset({"duration", "dt"})
+    choices: Mapping[str, Sequence[str]] = field(default_factory=dict)
+    source: str = ""
+
+    def check_options(self, opts: RunOptions) -> None:
+        """Raise a :class:`TaskprioError` for an option this scenario does not take."""
+        for key in ("duration", "dt", "method", "inverse", "plant", "seed"):
+            value = getattr(opts, key)
+            if value is None:
+                continue
+            if key not in self.options:
+                takes = ", ".join(f"--{o}" for o in sorted(self.options)) or "none"
+                raise TaskprioError(f"scenario {self.name!r} does not take --{key}; it takes: "
+                                    f"{takes}")
+            allowed = self.choices.get(key)
+            if allowed is not None and value not in allowed:
+                raise TaskprioError(f"scenario {self.name!r}: --{key} {value!r} is not allowed; "
+                                    f"allowed values are: {', '.join(allowed)}")
+        for key in ("duration", "dt"):
+            value = getattr(opts, key)
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise TaskprioError(f"--{key} must be a finite number > 0, got {value!r}")
+
+
+_CASES: dict[str, Scenario] = {}
+
+
+def register_case(
+    name: str,
+    description: str,
+    robot: str,
+    run: RunFunction,
+    *,
+    options: Sequence[str] = ("duration", "dt"),
+    choices: Mapping[str, Sequence[str]] | None = None,
+) -> Scenario:
+    """Add a case study to the registry (a later registration of a name replaces it).
+
+    Args:
+        name: the name ``taskprio run`` takes (lowercase, digits and dashes).
+        description: one line.
+        robot: the robot's name.
+        run: ``run(options) -> RunResult``.
+        options: the :class:`RunOptions` fields it honours.
+        choices: allowed values of its choice options.
+    """
+    if not re.fullmatch(r"[a-z0-9][a-z0-9-]*", name):
+        raise TaskprioError(f"scenario name {name!r} must be lowercase letters, digits, dashes")
+    entry = Scenario(name, description, robot, run, frozenset(options), dict(choices or {}))
+    _CASES[name] = entry
+    return entry
+
+
+# ----------------------------------------------------------------------------- reading
+def _line_locator(text: str) -> Callable[[str], int | None]:
+    """Map a field path (``levels[0].tasks[1].frame``) to its line in a TOML text."""
+    header = re.compile(r"^\s*(\[\[?)\s*([A-Za-z0-9_.\-\s\"']+?)\s*\]\]?\s*(#.*)?$")
+    key_re = re.compile(r"^\s*([A-Za-z0-9_\-]+)\s*=")
+    lines: dict[str, int] = {}
+    counts: dict[str, int] = {}
+    current = ""
+    for n, raw in enumerate(text.splitlines(), start=1):
+        m = header.match(raw)
+        if m:
+            parts = [p.strip().strip("\"'") for p in m.group(2).split(".")]
+            dotted = ".".join(parts)
+            if m.group(1) == "[[":
+                counts[dotted] = counts.get(dotted, -1) + 1
+                for k in list(counts):
+                    if k.startswith(dotted + "."):
+                        del counts[k]
+            path = ""
+            for i in range(len(parts)):
+                prefix = ".".join(parts[: i + 1])
+                path = f"{path}.{parts[i]}" if path else parts[i]
+                if prefix in counts:
+                    path += f"[{counts[prefix]}]"
+            current = path
+            lines.setdefault(current, n)
+            continue
+        k = key_re.match(raw)
+        if k:
+            lines.setdefault(f"{current}.{k.group(1)}" if current else k.group(1), n)
+
+    def locate(path: str) -> int | None:
+        p = path
+        while p:
+            if p in lines:
+                return lines[p]
+            cut = max(p.rfind("."), p.rfind("["))
+            p = p[:cut] if cut > 0 else ""
+        return None
+
+    return locate
+
+
+def read_scenario(path: str | Path) -> ScenarioSpec:
+    """Read and validate a scenario file (no robot loaded yet).
+
+    Raises:
+        ScenarioError: unreadable, too large, not TOML, or not following the schema; the
+            message names the file, the line and the field.
+    """
+    p = Path(path)
+    name = str(p)
+    try:
+        size = p.stat().st_size
+    except OSError as e:
+        raise ScenarioError("", f"cannot read the scenario file: {e.strerror}", file=name) from e
+    if size > MAX_FILE_BYTES:
+        raise ScenarioError("", f"file is {size} bytes; scenario files are limited to "
+                                f"{MAX_FILE_BYTES} bytes", file=name)
+    try:
+        text = p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ScenarioError("", f"not UTF-8 text: {e}", file=name) from e
+    except OSError as e:
+        raise ScenarioError("", f"cannot read the scenario file: {e.strerror}", file=name) from e
+    return parse_scenario(text, file=name, base_dir=p.resolve().parent)
+
+
+def parse_scenario(text: str, *, file: str = "<scenario>",
+                   base_dir: Path | None = None) -> ScenarioSpec:
+    """Parse and validate scenario TOML text; ``base_dir`` anchors a relative URDF path."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        m = re.search(r"line (\d+)", str(e))
+        raise ScenarioError("", f"not valid TOML: {e}", file=file,
+                            line=int(m.group(1)) if m else None) from e
+    except RecursionError as e:
+        raise ScenarioError("", "nesting too deep", file=file) from e
+    locate = _line_locator(text)
+    spec = validate(doc, file=file, locate=locate)
+    if "urdf" in spec.robot:
+        spec.robot["urdf"] = str(_resolve_urdf(spec.robot["urdf"], base_dir, file, locate))
+    return replace(spec, raw={**spec.raw, "_locate": locate})
+
+
+def _resolve_urdf(given: str, base_dir: Path | None, file: str,
+                  locate: Callable[[str], int | None]) -> Path:
+    """A URDF path: absolute as given, or relative to the scenario file, never escaping it."""
+    line = locate("robot.urdf")
+    raw = Path(given)
+    if raw.is_absolute():
+        target = raw.resolve()
+    else:
+        base = (base_dir or Path.cwd()).resolve()
+        target = (base / raw).resolve()
+        if not target.is_relative_to(base):
+            raise ScenarioError("robot.urdf", f"{given!r} leaves the scenario's folder; give a "
+                                              "path inside it or an absolute path",
+                                file=file, line=line)
+    if target.suffix.lower() != ".urdf":
+        raise ScenarioError("robot.urdf", f"{given!r} is not a .urdf file", file=file, line=line)
+    if not target.is_file():
+        raise ScenarioError("robot.urdf", f"{given!r} does not exist", file=file, line=line)
+    return target
+
+
+def _error(spec: ScenarioSpec, path: str, problem: str) -> ScenarioError:
+    locate = spec.raw.get("_locate")
+    return ScenarioError(path, problem, file=spec.source,
+                         line=locate(path) if callable(locate) else None)
+
+
+def load_robot(spec: ScenarioSpec) -> Robot:
+    """The scenario's robot; an unknown name is a :class:`ScenarioError` listing the names."""
+    from taskprio import models
+
+    if "name" in spec.robot:
+        try:
+            robot = models.load(spec.robot["name"])
+        except UnknownNameError as e:
+            raise _error(spec, "robot.name", f"{e.name!r} is not a known robot; robots are: "
+                                             f"{', '.join(e.valid)}") from e
+        if "floating_base" in spec.robot and spec.robot["floating_base"] != robot.floating_base:
+            raise _error(spec, "robot.floating_base", "can only be set for a URDF robot")
+        return robot
+    try:
+        return Robot.from_urdf(spec.robot["urdf"],
+                               floating_base=bool(spec.robot.get("floating_base", False)),
+                               package_dirs=[str(Path(spec.robot["urdf"]).parent)])
+    except TaskprioError as e:
+        raise _error(spec, "robot.urdf", str(e)) from e
+
+
+def load_scenario(source: str | Path) -> tuple[ScenarioSpec, Robot]:
+    """Read a scenario file, load its robot and check every name against it.
+
+    Nothing is simulated or written. Raises :class:`ScenarioError` on the first problem.
+    """
+    spec = read_scenario(source)
+    robot = load_robot(spec)
+    check_against_robot(spec, robot)
+    return spec, robot
+
+
+def check_against_robot(spec: ScenarioSpec, robot: Robot) -> None:
+    """Check frames, joints and vector sizes of a scenario against its robot."""
+    if spec.q0 is not None:
+        if len(spec.q0) != robot.nq:
+            raise _error(spec, "robot.q0", f"must have nq = {robot.nq} entries, got "
+                                           f"{len(spec.q0)}")
+        try:
+            robot.check_configuration(spec.q0)
+        except TaskprioError as e:
+            raise _error(spec, "robot.q0", str(e)) from e
+    frames = robot.frame_names
+    for level in spec.levels:
+        for task in level.tasks:
+            frame = task.settings.get("frame")
+            if frame is not None and frame not in frames:
+                shown = ", ".join(sorted(frames)[:40])
+                raise _error(spec, f"{task.path}.frame", f"frame {frame!r} is not in robot "
+                                                         f"{robot.name!r}; frames are: {shown}")
+            joint = task.settings.get("joint")
+            if joint is not None and joint not in robot.joint_names:
+                raise _error(spec, f"{task.path}.joint", f"joint {joint!r} is not in robot "
+                                                         f"{robot.name!r}; joints are: "
+                                                         f"{', '.join(robot.joint_names)}")
+            target = task.settings.get("target")
+            if task.type == "posture" and target is not None and len(target) not in (
+                    robot.nq, robot.nq - (7 if robot.floating_base else 0)):
+                raise _error(spec, f"{task.path}.target", f"must have nq = {robot.nq} entries")
+            if task.type == "criterion" and task.settings.get("criterion") == "manipulability" \
+                    and "frame" not in task.settings:
+                raise _error(spec, f"{task.path}.frame", "the manipulability criterion needs a "
+                                                         "frame")
+
+
+# ----------------------------------------------------------------------------- building
+def _reference(traj: TrajectorySpec, start: Array) -> Callable[[float], tuple[Array, Array,
+                                                                               Array]]:
+    from taskprio import trajectories as tr
+
+    p = traj.params
+    if traj.type == "constant":
+        return tr.Constant(p["value"])
+    if traj.type == "linear":
+        return tr.Linear(p.get("start", start), p["end"], p["duration"], p.get("t0", 0.0))
+    if traj.type == "circle":
+        return tr.Circle(p.get("center", start), p["radius"], p["period"],
+                         p.get("normal", (0.0, 0.0, 1.0)))
+    if traj.type == "figure_eight":
+        return tr.FigureEight(p.get("center", start), p["size"], p["period"],
+                              p.get("normal", (1.0, 0.0, 0.0)))
+    return tr.Waypoints(np.asarray(p["points"], dtype=float), p["times"])
+
+
+def _gains(s: Mapping[str, Any]) -> dict[str, float]:
+    return {k: float(s[k]) for k in ("kp", "kd") if k in s}
+
+
+def _build_task(t: TaskSpec, robot: Robot, q0: Array) -> Any:
+    from taskprio import tasks as T
+
+    s = t.settings
+    robot.update(q0)
+    kw: dict[str, Any] = _gains(s)
+    if "mask" in s:
+        kw["mask"] = tuple(s["mask"])
+    if "axes" in s:
+        kw["axes"] = s["axes"]
+    if t.type == "position":
+        start = robot.frame_position(s["frame"])
+        task: Any = T.PositionTask(t.name, s["frame"], s.get("target", start), **kw)
+    elif t.type == "orientation":
+        rot = pin.rpy.rpyToMatrix(*s["target_rpy"]) if "target_rpy" in s else \
+            robot.frame_rotation(s["frame"])
+        task = T.OrientationTask(t.name, s["frame"], rot, **kw)
+    elif t.type == "pose":
+        pose = robot.frame_transform(s["frame"])
+        if "target" in s:
+            pose.translation = np.asarray(s["target"], dtype=float)
+        if "target_rpy" in s:
+            pose.rotation = pin.rpy.rpyToMatrix(*s["target_rpy"])
+        start = np.array(pose.translation)
+        task = T.FrameTask(t.name, s["frame"], pose, **kw)
+    elif t.type == "posture":
+        task = T.PostureTask(t.name, s.get("target", q0), **_gains(s))
+    elif t.type == "joint":
+        task = T.JointTask(t.name, s["joint"], s.get("target", float(q0[robot.joint_q_index(
+            s["joint"])])), **_gains(s))
+        start = np.array([task.target[0]])
+    elif t.type == "com":
+        start = np.array(robot.com)
+        task = T.ComTask(t.name, s.get("target", start), **kw)
+    elif t.type == "joint_limits":
+        task = T.JointLimitTask(t.name, robot, band=s.get("band", 0.05), **_gains(s))
+    else:
+        extra = {"frame": s["frame"]} if "frame" in s else {}
+        task = T.CriterionTask(t.name, s["criterion"], gain=s.get("gain", 1.0), **extra)
+    if t.trajectory is not None:
+        if t.type == "position":
+            start = np.asarray(s.get("target", start), dtype=float)
+        ref = _reference(t.trajectory, start)
+        if t.type == "pose":
+            rotation = np.array(task.target_rotation)
+
+            def pose_ref(time: float, ref: Any = ref, rotation: Array = rotation) -> tuple[
+                    Array, Array, Array]:
+                x, xd, xdd = ref(time)
+                m = np.eye(4)
+                m[:3, :3], m[:3, 3] = rotation, x
+                return m, np.concatenate([xd, np.zeros(3)]), np.concatenate([xdd, np.zeros(3)])
+
+            task.follow(pose_ref)
+        else:
+            task.follow(ref)
+    return task
+
+
+def _inverse(controller: Mapping[str, Any], name: str) -> Any:
+    from taskprio.inverses import Damped, LowIsotropic, Pinv, VariableDamping
+
+    if name == "pinv":
+        return Pinv()
+    if name == "dls":
+        return Damped(damping=controller["damping"])
+    if name == "variable_damping":
+        return VariableDamping(eps=controller["eps"], lambda_max=controller["lambda_max"])
+    return LowIsotropic(eps=controller["eps"], lambda_max=controller["lambda_max"],
+                        beta=controller["beta"])
+
+
+class _Named:
+    """A controller with the scenario's level names that records the tool path."""
+
+    def __init__(self, inner: Any, level_names: list[str], tool: tuple[str, Any] | None,
+                 robot: Robot) -> None:
+        self.inner = inner
+        self.command_kind = inner.command_kind
+        self.level_names = level_names
+        self.tool = tool
+        self.robot = robot
+
+    def __call__(self, t: float, q: Array, v: Array) -> ControlOutput:
+        out: ControlOutput = self.inner(t, q, v)
+        if self.tool is not None:
+            frame, task = self.tool
+            out.extras["path_actual"] = self.robot.frame_position(frame)
+            target = getattr(task, "target_position", None)
+            if target is None:
+                target = task.target
+            out.extras["path_desired"] = np.array(target, dtype=float)
+        return out
+
+
+def run_spec(spec: ScenarioSpec, robot: Robot, opts: RunOptions | None = None) -> RunResult:
+    """Build the Stack, controller and plant of a validated scenario and simulate it."""
+    from taskprio.control.clik import CLIK, AccelerationController
+    from taskprio.sim import simulate
+    from taskprio.sim.plants import KinematicPlant, make_plant
+    from taskprio.stack import Stack
+
+    o = opts or RunOptions()
+    ctrl = dict(spec.controller)
+    sim = dict(spec.simulation)
+    for key in ("method", "inverse"):
+        if getattr(o, key) is not None:
+            ctrl[key] = getattr(o, key)
+    for key in ("duration", "dt", "plant", "seed"):
+        if getattr(o, key) is not None:
+            sim[key] = getattr(o, key)
+    if ctrl["level"] == "velocity" and sim["plant"] != "kinematic":
+        raise _error(spec, "simulation.plant", f"plant {sim['plant']!r} needs an acceleration-"
+                                               "level controller (controller.level)")
+    q0 = np.asarray(spec.q0, dtype=float) if spec.q0 is not None else robot.neutral()
+    built = [[_build_task(t, robot, q0) for t in level.tasks] for level in spec.levels]
+    stack = Stack(built, method=ctrl["method"], inverse=_inverse(ctrl, ctrl["inverse"]),
+                  projector=ctrl["projector"])
+    inner: Any
+    if ctrl["level"] == "velocity":
+        inner = CLIK(robot, stack, velocity_limit=ctrl.get("velocity_limit"))
+        plant: Any = KinematicPlant(robot)
+    else:
+        inner = AccelerationController(robot, stack)
+        plant = KinematicPlant(robot, input_kind="acceleration") if sim["plant"] == "kinematic" \
+            else make_plant(robot.copy(), sim["plant"])
+    tool = None
+    for level, specs in zip(built, spec.levels):
+        for task, ts in zip(level, specs.tasks):
+            if tool is None and ts.type in ("position", "pose"):
+                tool = (ts.settings["frame"], task)
+    controller = _Named(inner, [lv.name for lv in spec.levels], tool, robot)
+    params = {"eps": ctrl["eps"], "lambda_max": ctrl["lambda_max"]} \
+        if ctrl["inverse"] in ("variable_damping", "low_isotropic") else {}
+    if ctrl["inverse"] == "dls":
+        params = {"damping": ctrl["damping"]}
+    meta = {"scenario": spec.name, "robot": robot.name, "method": ctrl["method"],
+            "inverse": ctrl["inverse"], "inverse_params": params, "plant": sim["plant"],
+            "joint_names": robot.joint_names, "seed": sim["seed"]}
+    traj = simulate(robot, controller, q0, dt=sim["dt"], duration=sim["duration"], plant=plant,
+                    progress=o.progress, meta=meta)
+    settings = {k: v for k, v in spec.raw.items() if not k.startswith("_")}
+    settings["effective"] = {"controller": ctrl, "simulation": sim}
+    return RunResult(traj, robot, {}, settings)
+
+
+# ----------------------------------------------------------------------------- registry
+def _file_scenario(path: Path) -> Scenario:
+    spec = read_scenario(path)
+
+    def run(opts: RunOptions) -> RunResult:
+        s, robot = load_scenario(path)
+        return run_spec(s, robot, opts)
+
+    robot = spec.robot.get("name") or Path(spec.robot["urdf"]).stem
+    return Scenario(spec.name, spec.description, robot, run,
+                    frozenset({"duration", "dt", "method", "inverse", "plant", "seed"}),
+                    {"method": METHODS, "inverse": INVERSES, "plant": PLANTS}, str(path))
+
+
+def builtin_files() -> list[Path]:
+    """The scenario files shipped in the package, sorted by name."""
+    root = resources.files("taskprio.scenarios")
+    return sorted(Path(str(p)) for p in root.iterdir() if str(p).endswith(".toml"))
+
+
+def builtin_scenarios() -> dict[str, Scenario]:
+    """Every built-in scenario: the shipped files and the registered case studies."""
+    from taskprio.scenarios import _cases  # registers the case studies
+
+    _cases.register_all()
+    out: dict[str, Scenario] = {}
+    for f in builtin_files():
+        s = _file_scenario(f)
+        out[s.name] = s
+    out.update(_CASES)
+    return dict(sorted(out.items()))
+
+
+def find_scenario(name_or_file: str) -> Scenario:
+    """A built-in scenario by name, or a scenario file by path (``*.toml``).
+
+    Raises:
+        ScenarioError: an invalid file.
+        UnknownNameError: neither a built-in name nor an existing file.
+    """
+    p = Path(name_or_file)
+    if name_or_file.endswith(".toml") or p.is_file():
+        if not p.is_file():
+            raise ScenarioError("", "file does not exist", file=name_or_file)
+        spec, _ = load_scenario(p)  # validate fully, robot included, before anything runs
+        return _file_scenario(p)
+    scenarios = builtin_scenarios()
+    if name_or_file not in scenarios:
+        raise UnknownNameError("scenario", name_or_file, scenarios)
+    return scenarios[name_or_file]
