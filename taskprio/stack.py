@@ -15,8 +15,9 @@ residual.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -25,10 +26,12 @@ from taskprio.errors import TaskprioError, UnknownNameError
 from taskprio.hierarchy import (
     AccelerationResult,
     LevelDiagnostics,
+    TorqueResult,
     VelocityResult,
     resolve_acceleration,
     resolve_velocity,
 )
+from taskprio.hierarchy.torque import resolve_torque
 from taskprio.hierarchy.velocity import METHODS, PROJECTORS, InverseSpec, _policies
 from taskprio.robot import Robot
 from taskprio.tasks.base import Task, TaskTerms
@@ -48,6 +51,18 @@ class StackVelocityResult(VelocityResult):
     Attributes:
         errors: per level, the stacked task errors e = x_d - x (empty when inactive).
     """
+
+    errors: tuple[Array, ...] = ()
+
+    @property
+    def error_norms(self) -> Array:
+        """Norm of each level's error (0.0 for an inactive level), shape (L,)."""
+        return np.array([float(np.linalg.norm(e)) for e in self.errors])
+
+
+@dataclass(frozen=True)
+class StackTorqueResult(TorqueResult):
+    """:class:`TorqueResult` with one entry per stack level and the task errors."""
 
     errors: tuple[Array, ...] = ()
 
@@ -249,34 +264,30 @@ class Stack:
         return inv
 
     def _solve(
-        self, robot: Robot, acceleration: bool, weight: ArrayLike | None
-    ) -> tuple[Array, tuple[LevelDiagnostics, ...], list[Array]]:
+        self,
+        robot: Robot,
+        acceleration: bool,
+        solve: Callable[[list[tuple[Array, Array]], list[int]], tuple[Array, Any]],
+        empty: Callable[[], tuple[Array, Any]],
+    ) -> tuple[Any, tuple[LevelDiagnostics, ...], list[Array]]:
+        """Assemble, solve and re-solve while set-based rows activate (at most once each).
+
+        ``solve(mats, index)`` returns (the joint velocity or acceleration the activation test
+        reads, the resolver's result); ``empty()`` does so for a stack with no active rows.
+        """
         limit_tasks = [t for t in self.tasks if isinstance(t, JointLimitTask)]
         for t in limit_tasks:
             t.set_active(np.zeros_like(t.active))
-        resolver = resolve_acceleration if acceleration else resolve_velocity
         guarded = sum(t.active.size for t in limit_tasks)
         for _ in range(guarded + 1):
             mats, index, errors = self._assemble(robot, acceleration)
-            if not mats:
-                x = np.zeros(robot.nv)
-                diags: tuple[LevelDiagnostics, ...] = ()
-            else:
-                res = resolver(
-                    mats,
-                    method=self._method,
-                    inverse=self._level_inverse(index),
-                    projector=self._projector,
-                    weight=weight,
-                )
-                x = res.qddot if isinstance(res, AccelerationResult) else res.qdot
-                diags = res.levels
+            x, res = solve(mats, index) if mats else empty()
             if not self._activate(robot, limit_tasks, x, acceleration):
                 break
         full = [_INACTIVE] * len(self._levels)
-        for k, d in zip(index, diags):
+        for k, d in zip(index, res.levels if mats else ()):
             full[k] = d
-        return x, tuple(full), errors
+        return res, tuple(full), errors
 
     @staticmethod
     def _activate(robot: Robot, tasks: list[JointLimitTask], x: Array, acceleration: bool) -> bool:
@@ -303,14 +314,72 @@ class Stack:
     # ----------------------------------------------------------------- public solves
     def velocity(self, robot: Robot, *, weight: ArrayLike | None = None) -> StackVelocityResult:
         r"""Joint velocity for the stack at the robot's cached state (velocity targets
-        :math:`\dot x_d + K_p e`)."""
-        x, diags, errors = self._solve(robot, False, weight)
-        return StackVelocityResult(x, diags, tuple(errors))
+        :math:`\dot x_d + K_p e`); ``weight`` (SPD) makes every inverse the weighted one."""
+
+        def solve(mats: list[tuple[Array, Array]], index: list[int]) -> tuple[Array, Any]:
+            res = resolve_velocity(
+                mats,
+                method=self._method,
+                inverse=self._level_inverse(index),
+                projector=self._projector,
+                weight=weight,
+            )
+            return res.qdot, res
+
+        def empty() -> tuple[Array, Any]:
+            return np.zeros(robot.nv), VelocityResult(np.zeros(robot.nv), ())
+
+        res, diags, errors = self._solve(robot, False, solve, empty)
+        return StackVelocityResult(res.qdot, diags, tuple(errors))
 
     def acceleration(
         self, robot: Robot, *, weight: ArrayLike | None = None
     ) -> StackAccelerationResult:
         r"""Joint acceleration for the stack (targets :math:`\ddot x^* - \dot J v`);
         ``weight`` (e.g. ``robot.mass_matrix``) makes every inverse the weighted one."""
-        x, diags, errors = self._solve(robot, True, weight)
-        return StackAccelerationResult(x, diags, tuple(errors))
+
+        def solve(mats: list[tuple[Array, Array]], index: list[int]) -> tuple[Array, Any]:
+            res = resolve_acceleration(
+                mats,
+                method=self._method,
+                inverse=self._level_inverse(index),
+                projector=self._projector,
+                weight=weight,
+            )
+            return res.qddot, res
+
+        def empty() -> tuple[Array, Any]:
+            return np.zeros(robot.nv), AccelerationResult(np.zeros(robot.nv), ())
+
+        res, diags, errors = self._solve(robot, True, solve, empty)
+        return StackAccelerationResult(res.qddot, diags, tuple(errors))
+
+    def torque(self, robot: Robot) -> StackTorqueResult:
+        r"""Joint torques for the stack with the robot's cached M(q) and h(q, v).
+
+        The acceleration targets go through :func:`taskprio.hierarchy.resolve_torque`: every
+        feasible level gets :math:`J_k \ddot q = a_k`, lower levels act through dynamically
+        consistent null spaces (Khatib 2004, Sentis 2005). That recursion is Nakamura's with
+        exact projectors in the :math:`M^{-1}` metric: a stack set to ``method="chiaverini"``
+        or ``projector="damped"`` is refused rather than solved another way.
+
+        Raises:
+            TaskprioError: such a stack, an empty stack, a robot without masses.
+        """
+        if self._method != "nakamura" or self._projector != "exact":
+            raise TaskprioError(
+                "stack.torque resolves the dynamically consistent recursion (method "
+                f"'nakamura', projector 'exact'); this stack has method {self._method!r} and "
+                f"projector {self._projector!r}"
+            )
+        M, h = robot.mass_matrix, robot.nonlinear_effects
+
+        def solve(mats: list[tuple[Array, Array]], index: list[int]) -> tuple[Array, Any]:
+            res = resolve_torque(mats, mass_matrix=M, bias=h, inverse=self._level_inverse(index))
+            return res.qddot, res
+
+        def empty() -> tuple[Array, Any]:
+            return np.zeros(robot.nv), TorqueResult(h.copy(), np.zeros(robot.nv), ())
+
+        res, diags, errors = self._solve(robot, True, solve, empty)
+        return StackTorqueResult(res.tau, res.qddot, diags, tuple(errors))

@@ -1,4 +1,4 @@
-"""Operational-space control and stack_torque: decoupling through the tasks, equivalence with
+"""Operational-space control and stack.torque: decoupling through the tasks, equivalence with
 the weighted acceleration stack, torque limits reported, and the torque case studies."""
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from taskprio.control.osc import (
     TorqueStackController,
     constant_orientation_reference,
 )
-from taskprio.control.torque import stack_torque
 from taskprio.errors import TaskprioError
 from taskprio.robot import Robot
 from taskprio.scenarios import torque_cases
@@ -41,11 +40,11 @@ def _panda_stack(panda: Robot, rng: np.random.Generator) -> Stack:
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_stack_torque_decouples_the_pose_task(panda, seed):
-    """With stack_torque's tau, ABA gives the pose task exactly its acceleration target."""
+def test_stack.torque_decouples_the_pose_task(panda, seed):
+    """With stack.torque's tau, ABA gives the pose task exactly its acceleration target."""
     stack = _panda_stack(panda, np.random.default_rng(seed))
     q, v = np.array(panda.q), np.array(panda.v)
-    res = stack_torque(stack, panda)
+    res = stack.torque(panda)
     qdd = pin.aba(panda.model, panda.model.createData(), q, v, res.tau)
     pose = stack.task("pose")
     terms = pose.evaluate(panda)
@@ -56,19 +55,19 @@ def test_stack_torque_decouples_the_pose_task(panda, seed):
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_stack_torque_is_inverse_dynamics_of_weighted_stack(panda, seed):
+def test_stack.torque_is_inverse_dynamics_of_weighted_stack(panda, seed):
     stack = _panda_stack(panda, np.random.default_rng(10 + seed))
     M, h = panda.mass_matrix, panda.nonlinear_effects
-    res = stack_torque(stack, panda)
+    res = stack.torque(panda)
     acc = stack.acceleration(panda, weight=M)
     np.testing.assert_allclose(res.tau, M @ acc.qddot + h, atol=1e-9 * np.linalg.norm(res.tau))
 
 
-def test_stack_torque_refuses_other_methods(panda):
+def test_stack.torque_refuses_other_methods(panda):
     stack = _panda_stack(panda, np.random.default_rng(0))
     stack.method = "chiaverini"
     with pytest.raises(TaskprioError, match="method 'nakamura', projector 'exact'"):
-        stack_torque(stack, panda)
+        stack.torque(panda)
 
 
 def test_osc_holds_still_under_gravity():

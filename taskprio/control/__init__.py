@@ -1,6 +1,7 @@
-"""Controllers built on tasks and the Stack: CLIK, acceleration-resolved, operational-space,
-whole-body and thrust allocation (see the submodules)."""
+"""Controllers built on tasks and the Stack: CLIK, acceleration-resolved, operational-space
+(torque-level stacks), whole-body control and thrust allocation (see the submodules)."""
 
 from taskprio.control.clik import CLIK, AccelerationController
+from taskprio.control.osc import OperationalSpaceController, TorqueStackController
 
-__all__ = ["CLIK", "AccelerationController"]
+__all__ = ["CLIK", "AccelerationController", "OperationalSpaceController", "TorqueStackController"]

@@ -2,7 +2,7 @@ r"""Torque controllers: a stack at torque level, and operational-space control o
 
 :class:`TorqueStackController` runs any :class:`taskprio.Stack` at torque level each tick:
 :meth:`taskprio.Robot.update` with the measured (q, v), the tasks' references sampled at t,
-then :func:`taskprio.control.torque.stack_torque`, i.e. the dynamically consistent hierarchy
+then :meth:`taskprio.stack.Stack.torque`, i.e. the dynamically consistent hierarchy
 
 .. math:: \tau = h(q, v) + \sum_k J_{k|p}^T F_k = M \ddot q^\star + h
 
@@ -30,7 +30,6 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import as_vector
-from taskprio.control.torque import stack_torque
 from taskprio.errors import TaskprioError
 from taskprio.hierarchy.velocity import InverseSpec
 from taskprio.robot import Robot
@@ -104,7 +103,7 @@ class TorqueStackController:
         robot = self.robot
         robot.update(q, v)
         self.stack.update_references(t)
-        res = stack_torque(self.stack, robot)
+        res = self.stack.torque(robot)
         tau = res.tau
         if self.compensation == "gravity":
             # The hierarchy compensated h; keep only its gravity part.

@@ -11,6 +11,7 @@ from taskprio.hierarchy.results import (
     TorqueResult,
     VelocityResult,
 )
+from taskprio.hierarchy.torque import resolve_torque
 from taskprio.hierarchy.velocity import (
     LOST_DIRECTION_TOL,
     resolve_acceleration,
@@ -25,6 +26,7 @@ __all__ = [
     "TorqueResult",
     "VelocityResult",
     "resolve_acceleration",
+    "resolve_torque",
     "resolve_velocity",
     "validate_levels",
 ]

@@ -39,7 +39,6 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from taskprio.control.osc import OperationalSpaceController, constant_orientation_reference
-from taskprio.control.torque import stack_torque
 from taskprio.errors import SimulationDiverged, TaskprioError
 from taskprio.inverses import Pinv, VariableDamping
 from taskprio.models import planar
@@ -245,7 +244,7 @@ class _NakamuraController:
             errors = res.error_norms
             diags = res.levels
         else:
-            tres = stack_torque(self.stack, robot)
+            tres = self.stack.torque(robot)
             tau, errors, diags = tres.tau, tres.error_norms, tres.levels
         return ControlOutput(
             command=tau,
