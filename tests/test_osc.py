@@ -40,7 +40,7 @@ def _panda_stack(panda: Robot, rng: np.random.Generator) -> Stack:
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_stack.torque_decouples_the_pose_task(panda, seed):
+def test_stack_torque_decouples_the_pose_task(panda, seed):
     """With stack.torque's tau, ABA gives the pose task exactly its acceleration target."""
     stack = _panda_stack(panda, np.random.default_rng(seed))
     q, v = np.array(panda.q), np.array(panda.v)
@@ -55,7 +55,7 @@ def test_stack.torque_decouples_the_pose_task(panda, seed):
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_stack.torque_is_inverse_dynamics_of_weighted_stack(panda, seed):
+def test_stack_torque_is_inverse_dynamics_of_weighted_stack(panda, seed):
     stack = _panda_stack(panda, np.random.default_rng(10 + seed))
     M, h = panda.mass_matrix, panda.nonlinear_effects
     res = stack.torque(panda)
@@ -63,7 +63,7 @@ def test_stack.torque_is_inverse_dynamics_of_weighted_stack(panda, seed):
     np.testing.assert_allclose(res.tau, M @ acc.qddot + h, atol=1e-9 * np.linalg.norm(res.tau))
 
 
-def test_stack.torque_refuses_other_methods(panda):
+def test_stack_torque_refuses_other_methods(panda):
     stack = _panda_stack(panda, np.random.default_rng(0))
     stack.method = "chiaverini"
     with pytest.raises(TaskprioError, match="method 'nakamura', projector 'exact'"):
