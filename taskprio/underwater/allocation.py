@@ -40,9 +40,9 @@ Array = NDArray[np.float64]
 
 #: Weight of the rows of the higher-priority groups in the bounded least squares of a lower
 #: group: their leakage is of order 1 / weight^2 relative.
-PRIORITY_WEIGHT = 1e4
+PRIORITY_WEIGHT = 1e6
 #: Regularization epsilon on the thrust norm in the saturated case.
-THRUST_REGULARIZATION = 1e-6
+THRUST_REGULARIZATION = 1e-12
 #: Tolerance [N] for a thrust to count as at its limit.
 LIMIT_TOL = 1e-7
 

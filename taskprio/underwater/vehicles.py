@@ -357,6 +357,8 @@ def _tube_inertia(mass: float, radius: float, length: float, drop: float = 0.0) 
 SNAKE_RADIUS, SNAKE_LENGTH, SNAKE_CG_DROP = 0.1, 0.6, 0.01
 #: Snake thrust limits [N].
 SNAKE_THRUST = 50.0
+#: Snake joint torque limit [N m].
+SNAKE_JOINT_TORQUE = 500.0
 
 
 def eelume_snake(
@@ -376,7 +378,8 @@ def eelume_snake(
     +-50 N: on the head a sway and a heave thruster; on the middle link two surge thrusters
     (at y = +-0.1 m) and a heave thruster (at y = 0.1 m); on the tail link a sway and a
     heave thruster. The head wrench map has full rank 6 in the straight configuration.
-    Joint torque limits 100 N m, joint limits +-90 deg.
+    Joint torque limits 500 N m (the links are 19 kg plus as much added mass), joint
+    limits +-90 deg.
     """
     if int(n_links) != n_links or not 2 <= n_links <= 20:
         raise TaskprioError(f"n_links must be an integer in [2, 20], got {n_links!r}")
@@ -398,7 +401,7 @@ def eelume_snake(
             i,
             inertia,
             math.radians(90),
-            100.0,
+            SNAKE_JOINT_TORQUE,
             3.0,
         )
         links.append(cylinder_link(f"link{i}", radius=r, length=L, rho=rho, gravity=gravity))

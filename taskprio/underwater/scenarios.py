@@ -1,0 +1,363 @@
+r"""The three underwater case studies, each returning (Trajectory, metrics).
+
+1. :func:`vms_inspection`: the BlueROV2 vehicle-manipulator holds its end effector at an
+   inspection point in a 0.3 m/s cross current (towards east, the vehicle heading north),
+   roll and pitch level. Levels: end-effector pose (6) > roll/pitch (2) > heading + arm
+   posture.
+2. :func:`snake_head_hold`: the Eelume-like snake (10 links) holds its head pose while the
+   last two yaw joints of its tail swing sinusoidally in the horizontal plane. Levels: head
+   pose (6) > tail joints (2) > posture.
+3. :func:`vehicle_dive`: the BlueROV2 Heavy dives from 0.5 m to 5 m and turns to heading
+   90 deg. Levels: roll/pitch > depth > heading > horizontal position.
+
+Each simulates ``duration`` seconds (30 s by default) headless: the true model (with the
+current) in :class:`~taskprio.underwater.plant.UnderwaterPlant` with thruster saturation,
+the controller :class:`~taskprio.underwater.control.UnderwaterTaskController` on the exact
+model or, with ``controller_hydrodynamics=False``, on the rigid robot alone. Metrics are
+plain floats: steady-state errors (the mean over the last quarter of the run), thrust
+saturation time [s], controller time per tick [us] (median), energy of the last state [J].
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from taskprio.robot import Robot
+from taskprio.sim.trajectory import Trajectory
+from taskprio.tasks import FrameTask, JointTask, PositionTask, PostureTask
+from taskprio.tasks.base import Task
+from taskprio.underwater.allocation import ThrustAllocator
+from taskprio.underwater.control import UnderwaterTaskController
+from taskprio.underwater.current import Current
+from taskprio.underwater.model import UnderwaterModel
+from taskprio.underwater.plant import UnderwaterPlant
+from taskprio.underwater.tasks import AttitudeTask, DepthTask, HeadingTask, euler_zyx
+from taskprio.underwater.vehicles import bluerov2_heavy, bluerov2_manipulator, eelume_snake
+
+__all__ = ["run", "snake_head_hold", "vehicle_dive", "vms_inspection"]
+
+Array = NDArray[np.float64]
+
+#: Control period of the case studies [s] (100 Hz) and the plant's RK4 step [s].
+CONTROL_DT, PLANT_STEP = 0.01, 0.005
+#: Allocation priorities of the wrench components [X Y Z K M N]: roll and pitch moments
+#: first (a vehicle that rolls loses every other task), then heave and yaw, then surge/sway.
+VEHICLE_PRIORITIES = ((3, 4), (2, 5), (0, 1))
+
+
+def run(
+    controller: UnderwaterTaskController,
+    plant: UnderwaterPlant,
+    q0: Array,
+    v0: Array,
+    *,
+    duration: float,
+    dt: float = CONTROL_DT,
+    record: dict[str, Any] | None = None,
+    meta: dict[str, Any] | None = None,
+) -> Trajectory:
+    """Closed loop: controller against plant for ``duration`` [s] at period dt [s].
+
+    ``record`` maps extras names to functions ``(robot) -> array`` evaluated on the
+    controller's robot after its update (end-effector position, ...).
+    """
+    plant.reset(q0, v0)
+    q, v = plant.q, plant.v
+    n = max(1, round(duration / dt))
+    rows: dict[str, list[Array]] = {k: [] for k in ("t", "q", "v", "command", "tau", "us")}
+    lev: dict[str, list[Array]] = {"e": [], "s": [], "d": []}
+    extras: dict[str, list[Array]] = {}
+    for k in range(n + 1):
+        t = k * dt
+        start = time.perf_counter()
+        out = controller(t, q, v)
+        elapsed = (time.perf_counter() - start) * 1e6
+        rows["t"].append(np.array(t))
+        rows["q"].append(q)
+        rows["v"].append(v)
+        rows["command"].append(out.command)
+        rows["us"].append(np.array(elapsed))
+        lev["e"].append(out.level_error)
+        lev["s"].append(out.sigma_min)
+        lev["d"].append(out.damping)
+        for key, val in out.extras.items():
+            extras.setdefault(key, []).append(np.asarray(val, dtype=float))
+        for key, fn in (record or {}).items():
+            extras.setdefault(key, []).append(np.asarray(fn(controller.robot), dtype=float))
+        if k == n:
+            rows["tau"].append(plant.last_tau)
+            break
+        q, v = plant.step(out.command, dt)
+        rows["tau"].append(plant.last_tau)
+        extras.setdefault("plant_thrust", []).append(plant.last_thrust)
+    extras.setdefault("plant_thrust", []).append(plant.last_thrust)
+    return Trajectory(
+        t=np.array(rows["t"]),
+        q=np.array(rows["q"]),
+        v=np.array(rows["v"]),
+        command=np.array(rows["command"]),
+        tau=np.array(rows["tau"]),
+        level_error=np.array(lev["e"]),
+        sigma_min=np.array(lev["s"]),
+        damping=np.array(lev["d"]),
+        controller_us=np.array(rows["us"]),
+        level_names=list(controller.level_names),
+        extras={k: np.array(v) for k, v in extras.items()},
+        meta=meta or {},
+    )
+
+
+def _tail_mean(x: Array, fraction: float = 0.25) -> float:
+    k = max(1, int(len(x) * fraction))
+    return float(np.mean(x[-k:]))
+
+
+def _common_metrics(traj: Trajectory, plant: UnderwaterPlant) -> dict[str, float]:
+    sat = traj.extras.get("saturated")
+    return {
+        "saturation_time_s": float(np.sum(sat) * traj.dt) if sat is not None else 0.0,
+        "controller_us_median": float(np.median(traj.controller_us)),
+        "final_energy_J": float(plant.energy()),
+        "duration_s": float(traj.t[-1]),
+    }
+
+
+def _controller_model(model: UnderwaterModel, hydrodynamics: bool) -> UnderwaterModel:
+    return model if hydrodynamics else model.without_hydrodynamics()
+
+
+# ---------------------------------------------------------------------------- 1: VMS
+#: Cross current of the inspection case [m/s] (world NED: towards east).
+CROSS_CURRENT = (0.0, 0.3, 0.0)
+#: Initial arm configuration [rad] and the inspection point offset from the initial tip [m].
+VMS_ARM0 = (0.0, 0.6, -1.2, 0.0)
+VMS_TARGET_OFFSET = (0.10, 0.05, 0.05)
+
+
+def vms_inspection(
+    *,
+    duration: float = 30.0,
+    controller_hydrodynamics: bool = True,
+    current: Sequence[float] = CROSS_CURRENT,
+) -> tuple[Trajectory, dict[str, float]]:
+    """Vehicle-manipulator end-effector hold in a cross current (see the module docstring).
+
+    Metrics: ``ee_position_error_m`` and ``ee_orientation_error_rad`` (steady state),
+    ``ee_position_error_max_m``, ``roll_pitch_max_rad`` (steady state), plus the common
+    ones.
+    """
+    cur = Current(np.asarray(current, float))
+    true = bluerov2_manipulator(current=cur)
+    robot = true.robot
+    q0 = robot.neutral()
+    q0[:3] = (0.0, 0.0, 5.0)
+    q0[7:] = VMS_ARM0
+    robot.update(q0)
+    start = robot.frame_transform("ee")
+    target = pin.SE3(start.rotation, start.translation + np.asarray(VMS_TARGET_OFFSET))
+    ee = FrameTask("ee_pose", "ee", target, kp=4.0)
+    attitude = AttitudeTask("roll_pitch", "base", kp=4.0)
+    heading = HeadingTask("heading", "base", 0.0, kp=1.0)
+    posture = PostureTask("arm_posture", np.asarray(VMS_ARM0), kp=1.0)
+    levels: list[list[Task]] = [[ee], [attitude], [heading, posture]]
+    allocator = ThrustAllocator.for_model(true, priorities=VEHICLE_PRIORITIES)
+    controller = UnderwaterTaskController(
+        _controller_model(true, controller_hydrodynamics), levels, allocator=allocator
+    )
+    plant = UnderwaterPlant(true, actuation="thrusters", allocator=allocator, max_step=PLANT_STEP)
+    p_target = np.array(target.translation)
+    traj = run(
+        controller,
+        plant,
+        q0,
+        np.zeros(true.nv),
+        duration=duration,
+        record={
+            "ee_position": lambda r: r.frame_position("ee"),
+            "ee_target": lambda r: p_target,
+            "ee_rotation_error": lambda r: np.array(
+                [np.linalg.norm(pin.log3(target.rotation @ r.frame_rotation("ee").T))]
+            ),
+            "roll_pitch": lambda r: euler_zyx(r.frame_rotation("base"))[:2],
+        },
+        meta={
+            "scenario": "vms_inspection",
+            "current": list(map(float, current)),
+            "controller_hydrodynamics": controller_hydrodynamics,
+        },
+    )
+    pos_err = np.linalg.norm(traj.extras["ee_position"] - p_target, axis=1)
+    k = max(1, len(traj) // 4)
+    metrics = {
+        "ee_position_error_m": _tail_mean(pos_err),
+        "ee_position_error_max_m": float(np.max(pos_err[-k:])),
+        "ee_orientation_error_rad": _tail_mean(traj.extras["ee_rotation_error"][:, 0]),
+        "roll_pitch_max_rad": float(np.max(np.abs(traj.extras["roll_pitch"][-k:]))),
+        **_common_metrics(traj, plant),
+    }
+    return traj, metrics
+
+
+# ---------------------------------------------------------------------------- 2: snake
+#: Tail motion: amplitude [rad], frequency [Hz], phase step between joints [rad], and the
+#: ramp time [s] over which the amplitude grows (smoothstep) so the motion starts at rest.
+TAIL_AMPLITUDE, TAIL_FREQUENCY, TAIL_PHASE, TAIL_RAMP = 0.25, 0.1, 1.0, 4.0
+#: Number of tail yaw joints that swing.
+TAIL_JOINTS = 2
+#: Allocation priorities of the snake: its roll authority is small (thrusters 0.1 m off the
+#: axis), so roll comes last and is left to the passive restoring moment (CG below CB).
+SNAKE_PRIORITIES = ((2, 4), (0, 1, 5), (3,))
+
+
+def _sinusoid(
+    amplitude: float, omega: float, phase: float, ramp: float
+) -> Callable[[float], tuple[Array, Array, Array]]:
+    r"""x = A r(t) sin(w t + phase) with the smoothstep ramp r = 3 s^2 - 2 s^3, s = t / ramp."""
+
+    def ref(t: float) -> tuple[Array, Array, Array]:
+        u = min(max(t / ramp, 0.0), 1.0)
+        r = 3 * u**2 - 2 * u**3
+        dr = (6 * u - 6 * u**2) / ramp if u < 1.0 else 0.0
+        ddr = (6 - 12 * u) / ramp**2 if u < 1.0 else 0.0
+        s, c = np.sin(omega * t + phase), np.cos(omega * t + phase)
+        x = amplitude * r * s
+        dx = amplitude * (dr * s + r * omega * c)
+        ddx = amplitude * (ddr * s + 2 * dr * omega * c - r * omega**2 * s)
+        return np.array([x]), np.array([dx]), np.array([ddx])
+
+    return ref
+
+
+def snake_head_hold(
+    *,
+    duration: float = 30.0,
+    controller_hydrodynamics: bool = True,
+    n_links: int = 10,
+) -> tuple[Trajectory, dict[str, float]]:
+    """The snake holds its head pose while the last two yaw joints of its tail swing.
+
+    Metrics: ``head_position_error_m`` and ``head_orientation_error_rad`` (steady state)
+    and their maxima over the run after 2 s, ``tail_tracking_error_rad`` (steady state),
+    plus the common ones.
+    """
+    true = eelume_snake(n_links)
+    robot = true.robot
+    q0 = robot.neutral()
+    q0[:3] = (0.0, 0.0, 5.0)
+    robot.update(q0)
+    head0 = robot.frame_transform("base")
+    head = FrameTask("head_pose", "base", head0, kp=4.0)
+    joints = robot.joint_names
+    # the tail swings in the horizontal plane: its last yaw joints (odd joints are
+    # yaw); an out-of-plane swing would load the head in roll, where thrusters are weak
+    tail_names = [n for i, n in enumerate(joints) if i % 2 == 0][-TAIL_JOINTS:]
+    tail = []
+    omega = 2.0 * np.pi * TAIL_FREQUENCY
+    for i, name in enumerate(tail_names):
+        task = JointTask(f"tail_{name}", name, 0.0, kp=25.0)
+        task.follow(_sinusoid(TAIL_AMPLITUDE, omega, -TAIL_PHASE * i, TAIL_RAMP))
+        tail.append(task)
+    posture = PostureTask("posture", np.zeros(len(joints)), kp=4.0)
+    levels: list[list[Task]] = [[head], list(tail), [posture]]
+    allocator = ThrustAllocator.for_model(true, priorities=SNAKE_PRIORITIES)
+    controller = UnderwaterTaskController(
+        _controller_model(true, controller_hydrodynamics), levels, allocator=allocator
+    )
+    plant = UnderwaterPlant(true, actuation="thrusters", allocator=allocator, max_step=PLANT_STEP)
+    p0 = np.array(head0.translation)
+    r0 = np.array(head0.rotation)
+
+    def tail_error(r: Robot) -> Array:
+        return np.array([t.evaluate(r).error[0] for t in tail])
+
+    traj = run(
+        controller,
+        plant,
+        q0,
+        np.zeros(true.nv),
+        duration=duration,
+        record={
+            "head_position": lambda r: r.frame_position("base"),
+            "head_rotation_error": lambda r: np.array(
+                [np.linalg.norm(pin.log3(r0 @ r.frame_rotation("base").T))]
+            ),
+            "tail_error": tail_error,
+        },
+        meta={
+            "scenario": "snake_head_hold",
+            "tail_joints": tail_names,
+            "controller_hydrodynamics": controller_hydrodynamics,
+        },
+    )
+    pos_err = np.linalg.norm(traj.extras["head_position"] - p0, axis=1)
+    rot_err = traj.extras["head_rotation_error"][:, 0]
+    after = traj.t >= min(2.0, 0.5 * traj.t[-1])
+    metrics = {
+        "head_position_error_m": _tail_mean(pos_err),
+        "head_position_error_max_m": float(np.max(pos_err[after])),
+        "head_orientation_error_rad": _tail_mean(rot_err),
+        "head_orientation_error_max_rad": float(np.max(rot_err[after])),
+        "tail_tracking_error_rad": _tail_mean(np.abs(traj.extras["tail_error"]).max(axis=1)),
+        **_common_metrics(traj, plant),
+    }
+    return traj, metrics
+
+
+# ---------------------------------------------------------------------------- 3: dive
+#: Dive: start and target depth [m], target heading [rad].
+DIVE_START, DIVE_DEPTH, DIVE_HEADING = 0.5, 5.0, np.pi / 2
+
+
+def vehicle_dive(
+    *, duration: float = 30.0, controller_hydrodynamics: bool = True
+) -> tuple[Trajectory, dict[str, float]]:
+    """BlueROV2 Heavy dive to 5 m and turn to heading 90 deg, holding x, y, roll, pitch.
+
+    Metrics: ``depth_error_m``, ``heading_error_rad``, ``roll_pitch_max_rad`` (whole run),
+    ``depth_settling_time_s`` (last time outside 5 cm), plus the common ones.
+    """
+    true = bluerov2_heavy()
+    q0 = true.robot.neutral()
+    q0[2] = DIVE_START
+    levels: list[list[Task]] = [
+        [AttitudeTask("roll_pitch", "base", kp=9.0)],
+        [DepthTask("depth", "base", DIVE_DEPTH, kp=1.0)],
+        [HeadingTask("heading", "base", DIVE_HEADING, kp=1.0)],
+        [PositionTask("hold_xy", "base", (0.0, 0.0, 0.0), mask=[1, 1, 0], kp=1.0)],
+    ]
+    allocator = ThrustAllocator.for_model(true, priorities=VEHICLE_PRIORITIES)
+    controller = UnderwaterTaskController(
+        _controller_model(true, controller_hydrodynamics), levels, allocator=allocator
+    )
+    plant = UnderwaterPlant(true, actuation="thrusters", allocator=allocator, max_step=PLANT_STEP)
+    traj = run(
+        controller,
+        plant,
+        q0,
+        np.zeros(6),
+        duration=duration,
+        record={
+            "euler": lambda r: euler_zyx(r.frame_rotation("base")),
+            "depth": lambda r: r.frame_position("base")[2:],
+        },
+        meta={"scenario": "vehicle_dive", "controller_hydrodynamics": controller_hydrodynamics},
+    )
+    depth_err = np.abs(traj.extras["depth"][:, 0] - DIVE_DEPTH)
+    heading = traj.extras["euler"][:, 2]
+    heading_err = np.abs((DIVE_HEADING - heading + np.pi) % (2 * np.pi) - np.pi)
+    outside = np.flatnonzero(depth_err > 0.05)
+    settle = float(traj.t[outside[-1]]) if outside.size else 0.0
+    metrics = {
+        "depth_error_m": _tail_mean(depth_err),
+        "heading_error_rad": _tail_mean(heading_err),
+        "roll_pitch_max_rad": float(np.max(np.abs(traj.extras["euler"][:, :2]))),
+        "depth_settling_time_s": settle,
+        **_common_metrics(traj, plant),
+    }
+    return traj, metrics
