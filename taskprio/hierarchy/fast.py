@@ -772,6 +772,9 @@ def warm_up() -> None:
         (rng.normal(size=(3, n)), rng.normal(size=3)),
         (np.eye(n), rng.normal(size=n)),
     ]
-    for method in _ref.METHODS:
-        for projector in _ref.PROJECTORS:
-            resolve_velocity_fast(levels, method=method, projector=projector)
+    for method, projector in (
+        ("nakamura", "exact"),
+        ("chiaverini", "exact"),
+        ("chiaverini", "damped"),
+    ):
+        resolve_velocity_fast(levels, method=method, projector=projector)

@@ -1,0 +1,193 @@
+r"""Benchmark scenarios: one robot, one stack of tasks, one start configuration each.
+
+The same tasks are given to the peers (pink, mink) as weighted costs: a strict level of ours
+is a cost of weight :data:`PEER_COSTS` there, decreasing with the priority.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from taskprio.models import snake
+from taskprio.robot import Robot
+from taskprio.stack import Stack
+from taskprio.tasks import ComTask, FrameTask, PositionTask, PostureTask, Task
+
+Array = NDArray[np.float64]
+
+#: Time step of the integrated tick [s].
+DT = 1e-3
+
+#: Snake sizes of the scaling rows.
+SNAKE_SIZES = (7, 14, 28, 56, 112)
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A task described independently of the library that implements it.
+
+    Attributes:
+        kind: ``"pose"`` (6-D frame), ``"position"`` (3-D frame origin), ``"com"`` or
+            ``"posture"``.
+        frame: frame name (pose, position); the MuJoCo body has the same name.
+        level: priority level (0 highest); the peers weight it by ``PEER_COSTS[level]``.
+        target_position: world position [m] (pose, position, com).
+        target_rotation: world rotation (pose).
+    """
+
+    kind: str
+    frame: str = ""
+    level: int = 0
+    target_position: Array = field(default_factory=lambda: np.zeros(3))
+    target_rotation: Array = field(default_factory=lambda: np.eye(3))
+
+
+#: Peer cost of a level: strict priorities approximated by weights 1, 1e-1, 1e-2, 1e-3.
+PEER_COSTS = (1.0, 1e-1, 1e-2, 1e-3)
+
+
+@dataclass
+class Scenario:
+    """A benchmark row: robot, start configuration and tasks.
+
+    Attributes:
+        name: row name.
+        robot: our robot model.
+        q0: start configuration (Pinocchio order).
+        tasks: the task specifications, highest priority first.
+        mjcf: a MuJoCo model builder for mink (None: mink is not run on this row).
+    """
+
+    name: str
+    robot: Robot
+    q0: Array
+    tasks: list[TaskSpec]
+    mjcf: Callable[[], object] | None = None
+
+    def stack(self) -> Stack:
+        """Our strict stack, one level per ``level`` value."""
+        levels: dict[int, list[Task]] = {}
+        for i, spec in enumerate(self.tasks):
+            levels.setdefault(spec.level, []).append(_our_task(spec, i, self.q0))
+        return Stack([levels[k] for k in sorted(levels)])
+
+
+def _our_task(spec: TaskSpec, i: int, q0: Array) -> Task:
+    name = f"{spec.kind}{i}"
+    if spec.kind == "pose":
+        T = pin.SE3(spec.target_rotation, spec.target_position)
+        return FrameTask(name, spec.frame, T, kp=1.0)
+    if spec.kind == "position":
+        return PositionTask(name, spec.frame, spec.target_position, kp=1.0)
+    if spec.kind == "com":
+        return ComTask(name, spec.target_position, kp=1.0)
+    return PostureTask(name, q0, kp=0.1)
+
+
+def _offset_targets(robot: Robot, q0: Array, specs: list[TaskSpec]) -> list[TaskSpec]:
+    """Targets a few cm from the start so that every level has work to do."""
+    robot.update(q0)
+    out = []
+    for s in specs:
+        if s.kind in ("pose", "position"):
+            p = robot.frame_position(s.frame) + np.array([0.03, -0.02, 0.02])
+            R = robot.frame_rotation(s.frame)
+            out.append(TaskSpec(s.kind, s.frame, s.level, p, R))
+        elif s.kind == "com":
+            out.append(TaskSpec("com", "", s.level, robot.com + np.array([0.01, 0.0, -0.01])))
+        else:
+            out.append(s)
+    return out
+
+
+def panda(three_levels: bool) -> Scenario:
+    """Panda (fixed base): hand pose > [elbow position >] posture."""
+    robot = Robot.from_example_robot_data("panda")
+    q0 = robot.neutral()
+    q0[:7] = [0.0, -0.4, 0.0, -2.0, 0.0, 1.6, 0.8]
+    specs = [TaskSpec("pose", "panda_hand", 0)]
+    if three_levels:
+        specs.append(TaskSpec("position", "panda_link4", 1))
+    specs.append(TaskSpec("posture", level=len(specs)))
+    name = "panda pose>elbow>posture" if three_levels else "panda pose>posture"
+    from taskprio.bench.peers import mjcf_from_example_robot
+
+    return Scenario(
+        name,
+        robot,
+        q0,
+        _offset_targets(robot, q0, specs),
+        lambda: mjcf_from_example_robot("panda", floating=False),
+    )
+
+
+_HUMANOID_FEET = {
+    "talos": ("left_sole_link", "right_sole_link"),
+    "g1": ("left_ankle_roll_link", "right_ankle_roll_link"),
+}
+
+
+def humanoid(name: str) -> Scenario:
+    """Talos or G1 (floating base): left foot 6-D > right foot 6-D > CoM > posture."""
+    robot = Robot.from_example_robot_data(name)
+    q0 = robot.neutral()
+    q0[2] = 1.0
+    left, right = _HUMANOID_FEET[name]
+    specs = [
+        TaskSpec("pose", left, 0),
+        TaskSpec("pose", right, 1),
+        TaskSpec("com", level=2),
+        TaskSpec("posture", level=3),
+    ]
+    from taskprio.bench.peers import mjcf_from_example_robot
+
+    return Scenario(
+        f"{name} lfoot>rfoot>com>posture",
+        robot,
+        q0,
+        _offset_targets(robot, q0, specs),
+        lambda: mjcf_from_example_robot(name, floating=True),
+    )
+
+
+def snake_row(n: int) -> Scenario:
+    """Serial snake of n joints: tip pose > middle link position > posture."""
+    robot = snake(n)
+    q0 = robot.neutral()
+    q0[:] = 0.3 * np.sin(np.arange(n))
+    specs = [
+        TaskSpec("pose", "ee", 0),
+        TaskSpec("position", f"link{max(1, n // 2)}", 1),
+        TaskSpec("posture", level=2),
+    ]
+    from taskprio.bench.peers import mjcf_snake
+
+    return Scenario(
+        f"snake{n} 3 levels",
+        robot,
+        q0,
+        _offset_targets(robot, q0, specs),
+        lambda: mjcf_snake(n),
+    )
+
+
+def _snake_builder(n: int) -> Callable[[], Scenario]:
+    return lambda: snake_row(n)
+
+
+def all_scenarios(quick: bool) -> list[Callable[[], Scenario]]:
+    """Builders of every row (``quick``: the smallest snake and no 56/112)."""
+    rows: list[Callable[[], Scenario]] = [
+        lambda: panda(False),
+        lambda: panda(True),
+        lambda: humanoid("talos"),
+        lambda: humanoid("g1"),
+    ]
+    sizes = SNAKE_SIZES[:2] if quick else SNAKE_SIZES
+    rows += [_snake_builder(n) for n in sizes]
+    return rows
