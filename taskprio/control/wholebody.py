@@ -721,13 +721,37 @@ class _Ramp:
     end: float
 
     def value(self, t: float) -> float:
+        if t < self.start:
+            return self.begin
         if self.duration <= 0.0 or t >= self.start + self.duration:
             return self.end
-        if t <= self.start:
-            return self.begin
         s = (t - self.start) / self.duration
         smooth = s * s * (3.0 - 2.0 * s)  # C^1 smoothstep: zero rate at both ends
         return self.begin + (self.end - self.begin) * smooth
+
+
+class _Schedule:
+    """A task's activation over time: an initial value and ramps in time order."""
+
+    def __init__(self, initial: float) -> None:
+        self.initial = initial
+        self.ramps: list[_Ramp] = []
+
+    def value(self, t: float) -> float:
+        out = self.initial
+        for r in self.ramps:
+            if t < r.start:
+                break
+            out = r.value(t)
+        return out
+
+    def add(self, start: float, duration: float, end: float) -> None:
+        # A new switch overrides the ramps scheduled after it and starts from the value the
+        # activation has at its start (so a ramp interrupted midway continues smoothly).
+        begin = self.value(start)
+        # A running ramp is cut there: value() uses the latest ramp that has started.
+        self.ramps = [r for r in self.ramps if r.start < start]
+        self.ramps.append(_Ramp(start, duration, begin, end))
 
 
 class WholeBodyController:
@@ -806,11 +830,11 @@ class WholeBodyController:
         self.torque_limits[:BASE_DOF] = np.inf
         self._force_weights = force_weights(self.contacts)
         task_names = [t.name for t in stack.tasks]
-        self._ramps: dict[str, _Ramp] = {n: _Ramp(0.0, 0.0, 1.0, 1.0) for n in task_names}
+        self._ramps: dict[str, _Schedule] = {n: _Schedule(1.0) for n in task_names}
         for name in inactive:
             if name not in self._ramps:
                 raise UnknownNameError("task", name, task_names)
-            self._ramps[name] = _Ramp(0.0, 0.0, 0.0, 0.0)
+            self._ramps[name] = _Schedule(0.0)
         self.last_result: WholeBodyResult | None = None
         self.last_report: ContactReport | None = None
         #: Names of the stack's levels (refreshed every tick).
@@ -826,13 +850,14 @@ class WholeBodyController:
     def switch(self, name: str, on: bool, *, start: float, duration: float = 0.5) -> None:
         """Ramp task ``name`` on (to 1) or off (to 0) from time ``start`` over ``duration`` [s].
 
-        The ramp is a smoothstep from the activation the task has at ``start``.
+        The ramp is a smoothstep from the activation the task has at ``start``; switches can
+        be scheduled ahead (on at 1 s, off at 7 s); a switch replaces those scheduled after
+        its ``start``.
         """
         if name not in self._ramps:
             raise UnknownNameError("task", name, self._ramps)
         duration = positive(duration, "duration", allow_zero=True)
-        begin = self._ramps[name].value(start)
-        self._ramps[name] = _Ramp(float(start), duration, begin, 1.0 if on else 0.0)
+        self._ramps[name].add(float(start), duration, 1.0 if on else 0.0)
 
     # ------------------------------------------------------------------ solve
     def _levels(self, active: set[str]) -> tuple[list[tuple[Array, Array]], list[int], list[Array]]:
