@@ -30,6 +30,8 @@ CAPTIONS = {
     "fig_tool_path.png": "Tool position per axis: desired (dashed) and actual.",
     "animation.gif": "The motion with time-synchronised task errors and joint speed.",
 }
+#: Caption of the comparison figures (``fig_compare_*``).
+COMPARISON_CAPTION = "The same quantity for every run of the group, on shared axes."
 
 
 @dataclass
@@ -68,7 +70,8 @@ def _fmt(x: Any, digits: int = 3) -> str:
 def _img(name: str, data: bytes) -> str:
     mime = "image/gif" if name.endswith(".gif") else "image/png"
     b64 = base64.b64encode(data).decode("ascii")
-    cap = html.escape(CAPTIONS.get(name, name))
+    default = COMPARISON_CAPTION if name.startswith("fig_compare_") else name
+    cap = html.escape(CAPTIONS.get(name, default))
     return (f'<figure><img alt="{html.escape(name)}" src="data:{mime};base64,{b64}">'
             f"<figcaption>{cap}</figcaption></figure>")
 
@@ -156,7 +159,7 @@ header { background:#fff; border-bottom:1px solid var(--line); padding:18px 32px
 header h1 { margin:0; font-size:22px; }
 header .sub, p.sub { color:var(--muted); margin:4px 0 0; }
 main { max-width:1180px; margin:0 auto; padding:16px 32px 48px; }
-section { background:#fff; border:1px solid var(--line); border-radius:8px; padding:16px 20px;
+section { background:#fff; border:1px solid var(--line); border-radius:8px; padding:16px 20px; overflow-x:auto;
           margin:16px 0; }
 h2 { font-size:17px; margin:0 0 10px; } h3 { font-size:14px; margin:16px 0 6px; }
 .banner { background:#fdecec; color:#8a1020; border:1px solid #f3b9bf; border-radius:6px;
@@ -167,7 +170,7 @@ h2 { font-size:17px; margin:0 0 10px; } h3 { font-size:14px; margin:16px 0 6px; 
 .card .v { font-size:20px; font-weight:600; font-variant-numeric:tabular-nums; }
 .card .s { color:var(--muted); font-size:12px; }
 table.levels { border-collapse:collapse; width:100%; font-variant-numeric:tabular-nums; }
-table.levels th, table.levels td { padding:5px 10px; border-bottom:1px solid var(--line);
+table.levels th, table.levels td { padding:5px 10px; white-space:nowrap; border-bottom:1px solid var(--line);
                                    text-align:right; }
 table.levels th:nth-child(-n+2), table.levels td:nth-child(-n+2) { text-align:left; }
 table.levels td.name { font-weight:600; }
@@ -192,6 +195,11 @@ footer { color:var(--muted); font-size:12px; text-align:center; padding:12px; }
 
 _JS = """
 (function () {
+  // data-replay on <body>: "ready" once the scene is loaded, "error: ..." otherwise (read by
+  // the browser test and handy when debugging a report).
+  window.addEventListener("error", function (e) {
+    document.body.dataset.replay = "error: " + e.message;
+  });
   const scenes = JSON.parse(document.getElementById("replay-data").textContent);
   const pane = document.getElementById("replay-pane");
   const viewer = new MeshCat.Viewer(pane);
@@ -261,6 +269,7 @@ _JS = """
   }
   if (scenes.length) { load(0); }
   requestAnimationFrame(tick);
+  if (!document.body.dataset.replay) { document.body.dataset.replay = "ready"; }
 })();
 """
 
