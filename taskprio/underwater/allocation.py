@@ -136,7 +136,12 @@ class ThrustAllocator:
         u = weighted_pinv(b, np.diag(self.weights)) @ w
         saturated = bool(np.any(u < self.lower - LIMIT_TOL) or np.any(u > self.upper + LIMIT_TOL))
         if saturated:
+            fallback = u
             u = self._prioritized(b, w, groups)
+            if not np.all(np.isfinite(u)):
+                # BVLS can break down on a degenerate (e.g. non-finite or enormous) request;
+                # fall back to the clipped weighted pseudo-inverse rather than fail.
+                u = np.nan_to_num(fallback, nan=0.0)
         u = np.clip(u, self.lower, self.upper)
         achieved = b @ u
         at_limit = (u <= self.lower + LIMIT_TOL) | (u >= self.upper - LIMIT_TOL)

@@ -28,6 +28,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from taskprio.errors import TaskprioError
 from taskprio.robot import Robot
 from taskprio.sim.trajectory import Trajectory
 from taskprio.tasks import FrameTask, JointTask, PositionTask, PostureTask
@@ -65,7 +66,9 @@ def run(
     """Closed loop: controller against plant for ``duration`` [s] at period dt [s].
 
     ``record`` maps extras names to functions ``(robot) -> array`` evaluated on the
-    controller's robot after its update (end-effector position, ...).
+    controller's robot after its update (end-effector position, ...). A controller or plant
+    failure (divergence) ends the run early: the trajectory is then ``partial`` with the
+    ``stop_reason``.
     """
     plant.reset(q0, v0)
     q, v = plant.q, plant.v
@@ -73,10 +76,15 @@ def run(
     rows: dict[str, list[Array]] = {k: [] for k in ("t", "q", "v", "command", "tau", "us")}
     lev: dict[str, list[Array]] = {"e": [], "s": [], "d": []}
     extras: dict[str, list[Array]] = {}
+    stop_reason = ""
     for k in range(n + 1):
         t = k * dt
         start = time.perf_counter()
-        out = controller(t, q, v)
+        try:
+            out = controller(t, q, v)
+        except TaskprioError as e:
+            stop_reason = f"controller failed at t = {t:.3f} s: {e}"
+            break
         elapsed = (time.perf_counter() - start) * 1e6
         rows["t"].append(np.array(t))
         rows["q"].append(q)
@@ -93,10 +101,17 @@ def run(
         if k == n:
             rows["tau"].append(plant.last_tau)
             break
-        q, v = plant.step(out.command, dt)
+        try:
+            q, v = plant.step(out.command, dt)
+        except TaskprioError as e:
+            rows["tau"].append(plant.last_tau)
+            extras.setdefault("plant_thrust", []).append(plant.last_thrust)
+            stop_reason = f"plant failed at t = {t:.3f} s: {e}"
+            break
         rows["tau"].append(plant.last_tau)
         extras.setdefault("plant_thrust", []).append(plant.last_thrust)
-    extras.setdefault("plant_thrust", []).append(plant.last_thrust)
+    if not stop_reason:
+        extras.setdefault("plant_thrust", []).append(plant.last_thrust)
     return Trajectory(
         t=np.array(rows["t"]),
         q=np.array(rows["q"]),
@@ -110,6 +125,8 @@ def run(
         level_names=list(controller.level_names),
         extras={k: np.array(v) for k, v in extras.items()},
         meta=meta or {},
+        partial=bool(stop_reason),
+        stop_reason=stop_reason,
     )
 
 
@@ -125,6 +142,7 @@ def _common_metrics(traj: Trajectory, plant: UnderwaterPlant) -> dict[str, float
         "controller_us_median": float(np.median(traj.controller_us)),
         "final_energy_J": float(plant.energy()),
         "duration_s": float(traj.t[-1]),
+        "completed": float(not traj.partial),
     }
 
 

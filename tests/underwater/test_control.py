@@ -133,3 +133,21 @@ def test_vehicle_dive_reaches_depth_and_heading_keeping_level():
     assert set(traj.extras) >= {"thrust", "saturated", "depth", "euler"}
     lo, hi = uw.bluerov2_heavy().thrust_limits
     assert np.all(traj.extras["thrust"] >= lo - 1e-9) and np.all(traj.extras["thrust"] <= hi + 1e-9)
+
+
+def test_controller_and_plant_run_under_taskprio_sim_simulate():
+    from taskprio.sim.simulate import simulate
+    from taskprio.underwater.control import UnderwaterTaskController
+
+    model = uw.bluerov2_heavy()
+    alloc = ThrustAllocator.for_model(model)
+    controller = UnderwaterTaskController(
+        model, [[AttitudeTask("rp")], [DepthTask("depth", "base", 1.0)]], allocator=alloc
+    )
+    plant = uw.UnderwaterPlant(model, actuation="thrusters", allocator=alloc)
+    traj = simulate(
+        model.robot, controller, model.robot.neutral(), dt=0.01, duration=0.5, plant=plant
+    )
+    assert not traj.partial
+    assert traj.q[-1, 2] > 0.2  # diving towards 1 m
+    assert traj.extras["thrust"].shape == (len(traj), 8)
