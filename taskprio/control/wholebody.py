@@ -113,9 +113,11 @@ __all__ = [
     "FOOT_CONTACTS",
     "Contact",
     "ContactReport",
+    "SupportFactorization",
     "WholeBodyController",
     "WholeBodyResult",
     "contact_report",
+    "factorize_support",
     "foot_contacts",
     "resolve_wholebody",
     "support_consistent_dynamics",
@@ -405,6 +407,82 @@ def _svd_rank(a: Array, rcond: float) -> tuple[Array, Array, Array, int]:
     return u, s, vt, rank
 
 
+@dataclass(frozen=True)
+class SupportFactorization:
+    r"""The per-state decompositions of :func:`resolve_wholebody` (module docstring), reusable
+    by several solves at the same state (joint-limit activation, task blending).
+
+    Attributes:
+        linv: :math:`L^{-1}` with :math:`A = L L^T`.
+        uw, sw, vw: the nonzero part of the SVD of :math:`W = J_s L^{-T}`.
+        linv_s, linv_h: :math:`L^{-1} S^T`, :math:`L^{-1} h`.
+        support_acceleration: :math:`c_s`.
+        z0: :math:`z_0 = -P_s L^{-1} h + W^+ c_s`.
+        uc, sc, vct: SVD of :math:`C = P_s L^{-1} S^T` (all singular triplets).
+        p0: :math:`C C^+`, the projector onto the accelerations torques can produce.
+        support_rank, torque_rank: ranks of :math:`W` and :math:`C`.
+    """
+
+    linv: Array
+    uw: Array
+    sw: Array
+    vw: Array
+    linv_s: Array
+    linv_h: Array
+    support_acceleration: Array
+    z0: Array
+    uc: Array
+    sc: Array
+    vct: Array
+    p0: Array
+    support_rank: int
+    torque_rank: int
+
+
+def factorize_support(
+    mass_matrix: Array,
+    bias: Array,
+    support: Array,
+    support_acceleration: Array,
+    *,
+    n_base: int = BASE_DOF,
+) -> SupportFactorization:
+    """Decompose the support-consistent dynamics at one state (validated inputs).
+
+    Raises:
+        TaskprioError: the mass matrix is not symmetric positive definite.
+    """
+    A, h, Js, cs = mass_matrix, bias, support, support_acceleration
+    n = A.shape[0]
+    try:
+        L = np.linalg.cholesky(0.5 * (A + A.T))
+    except np.linalg.LinAlgError as e:
+        raise TaskprioError("mass_matrix must be symmetric positive definite") from e
+    # L^{-1} once (LAPACK trtri, a few microseconds); every solve is then a product, which
+    # is far cheaper than repeated triangular solves at these sizes.
+    Linv, info = scipy.linalg.lapack.dtrtri(L, lower=1)
+    if info != 0:
+        raise TaskprioError("mass_matrix must be symmetric positive definite")
+    # W = J_s L^{-T}; P_s = I - V_w V_w^T projects z onto the contact-consistent subspace.
+    uw, sw, vwt, rs = (
+        _svd_rank((Linv @ Js.T).T, RANK_RCOND)
+        if Js.shape[0]
+        else (np.zeros((0, 0)), np.zeros(0), np.zeros((0, n)), 0)
+    )
+    Vw = vwt[:rs]
+    Uw = uw[:, :rs]
+    sw = sw[:rs]
+    Linv_S = np.array(Linv[:, n_base:])  # L^{-1} S^T
+    Linv_h = Linv @ h
+    C = Linv_S - Vw.T @ (Vw @ Linv_S)
+    z0 = -(Linv_h - Vw.T @ (Vw @ Linv_h)) + Vw.T @ ((Uw.T @ cs) / sw)
+    uc, sc, vct, rc = _svd_rank(C, RANK_RCOND)
+    Uc = uc[:, :rc]
+    return SupportFactorization(
+        Linv, Uw, sw, Vw, Linv_S, Linv_h, cs, z0, Uc, sc, vct, Uc @ Uc.T, rs, rc
+    )
+
+
 def resolve_wholebody(
     levels: Sequence[tuple[ArrayLike, ArrayLike]],
     *,
@@ -415,6 +493,7 @@ def resolve_wholebody(
     n_base: int = BASE_DOF,
     inverse: InversePolicy | Sequence[InversePolicy] | None = None,
     force_weights: ArrayLike | None = None,
+    factorization: SupportFactorization | None = None,
 ) -> WholeBodyResult:
     r"""Actuated torques for prioritized task accelerations under contacts (Sentis 2005).
 
@@ -436,6 +515,9 @@ def resolve_wholebody(
         force_weights: diagonal of D (m_s,) for the internal-force distribution
             :math:`\min \|D f\|^2` in the null space of :math:`\Phi`; None: no distribution
             (minimum-norm torque).
+        factorization: :func:`factorize_support` of these same inputs, to reuse between
+            solves at one state (then ``mass_matrix``, ``bias``, ``support`` and
+            ``support_acceleration`` are not decomposed again).
 
     Returns:
         :class:`WholeBodyResult`.
@@ -470,36 +552,14 @@ def resolve_wholebody(
         policies = list(inverse)
     else:
         policies = [inverse] * len(mats)
-    try:
-        L = np.linalg.cholesky(0.5 * (A + A.T))
-    except np.linalg.LinAlgError as e:
-        raise TaskprioError("mass_matrix must be symmetric positive definite") from e
-
-    # L^{-1} once (LAPACK trtri, a few microseconds); every solve is then a product, which
-    # is far cheaper than repeated triangular solves at these sizes.
-    Linv, info = scipy.linalg.lapack.dtrtri(L, lower=1)
-    if info != 0:
-        raise TaskprioError("mass_matrix must be symmetric positive definite")
+    fac = factorize_support(A, h, Js, cs, n_base=n_base) if factorization is None else factorization
+    Linv, Uw, sw, Vw = fac.linv, fac.uw, fac.sw, fac.vw
+    Linv_S, Linv_h, z0, P = fac.linv_s, fac.linv_h, fac.z0, fac.p0
+    Uc, sc, vct, rc, rs = fac.uc, fac.sc, fac.vct, fac.torque_rank, fac.support_rank
 
     def lsolve(b: Array) -> Array:
         return np.asarray(Linv @ b)
 
-    # W = J_s L^{-T}; P_s = I - V_w V_w^T projects z onto the contact-consistent subspace.
-    uw, sw, vwt, rs = (
-        _svd_rank(lsolve(Js.T).T, RANK_RCOND)
-        if Js.shape[0]
-        else (np.zeros((0, 0)), np.zeros(0), np.zeros((0, n)), 0)
-    )
-    Vw = vwt[:rs]
-    Uw = uw[:, :rs]
-    sw = sw[:rs]
-    Linv_S = np.array(Linv[:, n_base:])  # L^{-1} S^T
-    Linv_h = lsolve(h)
-    C = Linv_S - Vw.T @ (Vw @ Linv_S)
-    z0 = -(Linv_h - Vw.T @ (Vw @ Linv_h)) + Vw.T @ ((Uw.T @ cs) / sw)
-    uc, sc, vct, rc = _svd_rank(C, RANK_RCOND)
-    Uc = uc[:, :rc]
-    P = Uc @ Uc.T
     z = z0.copy()
     diags: list[tuple[float, float, int]] = []
     if mats:
@@ -534,7 +594,7 @@ def resolve_wholebody(
         return np.asarray(Uw @ ((sw[:, None] if wx.ndim == 2 else sw) * wx))
 
     f = forces(gamma) if Js.shape[0] else np.zeros(0)
-    if force_weights is not None and Js.shape[0] and rc < C.shape[1]:
+    if force_weights is not None and Js.shape[0] and rc < n - n_base:
         d = as_vector(force_weights, "force_weights", size=Js.shape[0])
         Nc = vct[rc:].T  # torques that move nothing (internal forces)
         # f(gamma + Nc y) = f + K y with K = -Lambda_s W L^{-1} S^T Nc.
@@ -837,6 +897,7 @@ class WholeBodyController:
             self._ramps[name] = _Schedule(0.0)
         self.last_result: WholeBodyResult | None = None
         self.last_report: ContactReport | None = None
+        self._factorization: SupportFactorization | None = None
         #: Names of the stack's levels (refreshed every tick).
         self.level_names: list[str] = stack.level_names
 
@@ -890,6 +951,10 @@ class WholeBodyController:
         inv = self.inverse
         if inv is not None and isinstance(inv, Sequence):
             inv = [inv[k] for k in index]
+        if self._factorization is None:
+            self._factorization = factorize_support(
+                robot.mass_matrix, robot.nonlinear_effects, Js, cs
+            )
         res = resolve_wholebody(
             mats,
             mass_matrix=robot.mass_matrix,
@@ -898,6 +963,7 @@ class WholeBodyController:
             support_acceleration=cs,
             inverse=inv,
             force_weights=self._force_weights if self.distribute_forces else None,
+            factorization=self._factorization,
         )
         return res, index, errors
 
@@ -942,6 +1008,7 @@ class WholeBodyController:
         robot = self.robot
         Js, drift = support_jacobian(robot, self.contacts)
         cs = -drift - self.contact_damping * (Js @ robot.v)
+        self._factorization = None  # one decomposition per state, shared by every solve
         alpha = {name: r.value(t) for name, r in self._ramps.items()}
         full = {n for n, a in alpha.items() if a > 0.0}
         partial = [n for n, a in alpha.items() if 0.0 < a < 1.0]
