@@ -63,7 +63,7 @@ with one thing broken (NaN, inf, complex, wrong shapes, empty, unknown names).
    :math:`\beta > 0` (its smallest direction is damped by more). A projected level adds
    :math:`\Delta_k = (\hat J_k N_{k-1})^\# r_k`, :math:`\|\Delta_k\| \le B_k \|r_k\|`, with
    the residual :math:`r_k = b_k - \hat J_k z_{k-1}` that grows with the higher levels'
-   motion; so for ``nakamura`` (either projector) and the torque hierarchy
+   motion; so for ``nakamura`` and the torque hierarchy
 
    .. math:: \|z\| \le s_L, \qquad s_0 = 0, \quad
              s_k = s_{k-1} + B_k (\|b_k\| + \|\hat J_k\|_2\, s_{k-1}),
