@@ -331,14 +331,3 @@ class ContactPlant:
     def energy(self) -> float:
         """MuJoCo's kinetic plus potential energy [J] (floor contacts dissipate it)."""
         return float(self.mj_data.energy[0] + self.mj_data.energy[1])
-
-    def contact_force_total(self) -> Array:
-        """Sum of the floor's contact forces on the robot [N], world axes (last step)."""
-        m, d = self.mj_model, self.mj_data
-        total = np.zeros(3)
-        buf = np.zeros(6)
-        for i in range(d.ncon):
-            mujoco.mj_contactForce(m, d, i, buf)
-            frame = np.asarray(d.contact[i].frame).reshape(3, 3)
-            total += frame.T @ buf[:3]
-        return total
