@@ -84,67 +84,78 @@ def _plane_axes(normal: ArrayLike) -> tuple[Array, Array]:
     return e1, np.cross(n, e1)
 
 
-@dataclass(frozen=True)
-class Circle:
-    r"""A circle :math:`c + r(\cos\omega t\, e_1 + \sin\omega t\, e_2)` in the plane normal to
-    ``normal``, starting at phase 0 (the point c + r e_1)."""
+class _PlanarCurve:
+    r"""A periodic curve :math:`c + a\,(f_1(\theta) e_1 + f_2(\theta) e_2)`,
+    :math:`\theta = 2\pi t / T`, in the plane through c normal to ``normal``."""
 
-    center: Array
-    radius: float
-    period: float
-    e1: Array
-    e2: Array
+    def __init__(
+        self, center: ArrayLike, size: float, period: float, normal: ArrayLike, size_name: str
+    ) -> None:
+        self.center = as_vector(center, "center", size=3)
+        self.size = positive(size, size_name)
+        self.period = positive(period, "period")
+        self.e1, self.e2 = _plane_axes(normal)
+
+    @staticmethod
+    def _shape(theta: float) -> tuple[float, float, float, float, float, float]:
+        """(f1, f2, f1', f2', f1'', f2'') at theta."""
+        raise NotImplementedError
+
+    def __call__(self, t: float) -> Sample:
+        w = 2 * math.pi / self.period
+        f1, f2, d1, d2, dd1, dd2 = self._shape(w * t)
+        a, e1, e2 = self.size, self.e1, self.e2
+        return (
+            self.center + a * (f1 * e1 + f2 * e2),
+            a * w * (d1 * e1 + d2 * e2),
+            a * w * w * (dd1 * e1 + dd2 * e2),
+        )
+
+
+class Circle(_PlanarCurve):
+    r"""A circle :math:`c + r(\cos\omega t\, e_1 + \sin\omega t\, e_2)` in the plane normal to
+    ``normal``, starting at phase 0 (the point c + r e_1).
+
+    Args:
+        center: centre [m]. radius: radius [m]. period: time of one turn [s].
+        normal: normal of the plane.
+    """
 
     def __init__(
         self, center: ArrayLike, radius: float, period: float, normal: ArrayLike = (0, 0, 1)
     ) -> None:
-        object.__setattr__(self, "center", as_vector(center, "center", size=3))
-        object.__setattr__(self, "radius", positive(radius, "radius"))
-        object.__setattr__(self, "period", positive(period, "period"))
-        e1, e2 = _plane_axes(normal)
-        object.__setattr__(self, "e1", e1)
-        object.__setattr__(self, "e2", e2)
+        super().__init__(center, radius, period, normal, "radius")
 
-    def __call__(self, t: float) -> Sample:
-        w = 2 * math.pi / self.period
-        c, s = math.cos(w * t), math.sin(w * t)
-        r = self.radius
-        x = self.center + r * (c * self.e1 + s * self.e2)
-        xd = r * w * (-s * self.e1 + c * self.e2)
-        xdd = -r * w * w * (c * self.e1 + s * self.e2)
-        return x, xd, xdd
+    @property
+    def radius(self) -> float:
+        """Radius [m]."""
+        return self.size
+
+    @staticmethod
+    def _shape(theta: float) -> tuple[float, float, float, float, float, float]:
+        c, s = math.cos(theta), math.sin(theta)
+        return c, s, -s, c, -c, -s
 
 
-@dataclass(frozen=True)
-class FigureEight:
+class FigureEight(_PlanarCurve):
     r"""A Gerono lemniscate :math:`c + a \sin\omega t\, e_1 + (a/2) \sin 2\omega t\, e_2`,
-    passing through the centre at t = 0."""
+    passing through the centre at t = 0.
 
-    center: Array
-    size: float
-    period: float
-    e1: Array
-    e2: Array
+    Args:
+        center: centre [m]. size: half-width a [m]. period: time of one figure [s].
+        normal: normal of the plane.
+    """
 
     def __init__(
         self, center: ArrayLike, size: float, period: float, normal: ArrayLike = (1, 0, 0)
     ) -> None:
-        object.__setattr__(self, "center", as_vector(center, "center", size=3))
-        object.__setattr__(self, "size", positive(size, "size"))
-        object.__setattr__(self, "period", positive(period, "period"))
-        e1, e2 = _plane_axes(normal)
-        object.__setattr__(self, "e1", e1)
-        object.__setattr__(self, "e2", e2)
+        super().__init__(center, size, period, normal, "size")
 
-    def __call__(self, t: float) -> Sample:
-        w = 2 * math.pi / self.period
-        a = self.size
-        s1, c1 = math.sin(w * t), math.cos(w * t)
-        s2, c2 = math.sin(2 * w * t), math.cos(2 * w * t)
-        x = self.center + a * s1 * self.e1 + 0.5 * a * s2 * self.e2
-        xd = a * w * c1 * self.e1 + a * w * c2 * self.e2
-        xdd = -a * w * w * s1 * self.e1 - 2 * a * w * w * s2 * self.e2
-        return x, xd, xdd
+    @staticmethod
+    def _shape(theta: float) -> tuple[float, float, float, float, float, float]:
+        s1, c1 = math.sin(theta), math.cos(theta)
+        s2, c2 = math.sin(2 * theta), math.cos(2 * theta)
+        return s1, 0.5 * s2, c1, c2, -s1, -2 * s2
 
 
 @dataclass(frozen=True)
