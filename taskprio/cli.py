@@ -76,17 +76,28 @@ def summary_table(metrics: dict[str, Any]) -> Any:
     from rich.table import Table
 
     us = metrics.get("controller_us") or {}
-    table = Table(title=f"{metrics['scenario']} · {metrics['robot']} · {metrics['method']} · "
-                        f"{metrics['inverse']} · {metrics['plant']}", title_justify="left")
+    table = Table(
+        title=f"{metrics['scenario']} · {metrics['robot']} · {metrics['method']} · "
+        f"{metrics['inverse']} · {metrics['plant']}",
+        title_justify="left",
+    )
     for col in ("level", "RMS error", "max error", "final error", "min σ", "peak λ"):
         table.add_column(col, justify="left" if col == "level" else "right")
     for k, lv in enumerate(metrics["levels"]):
-        table.add_row(f"{k + 1}. {lv['name']}", _fmt(lv["rms_error"]), _fmt(lv["max_error"]),
-                      _fmt(lv["final_error"]), _fmt(lv["min_sigma"]), _fmt(lv["peak_damping"]))
-    table.caption = (f"peak joint speed {_fmt(metrics['peak_joint_speed'])} rad/s · smallest σ "
-                     f"{_fmt(metrics['min_sigma'])} · peak damping {_fmt(metrics['peak_damping'])}"
-                     f" · controller {_fmt(us.get('median'))} µs/tick (median), "
-                     f"{_fmt(us.get('p99'))} (p99)")
+        table.add_row(
+            f"{k + 1}. {lv['name']}",
+            _fmt(lv["rms_error"]),
+            _fmt(lv["max_error"]),
+            _fmt(lv["final_error"]),
+            _fmt(lv["min_sigma"]),
+            _fmt(lv["peak_damping"]),
+        )
+    table.caption = (
+        f"peak joint speed {_fmt(metrics['peak_joint_speed'])} rad/s · smallest σ "
+        f"{_fmt(metrics['min_sigma'])} · peak damping {_fmt(metrics['peak_damping'])}"
+        f" · controller {_fmt(us.get('median'))} µs/tick (median), "
+        f"{_fmt(us.get('p99'))} (p99)"
+    )
     if metrics.get("peak_torque") is not None:
         table.caption += f" · peak torque {_fmt(metrics['peak_torque'])} N m"
     table.caption_justify = "left"
@@ -100,8 +111,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     err = _console(stderr=True)
     scenario = find_scenario(args.scenario)
-    opts = RunOptions(duration=args.duration, dt=args.dt, method=args.method,
-                      inverse=args.inverse, plant=args.plant, seed=args.seed)
+    opts = RunOptions(
+        duration=args.duration,
+        dt=args.dt,
+        method=args.method,
+        inverse=args.inverse,
+        plant=args.plant,
+        seed=args.seed,
+    )
     scenario.check_options(opts)
     out_dir = Path(args.out) if args.out else DEFAULT_OUT / scenario.name
     show_progress = err.is_terminal and not args.json
@@ -110,9 +127,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         if show_progress:
             from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-            with Progress(TextColumn(f"[bold]{scenario.name}"), BarColumn(),
-                          TextColumn("{task.fields[t]:.2f} / {task.total:.2f} s"),
-                          TimeRemainingColumn(), console=err, transient=True) as bar:
+            with Progress(
+                TextColumn(f"[bold]{scenario.name}"),
+                BarColumn(),
+                TextColumn("{task.fields[t]:.2f} / {task.total:.2f} s"),
+                TimeRemainingColumn(),
+                console=err,
+                transient=True,
+            ) as bar:
                 task = bar.add_task("run", total=1.0, t=0.0)
                 shown = {"ticks": 0}
 
@@ -129,11 +151,24 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_INTERRUPTED
     wall = time.perf_counter() - start
     traj = result.trajectory
-    metrics = run_metrics(traj, result.robot, scenario=scenario.name, wall_time_s=wall,
-                          extra=result.extra, duration=args.duration)
+    metrics = run_metrics(
+        traj,
+        result.robot,
+        scenario=scenario.name,
+        wall_time_s=wall,
+        extra=result.extra,
+        duration=args.duration,
+    )
     try:
-        outputs = write_run(out_dir, traj, result.robot, metrics, settings=result.settings,
-                            gif=args.gif, description=scenario.description)
+        outputs = write_run(
+            out_dir,
+            traj,
+            result.robot,
+            metrics,
+            settings=result.settings,
+            gif=args.gif,
+            description=scenario.description,
+        )
     except KeyboardInterrupt:
         err.print("[red]interrupted while writing; the folder keeps its previous files[/red]")
         return EXIT_INTERRUPTED
@@ -145,9 +180,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         out.print(f"wrote {len(outputs.files)} files into {outputs.out_dir}")
         out.print(f"report: {outputs.report}")
     if traj.partial:
-        err.print(f"[yellow]partial run ({traj.stop_reason}) at t = {traj.t[-1]:.3f} s: the "
-                  "saved results are marked partial[/yellow]" if len(traj) else
-                  "[yellow]partial run: no tick completed[/yellow]")
+        err.print(
+            f"[yellow]partial run ({traj.stop_reason}) at t = {traj.t[-1]:.3f} s: the "
+            "saved results are marked partial[/yellow]"
+            if len(traj)
+            else "[yellow]partial run: no tick completed[/yellow]"
+        )
         return EXIT_INTERRUPTED if traj.stop_reason == "interrupted" else 0
     return 0
 
@@ -165,6 +203,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out = _console()
     start = time.perf_counter()
     with err.status("running the singularity comparison ...") as status:
+
         def progress(label: str) -> None:
             status.update(f"running {label} ...")
 
@@ -177,44 +216,61 @@ def cmd_demo(args: argparse.Namespace) -> int:
         runs = []
         for label, (traj, extra) in grid.items():
             robot_name, method, inverse = label.split("/")
-            traj.meta.update({"scenario": label, "robot": robot_name, "method": method,
-                              "inverse": inverse, "plant": "kinematic",
-                              "joint_names": robots[robot_name].joint_names})
+            traj.meta.update(
+                {
+                    "scenario": label,
+                    "robot": robot_name,
+                    "method": method,
+                    "inverse": inverse,
+                    "plant": "kinematic",
+                    "joint_names": robots[robot_name].joint_names,
+                }
+            )
             if inverse in ("variable_damping", "low_isotropic"):
                 traj.meta["inverse_params"] = {"eps": kc.EPS, "lambda_max": kc.LAMBDA_MAX}
-            m = run_metrics(traj, robots[robot_name], scenario=label, wall_time_s=None,
-                            extra=extra)
+            m = run_metrics(traj, robots[robot_name], scenario=label, wall_time_s=None, extra=extra)
             runs.append((label, traj, robots[robot_name], m))
         status.update("writing the report ...")
         planar = [lb for lb in grid if lb.startswith("planar3/")]
         arm = [lb for lb in grid if lb.startswith("anthropomorphic7/")]
         outputs = write_comparison(
-            Path(args.out), runs, title="Singularity comparison: methods × inverses",
-            intro=("A planar 3-R arm (tip position > tip orientation) crosses an algorithmic "
-                   "singularity, and a 7-DoF anthropomorphic arm (joint limits > hand pose > "
-                   "elbow > posture) is stretched beyond its reach. Nakamura's recursion with "
-                   "the pseudo-inverse commands joint speeds that grow as 1/σ; Chiaverini's "
-                   "singularity-robust form and the damped inverses stay bounded, at the cost "
-                   "of the lower level's error."),
-            groups=[("planar 3-R", planar, 1), ("7-DoF arm", arm, 1)], eps=kc.EPS)
+            Path(args.out),
+            runs,
+            title="Singularity comparison: methods × inverses",
+            intro=(
+                "A planar 3-R arm (tip position > tip orientation) crosses an algorithmic "
+                "singularity, and a 7-DoF anthropomorphic arm (joint limits > hand pose > "
+                "elbow > posture) is stretched beyond its reach. Nakamura's recursion with "
+                "the pseudo-inverse commands joint speeds that grow as 1/σ; Chiaverini's "
+                "singularity-robust form and the damped inverses stay bounded, at the cost "
+                "of the lower level's error."
+            ),
+            groups=[("planar 3-R", planar, 1), ("7-DoF arm", arm, 1)],
+            eps=kc.EPS,
+        )
     wall = time.perf_counter() - start
     table = Table(title="Singularity comparison", title_justify="left")
-    for col in ("run", "peak ‖q̇‖ [rad/s]", "min σ₂", "peak λ₂", "final e₁", "final e₂",
-                "µs/tick"):
+    for col in ("run", "peak ‖q̇‖ [rad/s]", "min σ₂", "peak λ₂", "final e₁", "final e₂", "µs/tick"):
         table.add_column(col, justify="left" if col == "run" else "right")
     for label, _traj, _robot, m in runs:
         lv = m["levels"]
-        e1 = lv[1]["final_error"] if label.startswith("anthropomorphic7") else lv[0][
-            "final_error"]
-        e2 = lv[2]["final_error"] if label.startswith("anthropomorphic7") else lv[1][
-            "final_error"]
-        table.add_row(label, _fmt(m["peak_joint_speed"]), _fmt(lv[1]["min_sigma"]),
-                      _fmt(lv[1]["peak_damping"]), _fmt(e1), _fmt(e2),
-                      _fmt((m["controller_us"] or {}).get("median")))
-    table.caption = ("σ₂, λ₂: smallest singular value and peak damping of level 2 (planar: tip "
-                     "orientation; 7-DoF: hand pose, below the joint limits). e₁/e₂: final "
-                     "error of the tracking level and of the level below it (planar: tip "
-                     "position / orientation; 7-DoF: hand pose / elbow).")
+        e1 = lv[1]["final_error"] if label.startswith("anthropomorphic7") else lv[0]["final_error"]
+        e2 = lv[2]["final_error"] if label.startswith("anthropomorphic7") else lv[1]["final_error"]
+        table.add_row(
+            label,
+            _fmt(m["peak_joint_speed"]),
+            _fmt(lv[1]["min_sigma"]),
+            _fmt(lv[1]["peak_damping"]),
+            _fmt(e1),
+            _fmt(e2),
+            _fmt((m["controller_us"] or {}).get("median")),
+        )
+    table.caption = (
+        "σ₂, λ₂: smallest singular value and peak damping of level 2 (planar: tip "
+        "orientation; 7-DoF: hand pose, below the joint limits). e₁/e₂: final "
+        "error of the tracking level and of the level below it (planar: tip "
+        "position / orientation; 7-DoF: hand pose / elbow)."
+    )
     table.caption_justify = "left"
     out.print(table)
     out.print(f"done in {wall:.1f} s; report: {outputs.report}")
@@ -231,7 +287,8 @@ def cmd_bench(argv: Sequence[str]) -> int:
             raise
         _console(stderr=True).print(
             "[red]error:[/red] the benchmarks are not available in this installation "
-            "(module taskprio.bench is missing)")
+            "(module taskprio.bench is missing)"
+        )
         return EXIT_USAGE
     return int(bench.main(list(argv)) or 0)
 
@@ -244,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="taskprio",
         description="Task-priority control of redundant robots: run scenarios, compare "
-                    "methods, write figures and an HTML report with a 3-D replay.",
+        "methods, write figures and an HTML report with a 3-D replay.",
         epilog="Start with: taskprio demo",
     )
     from taskprio import __version__
@@ -252,45 +309,71 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"taskprio {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("list", help="list the built-in scenarios",
-                       description="List the built-in scenarios with their robot and a "
-                                   "one-line description.")
+    p = sub.add_parser(
+        "list",
+        help="list the built-in scenarios",
+        description="List the built-in scenarios with their robot and a one-line description.",
+    )
     p.set_defaults(func=cmd_list)
 
-    p = sub.add_parser("run", help="run a built-in scenario or a scenario file",
-                       description="Run a built-in scenario (see `taskprio list`) or a TOML "
-                                   "scenario file; write metrics.json, trajectory.npz, "
-                                   "figures and report.html into the output folder.")
+    p = sub.add_parser(
+        "run",
+        help="run a built-in scenario or a scenario file",
+        description="Run a built-in scenario (see `taskprio list`) or a TOML "
+        "scenario file; write metrics.json, trajectory.npz, "
+        "figures and report.html into the output folder.",
+    )
     p.add_argument("scenario", metavar="NAME_OR_FILE", help="built-in name or path to a .toml")
-    p.add_argument("--out", metavar="DIR", help="output folder (default "
-                                                "./taskprio-out/<scenario>)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default ./taskprio-out/<scenario>)")
     p.add_argument("--duration", type=float, metavar="S", help="simulated time [s]")
     p.add_argument("--dt", type=float, metavar="S", help="control period [s]")
-    p.add_argument("--method", metavar="NAME",
-                   help=f"priority method: {', '.join(METHODS)} (case studies may have their "
-                        "own, e.g. the torque laws)")
+    p.add_argument(
+        "--method",
+        metavar="NAME",
+        help=f"priority method: {', '.join(METHODS)} (case studies may have their "
+        "own, e.g. the torque laws)",
+    )
     p.add_argument("--inverse", metavar="NAME", help=f"inverse: {', '.join(INVERSES)}")
     p.add_argument("--plant", metavar="NAME", help=f"plant: {', '.join(PLANTS)}")
     p.add_argument("--seed", type=int, metavar="N", help="seed of the scenario's random draws")
-    p.add_argument("--json", action="store_true", help="print the metrics as JSON to stdout "
-                                                       "instead of the table")
-    p.add_argument("--gif", action="store_true", help="also write animation.gif (motion with "
-                                                      "time-synchronised plots)")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print the metrics as JSON to stdout instead of the table",
+    )
+    p.add_argument(
+        "--gif",
+        action="store_true",
+        help="also write animation.gif (motion with time-synchronised plots)",
+    )
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("demo", help="the singularity comparison (methods x inverses)",
-                       description="Run the singularity comparison on the planar 3-R arm and "
-                                   "the 7-DoF anthropomorphic arm, print the comparison table "
-                                   "and write one report.")
-    p.add_argument("--out", metavar="DIR", default=str(DEFAULT_OUT / "demo"),
-                   help="output folder (default ./taskprio-out/demo)")
-    p.add_argument("--scale", type=float, default=1.0, metavar="X",
-                   help="scale every case's duration (1.0 = the full studies)")
+    p = sub.add_parser(
+        "demo",
+        help="the singularity comparison (methods x inverses)",
+        description="Run the singularity comparison on the planar 3-R arm and "
+        "the 7-DoF anthropomorphic arm, print the comparison table "
+        "and write one report.",
+    )
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        default=str(DEFAULT_OUT / "demo"),
+        help="output folder (default ./taskprio-out/demo)",
+    )
+    p.add_argument(
+        "--scale",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="scale every case's duration (1.0 = the full studies)",
+    )
     p.set_defaults(func=cmd_demo)
 
     # Its arguments (--json, --quick, ...) belong to taskprio.bench: see `taskprio bench --help`.
-    sub.add_parser("bench", help="speed benchmarks against pink and mink [--json] [--quick]",
-                   add_help=False)
+    sub.add_parser(
+        "bench", help="speed benchmarks against pink and mink [--json] [--quick]", add_help=False
+    )
     return parser
 
 

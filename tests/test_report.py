@@ -21,8 +21,14 @@ from taskprio.robot import Robot
 from taskprio.sim.trajectory import Trajectory
 
 
-def synthetic(robot: Robot, *, ticks: int = 120, dt: float = 0.02, dynamic: bool = False,
-              nan_level: bool = False) -> Trajectory:
+def synthetic(
+    robot: Robot,
+    *,
+    ticks: int = 120,
+    dt: float = 0.02,
+    dynamic: bool = False,
+    nan_level: bool = False,
+) -> Trajectory:
     """A smooth made-up motion of ``robot`` with two levels, tool path extras and diagnostics."""
     t = np.arange(ticks) * dt
     q = np.tile(robot.neutral(), (ticks, 1))
@@ -44,23 +50,37 @@ def synthetic(robot: Robot, *, ticks: int = 120, dt: float = 0.02, dynamic: bool
     damping = np.where(sigma < 0.04, 0.04 * np.sqrt(np.clip(1 - (sigma / 0.04) ** 2, 0, 1)), 0.0)
     tau = 20.0 * np.sin(t)[:, None] * np.ones(robot.nv) if dynamic else np.zeros_like(v)
     return Trajectory(
-        t=t, q=q, v=v, command=v, tau=tau, level_error=err, sigma_min=sigma, damping=damping,
-        controller_us=np.full(ticks, 42.0), level_names=["tip position", "posture"],
+        t=t,
+        q=q,
+        v=v,
+        command=v,
+        tau=tau,
+        level_error=err,
+        sigma_min=sigma,
+        damping=damping,
+        controller_us=np.full(ticks, 42.0),
+        level_names=["tip position", "posture"],
         extras={"path_actual": path, "path_desired": path + 0.005},
-        meta={"scenario": "synthetic", "robot": robot.name, "method": "nakamura",
-              "inverse": "variable_damping", "plant": "kinematic",
-              "inverse_params": {"eps": 0.04, "lambda_max": 0.04},
-              "command_kind": "torque" if dynamic else "velocity"},
+        meta={
+            "scenario": "synthetic",
+            "robot": robot.name,
+            "method": "nakamura",
+            "inverse": "variable_damping",
+            "plant": "kinematic",
+            "inverse_params": {"eps": 0.04, "lambda_max": 0.04},
+            "command_kind": "torque" if dynamic else "velocity",
+        },
     )
 
 
 def assert_non_blank_png(data: bytes) -> None:
     """A PNG with real content: many colours, not one flat field."""
     img = Image.open(io.BytesIO(data)).convert("RGB")
-    a = np.asarray(img, dtype=float)
+    a = np.asarray(img, dtype=np.uint32)
     assert img.width > 200 and img.height > 150
     assert a.std() > 10.0, "image is nearly uniform"
-    assert len(np.unique(a.reshape(-1, 3), axis=0)) > 50
+    packed = (a[..., 0] << 16) | (a[..., 1] << 8) | a[..., 2]
+    assert len(np.unique(packed)) > 50
 
 
 @pytest.fixture(scope="module")
@@ -104,8 +124,13 @@ def test_validate_metrics_rejects_a_changed_schema(planar3: Robot) -> None:
 
 def test_planar_figures_include_snapshots_and_are_not_blank(planar3: Robot) -> None:
     figs = figures.figures_for(synthetic(planar3), planar3.model)
-    assert set(figs) == {"fig_task_errors.png", "fig_joint_velocities.png", "fig_sigma_min.png",
-                         "fig_damping.png", "fig_snapshots.png"}
+    assert set(figs) == {
+        "fig_task_errors.png",
+        "fig_joint_velocities.png",
+        "fig_sigma_min.png",
+        "fig_damping.png",
+        "fig_snapshots.png",
+    }
     for fig in figs.values():
         assert_non_blank_png(figures.figure_png(fig))
 
@@ -117,8 +142,9 @@ def test_eps_is_drawn_on_the_sigma_figure(planar3: Robot) -> None:
 
 
 def test_dynamic_figures_include_torques_with_limits(arm7: Robot) -> None:
-    figs = figures.figures_for(synthetic(arm7, dynamic=True), arm7.model,
-                               torque_limits=arm7.torque_limits)
+    figs = figures.figures_for(
+        synthetic(arm7, dynamic=True), arm7.model, torque_limits=arm7.torque_limits
+    )
     assert "fig_torques.png" in figs and "fig_tool_path.png" in figs
     assert "fig_snapshots.png" not in figs
     assert_non_blank_png(figures.figure_png(figs["fig_torques.png"]))
@@ -127,8 +153,7 @@ def test_dynamic_figures_include_torques_with_limits(arm7: Robot) -> None:
 @pytest.mark.parametrize("name", ["planar3", "anthropomorphic7"])
 def test_gif_animates_with_a_moving_cursor(name: str, tmp_path: Path) -> None:
     robot = models.load(name)
-    path = figures.render_gif(synthetic(robot, ticks=40, dt=0.05), robot.model,
-                              tmp_path / "a.gif")
+    path = figures.render_gif(synthetic(robot, ticks=40, dt=0.05), robot.model, tmp_path / "a.gif")
     img = Image.open(path)
     assert img.n_frames > 10
     img.seek(0)
@@ -149,11 +174,18 @@ def test_replay_scene_of_a_builtin_robot_uses_primitives(planar3: Robot) -> None
 
 def test_replay_scene_of_a_urdf_robot_uses_its_meshes() -> None:
     panda = Robot.from_example_robot_data("panda")
-    traj = Trajectory(t=np.arange(3) * 0.1, q=np.tile(panda.neutral(), (3, 1)),
-                      v=np.zeros((3, panda.nv)), command=np.zeros((3, panda.nv)),
-                      tau=np.zeros((3, panda.nv)), level_error=np.zeros((3, 1)),
-                      sigma_min=np.ones((3, 1)), damping=np.zeros((3, 1)),
-                      controller_us=np.zeros(3), level_names=["a"])
+    traj = Trajectory(
+        t=np.arange(3) * 0.1,
+        q=np.tile(panda.neutral(), (3, 1)),
+        v=np.zeros((3, panda.nv)),
+        command=np.zeros((3, panda.nv)),
+        tau=np.zeros((3, panda.nv)),
+        level_error=np.zeros((3, 1)),
+        sigma_min=np.ones((3, 1)),
+        damping=np.zeros((3, 1)),
+        controller_us=np.zeros(3),
+        level_names=["a"],
+    )
     scene = build_scene(panda, traj)
     assert scene.geometry == "meshes"
 
@@ -162,10 +194,15 @@ def test_report_is_self_contained(planar3: Robot) -> None:
     traj = synthetic(planar3)
     m = metrics.compute_metrics(traj)
     figs = {n: figures.figure_png(f) for n, f in figures.figures_for(traj, planar3.model).items()}
-    page = render_report(title="t <&>", subtitle="s", runs=[RunSection("r", m, figs, {"a": 1})],
-                         scenes=[build_scene(planar3, traj)], version="0")
+    page = render_report(
+        title="t <&>",
+        subtitle="s",
+        runs=[RunSection("r", m, figs, {"a": 1})],
+        scenes=[build_scene(planar3, traj)],
+        version="0",
+    )
     assert page.count("<figure><img") == len(figs)
-    assert page.count("src=\"data:image/png;base64,") == len(figs)
+    assert page.count('src="data:image/png;base64,') == len(figs)
     assert "MeshCat" in page and "replay-play" in page and "replay-time" in page
     assert "t &lt;&amp;&gt;" in page
     for external in ('src="http', "src='http", 'href="http', "<link "):
@@ -180,8 +217,9 @@ def test_partial_runs_are_flagged_in_the_report(planar3: Robot) -> None:
     assert m["partial"] is True and "Partial run: interrupted" in page
 
 
-def test_rerun_into_the_same_folder_never_mixes_files(arm7: Robot, planar3: Robot,
-                                                      tmp_path: Path) -> None:
+def test_rerun_into_the_same_folder_never_mixes_files(
+    arm7: Robot, planar3: Robot, tmp_path: Path
+) -> None:
     dyn = synthetic(arm7, dynamic=True)
     first = write_run(tmp_path, dyn, arm7, run_metrics(dyn, arm7, scenario="a", wall_time_s=0))
     assert (tmp_path / "fig_torques.png").is_file()

@@ -133,8 +133,10 @@ class RunOutput:
                 dst.parent.mkdir(parents=True, exist_ok=True)
                 os.replace(src, dst)
                 final.append(dst)
-            write_json_atomic(self.out_dir / MANIFEST_NAME,
-                              {"run_id": self.run_id, "files": [str(r) for r in rel]})
+            write_json_atomic(
+                self.out_dir / MANIFEST_NAME,
+                {"run_id": self.run_id, "files": [str(r) for r in rel]},
+            )
             shutil.rmtree(self.staging, ignore_errors=True)
         self._committed = True
         return final

@@ -26,6 +26,7 @@ from typing import Any
 
 import matplotlib
 import numpy as np
+from cycler import cycler
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
@@ -64,15 +65,30 @@ _STYLE: dict[str, Any] = {
     "legend.fontsize": 8.5,
     "legend.frameon": False,
     "lines.linewidth": 1.4,
-    "axes.prop_cycle": matplotlib.cycler(color=[
-        "#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2",
-        "#7f7f7f", "#bcbd22", "#17becf",
-    ]),
+    "axes.prop_cycle": cycler(
+        color=[
+            "#1f77b4",
+            "#d62728",
+            "#2ca02c",
+            "#ff7f0e",
+            "#9467bd",
+            "#8c564b",
+            "#e377c2",
+            "#7f7f7f",
+            "#bcbd22",
+            "#17becf",
+        ]
+    ),
 }
 
 
+def _rc() -> Any:
+    """The report style as an rc context (matplotlib types rcParams keys as literals)."""
+    return matplotlib.rc_context(_STYLE)  # type: ignore[arg-type]
+
+
 def _figure(rows: int = 1, cols: int = 1, size: tuple[float, float] = FIGSIZE) -> Figure:
-    with matplotlib.rc_context(_STYLE):
+    with _rc():
         fig = Figure(figsize=size, dpi=DPI, layout="constrained")
         FigureCanvasAgg(fig)
         fig.subplots(rows, cols, squeeze=False)
@@ -103,20 +119,22 @@ def _eps(traj: Trajectory) -> float | None:
 
 def _partial_note(fig: Figure, traj: Trajectory) -> None:
     if traj.partial:
-        fig.suptitle(f"partial run: {traj.stop_reason or 'stopped early'}", color="#b00020",
-                     fontsize=9)
+        fig.suptitle(
+            f"partial run: {traj.stop_reason or 'stopped early'}", color="#b00020", fontsize=9
+        )
 
 
 def task_errors(traj: Trajectory) -> Figure:
     r"""Norm of each level's task error :math:`\|e_k\|` against time, log scale."""
-    with matplotlib.rc_context(_STYLE):
+    with _rc():
         fig = _figure()
         ax = fig.axes[0]
         s = _stride(len(traj))
         for k, name in enumerate(traj.level_names):
             e = traj.level_error[s, k]
-            ax.semilogy(traj.t[s], np.where(e > LOG_FLOOR, e, LOG_FLOOR),
-                        label=f"level {k + 1}: {name}")
+            ax.semilogy(
+                traj.t[s], np.where(e > LOG_FLOOR, e, LOG_FLOOR), label=f"level {k + 1}: {name}"
+            )
         ax.set_xlabel("time [s]")
         ax.set_ylabel(r"task error $\|e_k\|$ [m | rad]")
         ax.set_title("Task error per priority level")
@@ -128,22 +146,31 @@ def task_errors(traj: Trajectory) -> Figure:
 def joint_velocities(traj: Trajectory) -> Figure:
     r"""Generalized velocity :math:`\dot q_i` per joint and its norm against time."""
     names = [str(n) for n in traj.meta.get("joint_names", [])]
-    with matplotlib.rc_context(_STYLE):
+    with _rc():
         fig = _figure()
         ax = fig.axes[0]
         s = _stride(len(traj))
         nv = traj.v.shape[1] if traj.v.ndim == 2 else 0
         for i in range(nv):
-            label = names[i] if i < len(names) and nv <= 12 else (f"joint {i + 1}"
-                                                                  if nv <= 12 else None)
+            label = (
+                names[i]
+                if i < len(names) and nv <= 12
+                else (f"joint {i + 1}" if nv <= 12 else None)
+            )
             ax.plot(traj.t[s], traj.v[s, i], lw=1.0, label=label)
         if nv:
-            ax.plot(traj.t[s], np.linalg.norm(traj.v[s], axis=1), color="k", lw=1.6, ls="--",
-                    label=r"$\|\dot q\|$")
+            ax.plot(
+                traj.t[s],
+                np.linalg.norm(traj.v[s], axis=1),
+                color="k",
+                lw=1.6,
+                ls="--",
+                label=r"$\|\dot q\|$",
+            )
         ax.set_xlabel("time [s]")
         ax.set_ylabel(r"joint velocity $\dot q$ [rad/s]")
         ax.set_title("Joint velocities")
-        _legend(ax, min(nv, 13) + 1)
+        _legend(ax, (nv if nv <= 12 else 0) + 1)
         _partial_note(fig, traj)
     return fig
 
@@ -151,7 +178,7 @@ def joint_velocities(traj: Trajectory) -> Figure:
 def sigma_min(traj: Trajectory, *, eps: float | None = None) -> Figure:
     r"""Smallest singular value of :math:`J_k N_{k-1}` per level, with :math:`\epsilon`."""
     eps = eps if eps is not None else _eps(traj)
-    with matplotlib.rc_context(_STYLE):
+    with _rc():
         fig = _figure()
         ax = fig.axes[0]
         s = _stride(len(traj))
@@ -159,8 +186,13 @@ def sigma_min(traj: Trajectory, *, eps: float | None = None) -> Figure:
             ax.plot(traj.t[s], traj.sigma_min[s, k], label=f"level {k + 1}: {name}")
         if eps is not None:
             ax.axhspan(0.0, eps, color="#d62728", alpha=0.08, lw=0)
-            ax.axhline(eps, color="#d62728", ls=":", lw=1.2,
-                       label=rf"$\epsilon$ = {eps:g} (damping active below)")
+            ax.axhline(
+                eps,
+                color="#d62728",
+                ls=":",
+                lw=1.2,
+                label=rf"$\epsilon$ = {eps:g} (damping active below)",
+            )
         ax.set_ylim(bottom=0.0)
         ax.set_xlabel("time [s]")
         ax.set_ylabel(r"$\sigma_{min}(J_k N_{k-1})$ [m/rad | 1]")
@@ -172,7 +204,7 @@ def sigma_min(traj: Trajectory, *, eps: float | None = None) -> Figure:
 
 def damping(traj: Trajectory) -> Figure:
     r"""Damping factor :math:`\lambda` applied at each level against time."""
-    with matplotlib.rc_context(_STYLE):
+    with _rc():
         fig = _figure()
         ax = fig.axes[0]
         s = _stride(len(traj))
@@ -181,8 +213,13 @@ def damping(traj: Trajectory) -> Figure:
         lam = traj.meta.get("inverse_params", {})
         lam_max = lam.get("lambda_max") if isinstance(lam, dict) else None
         if lam_max is not None:
-            ax.axhline(float(lam_max), color="0.4", ls=":", lw=1.0,
-                       label=rf"$\lambda_{{max}}$ = {float(lam_max):g}")
+            ax.axhline(
+                float(lam_max),
+                color="0.4",
+                ls=":",
+                lw=1.0,
+                label=rf"$\lambda_{{max}}$ = {float(lam_max):g}",
+            )
         ax.set_ylim(bottom=0.0)
         ax.set_xlabel("time [s]")
         ax.set_ylabel(r"damping $\lambda$ [m/rad | 1]")
@@ -195,7 +232,7 @@ def damping(traj: Trajectory) -> Figure:
 def torques(traj: Trajectory, *, limits: Array | None = None) -> Figure:
     r"""Applied generalized forces :math:`\tau_i` with their limits :math:`\pm\tau_{i,max}`."""
     names = [str(n) for n in traj.meta.get("joint_names", [])]
-    with matplotlib.rc_context(_STYLE):
+    with _rc():
         fig = _figure()
         ax = fig.axes[0]
         s = _stride(len(traj))
@@ -211,17 +248,24 @@ def torques(traj: Trajectory, *, limits: Array | None = None) -> Figure:
         ax.set_xlabel("time [s]")
         ax.set_ylabel(r"torque $\tau$ [N m]")
         ax.set_title("Joint torques (dotted: limits)")
-        _legend(ax, min(nv, 12))
+        _legend(ax, nv if nv <= 12 else 0)
         _partial_note(fig, traj)
     return fig
 
 
-def _draw_arm(ax: Any, pts: Array, segs: Sequence[tuple[int, int]], *, color: Any,
-              alpha: float, lw: float) -> list[Any]:
+def _draw_arm(
+    ax: Any, pts: Array, segs: Sequence[tuple[int, int]], *, color: Any, alpha: float, lw: float
+) -> list[Any]:
     arts = []
     for a, b in segs:
-        (ln,) = ax.plot([pts[a, 0], pts[b, 0]], [pts[a, 1], pts[b, 1]], color=color,
-                        alpha=alpha, lw=lw, solid_capstyle="round")
+        (ln,) = ax.plot(
+            [pts[a, 0], pts[b, 0]],
+            [pts[a, 1], pts[b, 1]],
+            color=color,
+            alpha=alpha,
+            lw=lw,
+            solid_capstyle="round",
+        )
         arts.append(ln)
     (joints,) = ax.plot(pts[1:, 0], pts[1:, 1], "o", ms=3.5, color=color, alpha=alpha)
     arts.append(joints)
@@ -235,21 +279,28 @@ def snapshots(traj: Trajectory, skel: Skeleton, *, count: int = 8) -> Figure:
     tip = skel.points[:, -1, :]
     if actual is None:
         actual = tip
-    with matplotlib.rc_context(_STYLE):
+    with _rc():
         fig = _figure(size=(6.0, 5.0))
         ax = fig.axes[0]
         cmap = matplotlib.colormaps["viridis"]
         idx = np.linspace(0, len(traj) - 1, min(count, len(traj))).round().astype(int)
         for j, i in enumerate(idx):
             frac = j / max(1, len(idx) - 1)
-            _draw_arm(ax, skel.points[i], skel.segments, color=cmap(0.1 + 0.8 * frac),
-                      alpha=0.35 + 0.65 * frac, lw=2.2)
+            _draw_arm(
+                ax,
+                skel.points[i],
+                skel.segments,
+                color=cmap(0.1 + 0.8 * frac),
+                alpha=0.35 + 0.65 * frac,
+                lw=2.2,
+            )
         if desired is not None:
             ax.plot(desired[:, 0], desired[:, 1], color="k", ls="--", lw=1.2, label="desired path")
         ax.plot(actual[:, 0], actual[:, 1], color="#d62728", lw=1.4, label="actual path")
         ax.plot([0], [0], "ks", ms=6)
         sm = matplotlib.cm.ScalarMappable(
-            cmap=cmap, norm=matplotlib.colors.Normalize(float(traj.t[0]), float(traj.t[-1])))
+            cmap=cmap, norm=matplotlib.colors.Normalize(float(traj.t[0]), float(traj.t[-1]))
+        )
         fig.colorbar(sm, ax=ax, label="time [s]", shrink=0.8)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x [m]")
@@ -266,7 +317,7 @@ def tool_path(traj: Trajectory) -> Figure | None:
     if actual is None:
         return None
     desired = extras_path(traj.extras, DESIRED_PATH_KEYS)
-    with matplotlib.rc_context(_STYLE):
+    with _rc():
         fig = _figure()
         ax = fig.axes[0]
         s = _stride(len(traj))
@@ -274,8 +325,14 @@ def tool_path(traj: Trajectory) -> Figure | None:
         for i, axis in enumerate("xyz"[: actual.shape[1]]):
             ax.plot(traj.t[s], actual[s, i], color=colors[i], label=f"{axis} actual")
             if desired is not None:
-                ax.plot(traj.t[s], desired[s, i], color=colors[i], ls="--", lw=1.0,
-                        label=f"{axis} desired")
+                ax.plot(
+                    traj.t[s],
+                    desired[s, i],
+                    color=colors[i],
+                    ls="--",
+                    lw=1.0,
+                    label=f"{axis} desired",
+                )
         ax.set_xlabel("time [s]")
         ax.set_ylabel("tool position [m]")
         ax.set_title("Tool position: desired (dashed) and actual")
@@ -303,7 +360,7 @@ def comparison(
         log: log-scale y axis.
         eps: draw a horizontal line at this value (the singular region).
     """
-    with matplotlib.rc_context(_STYLE):
+    with _rc():
         fig = _figure()
         ax = fig.axes[0]
         for label, traj in runs:
@@ -349,7 +406,8 @@ def figures_for(
         "fig_damping.png": damping(traj),
     }
     dynamic = str(traj.meta.get("command_kind", "velocity")) != "velocity" or bool(
-        np.any(traj.tau != 0.0))
+        np.any(traj.tau != 0.0)
+    )
     if dynamic:
         figs["fig_torques.png"] = torques(traj, limits=torque_limits)
     skel = skeleton(model, traj.q) if model is not None and len(traj) else None
@@ -410,7 +468,7 @@ def render_gif(traj: Trajectory, model: Any, path: str | Path) -> Path:
     actual = extras_path(traj.extras, ACTUAL_PATH_KEYS)
     speed = np.linalg.norm(traj.v, axis=1)
     images = []
-    with matplotlib.rc_context(_STYLE):
+    with _rc():
         fig = Figure(figsize=(9.6, 4.2), dpi=80, layout="constrained")
         canvas = FigureCanvasAgg(fig)
         grid = fig.add_gridspec(2, 2, width_ratios=[1.0, 1.25])
@@ -425,8 +483,9 @@ def render_gif(traj: Trajectory, model: Any, path: str | Path) -> Path:
             if desired is not None:
                 ax_arm.plot(desired[:, 0], desired[:, 1], "k--", lw=1.0, label="desired")
             if actual is not None:
-                ax_arm.plot(actual[:, 0], actual[:, 1], color="#d62728", lw=1.0, alpha=0.6,
-                            label="actual")
+                ax_arm.plot(
+                    actual[:, 0], actual[:, 1], color="#d62728", lw=1.0, alpha=0.6, label="actual"
+                )
         else:
             ax_arm = fig.add_subplot(grid[:, 0], projection="3d")
             half = 0.6 * span
@@ -436,8 +495,9 @@ def render_gif(traj: Trajectory, model: Any, path: str | Path) -> Path:
             ax_arm.set_ylabel("y [m]")
             ax_arm.set_zlabel("z [m]")
             if desired is not None and desired.shape[1] >= 3:
-                ax_arm.plot(desired[:, 0], desired[:, 1], desired[:, 2], "k--", lw=1.0,
-                            label="desired")
+                ax_arm.plot(
+                    desired[:, 0], desired[:, 1], desired[:, 2], "k--", lw=1.0, label="desired"
+                )
         ax_arm.set_title(traj.meta.get("scenario", "") or "motion")
         ax_err = fig.add_subplot(grid[0, 1])
         for k, name in enumerate(traj.level_names):
@@ -449,17 +509,21 @@ def render_gif(traj: Trajectory, model: Any, path: str | Path) -> Path:
         ax_v.plot(traj.t, speed, color="k")
         ax_v.set_ylabel(r"$\|\dot q\|$ [rad/s]")
         ax_v.set_xlabel("time [s]")
-        cursors = [ax.axvline(traj.t[0], color="#d62728", lw=1.2, animated=True)
-                   for ax in (ax_err, ax_v)]
+        cursors = [
+            ax.axvline(traj.t[0], color="#d62728", lw=1.2, animated=True) for ax in (ax_err, ax_v)
+        ]
         if skel.planar:
             stamp = ax_arm.text(0.02, 0.95, "", transform=ax_arm.transAxes, animated=True)
         else:
-            stamp = ax_arm.text2D(0.02, 0.95, "", transform=ax_arm.transAxes, animated=True)
+            stamp = ax_arm.text2D(  # type: ignore[attr-defined]
+                0.02, 0.95, "", transform=ax_arm.transAxes, animated=True
+            )
         arm_lines: list[Any] = []
         for _ in skel.segments:
             if skel.planar:
-                (ln,) = ax_arm.plot([], [], color="#1f4e79", lw=3.0, animated=True,
-                                    solid_capstyle="round")
+                (ln,) = ax_arm.plot(
+                    [], [], color="#1f4e79", lw=3.0, animated=True, solid_capstyle="round"
+                )
             else:
                 (ln,) = ax_arm.plot([], [], [], color="#1f4e79", lw=3.0, animated=True)
             arm_lines.append(ln)
@@ -474,8 +538,9 @@ def render_gif(traj: Trajectory, model: Any, path: str | Path) -> Path:
                 if skel.planar:
                     ln.set_data([pts[a, 0], pts[b, 0]], [pts[a, 1], pts[b, 1]])
                 else:
-                    ln.set_data_3d([pts[a, 0], pts[b, 0]], [pts[a, 1], pts[b, 1]],
-                                   [pts[a, 2], pts[b, 2]])
+                    ln.set_data_3d(
+                        [pts[a, 0], pts[b, 0]], [pts[a, 1], pts[b, 1]], [pts[a, 2], pts[b, 2]]
+                    )
                 ax_arm.draw_artist(ln)
             for c, ax in zip(cursors, (ax_err, ax_v)):
                 c.set_xdata([traj.t[i], traj.t[i]])
@@ -484,10 +549,20 @@ def render_gif(traj: Trajectory, model: Any, path: str | Path) -> Path:
             ax_arm.draw_artist(stamp)
             canvas.blit(fig.bbox)
             rgba = np.asarray(canvas.buffer_rgba())
-            images.append(Image.fromarray(rgba[..., :3].copy()).quantize(
-                colors=128, method=Image.Quantize.MEDIANCUT))
+            images.append(
+                Image.fromarray(rgba[..., :3].copy()).quantize(
+                    colors=128, method=Image.Quantize.MEDIANCUT
+                )
+            )
     buf = io.BytesIO()
     step_ms = int(1000 * max(duration / max(1, len(idx) - 1), 1.0 / GIF_FPS)) if n > 1 else 100
-    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], loop=0,
-                   duration=step_ms, disposal=2)
+    images[0].save(
+        buf,
+        format="GIF",
+        save_all=True,
+        append_images=images[1:],
+        loop=0,
+        duration=step_ms,
+        disposal=2,
+    )
     return write_bytes_atomic(path, buf.getvalue())

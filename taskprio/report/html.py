@@ -21,12 +21,12 @@ CAPTIONS = {
     "fig_task_errors.png": "Norm of each priority level's task error (log scale).",
     "fig_joint_velocities.png": "Joint velocities and their Euclidean norm (dashed).",
     "fig_sigma_min.png": "Smallest singular value of each level's projected Jacobian "
-                         "J_k N_{k-1}; the shaded band is the singular region of variable "
-                         "damping.",
+    "J_k N_{k-1}; the shaded band is the singular region of variable "
+    "damping.",
     "fig_damping.png": "Damping factor applied at each level.",
     "fig_torques.png": "Applied joint torques; dotted lines are the limits.",
     "fig_snapshots.png": "Stick figures of the arm over time (dark to bright) with the "
-                         "desired (dashed) and actual (red) tool paths.",
+    "desired (dashed) and actual (red) tool paths.",
     "fig_tool_path.png": "Tool position per axis: desired (dashed) and actual.",
     "animation.gif": "The motion with time-synchronised task errors and joint speed.",
 }
@@ -72,8 +72,10 @@ def _img(name: str, data: bytes) -> str:
     b64 = base64.b64encode(data).decode("ascii")
     default = COMPARISON_CAPTION if name.startswith("fig_compare_") else name
     cap = html.escape(CAPTIONS.get(name, default))
-    return (f'<figure><img alt="{html.escape(name)}" src="data:{mime};base64,{b64}">'
-            f"<figcaption>{cap}</figcaption></figure>")
+    return (
+        f'<figure><img alt="{html.escape(name)}" src="data:{mime};base64,{b64}">'
+        f"<figcaption>{cap}</figcaption></figure>"
+    )
 
 
 def level_table(metrics: Mapping[str, Any]) -> str:
@@ -84,10 +86,13 @@ def level_table(metrics: Mapping[str, Any]) -> str:
             f"<tr><td>{k + 1}</td><td>{html.escape(str(lv['name']))}</td>"
             f"<td>{_fmt(lv['rms_error'])}</td><td>{_fmt(lv['max_error'])}</td>"
             f"<td>{_fmt(lv['final_error'])}</td><td>{_fmt(lv['min_sigma'])}</td>"
-            f"<td>{_fmt(lv['peak_damping'])}</td></tr>")
-    return ("<table class='levels'><thead><tr><th>#</th><th>level</th><th>RMS error</th>"
-            "<th>max error</th><th>final error</th><th>min σ</th><th>peak λ</th></tr></thead>"
-            f"<tbody>{''.join(rows)}</tbody></table>")
+            f"<td>{_fmt(lv['peak_damping'])}</td></tr>"
+        )
+    return (
+        "<table class='levels'><thead><tr><th>#</th><th>level</th><th>RMS error</th>"
+        "<th>max error</th><th>final error</th><th>min σ</th><th>peak λ</th></tr></thead>"
+        f"<tbody>{''.join(rows)}</tbody></table>"
+    )
 
 
 def _cards(m: Mapping[str, Any]) -> str:
@@ -102,9 +107,15 @@ def _cards(m: Mapping[str, Any]) -> str:
         ratio = m.get("peak_torque_ratio")
         sub = f"N m; {_fmt(100 * ratio, 3)} % of limit" if ratio is not None else "N m"
         items.append(("peak torque", _fmt(m.get("peak_torque")), sub))
-    return "<div class='cards'>" + "".join(
-        f"<div class='card'><div class='k'>{k}</div><div class='v'>{v}</div>"
-        f"<div class='s'>{s}</div></div>" for k, v, s in items) + "</div>"
+    return (
+        "<div class='cards'>"
+        + "".join(
+            f"<div class='card'><div class='k'>{k}</div><div class='v'>{v}</div>"
+            f"<div class='s'>{s}</div></div>"
+            for k, v, s in items
+        )
+        + "</div>"
+    )
 
 
 def comparison_table(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
@@ -114,16 +125,21 @@ def comparison_table(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
     body = []
     for label, m in rows:
         lv = m.get("levels", [])
-        finals = "".join(f"<td>{_fmt(lv[k]['final_error'] if k < len(lv) else None)}</td>"
-                         for k in range(n_levels))
+        finals = "".join(
+            f"<td>{_fmt(lv[k]['final_error'] if k < len(lv) else None)}</td>"
+            for k in range(n_levels)
+        )
         body.append(
             f"<tr><td class='name'>{html.escape(label)}</td>"
             f"<td>{_fmt(m.get('peak_joint_speed'))}</td><td>{_fmt(m.get('min_sigma'))}</td>"
             f"<td>{_fmt(m.get('peak_damping'))}</td>{finals}"
-            f"<td>{_fmt((m.get('controller_us') or {}).get('median'))}</td></tr>")
-    return ("<table class='levels'><thead><tr><th>run</th><th>peak ‖q̇‖ [rad/s]</th>"
-            f"<th>min σ</th><th>peak λ</th>{head}<th>tick [µs]</th></tr></thead>"
-            f"<tbody>{''.join(body)}</tbody></table>")
+            f"<td>{_fmt((m.get('controller_us') or {}).get('median'))}</td></tr>"
+        )
+    return (
+        "<table class='levels'><thead><tr><th>run</th><th>peak ‖q̇‖ [rad/s]</th>"
+        f"<th>min σ</th><th>peak λ</th>{head}<th>tick [µs]</th></tr></thead>"
+        f"<tbody>{''.join(body)}</tbody></table>"
+    )
 
 
 def _settings_block(settings: Mapping[str, Any]) -> str:
@@ -133,21 +149,27 @@ def _settings_block(settings: Mapping[str, Any]) -> str:
 
 def _run_html(run: RunSection, *, open_: bool) -> str:
     m = run.metrics
-    sub = (f"robot <b>{_fmt(m.get('robot'))}</b> · method <b>{_fmt(m.get('method'))}</b> · "
-           f"inverse <b>{_fmt(m.get('inverse'))}</b> · plant <b>{_fmt(m.get('plant'))}</b> · "
-           f"{_fmt(m.get('simulated_time'))} s at dt = {_fmt(m.get('dt'))} s "
-           f"({_fmt(m.get('ticks'))} ticks)")
+    sub = (
+        f"robot <b>{_fmt(m.get('robot'))}</b> · method <b>{_fmt(m.get('method'))}</b> · "
+        f"inverse <b>{_fmt(m.get('inverse'))}</b> · plant <b>{_fmt(m.get('plant'))}</b> · "
+        f"{_fmt(m.get('simulated_time'))} s at dt = {_fmt(m.get('dt'))} s "
+        f"({_fmt(m.get('ticks'))} ticks)"
+    )
     partial = ""
     if m.get("partial"):
-        partial = (f"<div class='banner'>Partial run: {html.escape(str(m.get('stop_reason')))}"
-                   " – the results cover only the simulated time shown.</div>")
+        partial = (
+            f"<div class='banner'>Partial run: {html.escape(str(m.get('stop_reason')))}"
+            " – the results cover only the simulated time shown.</div>"
+        )
     figs = "".join(_img(name, data) for name, data in run.figures.items())
     settings = _settings_block(run.settings) if run.settings else ""
-    return (f"<details class='run' {'open' if open_ else ''}><summary>{html.escape(run.title)}"
-            f"</summary><p class='sub'>{sub}</p>{partial}{_cards(m)}{level_table(m)}"
-            f"<div class='figs'>{figs}</div>"
-            + (f"<h3>Scenario settings</h3>{settings}" if settings else "")
-            + "</details>")
+    return (
+        f"<details class='run' {'open' if open_ else ''}><summary>{html.escape(run.title)}"
+        f"</summary><p class='sub'>{sub}</p>{partial}{_cards(m)}{level_table(m)}"
+        f"<div class='figs'>{figs}</div>"
+        + (f"<h3>Scenario settings</h3>{settings}" if settings else "")
+        + "</details>"
+    )
 
 
 _CSS = """
@@ -159,7 +181,8 @@ header { background:#fff; border-bottom:1px solid var(--line); padding:18px 32px
 header h1 { margin:0; font-size:22px; }
 header .sub, p.sub { color:var(--muted); margin:4px 0 0; }
 main { max-width:1180px; margin:0 auto; padding:16px 32px 48px; }
-section { background:#fff; border:1px solid var(--line); border-radius:8px; padding:16px 20px; overflow-x:auto;
+section { background:#fff; border:1px solid var(--line); border-radius:8px;
+          padding:16px 20px; overflow-x:auto;
           margin:16px 0; }
 h2 { font-size:17px; margin:0 0 10px; } h3 { font-size:14px; margin:16px 0 6px; }
 .banner { background:#fdecec; color:#8a1020; border:1px solid #f3b9bf; border-radius:6px;
@@ -170,7 +193,8 @@ h2 { font-size:17px; margin:0 0 10px; } h3 { font-size:14px; margin:16px 0 6px; 
 .card .v { font-size:20px; font-weight:600; font-variant-numeric:tabular-nums; }
 .card .s { color:var(--muted); font-size:12px; }
 table.levels { border-collapse:collapse; width:100%; font-variant-numeric:tabular-nums; }
-table.levels th, table.levels td { padding:5px 10px; white-space:nowrap; border-bottom:1px solid var(--line);
+table.levels th, table.levels td { padding:5px 10px; white-space:nowrap;
+                                   border-bottom:1px solid var(--line);
                                    text-align:right; }
 table.levels th:nth-child(-n+2), table.levels td:nth-child(-n+2) { text-align:left; }
 table.levels td.name { font-weight:600; }
@@ -185,7 +209,8 @@ pre.settings { background:#f3f5f8; border-radius:6px; padding:10px; overflow:aut
 #replay-pane { position:relative; width:100%; height:480px; border:1px solid var(--line);
                border-radius:6px; overflow:hidden; background:#fff; }
 .controls { display:flex; align-items:center; gap:12px; margin-top:8px; flex-wrap:wrap; }
-.controls button { font:inherit; padding:4px 14px; border-radius:6px; border:1px solid var(--accent);
+.controls button { font:inherit; padding:4px 14px; border-radius:6px;
+                   border:1px solid var(--accent);
                    background:var(--accent); color:#fff; cursor:pointer; min-width:80px; }
 .controls input[type=range] { flex:1 1 300px; }
 .controls .time { font-variant-numeric:tabular-nums; min-width:120px; color:var(--muted); }
@@ -298,19 +323,24 @@ def render_report(
         intro: a short paragraph (plain text) under the heading.
     """
     stamp = _dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
-    parts = [f"<header><h1>{html.escape(title)}</h1><p class='sub'>{html.escape(subtitle)}</p>"
-             "</header><main>"]
+    parts = [
+        f"<header><h1>{html.escape(title)}</h1><p class='sub'>{html.escape(subtitle)}</p>"
+        "</header><main>"
+    ]
     if intro:
         parts.append(f"<section><p>{html.escape(intro)}</p></section>")
     if comparison:
         figs = "".join(_img(n, d) for n, d in (comparison_figures or {}).items())
-        parts.append(f"<section><h2>Comparison</h2>{comparison_table(comparison)}"
-                     f"<div class='figs'>{figs}</div></section>")
+        parts.append(
+            f"<section><h2>Comparison</h2>{comparison_table(comparison)}"
+            f"<div class='figs'>{figs}</div></section>"
+        )
     if scenes:
         options = ""
         if len(scenes) > 1:
-            opts = "".join(f"<option value='{i}'>{html.escape(s.label)}</option>"
-                           for i, s in enumerate(scenes))
+            opts = "".join(
+                f"<option value='{i}'>{html.escape(s.label)}</option>" for i, s in enumerate(scenes)
+            )
             options = f"<label>run <select id='replay-run'>{opts}</select></label>"
         geometry = scenes[0].geometry
         parts.append(
@@ -324,18 +354,25 @@ def render_report(
             "<label>speed <select id='replay-speed'><option value='0.25'>0.25×</option>"
             "<option value='0.5'>0.5×</option><option value='1' selected>1×</option>"
             f"<option value='2'>2×</option><option value='4'>4×</option></select></label>"
-            f"{options}</div></section>")
+            f"{options}</div></section>"
+        )
     for i, run in enumerate(runs):
         parts.append(f"<section>{_run_html(run, open_=i == 0 or len(runs) == 1)}</section>")
-    parts.append(f"</main><footer>Generated by taskprio {html.escape(version)} on {stamp}. "
-                 "This file is self-contained and works offline.</footer>")
+    parts.append(
+        f"</main><footer>Generated by taskprio {html.escape(version)} on {stamp}. "
+        "This file is self-contained and works offline.</footer>"
+    )
     body = "".join(parts)
     scripts = ""
     if scenes:
-        scripts = (f"<script>{meshcat_viewer_js()}</script>"
-                   f"<script type='application/json' id='replay-data'>{scene_payload(list(scenes))}"
-                   f"</script><script>{_JS}</script>")
-    return ("<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
-            "<meta name='viewport' content='width=device-width, initial-scale=1'>"
-            f"<title>{html.escape(title)} – taskprio report</title><style>{_CSS}</style></head>"
-            f"<body>{body}{scripts}</body></html>")
+        scripts = (
+            f"<script>{meshcat_viewer_js()}</script>"
+            f"<script type='application/json' id='replay-data'>{scene_payload(list(scenes))}"
+            f"</script><script>{_JS}</script>"
+        )
+    return (
+        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+        "<meta name='viewport' content='width=device-width, initial-scale=1'>"
+        f"<title>{html.escape(title)} – taskprio report</title><style>{_CSS}</style></head>"
+        f"<body>{body}{scripts}</body></html>"
+    )

@@ -133,16 +133,20 @@ def compute_metrics(
     levels = []
     for k, name in enumerate(traj.level_names):
         err = traj.level_error[:, k]
-        levels.append({
-            "name": name,
-            "rms_error": _nan_reduce(err, "rms"),
-            "max_error": _nan_reduce(err, "max"),
-            "final_error": _nan_reduce(err, "last"),
-            "min_sigma": _nan_reduce(traj.sigma_min[:, k], "min") if traj.sigma_min.ndim == 2
-            else None,
-            "peak_damping": _nan_reduce(traj.damping[:, k], "max") if traj.damping.ndim == 2
-            else None,
-        })
+        levels.append(
+            {
+                "name": name,
+                "rms_error": _nan_reduce(err, "rms"),
+                "max_error": _nan_reduce(err, "max"),
+                "final_error": _nan_reduce(err, "last"),
+                "min_sigma": _nan_reduce(traj.sigma_min[:, k], "min")
+                if traj.sigma_min.ndim == 2
+                else None,
+                "peak_damping": _nan_reduce(traj.damping[:, k], "max")
+                if traj.damping.ndim == 2
+                else None,
+            }
+        )
     speed = np.linalg.norm(traj.v, axis=1) if n and traj.v.size else np.zeros(0)
     command_kind = str(meta.get("command_kind", "velocity"))
     dynamic = command_kind != "velocity" or bool(np.any(traj.tau != 0.0))
@@ -203,4 +207,6 @@ def validate_metrics(obj: Mapping[str, Any]) -> None:
         if tuple(lv) != LEVEL_KEYS:
             raise ValueError(f"levels[{i}] keys {tuple(lv)}, expected {LEVEL_KEYS}")
     if tuple(obj["controller_us"]) != TIMING_KEYS:
-        raise ValueError(f"controller_us keys {tuple(obj['controller_us'])}, expected {TIMING_KEYS}")
+        raise ValueError(
+            f"controller_us keys {tuple(obj['controller_us'])}, expected {TIMING_KEYS}"
+        )

@@ -142,7 +142,7 @@ def _mesh_geometry(path: str) -> Any:
     """A mesh file as a meshcat geometry of the current type ``_meshfile_geometry``."""
     import meshcat.geometry as g
 
-    class MeshFile(g.MeshGeometry):  # type: ignore[misc]
+    class MeshFile(g.MeshGeometry):
         def lower(self, object_data: Any) -> dict[str, Any]:
             out: dict[str, Any] = super().lower(object_data)
             out["type"] = "_meshfile_geometry"
@@ -173,8 +173,12 @@ def _visual_model(robot: Any) -> pin.GeometryModel | None:
     if urdf is None:
         return None
     try:
-        return pin.buildGeomFromUrdf(robot.model, str(urdf), pin.VISUAL,
-                                     package_dirs=list(getattr(robot, "package_dirs", [])))
+        return pin.buildGeomFromUrdf(
+            robot.model,
+            str(urdf),
+            pin.VISUAL,
+            package_dirs=list(getattr(robot, "package_dirs", [])),
+        )
     except (RuntimeError, ValueError, OSError):
         return None
 
@@ -194,8 +198,9 @@ def _add_meshes(vis: Any, geom_model: pin.GeometryModel) -> list[tuple[str, int,
     for i, obj in enumerate(geom_model.geometryObjects):
         mp = str(obj.meshPath)
         name = f"robot/{i:03d}_{obj.name}".replace(" ", "_")
-        color = _hex_color(np.asarray(obj.meshColor)) if obj.overrideMaterial or not mp else \
-            0xE6E6E6
+        color = (
+            _hex_color(np.asarray(obj.meshColor)) if obj.overrideMaterial or not mp else 0xE6E6E6
+        )
         material = g.MeshPhongMaterial(color=color, reflectivity=0.4)
         scale = np.asarray(obj.meshScale, dtype=float)
         shape = obj.geometry
@@ -240,8 +245,9 @@ def _cylinder_between(length: float, radius: float, direction: Array) -> tuple[A
 
 def _reach(model: pin.Model) -> float:
     total = sum(float(np.linalg.norm(p.translation)) for p in model.jointPlacements)
-    total += max((float(np.linalg.norm(f.placement.translation)) for f in model.frames),
-                 default=0.0)
+    total += max(
+        (float(np.linalg.norm(f.placement.translation)) for f in model.frames), default=0.0
+    )
     return max(total, 0.1)
 
 
@@ -275,8 +281,9 @@ def _add_primitives(vis: Any, model: pin.Model) -> list[tuple[str, int]]:
             cyl, pose = _cylinder_between(length, radius if j > 0 else 1.3 * radius, off)
             vis[f"{body}/link{k}"].set_object(cyl, link_mat)
             vis[f"{body}/link{k}"].set_transform(pose)
-    vis["robot/base"].set_object(g.Box([6 * radius, 6 * radius, 1.2 * radius]),
-                                 g.MeshPhongMaterial(color=0x555555))
+    vis["robot/base"].set_object(
+        g.Box([6 * radius, 6 * radius, 1.2 * radius]), g.MeshPhongMaterial(color=0x555555)
+    )
     vis["robot/base"].set_transform(_translation([0.0, 0.0, -0.6 * radius]))
     return bodies
 
@@ -323,7 +330,7 @@ def build_scene(robot: Any, traj: Trajectory, *, label: str = "") -> ReplayScene
     from meshcat.animation import Animation
 
     window = _RecordingWindow()
-    vis = meshcat.Visualizer(window=window)  # type: ignore[arg-type]
+    vis = meshcat.Visualizer(window=window)
     model: pin.Model = robot.model
     data = model.createData()
     notes: list[str] = []
@@ -339,19 +346,18 @@ def build_scene(robot: Any, traj: Trajectory, *, label: str = "") -> ReplayScene
         geometry = "meshes"
     gdata = geom_model.createData() if meshes is not None and geom_model is not None else None
 
-    for key_set, name, color, dashed in ((DESIRED_PATH_KEYS, "paths/desired", _DESIRED_COLOR,
-                                          True),
-                                         (ACTUAL_PATH_KEYS, "paths/actual", _ACTUAL_COLOR,
-                                          False)):
-        path = extras_path(traj.extras, key_set)
-        if path is not None:
-            _add_path(vis, name, path, color, dashed)
+    for key_set, name, color, dashed in (
+        (DESIRED_PATH_KEYS, "paths/desired", _DESIRED_COLOR, True),
+        (ACTUAL_PATH_KEYS, "paths/actual", _ACTUAL_COLOR, False),
+    ):
+        series = extras_path(traj.extras, key_set)
+        if series is not None:
+            _add_path(vis, name, series, color, dashed)
 
     n = len(traj)
     duration = float(traj.t[-1] - traj.t[0]) if n > 1 else 0.0
-    frames = min(REPLAY_MAX_FRAMES, max(1, int(math.floor(duration * REPLAY_FPS)) + 1))
-    fps = REPLAY_FPS if frames < REPLAY_MAX_FRAMES else max(1.0, (frames - 1) / max(duration,
-                                                                                   1e-9))
+    frames = min(REPLAY_MAX_FRAMES, max(1, math.floor(duration * REPLAY_FPS) + 1))
+    fps = REPLAY_FPS if frames < REPLAY_MAX_FRAMES else max(1.0, (frames - 1) / max(duration, 1e-9))
     times = traj.t[0] + np.arange(frames) / fps
     idx = np.clip(np.searchsorted(traj.t, times), 0, n - 1) if n else np.zeros(0, int)
     anim = Animation(default_framerate=fps)
@@ -395,8 +401,10 @@ def build_scene(robot: Any, traj: Trajectory, *, label: str = "") -> ReplayScene
     # The page sets the camera: three.js coordinates are y up, (x, y, z)_world -> (x, z, -y).
     target = centre
     position = centre + eye
-    camera = {"target": [float(target[0]), float(target[2]), float(-target[1])],
-              "position": [float(position[0]), float(position[2]), float(-position[1])]}
+    camera = {
+        "target": [float(target[0]), float(target[2]), float(-target[1])],
+        "position": [float(position[0]), float(position[2]), float(-position[1])],
+    }
     return ReplayScene(window.commands(), duration, geometry, label, notes, camera)
 
 

@@ -45,17 +45,30 @@ def _version() -> str:
 
 
 def _subtitle(m: Mapping[str, Any]) -> str:
-    return (f"{m.get('robot')} · {m.get('method')} · {m.get('inverse')} · plant "
-            f"{m.get('plant')} · {m.get('simulated_time') or 0:.3g} s")
+    return (
+        f"{m.get('robot')} · {m.get('method')} · {m.get('inverse')} · plant "
+        f"{m.get('plant')} · {m.get('simulated_time') or 0:.3g} s"
+    )
 
 
-def run_metrics(traj: Trajectory, robot: Robot, *, scenario: str, wall_time_s: float | None,
-                extra: Mapping[str, Any] | None = None,
-                duration: float | None = None) -> dict[str, Any]:
+def run_metrics(
+    traj: Trajectory,
+    robot: Robot,
+    *,
+    scenario: str,
+    wall_time_s: float | None,
+    extra: Mapping[str, Any] | None = None,
+    duration: float | None = None,
+) -> dict[str, Any]:
     """The metrics of a run, with the robot's torque limits."""
-    return compute_metrics(traj, scenario=scenario, duration=duration,
-                           torque_limits=robot.torque_limits, wall_time_s=wall_time_s,
-                           extra=extra)
+    return compute_metrics(
+        traj,
+        scenario=scenario,
+        duration=duration,
+        torque_limits=robot.torque_limits,
+        wall_time_s=wall_time_s,
+        extra=extra,
+    )
 
 
 def write_run(
@@ -70,24 +83,31 @@ def write_run(
 ) -> RunOutputs:
     """Write every output of one run into ``out_dir`` and return where they went."""
     out = RunOutput(out_dir)
+    # A robot that does not match the recorded configurations gets no stick figures or replay.
+    matches = len(traj) > 0 and traj.q.shape[1] == robot.nq
     try:
         traj.save(out.path("trajectory.npz"))
         write_json_atomic(out.path("metrics.json"), metrics)
-        figs = F.figures_for(traj, robot.model, torque_limits=robot.torque_limits)
+        figs = F.figures_for(
+            traj, robot.model if matches else None, torque_limits=robot.torque_limits
+        )
         pngs = {name: F.figure_png(fig) for name, fig in figs.items()}
         for name, data in pngs.items():
             out.path(name).write_bytes(data)
-        if gif and len(traj) > 1:
+        if gif and matches and len(traj) > 1:
             F.render_gif(traj, robot.model, out.path("animation.gif"))
             pngs["animation.gif"] = out.path("animation.gif").read_bytes()
-        scene = build_scene(robot, traj, label=str(metrics.get("scenario", "")))
+        scenes = (
+            [build_scene(robot, traj, label=str(metrics.get("scenario", "")))] if matches else []
+        )
         page = render_report(
             title=str(metrics.get("scenario") or "taskprio run"),
             subtitle=_subtitle(metrics),
             intro=description,
-            runs=[RunSection(str(metrics.get("scenario", "run")), metrics, pngs,
-                             dict(settings or {}))],
-            scenes=[scene],
+            runs=[
+                RunSection(str(metrics.get("scenario", "run")), metrics, pngs, dict(settings or {}))
+            ],
+            scenes=scenes,
             version=_version(),
         )
         out.path("report.html").write_text(page, encoding="utf-8")
@@ -128,8 +148,10 @@ def write_comparison(
         for label, traj, _robot, m in runs:
             traj.save(out.path(f"{_slug(label)}/trajectory.npz"))
             table.append((label, m))
-        write_json_atomic(out.path("metrics.json"), {
-            "schema": COMPARISON_SCHEMA, "runs": {label: m for label, m in table}})
+        write_json_atomic(
+            out.path("metrics.json"),
+            {"schema": COMPARISON_SCHEMA, "runs": {label: m for label, m in table}},
+        )
         by_label = {label: traj for label, traj, _, _ in runs}
         comp: dict[str, bytes] = {}
         for gi, (gtitle, labels, level) in enumerate(groups):
@@ -137,16 +159,47 @@ def write_comparison(
             if not sel:
                 continue
             name = sel[0][1].level_names[level] if level < len(sel[0][1].level_names) else ""
+
+            def speed(t: Trajectory) -> np.ndarray:
+                return np.linalg.norm(t.v, axis=1)
+
+            def error(t: Trajectory, k: int = level) -> np.ndarray:
+                return t.level_error[:, k]
+
+            def sigma(t: Trajectory, k: int = level) -> np.ndarray:
+                return t.sigma_min[:, k]
+
             for kind, fig in (
-                ("speed", F.comparison(sel, lambda t: np.linalg.norm(t.v, axis=1),
-                                       title=f"{gtitle}: joint speed",
-                                       ylabel=r"$\|\dot q\|$ [rad/s]", log=True)),
-                ("error", F.comparison(sel, lambda t, k=level: t.level_error[:, k],
-                                       title=f"{gtitle}: error of level {level + 1} ({name})",
-                                       ylabel=r"$\|e\|$ [m | rad]", log=True)),
-                ("sigma", F.comparison(sel, lambda t, k=level: t.sigma_min[:, k],
-                                       title=f"{gtitle}: σ_min of level {level + 1} ({name})",
-                                       ylabel=r"$\sigma_{min}(J_k N_{k-1})$", eps=eps)),
+                (
+                    "speed",
+                    F.comparison(
+                        sel,
+                        speed,
+                        title=f"{gtitle}: joint speed",
+                        ylabel=r"$\|\dot q\|$ [rad/s]",
+                        log=True,
+                    ),
+                ),
+                (
+                    "error",
+                    F.comparison(
+                        sel,
+                        error,
+                        title=f"{gtitle}: error of level {level + 1} ({name})",
+                        ylabel=r"$\|e\|$ [m | rad]",
+                        log=True,
+                    ),
+                ),
+                (
+                    "sigma",
+                    F.comparison(
+                        sel,
+                        sigma,
+                        title=f"{gtitle}: σ_min of level {level + 1} ({name})",
+                        ylabel=r"$\sigma_{min}(J_k N_{k-1})$",
+                        eps=eps,
+                    ),
+                ),
             ):
                 fname = f"fig_compare_{gi}_{kind}.png"
                 comp[fname] = F.figure_png(fig)
@@ -155,18 +208,31 @@ def write_comparison(
         scenes = []
         for label, traj, robot, m in runs:
             figs = F.figures_for(traj, robot.model, torque_limits=robot.torque_limits)
-            sections.append(RunSection(label, m, {n: F.figure_png(f) for n, f in figs.items()},
-                                       {}))
+            sections.append(RunSection(label, m, {n: F.figure_png(f) for n, f in figs.items()}, {}))
             scenes.append(build_scene(robot, traj, label=label))
-        page = render_report(title=title, subtitle=f"{len(runs)} runs", intro=intro,
-                             runs=sections, scenes=scenes, comparison=table,
-                             comparison_figures=comp, version=_version())
-        page = page.replace("<section><details class='run' open>",
-                            "<section><details class='run'>", 1) if len(runs) > 1 else page
+        page = render_report(
+            title=title,
+            subtitle=f"{len(runs)} runs",
+            intro=intro,
+            runs=sections,
+            scenes=scenes,
+            comparison=table,
+            comparison_figures=comp,
+            version=_version(),
+        )
+        page = (
+            page.replace("<section><details class='run' open>", "<section><details class='run'>", 1)
+            if len(runs) > 1
+            else page
+        )
         out.path("report.html").write_text(page, encoding="utf-8")
         files = out.commit()
     except BaseException:
         out.abort()
         raise
-    return RunOutputs(out.out_dir, out.out_dir / "report.html", files,
-                      {"schema": COMPARISON_SCHEMA, "runs": dict(table)})
+    return RunOutputs(
+        out.out_dir,
+        out.out_dir / "report.html",
+        files,
+        {"schema": COMPARISON_SCHEMA, "runs": dict(table)},
+    )

@@ -18,8 +18,9 @@ from taskprio.sim.trajectory import Trajectory
 _done = False
 
 
-def _result(out: tuple[Trajectory, dict[str, Any]], robot: Robot, settings: dict[str, Any],
-            **meta: Any) -> RunResult:
+def _result(
+    out: tuple[Trajectory, dict[str, Any]], robot: Robot, settings: dict[str, Any], /, **meta: Any
+) -> RunResult:
     traj, extra = out
     traj.meta.update({k: v for k, v in meta.items() if k not in traj.meta or k == "scenario"})
     traj.meta.setdefault("joint_names", robot.joint_names)
@@ -37,32 +38,51 @@ def _kinematic() -> None:
             return vd
         return {"damping": kc.DLS_DAMPING} if inverse == "dls" else {}
 
-    def planar(name: str, fn: Callable[..., tuple[Trajectory, dict[str, Any]]],
-               duration: float, dt: float) -> Callable[[RunOptions], RunResult]:
+    def planar(
+        name: str, fn: Callable[..., tuple[Trajectory, dict[str, Any]]], duration: float, dt: float
+    ) -> Callable[[RunOptions], RunResult]:
         def run(o: RunOptions) -> RunResult:
             method, inverse = o.method or "nakamura", o.inverse or "pinv"
             d, h = o.duration or duration, o.dt or dt
             out = fn(method, inverse, duration=d, dt=h)
-            return _result(out, models.load("planar3"),
-                           {"case": name, "method": method, "inverse": inverse,
-                            "inverse_params": params(inverse), "duration": d, "dt": h},
-                           scenario=name, robot="planar3", method=method, inverse=inverse,
-                           inverse_params=params(inverse), plant="kinematic")
+            return _result(
+                out,
+                models.load("planar3"),
+                {
+                    "case": name,
+                    "method": method,
+                    "inverse": inverse,
+                    "inverse_params": params(inverse),
+                    "duration": d,
+                    "dt": h,
+                },
+                scenario=name,
+                robot="planar3",
+                method=method,
+                inverse=inverse,
+                inverse_params=params(inverse),
+                plant="kinematic",
+            )
+
         return run
 
     register_case(
         "planar-singularity",
         "Planar 3-R arm: tip position > tip orientation through an algorithmic singularity "
         "(Nakamura 1987, Chiaverini 1997)",
-        "planar3", planar("planar-singularity", kc.planar_singularity, 20.0, 0.005),
+        "planar3",
+        planar("planar-singularity", kc.planar_singularity, 20.0, 0.005),
         options=("duration", "dt", "method", "inverse"),
-        choices={"method": ("nakamura", "chiaverini"), "inverse": kc.INVERSES})
+        choices={"method": ("nakamura", "chiaverini"), "inverse": kc.INVERSES},
+    )
     register_case(
         "planar-acceleration",
         "The planar singularity case at acceleration level (kinematic plant)",
-        "planar3", planar("planar-acceleration", kc.planar_acceleration, 20.0, 0.002),
+        "planar3",
+        planar("planar-acceleration", kc.planar_acceleration, 20.0, 0.002),
         options=("duration", "dt", "method", "inverse"),
-        choices={"method": ("nakamura", "chiaverini"), "inverse": kc.INVERSES})
+        choices={"method": ("nakamura", "chiaverini"), "inverse": kc.INVERSES},
+    )
 
     def arm(robot_name: str) -> Callable[[RunOptions], RunResult]:
         name = "arm7-singularity" if robot_name == "anthropomorphic7" else "panda-singularity"
@@ -71,20 +91,37 @@ def _kinematic() -> None:
             method, inverse = o.method or "nakamura", o.inverse or "pinv"
             d, h = o.duration or 10.0, o.dt or 0.005
             out = kc.arm7_singularity(robot_name, inverse, method=method, duration=d, dt=h)
-            return _result(out, models.load(robot_name),
-                           {"case": name, "robot": robot_name, "method": method,
-                            "inverse": inverse, "inverse_params": params(inverse),
-                            "duration": d, "dt": h},
-                           scenario=name, inverse_params=params(inverse), plant="kinematic")
+            return _result(
+                out,
+                models.load(robot_name),
+                {
+                    "case": name,
+                    "robot": robot_name,
+                    "method": method,
+                    "inverse": inverse,
+                    "inverse_params": params(inverse),
+                    "duration": d,
+                    "dt": h,
+                },
+                scenario=name,
+                inverse_params=params(inverse),
+                plant="kinematic",
+            )
+
         return run
 
-    for robot_name, label in (("anthropomorphic7", "7-DoF anthropomorphic arm"),
-                              ("panda", "Franka Panda")):
+    for robot_name, label in (
+        ("anthropomorphic7", "7-DoF anthropomorphic arm"),
+        ("panda", "Franka Panda"),
+    ):
         register_case(
             "arm7-singularity" if robot_name == "anthropomorphic7" else "panda-singularity",
             f"{label} stretched beyond its reach: joint limits > pose > elbow > posture",
-            robot_name, arm(robot_name), options=("duration", "dt", "method", "inverse"),
-            choices={"method": ("nakamura", "chiaverini"), "inverse": kc.INVERSES})
+            robot_name,
+            arm(robot_name),
+            options=("duration", "dt", "method", "inverse"),
+            choices={"method": ("nakamura", "chiaverini"), "inverse": kc.INVERSES},
+        )
 
 
 def _torque() -> None:
@@ -96,63 +133,96 @@ def _torque() -> None:
         d, h = o.duration or 8.0, o.dt or 1e-3
         robot = models.load("panda")
         out = tc.panda_figure_eight(d, plant=plant, dt=h, robot=robot)
-        return _result(out, robot, {"case": "panda-figure-eight", "plant": plant,
-                                    "duration": d, "dt": h},
-                       scenario="panda-figure-eight", robot="panda", method="osc",
-                       inverse="dynamically_consistent", plant=plant)
+        return _result(
+            out,
+            robot,
+            {"case": "panda-figure-eight", "plant": plant, "duration": d, "dt": h},
+            scenario="panda-figure-eight",
+            robot="panda",
+            method="osc",
+            inverse="dynamically_consistent",
+            plant=plant,
+        )
 
     register_case(
         "panda-figure-eight",
         "Franka Panda tracks a figure-eight with operational-space control, posture in the "
         "null space (torque level)",
-        "panda", figure_eight, options=("duration", "dt", "plant"),
-        choices={"plant": ("rigid_body", "mujoco")})
+        "panda",
+        figure_eight,
+        options=("duration", "dt", "plant"),
+        choices={"plant": ("rigid_body", "mujoco")},
+    )
 
     def nakamura(o: RunOptions) -> RunResult:
         law = o.method or "nakamura"
         d, h = o.duration or tc.NAKAMURA_DURATION, o.dt or 2e-3
         out = tc.nakamura_torque(d, law=law, dt=h)
-        return _result(out, models.load("planar3"), {"case": "nakamura-torque", "law": law,
-                                                     "duration": d, "dt": h},
-                       scenario="nakamura-torque", robot="planar3", method=law,
-                       inverse="pinv" if law in ("nakamura", "dynamically_consistent")
-                       else "variable_damping", plant="rigid_body")
+        return _result(
+            out,
+            models.load("planar3"),
+            {"case": "nakamura-torque", "law": law, "duration": d, "dt": h},
+            scenario="nakamura-torque",
+            robot="planar3",
+            method=law,
+            inverse="pinv" if law in ("nakamura", "dynamically_consistent") else "variable_damping",
+            plant="rigid_body",
+        )
 
     register_case(
         "nakamura-torque",
         "Nakamura (1987) planar case at torque level; --method picks the torque law",
-        "planar3", nakamura, options=("duration", "dt", "method"),
-        choices={"method": tc.LAWS})
+        "planar3",
+        nakamura,
+        options=("duration", "dt", "method"),
+        choices={"method": tc.LAWS},
+    )
 
 
 def _underwater() -> None:
+    import inspect
+
     from taskprio.underwater import scenarios as us
     from taskprio.underwater import vehicles
 
-    def case(name: str, fn: Callable[..., tuple[Trajectory, dict[str, Any]]],
-             robot: Callable[[], Robot]) -> Callable[[RunOptions], RunResult]:
+    # The replay needs the case's own snake: its number of links is the case's default.
+    snake_links = inspect.signature(us.snake_head_hold).parameters["n_links"].default
+
+    def case(
+        name: str, fn: Callable[..., tuple[Trajectory, dict[str, Any]]], robot: Callable[[], Robot]
+    ) -> Callable[[RunOptions], RunResult]:
         def run(o: RunOptions) -> RunResult:
             d = o.duration or 30.0
             out = fn(duration=d)
-            return _result(out, robot(), {"case": name, "duration": d}, scenario=name,
-                           plant="underwater")
+            return _result(
+                out, robot(), {"case": name, "duration": d}, scenario=name, plant="underwater"
+            )
+
         return run
 
-    register_case("underwater-vms", "BlueROV2 with a 4-DoF arm holds its end effector in a "
-                  "0.3 m/s cross current", "bluerov2_manipulator",
-                  case("underwater-vms", us.vms_inspection,
-                       lambda: vehicles.bluerov2_manipulator().robot),
-                  options=("duration",))
-    register_case("underwater-snake", "Eelume-like snake holds its head pose while its tail "
-                  "swings", "eelume_snake",
-                  case("underwater-snake", us.snake_head_hold,
-                       lambda: vehicles.eelume_snake().robot),
-                  options=("duration",))
-    register_case("underwater-dive", "BlueROV2 Heavy dives to 5 m and turns to 90 deg "
-                  "heading", "bluerov2_heavy",
-                  case("underwater-dive", us.vehicle_dive,
-                       lambda: vehicles.bluerov2_heavy().robot),
-                  options=("duration",))
+    register_case(
+        "underwater-vms",
+        "BlueROV2 with a 4-DoF arm holds its end effector in a 0.3 m/s cross current",
+        "bluerov2_manipulator",
+        case("underwater-vms", us.vms_inspection, lambda: vehicles.bluerov2_manipulator().robot),
+        options=("duration",),
+    )
+    register_case(
+        "underwater-snake",
+        "Eelume-like snake holds its head pose while its tail swings",
+        "eelume_snake",
+        case(
+            "underwater-snake", us.snake_head_hold, lambda: vehicles.eelume_snake(snake_links).robot
+        ),
+        options=("duration",),
+    )
+    register_case(
+        "underwater-dive",
+        "BlueROV2 Heavy dives to 5 m and turns to 90 deg heading",
+        "bluerov2_heavy",
+        case("underwater-dive", us.vehicle_dive, lambda: vehicles.bluerov2_heavy().robot),
+        options=("duration",),
+    )
 
 
 def register_all() -> None:

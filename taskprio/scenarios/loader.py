@@ -137,12 +137,15 @@ class Scenario:
                 continue
             if key not in self.options:
                 takes = ", ".join(f"--{o}" for o in sorted(self.options)) or "none"
-                raise TaskprioError(f"scenario {self.name!r} does not take --{key}; it takes: "
-                                    f"{takes}")
+                raise TaskprioError(
+                    f"scenario {self.name!r} does not take --{key}; it takes: {takes}"
+                )
             allowed = self.choices.get(key)
             if allowed is not None and value not in allowed:
-                raise TaskprioError(f"scenario {self.name!r}: --{key} {value!r} is not allowed; "
-                                    f"allowed values are: {', '.join(allowed)}")
+                raise TaskprioError(
+                    f"scenario {self.name!r}: --{key} {value!r} is not allowed; "
+                    f"allowed values are: {', '.join(allowed)}"
+                )
         for key in ("duration", "dt"):
             value = getattr(opts, key)
             if value is not None and not (math.isfinite(value) and value > 0):
@@ -205,9 +208,9 @@ def _line_locator(text: str) -> Callable[[str], int | None]:
             current = path
             lines.setdefault(current, n)
             continue
-        k = key_re.match(raw)
-        if k:
-            lines.setdefault(f"{current}.{k.group(1)}" if current else k.group(1), n)
+        key = key_re.match(raw)
+        if key:
+            lines.setdefault(f"{current}.{key.group(1)}" if current else key.group(1), n)
 
     def locate(path: str) -> int | None:
         p = path
@@ -235,8 +238,11 @@ def read_scenario(path: str | Path) -> ScenarioSpec:
     except OSError as e:
         raise ScenarioError("", f"cannot read the scenario file: {e.strerror}", file=name) from e
     if size > MAX_FILE_BYTES:
-        raise ScenarioError("", f"file is {size} bytes; scenario files are limited to "
-                                f"{MAX_FILE_BYTES} bytes", file=name)
+        raise ScenarioError(
+            "",
+            f"file is {size} bytes; scenario files are limited to {MAX_FILE_BYTES} bytes",
+            file=name,
+        )
     try:
         text = p.read_bytes().decode("utf-8")
     except UnicodeDecodeError as e:
@@ -246,15 +252,17 @@ def read_scenario(path: str | Path) -> ScenarioSpec:
     return parse_scenario(text, file=name, base_dir=p.resolve().parent)
 
 
-def parse_scenario(text: str, *, file: str = "<scenario>",
-                   base_dir: Path | None = None) -> ScenarioSpec:
+def parse_scenario(
+    text: str, *, file: str = "<scenario>", base_dir: Path | None = None
+) -> ScenarioSpec:
     """Parse and validate scenario TOML text; ``base_dir`` anchors a relative URDF path."""
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         m = re.search(r"line (\d+)", str(e))
-        raise ScenarioError("", f"not valid TOML: {e}", file=file,
-                            line=int(m.group(1)) if m else None) from e
+        raise ScenarioError(
+            "", f"not valid TOML: {e}", file=file, line=int(m.group(1)) if m else None
+        ) from e
     except RecursionError as e:
         raise ScenarioError("", "nesting too deep", file=file) from e
     locate = _line_locator(text)
@@ -264,8 +272,9 @@ def parse_scenario(text: str, *, file: str = "<scenario>",
     return replace(spec, raw={**spec.raw, "_locate": locate})
 
 
-def _resolve_urdf(given: str, base_dir: Path | None, file: str,
-                  locate: Callable[[str], int | None]) -> Path:
+def _resolve_urdf(
+    given: str, base_dir: Path | None, file: str, locate: Callable[[str], int | None]
+) -> Path:
     """A URDF path: absolute as given, or relative to the scenario file, never escaping it."""
     line = locate("robot.urdf")
     raw = Path(given)
@@ -275,9 +284,13 @@ def _resolve_urdf(given: str, base_dir: Path | None, file: str,
         base = (base_dir or Path.cwd()).resolve()
         target = (base / raw).resolve()
         if not target.is_relative_to(base):
-            raise ScenarioError("robot.urdf", f"{given!r} leaves the scenario's folder; give a "
-                                              "path inside it or an absolute path",
-                                file=file, line=line)
+            raise ScenarioError(
+                "robot.urdf",
+                f"{given!r} leaves the scenario's folder; give a "
+                "path inside it or an absolute path",
+                file=file,
+                line=line,
+            )
     if target.suffix.lower() != ".urdf":
         raise ScenarioError("robot.urdf", f"{given!r} is not a .urdf file", file=file, line=line)
     if not target.is_file():
@@ -287,8 +300,9 @@ def _resolve_urdf(given: str, base_dir: Path | None, file: str,
 
 def _error(spec: ScenarioSpec, path: str, problem: str) -> ScenarioError:
     locate = spec.raw.get("_locate")
-    return ScenarioError(path, problem, file=spec.source,
-                         line=locate(path) if callable(locate) else None)
+    return ScenarioError(
+        path, problem, file=spec.source, line=locate(path) if callable(locate) else None
+    )
 
 
 def load_robot(spec: ScenarioSpec) -> Robot:
@@ -299,15 +313,20 @@ def load_robot(spec: ScenarioSpec) -> Robot:
         try:
             robot = models.load(spec.robot["name"])
         except UnknownNameError as e:
-            raise _error(spec, "robot.name", f"{e.name!r} is not a known robot; robots are: "
-                                             f"{', '.join(e.valid)}") from e
+            raise _error(
+                spec,
+                "robot.name",
+                f"{e.name!r} is not a known robot; robots are: {', '.join(e.valid)}",
+            ) from e
         if "floating_base" in spec.robot and spec.robot["floating_base"] != robot.floating_base:
             raise _error(spec, "robot.floating_base", "can only be set for a URDF robot")
         return robot
     try:
-        return Robot.from_urdf(spec.robot["urdf"],
-                               floating_base=bool(spec.robot.get("floating_base", False)),
-                               package_dirs=[str(Path(spec.robot["urdf"]).parent)])
+        return Robot.from_urdf(
+            spec.robot["urdf"],
+            floating_base=bool(spec.robot.get("floating_base", False)),
+            package_dirs=[str(Path(spec.robot["urdf"]).parent)],
+        )
     except TaskprioError as e:
         raise _error(spec, "robot.urdf", str(e)) from e
 
@@ -327,8 +346,7 @@ def check_against_robot(spec: ScenarioSpec, robot: Robot) -> None:
     """Check frames, joints and vector sizes of a scenario against its robot."""
     if spec.q0 is not None:
         if len(spec.q0) != robot.nq:
-            raise _error(spec, "robot.q0", f"must have nq = {robot.nq} entries, got "
-                                           f"{len(spec.q0)}")
+            raise _error(spec, "robot.q0", f"must have nq = {robot.nq} entries, got {len(spec.q0)}")
         try:
             robot.check_configuration(spec.q0)
         except TaskprioError as e:
@@ -339,26 +357,39 @@ def check_against_robot(spec: ScenarioSpec, robot: Robot) -> None:
             frame = task.settings.get("frame")
             if frame is not None and frame not in frames:
                 shown = ", ".join(sorted(frames)[:40])
-                raise _error(spec, f"{task.path}.frame", f"frame {frame!r} is not in robot "
-                                                         f"{robot.name!r}; frames are: {shown}")
+                raise _error(
+                    spec,
+                    f"{task.path}.frame",
+                    f"frame {frame!r} is not in robot {robot.name!r}; frames are: {shown}",
+                )
             joint = task.settings.get("joint")
             if joint is not None and joint not in robot.joint_names:
-                raise _error(spec, f"{task.path}.joint", f"joint {joint!r} is not in robot "
-                                                         f"{robot.name!r}; joints are: "
-                                                         f"{', '.join(robot.joint_names)}")
+                raise _error(
+                    spec,
+                    f"{task.path}.joint",
+                    f"joint {joint!r} is not in robot "
+                    f"{robot.name!r}; joints are: "
+                    f"{', '.join(robot.joint_names)}",
+                )
             target = task.settings.get("target")
-            if task.type == "posture" and target is not None and len(target) not in (
-                    robot.nq, robot.nq - (7 if robot.floating_base else 0)):
+            if (
+                task.type == "posture"
+                and target is not None
+                and len(target) not in (robot.nq, robot.nq - (7 if robot.floating_base else 0))
+            ):
                 raise _error(spec, f"{task.path}.target", f"must have nq = {robot.nq} entries")
-            if task.type == "criterion" and task.settings.get("criterion") == "manipulability" \
-                    and "frame" not in task.settings:
-                raise _error(spec, f"{task.path}.frame", "the manipulability criterion needs a "
-                                                         "frame")
+            if (
+                task.type == "criterion"
+                and task.settings.get("criterion") == "manipulability"
+                and "frame" not in task.settings
+            ):
+                raise _error(
+                    spec, f"{task.path}.frame", "the manipulability criterion needs a frame"
+                )
 
 
 # ----------------------------------------------------------------------------- building
-def _reference(traj: TrajectorySpec, start: Array) -> Callable[[float], tuple[Array, Array,
-                                                                               Array]]:
+def _reference(traj: TrajectorySpec, start: Array) -> Callable[[float], tuple[Array, Array, Array]]:
     from taskprio import trajectories as tr
 
     p = traj.params
@@ -367,11 +398,13 @@ def _reference(traj: TrajectorySpec, start: Array) -> Callable[[float], tuple[Ar
     if traj.type == "linear":
         return tr.Linear(p.get("start", start), p["end"], p["duration"], p.get("t0", 0.0))
     if traj.type == "circle":
-        return tr.Circle(p.get("center", start), p["radius"], p["period"],
-                         p.get("normal", (0.0, 0.0, 1.0)))
+        return tr.Circle(
+            p.get("center", start), p["radius"], p["period"], p.get("normal", (0.0, 0.0, 1.0))
+        )
     if traj.type == "figure_eight":
-        return tr.FigureEight(p.get("center", start), p["size"], p["period"],
-                              p.get("normal", (1.0, 0.0, 0.0)))
+        return tr.FigureEight(
+            p.get("center", start), p["size"], p["period"], p.get("normal", (1.0, 0.0, 0.0))
+        )
     return tr.Waypoints(np.asarray(p["points"], dtype=float), p["times"])
 
 
@@ -393,8 +426,11 @@ def _build_task(t: TaskSpec, robot: Robot, q0: Array) -> Any:
         start = robot.frame_position(s["frame"])
         task: Any = T.PositionTask(t.name, s["frame"], s.get("target", start), **kw)
     elif t.type == "orientation":
-        rot = pin.rpy.rpyToMatrix(*s["target_rpy"]) if "target_rpy" in s else \
-            robot.frame_rotation(s["frame"])
+        rot = (
+            pin.rpy.rpyToMatrix(*s["target_rpy"])
+            if "target_rpy" in s
+            else robot.frame_rotation(s["frame"])
+        )
         task = T.OrientationTask(t.name, s["frame"], rot, **kw)
     elif t.type == "pose":
         pose = robot.frame_transform(s["frame"])
@@ -407,8 +443,12 @@ def _build_task(t: TaskSpec, robot: Robot, q0: Array) -> Any:
     elif t.type == "posture":
         task = T.PostureTask(t.name, s.get("target", q0), **_gains(s))
     elif t.type == "joint":
-        task = T.JointTask(t.name, s["joint"], s.get("target", float(q0[robot.joint_q_index(
-            s["joint"])])), **_gains(s))
+        task = T.JointTask(
+            t.name,
+            s["joint"],
+            s.get("target", float(q0[robot.joint_q_index(s["joint"])])),
+            **_gains(s),
+        )
         start = np.array([task.target[0]])
     elif t.type == "com":
         start = np.array(robot.com)
@@ -425,8 +465,9 @@ def _build_task(t: TaskSpec, robot: Robot, q0: Array) -> Any:
         if t.type == "pose":
             rotation = np.array(task.target_rotation)
 
-            def pose_ref(time: float, ref: Any = ref, rotation: Array = rotation) -> tuple[
-                    Array, Array, Array]:
+            def pose_ref(
+                time: float, ref: Any = ref, rotation: Array = rotation
+            ) -> tuple[Array, Array, Array]:
                 x, xd, xdd = ref(time)
                 m = np.eye(4)
                 m[:3, :3], m[:3, 3] = rotation, x
@@ -447,15 +488,17 @@ def _inverse(controller: Mapping[str, Any], name: str) -> Any:
         return Damped(damping=controller["damping"])
     if name == "variable_damping":
         return VariableDamping(eps=controller["eps"], lambda_max=controller["lambda_max"])
-    return LowIsotropic(eps=controller["eps"], lambda_max=controller["lambda_max"],
-                        beta=controller["beta"])
+    return LowIsotropic(
+        eps=controller["eps"], lambda_max=controller["lambda_max"], beta=controller["beta"]
+    )
 
 
 class _Named:
     """A controller with the scenario's level names that records the tool path."""
 
-    def __init__(self, inner: Any, level_names: list[str], tool: tuple[str, Any] | None,
-                 robot: Robot) -> None:
+    def __init__(
+        self, inner: Any, level_names: list[str], tool: tuple[str, Any] | None, robot: Robot
+    ) -> None:
         self.inner = inner
         self.command_kind = inner.command_kind
         self.level_names = level_names
@@ -491,35 +534,63 @@ def run_spec(spec: ScenarioSpec, robot: Robot, opts: RunOptions | None = None) -
         if getattr(o, key) is not None:
             sim[key] = getattr(o, key)
     if ctrl["level"] == "velocity" and sim["plant"] != "kinematic":
-        raise _error(spec, "simulation.plant", f"plant {sim['plant']!r} needs an acceleration-"
-                                               "level controller (controller.level)")
+        raise _error(
+            spec,
+            "simulation.plant",
+            f"plant {sim['plant']!r} needs an acceleration-level controller (controller.level)",
+        )
     q0 = np.asarray(spec.q0, dtype=float) if spec.q0 is not None else robot.neutral()
     built = [[_build_task(t, robot, q0) for t in level.tasks] for level in spec.levels]
-    stack = Stack(built, method=ctrl["method"], inverse=_inverse(ctrl, ctrl["inverse"]),
-                  projector=ctrl["projector"])
+    stack = Stack(
+        built,
+        method=ctrl["method"],
+        inverse=_inverse(ctrl, ctrl["inverse"]),
+        projector=ctrl["projector"],
+    )
     inner: Any
     if ctrl["level"] == "velocity":
         inner = CLIK(robot, stack, velocity_limit=ctrl.get("velocity_limit"))
         plant: Any = KinematicPlant(robot)
     else:
         inner = AccelerationController(robot, stack)
-        plant = KinematicPlant(robot, input_kind="acceleration") if sim["plant"] == "kinematic" \
+        plant = (
+            KinematicPlant(robot, input_kind="acceleration")
+            if sim["plant"] == "kinematic"
             else make_plant(robot.copy(), sim["plant"])
+        )
     tool = None
     for level, specs in zip(built, spec.levels):
         for task, ts in zip(level, specs.tasks):
             if tool is None and ts.type in ("position", "pose"):
                 tool = (ts.settings["frame"], task)
     controller = _Named(inner, [lv.name for lv in spec.levels], tool, robot)
-    params = {"eps": ctrl["eps"], "lambda_max": ctrl["lambda_max"]} \
-        if ctrl["inverse"] in ("variable_damping", "low_isotropic") else {}
+    params = (
+        {"eps": ctrl["eps"], "lambda_max": ctrl["lambda_max"]}
+        if ctrl["inverse"] in ("variable_damping", "low_isotropic")
+        else {}
+    )
     if ctrl["inverse"] == "dls":
         params = {"damping": ctrl["damping"]}
-    meta = {"scenario": spec.name, "robot": robot.name, "method": ctrl["method"],
-            "inverse": ctrl["inverse"], "inverse_params": params, "plant": sim["plant"],
-            "joint_names": robot.joint_names, "seed": sim["seed"]}
-    traj = simulate(robot, controller, q0, dt=sim["dt"], duration=sim["duration"], plant=plant,
-                    progress=o.progress, meta=meta)
+    meta = {
+        "scenario": spec.name,
+        "robot": robot.name,
+        "method": ctrl["method"],
+        "inverse": ctrl["inverse"],
+        "inverse_params": params,
+        "plant": sim["plant"],
+        "joint_names": robot.joint_names,
+        "seed": sim["seed"],
+    }
+    traj = simulate(
+        robot,
+        controller,
+        q0,
+        dt=sim["dt"],
+        duration=sim["duration"],
+        plant=plant,
+        progress=o.progress,
+        meta=meta,
+    )
     settings = {k: v for k, v in spec.raw.items() if not k.startswith("_")}
     settings["effective"] = {"controller": ctrl, "simulation": sim}
     return RunResult(traj, robot, {}, settings)
@@ -534,9 +605,15 @@ def _file_scenario(path: Path) -> Scenario:
         return run_spec(s, robot, opts)
 
     robot = spec.robot.get("name") or Path(spec.robot["urdf"]).stem
-    return Scenario(spec.name, spec.description, robot, run,
-                    frozenset({"duration", "dt", "method", "inverse", "plant", "seed"}),
-                    {"method": METHODS, "inverse": INVERSES, "plant": PLANTS}, str(path))
+    return Scenario(
+        spec.name,
+        spec.description,
+        robot,
+        run,
+        frozenset({"duration", "dt", "method", "inverse", "plant", "seed"}),
+        {"method": METHODS, "inverse": INVERSES, "plant": PLANTS},
+        str(path),
+    )
 
 
 def builtin_files() -> list[Path]:
@@ -569,7 +646,7 @@ def find_scenario(name_or_file: str) -> Scenario:
     if name_or_file.endswith(".toml") or p.is_file():
         if not p.is_file():
             raise ScenarioError("", "file does not exist", file=name_or_file)
-        spec, _ = load_scenario(p)  # validate fully, robot included, before anything runs
+        load_scenario(p)  # validate fully, robot included, before anything runs
         return _file_scenario(p)
     scenarios = builtin_scenarios()
     if name_or_file not in scenarios:

@@ -26,6 +26,7 @@ Scenario files are data: nothing in them is evaluated, imported or executed.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -39,8 +40,16 @@ INVERSES = ("pinv", "dls", "variable_damping", "low_isotropic")
 PROJECTORS = ("exact", "damped")
 LEVELS = ("velocity", "acceleration")
 PLANTS = ("kinematic", "rigid_body", "mujoco")
-TASK_TYPES = ("position", "orientation", "pose", "posture", "joint", "com", "joint_limits",
-              "criterion")
+TASK_TYPES = (
+    "position",
+    "orientation",
+    "pose",
+    "posture",
+    "joint",
+    "com",
+    "joint_limits",
+    "criterion",
+)
 TRAJECTORY_TYPES = ("constant", "linear", "circle", "figure_eight", "waypoints")
 AXES = ("world", "local")
 CRITERIA = ("manipulability", "joint_limits")
@@ -156,22 +165,32 @@ def _join(prefix: str, key: str | int) -> str:
     return f"{prefix}.{key}" if prefix else key
 
 
-def _table(ctx: _Ctx, obj: Any, path: str, allowed: Sequence[str],
-           required: Sequence[str] = ()) -> dict[str, Any]:
+def _table(
+    ctx: _Ctx, obj: Any, path: str, allowed: Sequence[str], required: Sequence[str] = ()
+) -> dict[str, Any]:
     if not isinstance(obj, Mapping):
         raise ctx.error(path, f"must be a table, got {type(obj).__name__}")
     for k in obj:
         if k not in allowed:
-            raise ctx.error(_join(path, k), f"unknown field; fields of '{path or 'the file'}' "
-                                             f"are: {', '.join(allowed)}")
+            raise ctx.error(
+                _join(path, k),
+                f"unknown field; fields of '{path or 'the file'}' are: {', '.join(allowed)}",
+            )
     for k in required:
         if k not in obj:
             raise ctx.error(_join(path, k), "is required")
     return dict(obj)
 
 
-def _number(ctx: _Ctx, value: Any, path: str, *, positive: bool = False,
-            non_negative: bool = False, maximum: float | None = None) -> float:
+def _number(
+    ctx: _Ctx,
+    value: Any,
+    path: str,
+    *,
+    positive: bool = False,
+    non_negative: bool = False,
+    maximum: float | None = None,
+) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ctx.error(path, f"must be a number, got {type(value).__name__} {value!r}")
     v = float(value)
@@ -206,8 +225,7 @@ def _string(ctx: _Ctx, value: Any, path: str, choices: Sequence[str] | None = No
     if not isinstance(value, str):
         raise ctx.error(path, f"must be a string, got {type(value).__name__} {value!r}")
     if choices is not None and value not in choices:
-        raise ctx.error(path, f"{value!r} is not allowed; allowed values are: "
-                              f"{', '.join(choices)}")
+        raise ctx.error(path, f"{value!r} is not allowed; allowed values are: {', '.join(choices)}")
     if choices is None and (not value.strip() or len(value) > 200):
         raise ctx.error(path, "must be a non-empty string of at most 200 characters")
     return value
@@ -246,9 +264,27 @@ _TRAJ_FIELDS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 
 
 def _trajectory(ctx: _Ctx, obj: Any, path: str, dim: int) -> TrajectorySpec:
-    base = _table(ctx, obj, path, ("type", "value", "start", "end", "duration", "t0", "center",
-                                   "radius", "period", "normal", "size", "points", "times"),
-                  ("type",))
+    base = _table(
+        ctx,
+        obj,
+        path,
+        (
+            "type",
+            "value",
+            "start",
+            "end",
+            "duration",
+            "t0",
+            "center",
+            "radius",
+            "period",
+            "normal",
+            "size",
+            "points",
+            "times",
+        ),
+        ("type",),
+    )
     kind = _string(ctx, base["type"], f"{path}.type", TRAJECTORY_TYPES)
     required, optional = _TRAJ_FIELDS[kind]
     _table(ctx, base, path, ("type", *required, *optional), required)
@@ -272,9 +308,11 @@ def _trajectory(ctx: _Ctx, obj: Any, path: str, dim: int) -> TrajectorySpec:
     if kind == "waypoints":
         times = params["times"]
         if len(times) != len(params["points"]):
-            raise ctx.error(f"{path}.times", f"must have one time per point "
-                                             f"({len(params['points'])}), got {len(times)}")
-        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ctx.error(
+                f"{path}.times",
+                f"must have one time per point ({len(params['points'])}), got {len(times)}",
+            )
+        if any(b <= a for a, b in itertools.pairwise(times)):
             raise ctx.error(f"{path}.times", "must be strictly increasing")
     if kind in ("circle", "figure_eight") and dim != 3:
         raise ctx.error(f"{path}.type", f"{kind} needs a 3-D target (position, pose or com)")
@@ -350,17 +388,26 @@ def validate(doc: Mapping[str, Any], *, file: str = "", locate: Any = None) -> S
         ScenarioError: the first field that does not follow the schema.
     """
     ctx = _Ctx(file, locate)
-    top = _table(ctx, doc, "", ("scenario", "robot", "controller", "simulation", "levels"),
-                 ("scenario", "robot", "simulation", "levels"))
+    top = _table(
+        ctx,
+        doc,
+        "",
+        ("scenario", "robot", "controller", "simulation", "levels"),
+        ("scenario", "robot", "simulation", "levels"),
+    )
     sc = _table(ctx, top["scenario"], "scenario", ("name", "description"), ("name",))
     name = _string(ctx, sc["name"], "scenario.name")
-    description = _string(ctx, sc["description"], "scenario.description") \
-        if "description" in sc else ""
+    description = (
+        _string(ctx, sc["description"], "scenario.description") if "description" in sc else ""
+    )
 
     rb = _table(ctx, top["robot"], "robot", ("name", "urdf", "floating_base", "q0"))
     if ("name" in rb) == ("urdf" in rb):
-        raise ctx.error("robot", "give exactly one of 'name' (a built-in or example-robot-data "
-                                 "robot) and 'urdf' (a path relative to this file)")
+        raise ctx.error(
+            "robot",
+            "give exactly one of 'name' (a built-in or example-robot-data "
+            "robot) and 'urdf' (a path relative to this file)",
+        )
     robot: dict[str, Any] = {}
     if "name" in rb:
         robot["name"] = _string(ctx, rb["name"], "robot.name")
@@ -370,34 +417,49 @@ def validate(doc: Mapping[str, Any], *, file: str = "", locate: Any = None) -> S
         robot["floating_base"] = _bool(ctx, rb["floating_base"], "robot.floating_base")
     q0 = _vector(ctx, rb["q0"], "robot.q0") if "q0" in rb else None
 
-    ct = _table(ctx, top.get("controller", {}), "controller",
-                ("level", "method", "inverse", "projector", "eps", "lambda_max", "damping",
-                 "beta", "velocity_limit"))
+    ct = _table(
+        ctx,
+        top.get("controller", {}),
+        "controller",
+        (
+            "level",
+            "method",
+            "inverse",
+            "projector",
+            "eps",
+            "lambda_max",
+            "damping",
+            "beta",
+            "velocity_limit",
+        ),
+    )
     controller: dict[str, Any] = {
         "level": _string(ctx, ct.get("level", "velocity"), "controller.level", LEVELS),
         "method": _string(ctx, ct.get("method", "nakamura"), "controller.method", METHODS),
         "inverse": _string(ctx, ct.get("inverse", "pinv"), "controller.inverse", INVERSES),
-        "projector": _string(ctx, ct.get("projector", "exact"), "controller.projector",
-                             PROJECTORS),
+        "projector": _string(ctx, ct.get("projector", "exact"), "controller.projector", PROJECTORS),
         "eps": _number(ctx, ct.get("eps", DEFAULT_EPS), "controller.eps", positive=True),
-        "lambda_max": _number(ctx, ct.get("lambda_max", DEFAULT_LAMBDA_MAX),
-                              "controller.lambda_max", positive=True),
-        "damping": _number(ctx, ct.get("damping", DEFAULT_DAMPING), "controller.damping",
-                           non_negative=True),
-        "beta": _number(ctx, ct.get("beta", DEFAULT_BETA), "controller.beta",
-                        non_negative=True),
+        "lambda_max": _number(
+            ctx, ct.get("lambda_max", DEFAULT_LAMBDA_MAX), "controller.lambda_max", positive=True
+        ),
+        "damping": _number(
+            ctx, ct.get("damping", DEFAULT_DAMPING), "controller.damping", non_negative=True
+        ),
+        "beta": _number(ctx, ct.get("beta", DEFAULT_BETA), "controller.beta", non_negative=True),
     }
     if "velocity_limit" in ct:
-        controller["velocity_limit"] = _number(ctx, ct["velocity_limit"],
-                                               "controller.velocity_limit", positive=True)
+        controller["velocity_limit"] = _number(
+            ctx, ct["velocity_limit"], "controller.velocity_limit", positive=True
+        )
 
-    sm = _table(ctx, top["simulation"], "simulation", ("duration", "dt", "plant", "seed"),
-                ("duration",))
+    sm = _table(
+        ctx, top["simulation"], "simulation", ("duration", "dt", "plant", "seed"), ("duration",)
+    )
     simulation: dict[str, Any] = {
-        "duration": _number(ctx, sm["duration"], "simulation.duration", positive=True,
-                            maximum=MAX_DURATION),
-        "dt": _number(ctx, sm.get("dt", DEFAULT_DT), "simulation.dt", positive=True,
-                      maximum=1.0),
+        "duration": _number(
+            ctx, sm["duration"], "simulation.duration", positive=True, maximum=MAX_DURATION
+        ),
+        "dt": _number(ctx, sm.get("dt", DEFAULT_DT), "simulation.dt", positive=True, maximum=1.0),
         "plant": _string(ctx, sm.get("plant", "kinematic"), "simulation.plant", PLANTS),
         "seed": 0,
     }
@@ -409,9 +471,12 @@ def validate(doc: Mapping[str, Any], *, file: str = "", locate: Any = None) -> S
     if simulation["dt"] > simulation["duration"]:
         raise ctx.error("simulation.dt", "must not exceed simulation.duration")
     if controller["level"] == "velocity" and simulation["plant"] != "kinematic":
-        raise ctx.error("simulation.plant", f"{simulation['plant']!r} needs "
-                                            "controller.level = 'acceleration'; a velocity "
-                                            "command drives the 'kinematic' plant only")
+        raise ctx.error(
+            "simulation.plant",
+            f"{simulation['plant']!r} needs "
+            "controller.level = 'acceleration'; a velocity "
+            "command drives the 'kinematic' plant only",
+        )
 
     lv = top["levels"]
     if not isinstance(lv, list) or not lv:
@@ -424,14 +489,19 @@ def validate(doc: Mapping[str, Any], *, file: str = "", locate: Any = None) -> S
         tasks_raw = lt["tasks"]
         if not isinstance(tasks_raw, list) or not tasks_raw:
             raise ctx.error(f"{p}.tasks", "must be a non-empty array of [[levels.tasks]] tables")
-        tasks = [_task(ctx, t, f"{p}.tasks[{j}]", len(names) + j + 1)
-                 for j, t in enumerate(tasks_raw)]
+        tasks = [
+            _task(ctx, t, f"{p}.tasks[{j}]", len(names) + j + 1) for j, t in enumerate(tasks_raw)
+        ]
         for t in tasks:
             if t.name in names:
                 raise ctx.error(f"{t.path}.name", f"task name {t.name!r} is used twice")
             names.add(t.name)
-        lname = _string(ctx, lt["name"], f"{p}.name") if "name" in lt else \
-            "+".join(t.name for t in tasks)
+        lname = (
+            _string(ctx, lt["name"], f"{p}.name")
+            if "name" in lt
+            else "+".join(t.name for t in tasks)
+        )
         levels.append(LevelSpec(lname, tasks))
-    return ScenarioSpec(name, description, robot, q0, controller, simulation, levels,
-                        source=file, raw=dict(doc))
+    return ScenarioSpec(
+        name, description, robot, q0, controller, simulation, levels, source=file, raw=dict(doc)
+    )
