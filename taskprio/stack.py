@@ -15,9 +15,9 @@ residual.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -85,6 +85,33 @@ class StackAccelerationResult(AccelerationResult):
 
 
 _INACTIVE = LevelDiagnostics(math.inf, 0.0, 0, np.zeros(0))
+R = TypeVar("R")
+
+
+@dataclass(frozen=True)
+class Assembly:
+    """The stack's levels at one state, as the resolvers take them.
+
+    Attributes:
+        mats: (J_k, b_k) of the levels that have rows, highest priority first.
+        index: the stack index of each of those levels.
+        errors: every stack level's task errors (empty for a level without rows).
+        inverse: the inverse policy, or one per level of ``mats``.
+        count: the number of stack levels.
+    """
+
+    mats: list[tuple[Array, Array]]
+    index: list[int]
+    errors: list[Array]
+    inverse: InverseSpec | list[InverseSpec]
+    count: int
+
+    def expand(self, levels: Sequence[LevelDiagnostics]) -> tuple[LevelDiagnostics, ...]:
+        """Per-level diagnostics of ``mats`` spread over all stack levels (inactive: inf)."""
+        full = [_INACTIVE] * self.count
+        for k, d in zip(self.index, levels):
+            full[k] = d
+        return tuple(full)
 
 
 class Stack:
@@ -229,10 +256,20 @@ class Stack:
             task.update_reference(t)
 
     # ----------------------------------------------------------------- assembly
-    def _assemble(
-        self, robot: Robot, acceleration: bool
-    ) -> tuple[list[tuple[Array, Array]], list[int], list[Array]]:
-        """(J_k, b_k) of the non-empty levels, their stack indices, and every level's errors."""
+    def assemble(
+        self, robot: Robot, *, acceleration: bool, include: Collection[str] | None = None
+    ) -> Assembly:
+        """Evaluate the tasks at the robot's cached state and stack their rows per level.
+
+        Args:
+            robot: the updated robot.
+            acceleration: build acceleration targets (else velocity targets).
+            include: names of the tasks to take (default: all); a level left without rows
+                is skipped, as is an inactive set-based task.
+
+        Raises:
+            TaskprioError: the stack is empty, or the per-level inverses do not match it.
+        """
         if not self._levels:
             raise TaskprioError("the stack is empty: add at least one level")
         mats: list[tuple[Array, Array]] = []
@@ -240,18 +277,19 @@ class Stack:
         errors: list[Array] = []
         v = robot.v
         for k, level in enumerate(self._levels):
-            terms: list[TaskTerms] = [t.evaluate(robot) for t in level]
-            targets = [
-                t.acceleration_target(tt, v) if acceleration else t.velocity_target(tt)
-                for t, tt in zip(level, terms)
-            ]
-            e = np.concatenate([tt.error for tt in terms])
+            tasks = [t for t in level if include is None or t.name in include]
+            terms: list[TaskTerms] = [t.evaluate(robot) for t in tasks]
+            e = np.concatenate([tt.error for tt in terms]) if terms else np.zeros(0)
             errors.append(e)
             if e.size == 0:
                 continue
+            targets = [
+                t.acceleration_target(tt, v) if acceleration else t.velocity_target(tt)
+                for t, tt in zip(tasks, terms)
+            ]
             mats.append((np.vstack([tt.jacobian for tt in terms]), np.concatenate(targets)))
             index.append(k)
-        return mats, index, errors
+        return Assembly(mats, index, errors, self._level_inverse(index), len(self._levels))
 
     def _level_inverse(self, index: list[int]) -> InverseSpec | list[InverseSpec]:
         inv = self._inverse
@@ -263,31 +301,35 @@ class Stack:
             return [inv[k] for k in index]
         return inv
 
-    def _solve(
+    def resolve_with(
         self,
         robot: Robot,
+        solve: Callable[[Assembly], tuple[Array, R]],
+        *,
         acceleration: bool,
-        solve: Callable[[list[tuple[Array, Array]], list[int]], tuple[Array, Any]],
-        empty: Callable[[], tuple[Array, Any]],
-    ) -> tuple[Any, tuple[LevelDiagnostics, ...], list[Array]]:
-        """Assemble, solve and re-solve while set-based rows activate (at most once each).
+        include: Collection[str] | None = None,
+    ) -> tuple[R, Assembly]:
+        """Assemble and solve, re-solving while set-based rows activate (Moe et al. 2016).
 
-        ``solve(mats, index)`` returns (the joint velocity or acceleration the activation test
-        reads, the resolver's result); ``empty()`` does so for a stack with no active rows.
+        ``solve(assembly)`` returns (the joint velocity or acceleration that the activation
+        test reads, the solver's result); it is also called for an assembly without levels.
+        Each guarded joint can activate once per call, so there are at most that many
+        re-solves.
         """
-        limit_tasks = [t for t in self.tasks if isinstance(t, JointLimitTask)]
+        limit_tasks = [
+            t
+            for t in self.tasks
+            if isinstance(t, JointLimitTask) and (include is None or t.name in include)
+        ]
         for t in limit_tasks:
             t.set_active(np.zeros_like(t.active))
         guarded = sum(t.active.size for t in limit_tasks)
         for _ in range(guarded + 1):
-            mats, index, errors = self._assemble(robot, acceleration)
-            x, res = solve(mats, index) if mats else empty()
+            assembly = self.assemble(robot, acceleration=acceleration, include=include)
+            x, res = solve(assembly)
             if not self._activate(robot, limit_tasks, x, acceleration):
                 break
-        full = [_INACTIVE] * len(self._levels)
-        for k, d in zip(index, res.levels if mats else ()):
-            full[k] = d
-        return res, tuple(full), errors
+        return res, assembly
 
     @staticmethod
     def _activate(robot: Robot, tasks: list[JointLimitTask], x: Array, acceleration: bool) -> bool:
@@ -316,21 +358,20 @@ class Stack:
         r"""Joint velocity for the stack at the robot's cached state (velocity targets
         :math:`\dot x_d + K_p e`); ``weight`` (SPD) makes every inverse the weighted one."""
 
-        def solve(mats: list[tuple[Array, Array]], index: list[int]) -> tuple[Array, Any]:
+        def solve(asm: Assembly) -> tuple[Array, VelocityResult]:
+            if not asm.mats:
+                return np.zeros(robot.nv), VelocityResult(np.zeros(robot.nv), ())
             res = resolve_velocity(
-                mats,
+                asm.mats,
                 method=self._method,
-                inverse=self._level_inverse(index),
+                inverse=asm.inverse,
                 projector=self._projector,
                 weight=weight,
             )
             return res.qdot, res
 
-        def empty() -> tuple[Array, Any]:
-            return np.zeros(robot.nv), VelocityResult(np.zeros(robot.nv), ())
-
-        res, diags, errors = self._solve(robot, False, solve, empty)
-        return StackVelocityResult(res.qdot, diags, tuple(errors))
+        res, asm = self.resolve_with(robot, solve, acceleration=False)
+        return StackVelocityResult(res.qdot, asm.expand(res.levels), tuple(asm.errors))
 
     def acceleration(
         self, robot: Robot, *, weight: ArrayLike | None = None
@@ -338,21 +379,20 @@ class Stack:
         r"""Joint acceleration for the stack (targets :math:`\ddot x^* - \dot J v`);
         ``weight`` (e.g. ``robot.mass_matrix``) makes every inverse the weighted one."""
 
-        def solve(mats: list[tuple[Array, Array]], index: list[int]) -> tuple[Array, Any]:
+        def solve(asm: Assembly) -> tuple[Array, AccelerationResult]:
+            if not asm.mats:
+                return np.zeros(robot.nv), AccelerationResult(np.zeros(robot.nv), ())
             res = resolve_acceleration(
-                mats,
+                asm.mats,
                 method=self._method,
-                inverse=self._level_inverse(index),
+                inverse=asm.inverse,
                 projector=self._projector,
                 weight=weight,
             )
             return res.qddot, res
 
-        def empty() -> tuple[Array, Any]:
-            return np.zeros(robot.nv), AccelerationResult(np.zeros(robot.nv), ())
-
-        res, diags, errors = self._solve(robot, True, solve, empty)
-        return StackAccelerationResult(res.qddot, diags, tuple(errors))
+        res, asm = self.resolve_with(robot, solve, acceleration=True)
+        return StackAccelerationResult(res.qddot, asm.expand(res.levels), tuple(asm.errors))
 
     def torque(self, robot: Robot) -> StackTorqueResult:
         r"""Joint torques for the stack with the robot's cached M(q) and h(q, v).
@@ -374,12 +414,11 @@ class Stack:
             )
         M, h = robot.mass_matrix, robot.nonlinear_effects
 
-        def solve(mats: list[tuple[Array, Array]], index: list[int]) -> tuple[Array, Any]:
-            res = resolve_torque(mats, mass_matrix=M, bias=h, inverse=self._level_inverse(index))
+        def solve(asm: Assembly) -> tuple[Array, TorqueResult]:
+            if not asm.mats:
+                return np.zeros(robot.nv), TorqueResult(h.copy(), np.zeros(robot.nv), ())
+            res = resolve_torque(asm.mats, mass_matrix=M, bias=h, inverse=asm.inverse)
             return res.qddot, res
 
-        def empty() -> tuple[Array, Any]:
-            return np.zeros(robot.nv), TorqueResult(h.copy(), np.zeros(robot.nv), ())
-
-        res, diags, errors = self._solve(robot, True, solve, empty)
-        return StackTorqueResult(res.tau, res.qddot, diags, tuple(errors))
+        res, asm = self.resolve_with(robot, solve, acceleration=True)
+        return StackTorqueResult(res.tau, res.qddot, asm.expand(res.levels), tuple(asm.errors))

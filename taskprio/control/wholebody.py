@@ -106,8 +106,7 @@ from taskprio.hierarchy.velocity import LOST_DIRECTION_TOL
 from taskprio.inverses import InversePolicy, Pinv
 from taskprio.robot import Robot
 from taskprio.sim.base import CommandKind, ControlOutput
-from taskprio.stack import Stack
-from taskprio.tasks.joint import JointLimitTask
+from taskprio.stack import Assembly, Stack
 
 __all__ = [
     "FOOT_CONTACTS",
@@ -921,81 +920,36 @@ class WholeBodyController:
         self._ramps[name].add(float(start), duration, 1.0 if on else 0.0)
 
     # ------------------------------------------------------------------ solve
-    def _levels(self, active: set[str]) -> tuple[list[tuple[Array, Array]], list[int], list[Array]]:
-        robot, v = self.robot, self.robot.v
-        mats: list[tuple[Array, Array]] = []
-        index: list[int] = []
-        errors: list[Array] = []
-        for k, level in enumerate(self.stack.levels):
-            Js, targets, es = [], [], []
-            for task in level:
-                if task.name not in active:
-                    continue
-                terms = task.evaluate(robot)
-                if terms.dim == 0:
-                    continue
-                Js.append(terms.jacobian)
-                targets.append(task.acceleration_target(terms, v))
-                es.append(terms.error)
-            errors.append(np.concatenate(es) if es else np.zeros(0))
-            if Js:
-                mats.append((np.vstack(Js), np.concatenate(targets)))
-                index.append(k)
-        return mats, index, errors
-
-    def _solve_once(
+    def _solve(
         self, active: set[str], Js: Array, cs: Array
     ) -> tuple[WholeBodyResult, list[int], list[Array]]:
+        """Solve the active tasks on the support, set-based joint limits activated as the
+        Stack does (Moe et al. 2016)."""
         robot = self.robot
-        mats, index, errors = self._levels(active)
-        inv = self.inverse
-        if inv is not None and isinstance(inv, Sequence):
-            inv = [inv[k] for k in index]
         if self._factorization is None:
             self._factorization = factorize_support(
                 robot.mass_matrix, robot.nonlinear_effects, Js, cs
             )
-        res = resolve_wholebody(
-            mats,
-            mass_matrix=robot.mass_matrix,
-            bias=robot.nonlinear_effects,
-            support=Js,
-            support_acceleration=cs,
-            inverse=inv,
-            force_weights=self._force_weights if self.distribute_forces else None,
-            factorization=self._factorization,
-        )
-        return res, index, errors
+        factorization = self._factorization
 
-    def _solve(
-        self, active: set[str], Js: Array, cs: Array
-    ) -> tuple[WholeBodyResult, list[int], list[Array]]:
-        """Solve with set-based joint limits activated as the Stack does (Moe et al. 2016)."""
-        limits = [t for t in self.stack.tasks if isinstance(t, JointLimitTask) and t.name in active]
-        for t in limits:
-            t.set_active(np.zeros_like(t.active))
-        guarded = sum(t.active.size for t in limits)
-        robot, v = self.robot, self.robot.v
-        for _ in range(guarded + 1):
-            res, index, errors = self._solve_once(active, Js, cs)
-            grew = False
-            for t in limits:
-                cand = t.candidates(robot)
-                if not cand.any():
-                    continue
-                before = t.active
-                t.set_active(cand)
-                target = t.acceleration_target(t.evaluate(robot), v)
-                rows = np.flatnonzero(cand)
-                sign = t.outward(robot)[rows]
-                moving = sign * (res.qddot[t.guarded_v_indices[rows]] - target) > 1e-9
-                after = before.copy()
-                after[rows[moving]] = True
-                t.set_active(after)
-                grew = grew or bool(np.any(after & ~before))
-            if not grew:
-                break
-        return res, index, errors
+        def solve(asm: Assembly) -> tuple[Array, WholeBodyResult]:
+            inv = self.inverse
+            if inv is not None and isinstance(inv, Sequence):
+                inv = [inv[k] for k in asm.index]
+            res = resolve_wholebody(
+                asm.mats,
+                mass_matrix=robot.mass_matrix,
+                bias=robot.nonlinear_effects,
+                support=Js,
+                support_acceleration=cs,
+                inverse=inv,
+                force_weights=self._force_weights if self.distribute_forces else None,
+                factorization=factorization,
+            )
+            return res.qddot, res
+
+        res, asm = self.stack.resolve_with(robot, solve, acceleration=True, include=active)
+        return res, asm.index, asm.errors
 
     def solve(self, t: float) -> tuple[WholeBodyResult, list[int], list[Array]]:
         """Solve at the robot's current (updated) state for time t, activations blended.
