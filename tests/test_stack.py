@@ -211,3 +211,10 @@ def test_policy_per_level(panda):
     stack.inverse = ["pinv"]
     with pytest.raises(TaskprioError, match="inverse has 1 entries for 3 levels"):
         stack.velocity(panda)
+
+
+def test_acceleration_case_nakamura_pinv_diverges_and_says_when():
+    traj, met = cases.planar_acceleration("nakamura", "pinv", duration=20.0, dt=0.004)
+    assert traj.partial and "generalized speed exceeds" in traj.stop_reason
+    assert 0.0 < met["diverged_at"] < 20.0
+    assert np.all(np.isfinite(traj.q)) and np.all(np.isfinite(traj.command))

@@ -13,8 +13,9 @@ The trajectory has :math:`T = \mathrm{round}(\text{duration}/\Delta t) + 1` samp
 duration: the controller is also called at the final state, so the last row's errors are
 those of the final state (its command is recorded but not applied).
 
-**Stops.** A non-finite command or state, or an energy that changes by more than
-``max_energy_change`` from its initial value (dynamic plants), raises
+**Stops.** A non-finite command or state, a generalized speed above ``max_speed``, or an
+energy that changes by more than ``max_energy_change`` from its initial value (dynamic
+plants), raises
 :class:`~taskprio.errors.SimulationDiverged` carrying the time, the reason and the partial
 trajectory (``partial=True``, ``stop_reason="diverged: ..."``). Ctrl-C (``KeyboardInterrupt``)
 returns the partial trajectory with ``partial=True, stop_reason="interrupted"``.
@@ -38,7 +39,7 @@ from taskprio.sim.base import Controller, ControlOutput, Plant
 from taskprio.sim.plants import make_plant
 from taskprio.sim.trajectory import Trajectory
 
-__all__ = ["DEFAULT_MAX_ENERGY_CHANGE", "simulate"]
+__all__ = ["DEFAULT_MAX_ENERGY_CHANGE", "DEFAULT_MAX_SPEED", "simulate"]
 
 Array = NDArray[np.float64]
 
@@ -46,6 +47,10 @@ Array = NDArray[np.float64]
 #: any arm or humanoid exchanges with a controller in a scenario (tens to thousands of J),
 #: far below the 1e10+ J a numerically unstable integration reaches within a few steps.
 DEFAULT_MAX_ENERGY_CHANGE = 1e7
+
+#: Default bound [rad/s or m/s] on any generalized speed of the state: a kinematic plant has no
+#: energy to watch, and a state past this bound (1000 turns per second) only overflows later.
+DEFAULT_MAX_SPEED = 1e4
 
 
 class _Recorder:
@@ -123,6 +128,7 @@ def simulate(
     plant: Plant | str = "rigid_body",
     progress: Callable[[float, float], None] | None = None,
     max_energy_change: float = DEFAULT_MAX_ENERGY_CHANGE,
+    max_speed: float = DEFAULT_MAX_SPEED,
     meta: dict[str, Any] | None = None,
 ) -> Trajectory:
     r"""Run ``controller`` against ``plant`` from (q0, v0) for ``duration`` seconds.
@@ -138,6 +144,8 @@ def simulate(
         plant: a plant object, or ``"kinematic"``, ``"rigid_body"`` (default) or
             ``"mujoco"`` built with default options.
         progress: called as ``progress(t, duration)`` after every tick (for a progress bar).
+        max_speed: bound on :math:`\max_i |v_i|` of the state beyond which the run is
+            declared diverged.
         max_energy_change: bound [J] on :math:`|E(t) - E(0)|` beyond which the run is
             declared diverged (dynamic plants only).
         meta: extra entries for ``Trajectory.meta``.
@@ -153,6 +161,7 @@ def simulate(
     dt = positive(dt, "dt")
     duration = positive(duration, "duration", allow_zero=True)
     max_energy_change = positive(max_energy_change, "max_energy_change")
+    max_speed = positive(max_speed, "max_speed")
     q = robot.check_configuration(q0, "q0").copy()
     v = np.zeros(robot.nv) if v0 is None else as_vector(v0, "v0", size=robot.nv).copy()
     the_plant: Plant = make_plant(robot, plant) if isinstance(plant, str) else plant  # type: ignore[assignment]
@@ -215,6 +224,12 @@ def simulate(
             t_next = (i + 1) * dt
             if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
                 raise diverged(t_next, "non-finite state")
+            if np.max(np.abs(v), initial=0.0) > max_speed:
+                raise diverged(
+                    t_next,
+                    f"a generalized speed exceeds {max_speed:.3g} (max |v| = "
+                    f"{np.max(np.abs(v)):.3g})",
+                )
             if dynamic:
                 e = the_plant.energy()
                 if not math.isfinite(e) or abs(e - e0) > max_energy_change:
