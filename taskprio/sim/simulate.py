@@ -224,12 +224,6 @@ def simulate(
             t_next = (i + 1) * dt
             if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
                 raise diverged(t_next, "non-finite state")
-            if np.max(np.abs(v), initial=0.0) > max_speed:
-                raise diverged(
-                    t_next,
-                    f"a generalized speed exceeds {max_speed:.3g} (max |v| = "
-                    f"{np.max(np.abs(v)):.3g})",
-                )
             if dynamic:
                 e = the_plant.energy()
                 if not math.isfinite(e) or abs(e - e0) > max_energy_change:
@@ -238,6 +232,12 @@ def simulate(
                         f"energy changed from {e0:.6g} J to {e:.6g} J "
                         f"(bound {max_energy_change:.3g} J)",
                     )
+            if np.max(np.abs(v), initial=0.0) > max_speed:
+                raise diverged(
+                    t_next,
+                    f"a generalized speed exceeds {max_speed:.3g} (max |v| = "
+                    f"{np.max(np.abs(v)):.3g})",
+                )
             if progress is not None:
                 progress(t_next, steps * dt)
     except KeyboardInterrupt:
