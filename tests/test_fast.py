@@ -20,6 +20,7 @@ from taskprio.hierarchy.fast import (
     HAVE_NUMBA,
     resolve_acceleration_fast,
     resolve_velocity_fast,
+    resolve_velocity_stacked,
 )
 from taskprio.inverses import Damped, LowIsotropic, Pinv, VariableDamping
 
@@ -266,3 +267,29 @@ def test_errors_as_the_reference(backend: str) -> None:
 def test_unknown_backend() -> None:
     with pytest.raises(TaskprioError, match="backends are"):
         resolve_velocity_fast([(np.eye(2), np.zeros(2))], backend="gpu")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("stack", ["random", "floating_base", "lost_posture", "rank_deficient"])
+def test_stacked_entry_equals_reference(stack: str, backend: str) -> None:
+    levels = STACKS[stack](np.random.default_rng(21))
+    J = np.concatenate([lv[0] for lv in levels])
+    b = np.concatenate([lv[1] for lv in levels])
+    sizes = tuple(lv[0].shape[0] for lv in levels)
+    for method, projector in (("nakamura", "exact"), ("chiaverini", "damped")):
+        kw = {"method": method, "projector": projector}
+        _assert_same(
+            resolve_velocity(levels, **kw),
+            resolve_velocity_stacked(J, b, sizes, backend=backend, **kw),
+            EQUALITY_RTOL,
+            "qdot",
+        )
+
+
+def test_stacked_entry_rejects_mismatched_sizes() -> None:
+    with pytest.raises(TaskprioError, match="sizes"):
+        resolve_velocity_stacked(np.eye(3), np.zeros(3), (2,))
+    with pytest.raises(TaskprioError, match="sizes"):
+        resolve_velocity_stacked(np.eye(3), np.zeros(3), (3, 0))
+    with pytest.raises(TaskprioError, match="NaN"):
+        resolve_velocity_stacked(np.eye(3), np.array([0.0, np.nan, 0.0]), (3,))

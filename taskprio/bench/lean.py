@@ -9,8 +9,9 @@ PostureTask), with the changes the benchmark measures:
    ``updateFramePlacements``), the CoM Jacobian only when a CoM task asks for it;
 2. frame ids resolved once, constant Jacobians (posture) built once, no per-tick validation
    of internal arrays, no intermediate dataclasses;
-3. rows written into preallocated level buffers instead of ``np.concatenate``/``np.vstack``;
-4. the fast resolver (:mod:`taskprio.hierarchy.fast`).
+3. rows written into one preallocated buffer for all levels instead of
+   ``np.concatenate``/``np.vstack`` per level and per tick;
+4. the fast resolver on that buffer (:func:`taskprio.hierarchy.fast.resolve_velocity_stacked`).
 
 :meth:`LeanTick.check` compares its joint velocity with the Stack's on the current state.
 """
@@ -23,7 +24,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from taskprio.hierarchy.fast import resolve_velocity_fast
+from taskprio.hierarchy.fast import resolve_velocity_stacked
 from taskprio.robot import Robot
 from taskprio.stack import Stack
 from taskprio.tasks import ComTask, FrameTask, PositionTask, PostureTask, Task
@@ -48,18 +49,17 @@ class LeanTick:
         self.stack = stack
         self.floating = robot.floating_base
         n = robot.nv
-        self._levels: list[tuple[Array, Array]] = []
         self._fills: list[Callable[[Array], None]] = []
-        self._com = False
-        for level in stack.levels:
-            rows = [self._rows(t, robot) for t in level]
-            m = sum(rows)
-            J = np.zeros((m, n))
-            b = np.zeros(m)
-            self._levels.append((J, b))
-            r0 = 0
-            for t, m_t in zip(level, rows):
-                self._fills.append(self._filler(t, robot, J[r0 : r0 + m_t], b[r0 : r0 + m_t]))
+        rows = [[self._rows(t, robot) for t in level] for level in stack.levels]
+        self._sizes = tuple(sum(r) for r in rows)
+        # One buffer for all levels: the resolver reads it without concatenation.
+        self._J = np.zeros((sum(self._sizes), n))
+        self._b = np.zeros(sum(self._sizes))
+        r0 = 0
+        for level, level_rows in zip(stack.levels, rows):
+            for t, m_t in zip(level, level_rows):
+                J, b = self._J[r0 : r0 + m_t], self._b[r0 : r0 + m_t]
+                self._fills.append(self._filler(t, robot, J, b))
                 r0 += m_t
 
     def _rows(self, task: Task, robot: Robot) -> int:
@@ -95,7 +95,6 @@ class LeanTick:
 
             return fill_position
         if isinstance(task, ComTask):
-            self._com = True
             c_t = task.target.copy()
 
             def fill_com(q: Array) -> None:
@@ -126,7 +125,7 @@ class LeanTick:
         pin.updateFramePlacements(self.model, self.data)
         for fill in self._fills:
             fill(q)
-        return resolve_velocity_fast(self._levels).qdot
+        return resolve_velocity_stacked(self._J, self._b, self._sizes).qdot
 
     def step(self, q: Array) -> Array:
         """A full tick: the joint velocity at q, integrated for dt on the manifold."""

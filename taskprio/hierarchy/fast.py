@@ -85,6 +85,7 @@ __all__ = [
     "JACOBI_MAX_ROWS",
     "resolve_acceleration_fast",
     "resolve_velocity_fast",
+    "resolve_velocity_stacked",
     "warm_up",
 ]
 
@@ -136,19 +137,23 @@ def _jacobi_rows(a: Array) -> tuple[Array, Array, Array]:
     m, n = a.shape
     w = a.copy()
     u = np.eye(m)
+    nrm = np.empty(m)
     for _sweep in range(_JACOBI_MAX_SWEEPS):
+        # Squared row norms, recomputed every sweep and updated by the rotations within it
+        # (as LAPACK's dgesvj): one dot product per pair instead of three.
+        for i in range(m):
+            acc = 0.0
+            for t in range(n):
+                acc += w[i, t] * w[i, t]
+            nrm[i] = acc
         rotated = False
         for i in range(m - 1):
             for j in range(i + 1, m):
-                alpha = 0.0
-                beta = 0.0
+                alpha = nrm[i]
+                beta = nrm[j]
                 gamma = 0.0
                 for t in range(n):
-                    wi = w[i, t]
-                    wj = w[j, t]
-                    alpha += wi * wi
-                    beta += wj * wj
-                    gamma += wi * wj
+                    gamma += w[i, t] * w[j, t]
                 if gamma == 0.0 or abs(gamma) <= _JACOBI_EPS * math.sqrt(alpha * beta):
                     continue
                 rotated = True
@@ -156,6 +161,9 @@ def _jacobi_rows(a: Array) -> tuple[Array, Array, Array]:
                 tt = math.copysign(1.0, zeta) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
                 cs = 1.0 / math.sqrt(1.0 + tt * tt)
                 sn = cs * tt
+                # The rotation zeroes gamma: alpha -> alpha - t gamma, beta -> beta + t gamma.
+                nrm[i] = max(alpha - tt * gamma, 0.0)
+                nrm[j] = max(beta + tt * gamma, 0.0)
                 for t in range(n):
                     wi = w[i, t]
                     wj = w[j, t]
@@ -194,6 +202,27 @@ def _svd_thin(a: Array, lapack: bool) -> tuple[Array, Array, Array]:
         u, s, vt = np.linalg.svd(a, full_matrices=False)
         return np.ascontiguousarray(u), s, np.ascontiguousarray(vt)
     if m <= n:
+        # Columns that are zero (joints a task does not involve: the other limbs of a
+        # humanoid) take no part in the rotations: sweep over the others only.
+        used = np.zeros(n, dtype=np.int64)
+        nu = 0
+        for t in range(n):
+            for i in range(m):
+                if a[i, t] != 0.0:
+                    used[nu] = t
+                    nu += 1
+                    break
+        if m <= nu < n:
+            ac = np.empty((m, nu))
+            for i in range(m):
+                for t in range(nu):
+                    ac[i, t] = a[i, used[t]]
+            u, s, vtc = _jacobi_rows(ac)
+            vt = np.zeros((m, n))
+            for i in range(m):
+                for t in range(nu):
+                    vt[i, used[t]] = vtc[i, t]
+            return u, s, vt
         return _jacobi_rows(a)
     u2, s2, vt2 = _jacobi_rows(np.ascontiguousarray(a.T))
     return np.ascontiguousarray(vt2.T), s2, np.ascontiguousarray(u2.T)
@@ -618,15 +647,8 @@ def _as_levels(levels: Sequence[tuple[ArrayLike, ArrayLike]]) -> list[tuple[Arra
     return out
 
 
-def _resolve_fast(
-    levels: Sequence[tuple[ArrayLike, ArrayLike]],
-    method: str,
-    inverse: _ref.InverseSpec | Sequence[_ref.InverseSpec],
-    projector: str,
-    weight: ArrayLike | None,
-    backend: str | None,
-) -> tuple[Array, tuple[LevelDiagnostics, ...]] | None:
-    """(x, diagnostics), or None when the case must go to the reference implementation."""
+def _check_options(method: str, projector: str, backend: str | None) -> str | None:
+    """The backend to use, or None when the reference must handle (and reject) the call."""
     if method not in _ref.METHODS:
         raise TaskprioError(f"method {method!r} unknown; methods are: {', '.join(_ref.METHODS)}")
     if projector not in _ref.PROJECTORS:
@@ -640,42 +662,54 @@ def _resolve_fast(
         raise TaskprioError(f"backend {backend!r} unknown; backends are: numba, numpy")
     if backend == "numba" and not HAVE_NUMBA:
         raise TaskprioError("backend 'numba' needs numba: pip install taskprio[fast]")
-    mats = _as_levels(levels)
-    sizes = tuple(m[0].shape[0] for m in mats)
+    return backend
+
+
+def _plan(
+    inverse: _ref.InverseSpec | Sequence[_ref.InverseSpec], sizes: tuple[int, ...]
+) -> tuple[NDArray[np.int64], Array, list[slice]] | None:
+    """Row offsets, kernel policy rows and level slices (cached), None for a user policy."""
     key = (inverse, sizes) if isinstance(inverse, str | _SpectralPolicy) else None
     plan = _PLANS.get(key) if key is not None else None
-    if plan is None:
-        policies = _ref._policies(inverse, len(mats))
-        rows: list[Array] = []
-        for p in policies:
-            row = _policy_row(p)
-            if row is None:
-                return None
-            rows.append(row)
-        offs = np.zeros(len(mats) + 1, dtype=np.int64)
-        offs[1:] = np.cumsum(sizes)
-        plan = (offs, np.array(rows), [slice(offs[k], offs[k + 1]) for k in range(len(mats))])
-        if key is not None and len(_PLANS) < _MAX_PLANS:
-            _PLANS[key] = plan
+    if plan is not None:
+        return plan
+    policies = _ref._policies(inverse, len(sizes))
+    rows: list[Array] = []
+    for p in policies:
+        row = _policy_row(p)
+        if row is None:
+            return None
+        rows.append(row)
+    offs = np.zeros(len(sizes) + 1, dtype=np.int64)
+    offs[1:] = np.cumsum(sizes)
+    plan = (offs, np.array(rows), [slice(offs[k], offs[k + 1]) for k in range(len(sizes))])
+    if key is not None and len(_PLANS) < _MAX_PLANS:
+        _PLANS[key] = plan
+    return plan
+
+
+def _solve_stacked(
+    J_all: Array,
+    b_all: Array,
+    plan: tuple[NDArray[np.int64], Array, list[slice]],
+    method: str,
+    projector: str,
+    weight: ArrayLike | None,
+    backend: str,
+) -> tuple[Array, tuple[LevelDiagnostics, ...]]:
     offs, pols, slices = plan
-    if len(mats) == 1:
-        J_all, b_all = mats[0]
-    else:
-        J_all = np.concatenate([m[0] for m in mats])
-        b_all = np.concatenate([m[1] for m in mats])
     if not J_all.flags.c_contiguous:
         J_all = np.ascontiguousarray(J_all)
     if not b_all.flags.c_contiguous:
         b_all = np.ascontiguousarray(b_all)
     n = J_all.shape[1]
-    L = len(mats)
     Jz = J_all
     chol: Array | None = None
     if weight is not None:
         chol = as_spd(weight, "weight", size=n)
         Jz = np.ascontiguousarray(np.linalg.solve(chol, J_all.T).T)
     x = np.empty(n)
-    diag = np.empty((L, 3))
+    diag = np.empty((len(slices), 3))
     m_code = 0 if method == "nakamura" else 1
     damped = projector == "damped"
     if backend == "numpy":
@@ -683,7 +717,7 @@ def _resolve_fast(
     else:
         status = _kernel_numba(Jz, b_all, offs, pols, m_code, damped, False, x, diag)
     if status != 0:
-        _ref.validate_levels(mats)  # raises, naming the level
+        _ref.validate_levels([(J_all[sl], b_all[sl]) for sl in slices])  # raises, naming it
         raise TaskprioError("levels contain NaN or infinite entries")  # pragma: no cover
     if chol is not None:
         x = np.asarray(np.linalg.solve(chol.T, x), dtype=float)
@@ -691,6 +725,82 @@ def _resolve_fast(
     d = diag.tolist()
     out = tuple(LevelDiagnostics(dk[0], dk[1], int(dk[2]), res[sl]) for dk, sl in zip(d, slices))
     return x, out
+
+
+def _resolve_fast(
+    levels: Sequence[tuple[ArrayLike, ArrayLike]],
+    method: str,
+    inverse: _ref.InverseSpec | Sequence[_ref.InverseSpec],
+    projector: str,
+    weight: ArrayLike | None,
+    backend: str | None,
+) -> tuple[Array, tuple[LevelDiagnostics, ...]] | None:
+    """(x, diagnostics), or None when the case must go to the reference implementation."""
+    be = _check_options(method, projector, backend)
+    if be is None:
+        return None
+    mats = _as_levels(levels)
+    plan = _plan(inverse, tuple(m[0].shape[0] for m in mats))
+    if plan is None:
+        return None
+    if len(mats) == 1:
+        J_all, b_all = mats[0]
+    else:
+        J_all = np.concatenate([m[0] for m in mats])
+        b_all = np.concatenate([m[1] for m in mats])
+    return _solve_stacked(J_all, b_all, plan, method, projector, weight, be)
+
+
+def resolve_velocity_stacked(
+    J: Array,
+    b: Array,
+    sizes: tuple[int, ...],
+    *,
+    method: _ref.Method = "nakamura",
+    inverse: _ref.InverseSpec | Sequence[_ref.InverseSpec] = "pinv",
+    projector: _ref.Projector = "exact",
+    weight: ArrayLike | None = None,
+    backend: str | None = None,
+) -> VelocityResult:
+    r""":func:`resolve_velocity_fast` on levels already stacked in one buffer.
+
+    For an assembler that writes every level's rows into preallocated arrays (no per-tick
+    concatenation): level k is ``J[o_k:o_k + sizes[k]]``, ``b[o_k:o_k + sizes[k]]`` with
+    :math:`o_k = \sum_{i<k} 	ext{sizes}_i`. The diagnostics' residuals are views of one
+    array.
+
+    Args:
+        J: float64 array (M, n), M = sum(sizes).
+        b: float64 array (M,).
+        sizes: rows per level (each >= 1), highest priority first.
+        method, inverse, projector, weight, backend: as :func:`resolve_velocity_fast`.
+
+    Raises:
+        TaskprioError: as :func:`resolve_velocity_fast`, and when J, b and sizes disagree.
+    """
+    if not (
+        isinstance(J, np.ndarray)
+        and isinstance(b, np.ndarray)
+        and J.dtype == np.float64
+        and b.dtype == np.float64
+        and J.ndim == 2
+        and b.ndim == 1
+        and J.shape[0] == b.shape[0] == sum(sizes)
+        and len(sizes) > 0
+        and min(sizes) >= 1
+    ):
+        raise TaskprioError(
+            "resolve_velocity_stacked needs float64 J (M, n), b (M,) and sizes of >= 1 rows "
+            f"summing to M; got J {getattr(J, 'shape', None)}, b {getattr(b, 'shape', None)}, "
+            f"sizes {sizes}"
+        )
+    be = _check_options(method, projector, backend)
+    plan = None if be is None else _plan(inverse, tuple(sizes))
+    if be is None or plan is None:
+        offs = np.concatenate([[0], np.cumsum(sizes)])
+        levels = [(J[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]]) for k in range(len(sizes))]
+        return VelocityResult(*_ref._resolve(levels, method, inverse, projector, weight))
+    return VelocityResult(*_solve_stacked(J, b, plan, method, projector, weight, be))
 
 
 def _resolve(
