@@ -162,6 +162,12 @@ class MujocoFluidPlant:
         fluidcoef: MuJoCo's five ellipsoid-model coefficients.
         actuation: ``"generalized"`` or ``"thrusters"`` as for
             :class:`~taskprio.underwater.plant.UnderwaterPlant`.
+        allocator: allocator for ``"thrusters"`` (default: the model's limits, one group).
+
+    Attributes:
+        last_tau: generalized force of the last step's loads at its start (thrusters and
+            command; nv,), as :class:`~taskprio.underwater.plant.UnderwaterPlant` reports.
+        last_thrust: thrusts of the last step (p,) [N].
 
     Raises:
         TaskprioError: the model has a current (MuJoCo's ``wind`` could carry a constant one,
@@ -178,6 +184,7 @@ class MujocoFluidPlant:
         timestep: float = 0.002,
         fluidcoef: Sequence[float] = DEFAULT_FLUIDCOEF,
         actuation: str = "generalized",
+        allocator: ThrustAllocator | None = None,
     ) -> None:
         import mujoco
 
@@ -200,7 +207,9 @@ class MujocoFluidPlant:
         # A constant current is the wind of MuJoCo's fluid model (velocity of the medium).
         self.mj_model.opt.wind[:] = model.current.velocity(0.0)
         self.mj_data = mujoco.MjData(self.mj_model)
-        self.allocator = ThrustAllocator.for_model(model) if model.n_thrusters else None
+        self.allocator = allocator or (
+            ThrustAllocator.for_model(model) if model.n_thrusters else None
+        )
         pm = model.robot.model
         self._floating = model.floating_base
         self._body_of_joint = {
@@ -216,14 +225,15 @@ class MujocoFluidPlant:
             self._frames[t.frame] = (self._body_of_joint[fr.parentJoint], fr.placement)
         self.timestep = positive(timestep, "timestep")
         self.last_thrust = np.zeros(model.n_thrusters)
+        self.last_tau = np.zeros(model.nv)
 
     @property
     def t(self) -> float:
         """Simulated time [s]."""
         return float(self.mj_data.time)
 
-    def reset(self, q0: ArrayLike, v0: ArrayLike) -> None:
-        """Set the state from Pinocchio-convention (q, v)."""
+    def reset(self, q0: ArrayLike, v0: ArrayLike, t0: float | None = None) -> None:
+        """Set the state from Pinocchio-convention (q, v) (and optionally the time [s])."""
         q = self.model.robot.check_configuration(q0)
         v = as_vector(v0, "v0", size=self.model.nv)
         d = self.mj_data
@@ -238,7 +248,19 @@ class MujocoFluidPlant:
         else:
             d.qpos[:] = q
             d.qvel[:] = v
+        if t0 is not None:
+            d.time = float(t0)
         self._mj.mj_forward(self.mj_model, d)
+
+    @property
+    def q(self) -> Array:
+        """Current configuration in Pinocchio's conventions (a new array)."""
+        return self.state()[0]
+
+    @property
+    def v(self) -> Array:
+        """Current velocity in Pinocchio's conventions (a new array)."""
+        return self.state()[1]
 
     def state(self) -> tuple[Array, Array]:
         """The state in Pinocchio's conventions (q, v)."""
@@ -298,7 +320,12 @@ class MujocoFluidPlant:
             nb = 6 if self._floating else self.model.nv
             thrust = self.allocator.allocate(b[:nb], cmd[:nb]).thrust
             cmd[nb:] -= b[nb:] @ thrust
+            # the base rows come from the thrusters alone (for a fixed base: all rows)
+            cmd[:nb] = 0.0
             self.last_thrust = thrust
+            self.last_tau = b @ thrust + cmd
+        else:
+            self.last_tau = cmd.copy()
         for _ in range(n):
             self._loads(cmd, thrust)
             self._mj.mj_step(self.mj_model, self.mj_data)

@@ -13,7 +13,21 @@ r"""The three underwater case studies, each returning (Trajectory, metrics).
 Each simulates ``duration`` seconds (30 s by default) headless: the true model (with the
 current) in :class:`~taskprio.underwater.plant.UnderwaterPlant` with thruster saturation,
 the controller :class:`~taskprio.underwater.control.UnderwaterTaskController` on the exact
-model or, with ``controller_hydrodynamics=False``, on the rigid robot alone. Metrics are
+model or, with ``controller_hydrodynamics=False``, on the rigid robot alone.
+
+Model mismatch (the true system is not the controller's model):
+
+- ``model_error=`` a :class:`~taskprio.underwater.mismatch.ModelError` (e.g.
+  :data:`~taskprio.underwater.mismatch.DEFAULT_MODEL_ERROR`: +20 % added mass, -20 %
+  damping, the hull's centre of buoyancy 5 cm forward) perturbs the true plant's
+  parameters; the controller keeps the nominal ones.
+- ``plant="mujoco"`` (vehicle dive and vehicle-manipulator) makes MuJoCo's fluid model the
+  true plant (:class:`~taskprio.underwater.mujoco_plant.MujocoFluidPlant`): its ellipsoid
+  drag along the velocity replaces the Fossen damping tables, it has no
+  :math:`-M_A\dot v` term, buoyancy is applied at the centres of buoyancy, the current is
+  MuJoCo's ``wind``.
+
+Metrics are
 plain floats: steady-state errors (the mean over the last quarter of the run), thrust
 saturation time [s], controller time per tick [us] (median), energy of the last state [J].
 """
@@ -36,14 +50,22 @@ from taskprio.tasks.base import Task
 from taskprio.underwater.allocation import ThrustAllocator
 from taskprio.underwater.control import UnderwaterTaskController
 from taskprio.underwater.current import Current
+from taskprio.underwater.mismatch import ModelError, perturbed
 from taskprio.underwater.model import UnderwaterModel
+from taskprio.underwater.mujoco_plant import MujocoFluidPlant
 from taskprio.underwater.plant import UnderwaterPlant
 from taskprio.underwater.tasks import AttitudeTask, DepthTask, HeadingTask, euler_zyx
 from taskprio.underwater.vehicles import bluerov2_heavy, bluerov2_manipulator, eelume_snake
 
-__all__ = ["run", "snake_head_hold", "vehicle_dive", "vms_inspection"]
+__all__ = ["PLANTS", "run", "snake_head_hold", "vehicle_dive", "vms_inspection"]
 
 Array = NDArray[np.float64]
+#: A plant of the case studies.
+AnyPlant = UnderwaterPlant | MujocoFluidPlant
+#: The true plants a case study can run on.
+PLANTS = ("underwater", "mujoco")
+#: MuJoCo time step of the fluid plant [s] (RK4; 5 steps per control period).
+MUJOCO_STEP = 0.002
 
 #: Control period of the case studies [s] (100 Hz) and the plant's RK4 step [s].
 CONTROL_DT, PLANT_STEP = 0.01, 0.005
@@ -53,8 +75,8 @@ VEHICLE_PRIORITIES = ((3, 4), (2, 5), (0, 1))
 
 
 def run(
-    controller: UnderwaterTaskController,
-    plant: UnderwaterPlant,
+    controller: Any,
+    plant: AnyPlant,
     q0: Array,
     v0: Array,
     *,
@@ -64,6 +86,10 @@ def run(
     meta: dict[str, Any] | None = None,
 ) -> Trajectory:
     """Closed loop: controller against plant for ``duration`` [s] at period dt [s].
+
+    ``controller`` is any :class:`taskprio.sim.base.Controller` with a ``robot`` and
+    ``level_names`` (:class:`~taskprio.underwater.control.UnderwaterTaskController`,
+    :class:`~taskprio.underwater.control.VelocityTrackingController`, ``CLIK``).
 
     ``record`` maps extras names to functions ``(robot) -> array`` evaluated on the
     controller's robot after its update (end-effector position, ...). A controller or plant
@@ -135,7 +161,7 @@ def _tail_mean(x: Array, fraction: float = 0.25) -> float:
     return float(np.mean(x[-k:]))
 
 
-def _common_metrics(traj: Trajectory, plant: UnderwaterPlant) -> dict[str, float]:
+def _common_metrics(traj: Trajectory, plant: AnyPlant) -> dict[str, float]:
     sat = traj.extras.get("saturated")
     return {
         "saturation_time_s": float(np.sum(sat) * traj.dt) if sat is not None else 0.0,
@@ -148,6 +174,41 @@ def _common_metrics(traj: Trajectory, plant: UnderwaterPlant) -> dict[str, float
 
 def _controller_model(model: UnderwaterModel, hydrodynamics: bool) -> UnderwaterModel:
     return model if hydrodynamics else model.without_hydrodynamics()
+
+
+def _plant(
+    nominal: UnderwaterModel,
+    allocator: ThrustAllocator,
+    plant: str,
+    model_error: ModelError | None,
+) -> AnyPlant:
+    """The true plant: taskprio's (parameters perturbed by ``model_error``) or MuJoCo's."""
+    if plant == "underwater":
+        return UnderwaterPlant(
+            perturbed(nominal, model_error),
+            actuation="thrusters",
+            allocator=allocator,
+            max_step=PLANT_STEP,
+        )
+    if plant == "mujoco":
+        if model_error is not None:
+            raise TaskprioError("model_error applies to plant='underwater' only")
+        return MujocoFluidPlant(
+            nominal, timestep=MUJOCO_STEP, actuation="thrusters", allocator=allocator
+        )
+    raise TaskprioError(f"plant {plant!r} unknown; plants are: {', '.join(PLANTS)}")
+
+
+def _case_meta(plant: str, model_error: ModelError | None) -> dict[str, Any]:
+    err = None
+    if model_error is not None:
+        err = {
+            "added_mass": model_error.added_mass,
+            "damping": model_error.damping,
+            "buoyancy": model_error.buoyancy,
+            "center_of_buoyancy": list(model_error.center_of_buoyancy),
+        }
+    return {"plant": plant, "model_error": err}
 
 
 # ---------------------------------------------------------------------------- 1: VMS
@@ -163,8 +224,17 @@ def vms_inspection(
     duration: float = 30.0,
     controller_hydrodynamics: bool = True,
     current: Sequence[float] = CROSS_CURRENT,
+    plant: str = "underwater",
+    model_error: ModelError | None = None,
 ) -> tuple[Trajectory, dict[str, float]]:
     """Vehicle-manipulator end-effector hold in a cross current (see the module docstring).
+
+    Args:
+        duration: simulated time [s].
+        controller_hydrodynamics: whether the controller's model has the hydrodynamics.
+        current: the current in the NED world [m/s] (constant).
+        plant: the true plant, ``"underwater"`` or ``"mujoco"``.
+        model_error: perturbation of the true plant's parameters (``"underwater"`` only).
 
     Metrics: ``ee_position_error_m`` and ``ee_orientation_error_rad`` (steady state),
     ``ee_position_error_max_m``, ``roll_pitch_max_rad`` (steady state), plus the common
@@ -188,11 +258,11 @@ def vms_inspection(
     controller = UnderwaterTaskController(
         _controller_model(true, controller_hydrodynamics), levels, allocator=allocator
     )
-    plant = UnderwaterPlant(true, actuation="thrusters", allocator=allocator, max_step=PLANT_STEP)
+    sim = _plant(true, allocator, plant, model_error)
     p_target = np.array(target.translation)
     traj = run(
         controller,
-        plant,
+        sim,
         q0,
         np.zeros(true.nv),
         duration=duration,
@@ -208,6 +278,7 @@ def vms_inspection(
             "scenario": "vms_inspection",
             "current": list(map(float, current)),
             "controller_hydrodynamics": controller_hydrodynamics,
+            **_case_meta(plant, model_error),
         },
     )
     pos_err = np.linalg.norm(traj.extras["ee_position"] - p_target, axis=1)
@@ -217,7 +288,7 @@ def vms_inspection(
         "ee_position_error_max_m": float(np.max(pos_err[-k:])),
         "ee_orientation_error_rad": _tail_mean(traj.extras["ee_rotation_error"][:, 0]),
         "roll_pitch_max_rad": float(np.max(np.abs(traj.extras["roll_pitch"][-k:]))),
-        **_common_metrics(traj, plant),
+        **_common_metrics(traj, sim),
     }
     return traj, metrics
 
@@ -257,8 +328,12 @@ def snake_head_hold(
     duration: float = 30.0,
     controller_hydrodynamics: bool = True,
     n_links: int = 10,
+    plant: str = "underwater",
+    model_error: ModelError | None = None,
 ) -> tuple[Trajectory, dict[str, float]]:
     """The snake holds its head pose while the last two yaw joints of its tail swing.
+
+    ``plant`` and ``model_error`` choose the true plant as for :func:`vms_inspection`.
 
     Metrics: ``head_position_error_m`` and ``head_orientation_error_rad`` (steady state)
     and their maxima over the run after 2 s, ``tail_tracking_error_rad`` (steady state),
@@ -287,7 +362,7 @@ def snake_head_hold(
     controller = UnderwaterTaskController(
         _controller_model(true, controller_hydrodynamics), levels, allocator=allocator
     )
-    plant = UnderwaterPlant(true, actuation="thrusters", allocator=allocator, max_step=PLANT_STEP)
+    sim = _plant(true, allocator, plant, model_error)
     p0 = np.array(head0.translation)
     r0 = np.array(head0.rotation)
 
@@ -296,7 +371,7 @@ def snake_head_hold(
 
     traj = run(
         controller,
-        plant,
+        sim,
         q0,
         np.zeros(true.nv),
         duration=duration,
@@ -311,6 +386,7 @@ def snake_head_hold(
             "scenario": "snake_head_hold",
             "tail_joints": tail_names,
             "controller_hydrodynamics": controller_hydrodynamics,
+            **_case_meta(plant, model_error),
         },
     )
     pos_err = np.linalg.norm(traj.extras["head_position"] - p0, axis=1)
@@ -322,7 +398,7 @@ def snake_head_hold(
         "head_orientation_error_rad": _tail_mean(rot_err),
         "head_orientation_error_max_rad": float(np.max(rot_err[after])),
         "tail_tracking_error_rad": _tail_mean(np.abs(traj.extras["tail_error"]).max(axis=1)),
-        **_common_metrics(traj, plant),
+        **_common_metrics(traj, sim),
     }
     return traj, metrics
 
@@ -333,14 +409,28 @@ DIVE_START, DIVE_DEPTH, DIVE_HEADING = 0.5, 5.0, np.pi / 2
 
 
 def vehicle_dive(
-    *, duration: float = 30.0, controller_hydrodynamics: bool = True
+    *,
+    duration: float = 30.0,
+    controller_hydrodynamics: bool = True,
+    current: Sequence[float] = (0.0, 0.0, 0.0),
+    plant: str = "underwater",
+    model_error: ModelError | None = None,
 ) -> tuple[Trajectory, dict[str, float]]:
     """BlueROV2 Heavy dive to 5 m and turn to heading 90 deg, holding x, y, roll, pitch.
+
+    Args:
+        duration: simulated time [s].
+        controller_hydrodynamics: whether the controller's model has the hydrodynamics.
+        current: constant current in the NED world [m/s] (known to the controller).
+        plant: the true plant, ``"underwater"`` or ``"mujoco"``.
+        model_error: perturbation of the true plant's parameters (``"underwater"`` only).
+
+    Metrics also give ``xy_error_m``, the steady-state horizontal position error [m].
 
     Metrics: ``depth_error_m``, ``heading_error_rad``, ``roll_pitch_max_rad`` (whole run),
     ``depth_settling_time_s`` (last time outside 5 cm), plus the common ones.
     """
-    true = bluerov2_heavy()
+    true = bluerov2_heavy(current=Current(np.asarray(current, float)))
     q0 = true.robot.neutral()
     q0[2] = DIVE_START
     levels: list[list[Task]] = [
@@ -353,18 +443,24 @@ def vehicle_dive(
     controller = UnderwaterTaskController(
         _controller_model(true, controller_hydrodynamics), levels, allocator=allocator
     )
-    plant = UnderwaterPlant(true, actuation="thrusters", allocator=allocator, max_step=PLANT_STEP)
+    sim = _plant(true, allocator, plant, model_error)
     traj = run(
         controller,
-        plant,
+        sim,
         q0,
         np.zeros(6),
         duration=duration,
         record={
             "euler": lambda r: euler_zyx(r.frame_rotation("base")),
             "depth": lambda r: r.frame_position("base")[2:],
+            "xy": lambda r: r.frame_position("base")[:2],
         },
-        meta={"scenario": "vehicle_dive", "controller_hydrodynamics": controller_hydrodynamics},
+        meta={
+            "scenario": "vehicle_dive",
+            "controller_hydrodynamics": controller_hydrodynamics,
+            "current": list(map(float, current)),
+            **_case_meta(plant, model_error),
+        },
     )
     depth_err = np.abs(traj.extras["depth"][:, 0] - DIVE_DEPTH)
     heading = traj.extras["euler"][:, 2]
@@ -376,6 +472,7 @@ def vehicle_dive(
         "heading_error_rad": _tail_mean(heading_err),
         "roll_pitch_max_rad": float(np.max(np.abs(traj.extras["euler"][:, :2]))),
         "depth_settling_time_s": settle,
-        **_common_metrics(traj, plant),
+        "xy_error_m": _tail_mean(np.linalg.norm(traj.extras["xy"], axis=1)),
+        **_common_metrics(traj, sim),
     }
     return traj, metrics

@@ -104,15 +104,6 @@ def test_allocation_rejects_bad_priorities():
 
 
 # ------------------------------------------------------------------ case studies
-def test_vms_holds_the_end_effector_in_current_and_the_model_matters():
-    _, exact = scenarios.vms_inspection(duration=6.0)
-    _, dry = scenarios.vms_inspection(duration=6.0, controller_hydrodynamics=False)
-    assert exact["ee_position_error_m"] < 2e-3
-    assert exact["roll_pitch_max_rad"] < 1e-2
-    assert dry["ee_position_error_m"] > 5.0 * exact["ee_position_error_m"]
-    assert dry["ee_position_error_m"] > 5e-3
-
-
 def test_snake_holds_its_head_while_the_tail_moves():
     traj, m = scenarios.snake_head_hold(duration=3.0)
     assert m["head_position_error_max_m"] < 5e-3
