@@ -191,6 +191,31 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 # ----------------------------------------------------------------------------- demo
+def _comparison_grid(kc: Any, scale: float, progress: Any) -> dict[str, tuple[Any, Any]]:
+    """The demo's runs; a run that diverges (Nakamura with the pseudo-inverse may) keeps
+    its partial trajectory, marked partial, as its result."""
+    from taskprio.errors import SimulationDiverged
+
+    def guarded(fn: Any, *a: Any, **k: Any) -> tuple[Any, Any]:
+        try:
+            return fn(*a, **k)
+        except SimulationDiverged as e:
+            return e.trajectory, {"diverged_at": e.time, "diverged": e.reason}
+
+    grid: dict[str, tuple[Any, Any]] = {}
+    for method, inverse in kc.PLANAR_COMBINATIONS:
+        label = f"planar3/{method}/{inverse}"
+        progress(label)
+        grid[label] = guarded(kc.planar_singularity, method, inverse, duration=20.0 * scale)
+    for inverse in kc.INVERSES:
+        label = f"anthropomorphic7/nakamura/{inverse}"
+        progress(label)
+        grid[label] = guarded(
+            kc.arm7_singularity, "anthropomorphic7", inverse, duration=10.0 * scale
+        )
+    return grid
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """The singularity comparison: methods x inverses on the planar 3-R and a 7-DoF arm."""
     from rich.table import Table
@@ -208,7 +233,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             status.update(f"running {label} ...")
 
         try:
-            grid = kc.comparison(duration_scale=args.scale, progress=progress)
+            grid = _comparison_grid(kc, args.scale, progress)
         except KeyboardInterrupt:
             err.print("[red]interrupted; nothing written[/red]")
             return EXIT_INTERRUPTED
@@ -256,6 +281,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
         lv = m["levels"]
         e1 = lv[1]["final_error"] if label.startswith("anthropomorphic7") else lv[0]["final_error"]
         e2 = lv[2]["final_error"] if label.startswith("anthropomorphic7") else lv[1]["final_error"]
+        if m["partial"]:
+            label = (
+                f"{label} [red](stopped at {m['simulated_time']:.2f} s: {m['stop_reason']})[/red]"
+            )
         table.add_row(
             label,
             _fmt(m["peak_joint_speed"]),

@@ -130,7 +130,14 @@ def comparison_table(rows: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
             for k in range(n_levels)
         )
         body.append(
-            f"<tr><td class='name'>{html.escape(label)}</td>"
+            f"<tr><td class='name'>{html.escape(label)}"
+            + (
+                f" <span class='bad'>stopped at {_fmt(m.get('simulated_time'))} s "
+                f"({html.escape(str(m.get('stop_reason')))})</span>"
+                if m.get("partial")
+                else ""
+            )
+            + "</td>"
             f"<td>{_fmt(m.get('peak_joint_speed'))}</td><td>{_fmt(m.get('min_sigma'))}</td>"
             f"<td>{_fmt(m.get('peak_damping'))}</td>{finals}"
             f"<td>{_fmt((m.get('controller_us') or {}).get('median'))}</td></tr>"
@@ -215,6 +222,7 @@ pre.settings { background:#f3f5f8; border-radius:6px; padding:10px; overflow:aut
 .controls input[type=range] { flex:1 1 300px; }
 .controls .time { font-variant-numeric:tabular-nums; min-width:120px; color:var(--muted); }
 .dg.ac, .dg.main { display:none !important; }
+span.bad { color:#b00020; font-weight:600; font-size:12px; }
 footer { color:var(--muted); font-size:12px; text-align:center; padding:12px; }
 """
 

@@ -11,11 +11,25 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from taskprio.errors import SimulationDiverged
 from taskprio.robot import Robot
 from taskprio.scenarios.loader import RunOptions, RunResult, register_case
 from taskprio.sim.trajectory import Trajectory
 
 _done = False
+
+
+def _guarded(
+    fn: Callable[..., tuple[Trajectory, dict[str, Any]]], *args: Any, **kwargs: Any
+) -> tuple[Trajectory, dict[str, Any]]:
+    """Run a case; a divergence gives its partial trajectory (marked) instead of an error."""
+    try:
+        return fn(*args, **kwargs)
+    except SimulationDiverged as e:
+        traj = e.trajectory
+        if not isinstance(traj, Trajectory) or len(traj) == 0:
+            raise
+        return traj, {"diverged_at": e.time, "diverged": e.reason}
 
 
 def _result(
@@ -44,7 +58,7 @@ def _kinematic() -> None:
         def run(o: RunOptions) -> RunResult:
             method, inverse = o.method or "nakamura", o.inverse or "pinv"
             d, h = o.duration or duration, o.dt or dt
-            out = fn(method, inverse, duration=d, dt=h)
+            out = _guarded(fn, method, inverse, duration=d, dt=h)
             return _result(
                 out,
                 models.load("planar3"),
@@ -90,7 +104,9 @@ def _kinematic() -> None:
         def run(o: RunOptions) -> RunResult:
             method, inverse = o.method or "nakamura", o.inverse or "pinv"
             d, h = o.duration or 10.0, o.dt or 0.005
-            out = kc.arm7_singularity(robot_name, inverse, method=method, duration=d, dt=h)
+            out = _guarded(
+                kc.arm7_singularity, robot_name, inverse, method=method, duration=d, dt=h
+            )
             return _result(
                 out,
                 models.load(robot_name),
@@ -132,7 +148,7 @@ def _torque() -> None:
         plant = o.plant or "rigid_body"
         d, h = o.duration or 8.0, o.dt or 1e-3
         robot = models.load("panda")
-        out = tc.panda_figure_eight(d, plant=plant, dt=h, robot=robot)
+        out = _guarded(tc.panda_figure_eight, d, plant=plant, dt=h, robot=robot)
         return _result(
             out,
             robot,
@@ -157,7 +173,7 @@ def _torque() -> None:
     def nakamura(o: RunOptions) -> RunResult:
         law = o.method or "nakamura"
         d, h = o.duration or tc.NAKAMURA_DURATION, o.dt or 2e-3
-        out = tc.nakamura_torque(d, law=law, dt=h)
+        out = _guarded(tc.nakamura_torque, d, law=law, dt=h)
         return _result(
             out,
             models.load("planar3"),
@@ -193,7 +209,7 @@ def _underwater() -> None:
     ) -> Callable[[RunOptions], RunResult]:
         def run(o: RunOptions) -> RunResult:
             d = o.duration or 30.0
-            out = fn(duration=d)
+            out = _guarded(fn, duration=d)
             return _result(
                 out, robot(), {"case": name, "duration": d}, scenario=name, plant="underwater"
             )

@@ -31,7 +31,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from taskprio.errors import TaskprioError, UnknownNameError
+from taskprio.errors import SimulationDiverged, TaskprioError, UnknownNameError
 from taskprio.robot import Robot
 from taskprio.scenarios.schema import (
     INVERSES,
@@ -581,16 +581,22 @@ def run_spec(spec: ScenarioSpec, robot: Robot, opts: RunOptions | None = None) -
         "joint_names": robot.joint_names,
         "seed": sim["seed"],
     }
-    traj = simulate(
-        robot,
-        controller,
-        q0,
-        dt=sim["dt"],
-        duration=sim["duration"],
-        plant=plant,
-        progress=o.progress,
-        meta=meta,
-    )
+    try:
+        traj = simulate(
+            robot,
+            controller,
+            q0,
+            dt=sim["dt"],
+            duration=sim["duration"],
+            plant=plant,
+            progress=o.progress,
+            meta=meta,
+        )
+    except SimulationDiverged as e:
+        # The partial trajectory is the result (marked partial, stop_reason 'diverged: ...').
+        if not isinstance(e.trajectory, Trajectory) or len(e.trajectory) == 0:
+            raise
+        traj = e.trajectory
     settings = {k: v for k, v in spec.raw.items() if not k.startswith("_")}
     settings["effective"] = {"controller": ctrl, "simulation": sim}
     return RunResult(traj, robot, {}, settings)
