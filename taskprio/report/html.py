@@ -222,7 +222,8 @@ pre.settings { background:#f3f5f8; border-radius:6px; padding:10px; overflow:aut
 .controls input[type=range] { flex:1 1 300px; }
 .controls .time { font-variant-numeric:tabular-nums; min-width:120px; color:var(--muted); }
 .dg.ac, .dg.main { display:none !important; }
-span.bad { color:#b00020; font-weight:600; font-size:12px; }
+span.bad { display:block; color:#b00020; font-weight:600; font-size:12px;
+           white-space:normal; max-width:420px; }
 footer { color:var(--muted); font-size:12px; text-align:center; padding:12px; }
 """
 
