@@ -12,42 +12,70 @@ buoyancy); the dynamically consistent hierarchy
 generalized force (base rows :math:`B_0 u`, joint rows as resolved), and saturation is
 reported in the tick's extras.
 
+Set-based joint limits (:class:`taskprio.tasks.JointLimitTask`, Moe et al. 2016) may sit
+in any level: the levels form a :class:`taskprio.stack.Stack`, whose activation loop
+(``Stack.resolve_with``) re-solves with a guarded joint's row active whenever the resolved
+acceleration :math:`\ddot q = M^{-1}(\tau - b)` would drive it out of its safety band.
+
 A model "without hydrodynamics" (:meth:`UnderwaterModel.without_hydrodynamics`) gives the
 controller that ignores the fluid, which the case studies compare against.
+
+:class:`VelocityTrackingController` is the kinematic-level alternative: a velocity-level
+stack (``taskprio.control.CLIK``) commands :math:`\zeta_d`, and a low-level velocity loop
+on the same underwater model tracks it,
+:math:`\tau = M(q)\,(\dot\zeta_d + K_v(\zeta_d - \zeta)) + b(q, \zeta)`, allocated to
+the thrusters like the torque-level stack.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from taskprio._validation import positive
 from taskprio.errors import TaskprioError
+from taskprio.hierarchy.torque import TorqueResult, resolve_torque
 from taskprio.robot import Robot
-from taskprio.sim.base import CommandKind, ControlOutput
+from taskprio.sim.base import CommandKind, Controller, ControlOutput
+from taskprio.stack import Assembly, Stack
 from taskprio.tasks.base import Task
-from taskprio.underwater.allocation import ThrustAllocator
+from taskprio.underwater.allocation import AllocationResult, ThrustAllocator
 from taskprio.underwater.model import UnderwaterModel
 
-__all__ = ["UnderwaterTaskController"]
+__all__ = ["UnderwaterTaskController", "VelocityTrackingController"]
 
 Array = NDArray[np.float64]
 
+#: Default gain of the low-level velocity loop [1/s]: ten times the task gains of the case
+#: studies (their slowest pole 1/s), so that the velocity loop is the fast inner loop.
+DEFAULT_VELOCITY_GAIN = 10.0
 
-def _resolve_torque(
-    levels: list[tuple[Array, Array]], mass: Array, bias: Array, inverse: object
-) -> tuple[Array, list[float], list[float]]:
-    """resolve_torque of taskprio.hierarchy (sigma_min and damping per level)."""
-    from taskprio.hierarchy.torque import resolve_torque
 
-    res = resolve_torque(levels, mass_matrix=mass, bias=bias, inverse=inverse)  # type: ignore[arg-type]
-    return (
-        res.tau,
-        [lv.sigma_min for lv in res.levels],
-        [lv.damping for lv in res.levels],
-    )
+class _Allocation:
+    """The last stage shared by the controllers: base rows of tau to the thrusters."""
+
+    def __init__(self, model: UnderwaterModel, allocator: ThrustAllocator | None) -> None:
+        self.model = model
+        self.allocator = allocator
+        self.nb = (6 if model.floating_base else model.nv) if model.n_thrusters else 0
+        self.last: AllocationResult | None = None
+
+    def __call__(self, q: Array, tau: Array, extras: dict[str, Array]) -> Array:
+        """The achievable command: base rows B_0 u, joint rows as resolved."""
+        command = tau.copy()
+        if self.allocator is None or not self.nb:
+            return command
+        b = self.model.thruster_matrix(q)
+        alloc = self.allocator.allocate(b[: self.nb], tau[: self.nb])
+        self.last = alloc
+        command[: self.nb] = alloc.wrench
+        extras["thrust"] = alloc.thrust
+        extras["saturated"] = np.array([float(alloc.saturated)])
+        return command
 
 
 class UnderwaterTaskController:
@@ -57,14 +85,17 @@ class UnderwaterTaskController:
 
     Args:
         model: the controller's model (its hydrodynamics and assumed current).
-        levels: tasks per level, highest priority first (rows of a level are stacked).
+        levels: tasks per level, highest priority first (rows of a level are stacked), or a
+            :class:`taskprio.stack.Stack` (method ``"nakamura"``, exact projectors). A
+            :class:`taskprio.tasks.JointLimitTask` may sit in any level.
         allocator: thrust allocator for the base rows (None: no allocation; the command's
             base rows are the resolved wrench).
         inverse: inverse policy of the hierarchy (``"pinv"`` or a
-            :mod:`taskprio.inverses` policy).
+            :mod:`taskprio.inverses` policy), for ``levels`` given as lists.
 
     Attributes:
-        last_allocation: the :class:`AllocationResult` of the last tick.
+        stack: the :class:`~taskprio.stack.Stack` of the levels.
+        last_allocation: the :class:`AllocationResult` of the last tick (None before).
     """
 
     command_kind: CommandKind = "torque"
@@ -72,56 +103,133 @@ class UnderwaterTaskController:
     def __init__(
         self,
         model: UnderwaterModel,
-        levels: Sequence[Sequence[Task]],
+        levels: Sequence[Sequence[Task]] | Stack,
         *,
         allocator: ThrustAllocator | None = None,
-        inverse: object = "pinv",
+        inverse: Any = "pinv",
     ) -> None:
-        if not levels or any(len(lv) == 0 for lv in levels):
+        if isinstance(levels, Stack):
+            stack = levels
+        else:
+            if not levels or any(len(lv) == 0 for lv in levels):
+                raise TaskprioError("levels must be a non-empty list of non-empty task lists")
+            stack = Stack([list(lv) for lv in levels], inverse=inverse)
+        if len(stack) == 0:
             raise TaskprioError("levels must be a non-empty list of non-empty task lists")
         self.model = model
         self.robot = Robot(model.robot.model, name=model.robot.name)
-        self.levels = [list(lv) for lv in levels]
-        self.level_names = ["+".join(t.name for t in lv) for lv in self.levels]
+        stack.check(self.robot)
+        self.stack = stack
+        self.level_names = list(stack.level_names)
         self.allocator = allocator
-        self.inverse = inverse
-        self.last_allocation = None
-        self._nb = 6 if model.floating_base else 0
+        self._allocation = _Allocation(model, allocator)
+
+    @property
+    def levels(self) -> list[list[Task]]:
+        """The tasks per level (the stack's)."""
+        return self.stack.levels
+
+    @property
+    def last_allocation(self) -> AllocationResult | None:
+        """The allocation of the last tick (None before the first or without thrusters)."""
+        return self._allocation.last
 
     def __call__(self, t: float, q: Array, v: Array) -> ControlOutput:
         """Torque command (nv,) for the measured state at time t [s]."""
         start = time.perf_counter()
         robot = self.robot
         robot.update(q, v)
-        stack: list[tuple[Array, Array]] = []
-        errors = []
-        for level in self.levels:
-            js, targets, es = [], [], []
-            for task in level:
-                task.update_reference(t)
-                terms = task.evaluate(robot)
-                js.append(terms.jacobian)
-                targets.append(task.acceleration_target(terms, robot.v))
-                es.append(terms.error)
-            stack.append((np.vstack(js), np.concatenate(targets)))
-            errors.append(float(np.linalg.norm(np.concatenate(es))))
+        self.stack.update_references(t)
         dyn = self.model.terms(q, v, t)
-        tau, sigma, damping = _resolve_torque(stack, dyn.mass_matrix, dyn.bias, self.inverse)
-        command = tau.copy()
+        mass, bias = dyn.mass_matrix, dyn.bias
+
+        def solve(asm: Assembly) -> tuple[Array, TorqueResult]:
+            if not asm.mats:
+                return np.zeros(robot.nv), TorqueResult(bias.copy(), np.zeros(robot.nv), ())
+            res = resolve_torque(asm.mats, mass_matrix=mass, bias=bias, inverse=asm.inverse)
+            return res.qddot, res
+
+        res, asm = self.stack.resolve_with(robot, solve, acceleration=True)
+        diags = asm.expand(res.levels)
         extras: dict[str, Array] = {}
-        if self.allocator is not None and self.model.n_thrusters:
-            b = self.model.thruster_matrix(q)
-            nb = self._nb if self._nb else self.model.nv
-            alloc = self.allocator.allocate(b[:nb], tau[:nb])
-            self.last_allocation = alloc  # type: ignore[assignment]
-            command[:nb] = alloc.wrench
-            extras["thrust"] = alloc.thrust
-            extras["saturated"] = np.array([float(alloc.saturated)])
+        command = self._allocation(q, res.tau, extras)
         extras["controller_s"] = np.array([time.perf_counter() - start])
         return ControlOutput(
             command=command,
-            level_error=np.array(errors),
-            sigma_min=np.array(sigma),
-            damping=np.array(damping),
+            level_error=np.array([float(np.linalg.norm(e)) for e in asm.errors]),
+            sigma_min=np.array([d.sigma_min for d in diags]),
+            damping=np.array([d.damping for d in diags]),
             extras=extras,
         )
+
+
+class VelocityTrackingController:
+    r"""A kinematic-level controller's velocity, tracked at torque level on an underwater model.
+
+    Every tick the kinematic controller (``command_kind = "velocity"``, e.g.
+    ``taskprio.control.CLIK`` on a :class:`taskprio.stack.Stack` of vehicle tasks, end
+    effector and joint limits) gives :math:`\zeta_d` (nv,) [m/s, rad/s; base twist in the
+    base frame]; the velocity loop commands
+
+    .. math:: 	au = M(q)\,igl(\dot\zeta_d + K_v (\zeta_d - \zeta)igr) + b(q, \zeta, t),
+
+    with :math:`\dot\zeta_d` the backward difference of :math:`\zeta_d` over the ticks
+    (zero at the first), :math:`M` and :math:`b` those of ``model`` (added mass, damping in
+    the assumed current, buoyancy), and allocates the base rows to the thrusters.
+
+    Args:
+        model: the velocity loop's model.
+        kinematic: the kinematic controller (its ``robot`` and ``level_names`` are used).
+        allocator: thrust allocator (None: no allocation).
+        velocity_gain: :math:`K_v` [1/s] (> 0).
+        feedforward: whether to add :math:`\dot\zeta_d`.
+
+    Attributes:
+        last_velocity: the last :math:`\zeta_d`.
+    """
+
+    command_kind: CommandKind = "torque"
+
+    def __init__(
+        self,
+        model: UnderwaterModel,
+        kinematic: Controller,
+        *,
+        allocator: ThrustAllocator | None = None,
+        velocity_gain: float = DEFAULT_VELOCITY_GAIN,
+        feedforward: bool = True,
+    ) -> None:
+        if getattr(kinematic, "command_kind", None) != "velocity":
+            raise TaskprioError("the kinematic controller must command velocities")
+        self.model = model
+        self.kinematic = kinematic
+        self.robot: Robot = kinematic.robot  # type: ignore[attr-defined]
+        self.level_names = list(kinematic.level_names)
+        self.velocity_gain = positive(velocity_gain, "velocity_gain")
+        self.feedforward = bool(feedforward)
+        self.allocator = allocator
+        self._allocation = _Allocation(model, allocator)
+        self.last_velocity: Array | None = None
+        self._last_t = 0.0
+
+    @property
+    def last_allocation(self) -> AllocationResult | None:
+        """The allocation of the last tick (None before the first or without thrusters)."""
+        return self._allocation.last
+
+    def __call__(self, t: float, q: Array, v: Array) -> ControlOutput:
+        """Torque command (nv,) tracking the kinematic controller's velocity at (t, q, v)."""
+        start = time.perf_counter()
+        out = self.kinematic(t, q, v)
+        zeta_d = np.asarray(out.command, dtype=float)
+        accel = self.velocity_gain * (zeta_d - v)
+        if self.feedforward and self.last_velocity is not None and t > self._last_t:
+            accel += (zeta_d - self.last_velocity) / (t - self._last_t)
+        self.last_velocity, self._last_t = zeta_d.copy(), float(t)
+        dyn = self.model.terms(q, v, t)
+        tau = dyn.mass_matrix @ accel + dyn.bias
+        extras = dict(out.extras)
+        extras["velocity_command"] = zeta_d
+        command = self._allocation(q, tau, extras)
+        extras["controller_s"] = np.array([time.perf_counter() - start])
+        return ControlOutput(command, out.level_error, out.sigma_min, out.damping, extras)

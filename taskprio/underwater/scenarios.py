@@ -2,8 +2,9 @@ r"""The three underwater case studies, each returning (Trajectory, metrics).
 
 1. :func:`vms_inspection`: the BlueROV2 vehicle-manipulator holds its end effector at an
    inspection point in a 0.3 m/s cross current (towards east, the vehicle heading north),
-   roll and pitch level. Levels: end-effector pose (6) > roll/pitch (2) > heading + arm
-   posture.
+   roll and pitch level. Levels: joint limits (set-based) > end-effector pose (6) >
+   roll/pitch (2) > heading + arm posture. :func:`vms_inspection_kinematic` is the same
+   case at kinematic level (CLIK and a low-level velocity loop, or the kinematic plant).
 2. :func:`snake_head_hold`: the Eelume-like snake (10 links) holds its head pose while the
    last two yaw joints of its tail swing sinusoidally in the horizontal plane. Levels: head
    pose (6) > tail joints (2) > posture.
@@ -42,13 +43,21 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from taskprio.control.clik import CLIK
 from taskprio.errors import TaskprioError
 from taskprio.robot import Robot
+from taskprio.sim.base import Plant
+from taskprio.sim.plants import KinematicPlant
 from taskprio.sim.trajectory import Trajectory
-from taskprio.tasks import FrameTask, JointTask, PositionTask, PostureTask
+from taskprio.stack import Stack
+from taskprio.tasks import FrameTask, JointLimitTask, JointTask, PositionTask, PostureTask
 from taskprio.tasks.base import Task
 from taskprio.underwater.allocation import ThrustAllocator
-from taskprio.underwater.control import UnderwaterTaskController
+from taskprio.underwater.control import (
+    DEFAULT_VELOCITY_GAIN,
+    UnderwaterTaskController,
+    VelocityTrackingController,
+)
 from taskprio.underwater.current import Current
 from taskprio.underwater.mismatch import ModelError, perturbed
 from taskprio.underwater.model import UnderwaterModel
@@ -57,7 +66,14 @@ from taskprio.underwater.plant import UnderwaterPlant
 from taskprio.underwater.tasks import AttitudeTask, DepthTask, HeadingTask, euler_zyx
 from taskprio.underwater.vehicles import bluerov2_heavy, bluerov2_manipulator, eelume_snake
 
-__all__ = ["PLANTS", "run", "snake_head_hold", "vehicle_dive", "vms_inspection"]
+__all__ = [
+    "PLANTS",
+    "run",
+    "snake_head_hold",
+    "vehicle_dive",
+    "vms_inspection",
+    "vms_inspection_kinematic",
+]
 
 Array = NDArray[np.float64]
 #: A plant of the case studies.
@@ -76,7 +92,7 @@ VEHICLE_PRIORITIES = ((3, 4), (2, 5), (0, 1))
 
 def run(
     controller: Any,
-    plant: AnyPlant,
+    plant: Plant,
     q0: Array,
     v0: Array,
     *,
@@ -97,7 +113,16 @@ def run(
     ``stop_reason``.
     """
     plant.reset(q0, v0)
-    q, v = plant.q, plant.v
+    q, v = np.array(q0, dtype=float), np.array(v0, dtype=float)
+    nv = v.size
+
+    def applied() -> Array:
+        # a kinematic plant applies no force and has no thrusters
+        return np.array(getattr(plant, "last_tau", np.zeros(nv)), dtype=float)
+
+    def thrust() -> Array:
+        return np.array(getattr(plant, "last_thrust", np.zeros(0)), dtype=float)
+
     n = max(1, round(duration / dt))
     rows: dict[str, list[Array]] = {k: [] for k in ("t", "q", "v", "command", "tau", "us")}
     lev: dict[str, list[Array]] = {"e": [], "s": [], "d": []}
@@ -125,19 +150,19 @@ def run(
         for key, fn in (record or {}).items():
             extras.setdefault(key, []).append(np.asarray(fn(controller.robot), dtype=float))
         if k == n:
-            rows["tau"].append(plant.last_tau)
+            rows["tau"].append(applied())
             break
         try:
             q, v = plant.step(out.command, dt)
         except TaskprioError as e:
-            rows["tau"].append(plant.last_tau)
-            extras.setdefault("plant_thrust", []).append(plant.last_thrust)
+            rows["tau"].append(applied())
+            extras.setdefault("plant_thrust", []).append(thrust())
             stop_reason = f"plant failed at t = {t:.3f} s: {e}"
             break
-        rows["tau"].append(plant.last_tau)
-        extras.setdefault("plant_thrust", []).append(plant.last_thrust)
+        rows["tau"].append(applied())
+        extras.setdefault("plant_thrust", []).append(thrust())
     if not stop_reason:
-        extras.setdefault("plant_thrust", []).append(plant.last_thrust)
+        extras.setdefault("plant_thrust", []).append(thrust())
     return Trajectory(
         t=np.array(rows["t"]),
         q=np.array(rows["q"]),
@@ -161,7 +186,7 @@ def _tail_mean(x: Array, fraction: float = 0.25) -> float:
     return float(np.mean(x[-k:]))
 
 
-def _common_metrics(traj: Trajectory, plant: AnyPlant) -> dict[str, float]:
+def _common_metrics(traj: Trajectory, plant: Plant) -> dict[str, float]:
     sat = traj.extras.get("saturated")
     return {
         "saturation_time_s": float(np.sum(sat) * traj.dt) if sat is not None else 0.0,
@@ -219,6 +244,44 @@ VMS_ARM0 = (0.0, 0.6, -1.2, 0.0)
 VMS_TARGET_OFFSET = (0.10, 0.05, 0.05)
 
 
+def _vms_setup(current: Sequence[float]) -> tuple[UnderwaterModel, Array, pin.SE3]:
+    """The VMS in the current, its initial configuration and the inspection pose."""
+    true = bluerov2_manipulator(current=Current(np.asarray(current, float)))
+    robot = true.robot
+    q0 = robot.neutral()
+    q0[:3] = (0.0, 0.0, 5.0)
+    q0[7:] = VMS_ARM0
+    robot.update(q0)
+    start = robot.frame_transform("ee")
+    target = pin.SE3(start.rotation, start.translation + np.asarray(VMS_TARGET_OFFSET))
+    return true, q0, target
+
+
+def _vms_metrics(traj: Trajectory, p_target: Array, sim: Plant) -> dict[str, float]:
+    pos_err = np.linalg.norm(traj.extras["ee_position"] - p_target, axis=1)
+    k = max(1, len(traj) // 4)
+    return {
+        "ee_position_error_m": _tail_mean(pos_err),
+        "ee_position_error_max_m": float(np.max(pos_err[-k:])),
+        "ee_orientation_error_rad": _tail_mean(traj.extras["ee_rotation_error"][:, 0]),
+        "roll_pitch_max_rad": float(np.max(np.abs(traj.extras["roll_pitch"][-k:]))),
+        **_common_metrics(traj, sim),
+    }
+
+
+def _vms_record(target: pin.SE3) -> dict[str, Callable[[Robot], Array]]:
+    p_target = np.array(target.translation)
+    r_target = np.array(target.rotation)
+    return {
+        "ee_position": lambda r: r.frame_position("ee"),
+        "ee_target": lambda r: p_target,
+        "ee_rotation_error": lambda r: np.array(
+            [np.linalg.norm(pin.log3(r_target @ r.frame_rotation("ee").T))]
+        ),
+        "roll_pitch": lambda r: euler_zyx(r.frame_rotation("base"))[:2],
+    }
+
+
 def vms_inspection(
     *,
     duration: float = 30.0,
@@ -240,40 +303,26 @@ def vms_inspection(
     ``ee_position_error_max_m``, ``roll_pitch_max_rad`` (steady state), plus the common
     ones.
     """
-    cur = Current(np.asarray(current, float))
-    true = bluerov2_manipulator(current=cur)
-    robot = true.robot
-    q0 = robot.neutral()
-    q0[:3] = (0.0, 0.0, 5.0)
-    q0[7:] = VMS_ARM0
-    robot.update(q0)
-    start = robot.frame_transform("ee")
-    target = pin.SE3(start.rotation, start.translation + np.asarray(VMS_TARGET_OFFSET))
+    true, q0, target = _vms_setup(current)
     ee = FrameTask("ee_pose", "ee", target, kp=4.0)
     attitude = AttitudeTask("roll_pitch", "base", kp=4.0)
     heading = HeadingTask("heading", "base", 0.0, kp=1.0)
     posture = PostureTask("arm_posture", np.asarray(VMS_ARM0), kp=1.0)
-    levels: list[list[Task]] = [[ee], [attitude], [heading, posture]]
+    # set-based joint limits on top (inactive unless a joint enters its 0.1 rad band)
+    limits = JointLimitTask("arm_limits", true.robot, band=0.1)
+    levels: list[list[Task]] = [[limits], [ee], [attitude], [heading, posture]]
     allocator = ThrustAllocator.for_model(true, priorities=VEHICLE_PRIORITIES)
     controller = UnderwaterTaskController(
         _controller_model(true, controller_hydrodynamics), levels, allocator=allocator
     )
     sim = _plant(true, allocator, plant, model_error)
-    p_target = np.array(target.translation)
     traj = run(
         controller,
         sim,
         q0,
         np.zeros(true.nv),
         duration=duration,
-        record={
-            "ee_position": lambda r: r.frame_position("ee"),
-            "ee_target": lambda r: p_target,
-            "ee_rotation_error": lambda r: np.array(
-                [np.linalg.norm(pin.log3(target.rotation @ r.frame_rotation("ee").T))]
-            ),
-            "roll_pitch": lambda r: euler_zyx(r.frame_rotation("base"))[:2],
-        },
+        record=_vms_record(target),
         meta={
             "scenario": "vms_inspection",
             "current": list(map(float, current)),
@@ -281,16 +330,93 @@ def vms_inspection(
             **_case_meta(plant, model_error),
         },
     )
-    pos_err = np.linalg.norm(traj.extras["ee_position"] - p_target, axis=1)
-    k = max(1, len(traj) // 4)
-    metrics = {
-        "ee_position_error_m": _tail_mean(pos_err),
-        "ee_position_error_max_m": float(np.max(pos_err[-k:])),
-        "ee_orientation_error_rad": _tail_mean(traj.extras["ee_rotation_error"][:, 0]),
-        "roll_pitch_max_rad": float(np.max(np.abs(traj.extras["roll_pitch"][-k:]))),
-        **_common_metrics(traj, sim),
-    }
-    return traj, metrics
+    return traj, _vms_metrics(traj, np.array(target.translation), sim)
+
+
+#: Plants of the kinematic-level VMS case: the dynamic ones and the kinematic plant.
+KINEMATIC_CASE_PLANTS = (*PLANTS, "kinematic")
+#: Task gains of the kinematic-level VMS case [1/s]: end effector, attitude, heading and
+#: posture. Their poles sit well below the velocity loop's K_v = 10/s.
+KINEMATIC_GAINS = (2.0, 2.0, 1.0, 0.5)
+
+
+def vms_inspection_kinematic(
+    *,
+    duration: float = 30.0,
+    controller_hydrodynamics: bool = True,
+    current: Sequence[float] = CROSS_CURRENT,
+    plant: str = "underwater",
+    model_error: ModelError | None = None,
+    velocity_gain: float = DEFAULT_VELOCITY_GAIN,
+) -> tuple[Trajectory, dict[str, float]]:
+    r"""The VMS inspection case with a kinematic-level stack and a low-level velocity loop.
+
+    ``taskprio.control.CLIK`` on a :class:`taskprio.stack.Stack` of joint limits
+    (set-based, :class:`taskprio.tasks.JointLimitTask`) > end-effector pose > roll/pitch >
+    heading + arm posture commands the velocity :math:`\zeta_d`; on the dynamic plants a
+    :class:`~taskprio.underwater.control.VelocityTrackingController` tracks it with the
+    underwater model (or the dry one with ``controller_hydrodynamics=False``) and allocates
+    the thrust; on ``plant="kinematic"`` the velocity is integrated directly (the ideal
+    actuator, no fluid).
+
+    Args:
+        duration: simulated time [s].
+        controller_hydrodynamics: whether the velocity loop's model has the hydrodynamics.
+        current: the current in the NED world [m/s] (constant).
+        plant: ``"underwater"``, ``"mujoco"`` or ``"kinematic"``.
+        model_error: perturbation of the true plant's parameters (``"underwater"`` only).
+        velocity_gain: :math:`K_v` of the velocity loop [1/s].
+
+    Metrics: as :func:`vms_inspection`.
+    """
+    if plant not in KINEMATIC_CASE_PLANTS:
+        raise TaskprioError(
+            f"plant {plant!r} unknown; plants are: {', '.join(KINEMATIC_CASE_PLANTS)}"
+        )
+    true, q0, target = _vms_setup(current)
+    k_ee, k_att, k_hdg, k_post = KINEMATIC_GAINS
+    robot = Robot(true.robot.model, name=true.robot.name)
+    stack = Stack(
+        [
+            [JointLimitTask("arm_limits", robot, band=0.1)],
+            [FrameTask("ee_pose", "ee", target, kp=k_ee)],
+            [AttitudeTask("roll_pitch", "base", kp=k_att)],
+            [
+                HeadingTask("heading", "base", 0.0, kp=k_hdg),
+                PostureTask("arm_posture", np.asarray(VMS_ARM0), kp=k_post),
+            ],
+        ]
+    )
+    clik = CLIK(robot, stack)
+    sim: Plant
+    controller: Any
+    if plant == "kinematic":
+        controller, sim = clik, KinematicPlant(robot)
+    else:
+        allocator = ThrustAllocator.for_model(true, priorities=VEHICLE_PRIORITIES)
+        controller = VelocityTrackingController(
+            _controller_model(true, controller_hydrodynamics),
+            clik,
+            allocator=allocator,
+            velocity_gain=velocity_gain,
+        )
+        sim = _plant(true, allocator, plant, model_error)
+    traj = run(
+        controller,
+        sim,
+        q0,
+        np.zeros(true.nv),
+        duration=duration,
+        record=_vms_record(target),
+        meta={
+            "scenario": "vms_inspection_kinematic",
+            "current": list(map(float, current)),
+            "controller_hydrodynamics": controller_hydrodynamics,
+            "velocity_gain": float(velocity_gain),
+            **_case_meta(plant, model_error),
+        },
+    )
+    return traj, _vms_metrics(traj, np.array(target.translation), sim)
 
 
 # ---------------------------------------------------------------------------- 2: snake
