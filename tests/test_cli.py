@@ -19,7 +19,12 @@ from taskprio.scenarios.loader import builtin_scenarios
 from taskprio.sim.trajectory import Trajectory
 
 #: Shortened durations [s] so that every built-in scenario runs in a few seconds.
-SHORT = {"panda-figure-eight": 0.2, "panda-singularity": 0.3, "panda-waypoints": 0.3}
+SHORT = {
+    "panda-figure-eight": 0.2,
+    "panda-singularity": 0.3,
+    "panda-waypoints": 0.3,
+    **{f"{robot}-{case}": 0.1 for robot in ("g1", "talos") for case in ("push", "reach", "squat")},
+}
 DEFAULT_SHORT = 0.6
 
 

@@ -11,8 +11,8 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 
 #: Extras keys holding the actual and desired tool path (T, 3) [m], in order of preference.
-ACTUAL_PATH_KEYS = ("path_actual", "ee_position", "ee_actual")
-DESIRED_PATH_KEYS = ("path_desired", "ee_desired", "ee_target")
+ACTUAL_PATH_KEYS = ("path_actual",)
+DESIRED_PATH_KEYS = ("path_desired",)
 
 #: Below this spread [m] of every joint origin along z, an arm is drawn as planar (x-y).
 PLANAR_TOL = 1e-9

@@ -2,8 +2,7 @@
 
 Each adapter maps :class:`~taskprio.scenarios.loader.RunOptions` onto a case function's
 arguments and returns a :class:`~taskprio.scenarios.loader.RunResult` with the robot for the
-report. A module that is missing or fails to import (a case study still being written) is
-skipped, so the registry grows as case studies land.
+report.
 """
 
 from __future__ import annotations
@@ -58,7 +57,7 @@ def _kinematic() -> None:
         def run(o: RunOptions) -> RunResult:
             method, inverse = o.method or "nakamura", o.inverse or "pinv"
             d, h = o.duration or duration, o.dt or dt
-            out = _guarded(fn, method, inverse, duration=d, dt=h)
+            out = _guarded(fn, method, inverse, duration=d, dt=h, progress=o.progress)
             return _result(
                 out,
                 models.load("planar3"),
@@ -105,7 +104,13 @@ def _kinematic() -> None:
             method, inverse = o.method or "nakamura", o.inverse or "pinv"
             d, h = o.duration or 10.0, o.dt or 0.005
             out = _guarded(
-                kc.arm7_singularity, robot_name, inverse, method=method, duration=d, dt=h
+                kc.arm7_singularity,
+                robot_name,
+                inverse,
+                method=method,
+                duration=d,
+                dt=h,
+                progress=o.progress,
             )
             return _result(
                 out,
@@ -241,15 +246,49 @@ def _underwater() -> None:
     )
 
 
+def _wholebody() -> None:
+    from taskprio.scenarios import wholebody_cases as wc
+
+    def case(
+        name: str, fn: Callable[..., tuple[Trajectory, dict[str, Any]]], robot_name: str
+    ) -> Callable[[RunOptions], RunResult]:
+        def run(o: RunOptions) -> RunResult:
+            d = o.duration or 10.0
+            out = _guarded(fn, robot_name, d)
+            robot = wc.humanoid(robot_name)[0]
+            return _result(
+                out,
+                robot,
+                {"case": name, "robot": robot_name, "duration": d},
+                scenario=name,
+                robot=robot_name,
+                plant="mujoco",
+            )
+
+        return run
+
+    descriptions: dict[str, tuple[str, Callable[..., tuple[Trajectory, dict[str, Any]]]]] = {
+        "push": ("balance under a 0.1 s push on the pelvis", wc.push_recovery),
+        "reach": ("hand reaches out of the support region, CoM over the feet", wc.reach),
+        "squat": ("squat, centre-of-mass height tracking", wc.squat),
+    }
+    for robot_name, label in (("talos", "Talos"), ("g1", "Unitree G1")):
+        for kind, (text, fn) in descriptions.items():
+            name = f"{robot_name}-{kind}"
+            register_case(
+                name,
+                f"{label}, whole-body torque control on MuJoCo contacts: {text}",
+                robot_name,
+                case(name, fn, robot_name),
+                options=("duration",),
+            )
+
+
 def register_all() -> None:
-    """Register every case study whose module imports (once)."""
+    """Register every case study (once)."""
     global _done
     if _done:
         return
-    for register in (_kinematic, _torque, _underwater):
-        try:
-            register()
-        except (ImportError, AttributeError):
-            # A case module still being written: its scenarios are not listed yet.
-            continue
+    for register in (_kinematic, _torque, _underwater, _wholebody):
+        register()
     _done = True

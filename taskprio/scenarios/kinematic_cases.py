@@ -42,6 +42,7 @@ from taskprio.tasks import FrameTask, JointLimitTask, OrientationTask, PositionT
 from taskprio.trajectories import Waypoints
 
 Array = NDArray[np.float64]
+Progress = Callable[[float, float], None]
 
 #: Start of the planar case: end effector at (0, 0.75) m pointing along +y (Nakamura 1987).
 PLANAR_Q0 = np.array([0.5977, 2.2644, -1.2913])
@@ -69,7 +70,8 @@ def inverse_by_name(name: str) -> _SpectralPolicy:
 
 
 class _Recording:
-    """Wraps a controller to record the end-effector path and its reference as extras."""
+    """Wraps a controller to record the end-effector path and its reference as extras
+    ``path_actual`` and ``path_desired`` (3,) [m], world frame."""
 
     def __init__(self, inner: CLIK | AccelerationController, task: PositionTask | FrameTask):
         self.inner = inner
@@ -83,8 +85,8 @@ class _Recording:
         target = (
             self.task.target if isinstance(self.task, PositionTask) else self.task.target_position
         )
-        out.extras["ee_position"] = robot.frame_position(self.task.frame)
-        out.extras["ee_desired"] = np.array(target, dtype=float)
+        out.extras["path_actual"] = robot.frame_position(self.task.frame)
+        out.extras["path_desired"] = np.array(target, dtype=float)
         return out
 
 
@@ -148,6 +150,7 @@ def planar_singularity(
     second: str = "orientation",
     duration: float = 20.0,
     dt: float = 0.005,
+    progress: Progress | None = None,
 ) -> tuple[Trajectory, dict[str, Any]]:
     """Case 1: the planar 3-R arm through an algorithmic singularity (velocity level, CLIK).
 
@@ -157,6 +160,7 @@ def planar_singularity(
         second: second task, ``"orientation"`` (pi/2) or ``"elbow"`` (height of joint 3).
         duration: length of the path [s] (the path is time-scaled to it).
         dt: control period [s].
+        progress: called as ``progress(t, duration)`` after every tick.
     """
     robot, stack, ee = _planar_stack(second, method, inverse_by_name(inverse))
     ee.follow(_path(duration))
@@ -166,6 +170,7 @@ def planar_singularity(
         ctrl,
         PLANAR_Q0,
         dt=dt,
+        progress=progress,
         duration=duration,
         plant=KinematicPlant(robot),
         meta={"case": "planar_singularity", "method": method, "inverse": inverse, "second": second},
@@ -179,6 +184,7 @@ def planar_acceleration(
     *,
     duration: float = 20.0,
     dt: float = 0.002,
+    progress: Progress | None = None,
 ) -> tuple[Trajectory, dict[str, Any]]:
     """Case 3: case 1 at acceleration level (Kp = 50/100, Kd = 10/20; kinematic plant)."""
     robot, stack, ee = _planar_stack("orientation", method, inverse_by_name(inverse))
@@ -194,6 +200,7 @@ def planar_acceleration(
             ctrl,
             PLANAR_Q0,
             dt=dt,
+            progress=progress,
             duration=duration,
             plant=KinematicPlant(robot, input_kind="acceleration"),
             meta=meta,
@@ -247,6 +254,7 @@ def arm7_singularity(
     duration: float = 10.0,
     dt: float = 0.005,
     overshoot: float = 0.05,
+    progress: Progress | None = None,
 ) -> tuple[Trajectory, dict[str, Any]]:
     """Case 2: a 7-DoF arm stretched to and beyond its reach (a kinematic singularity) and back.
 
@@ -289,6 +297,7 @@ def arm7_singularity(
         ctrl,
         q0,
         dt=dt,
+        progress=progress,
         duration=duration,
         plant=KinematicPlant(robot),
         meta={

@@ -252,8 +252,8 @@ class _NakamuraController:
             sigma_min=np.array([d.sigma_min for d in diags]),
             damping=np.array([d.damping for d in diags]),
             extras={
-                "ee_position": robot.frame_position("ee")[:2],
-                "ee_target": self.position.target[:2].copy(),
+                "path_actual": robot.frame_position("ee")[:2],
+                "path_desired": self.position.target[:2].copy(),
             },
         )
 
@@ -298,7 +298,7 @@ def nakamura_torque(
         dt: control period [s].
 
     Returns:
-        The trajectory (extras ``ee_position``, ``ee_target`` (2,) [m]) and metrics: peak
+        The trajectory (extras ``path_actual``, ``path_desired`` (2,) [m]) and metrics: peak
         torque [N m], level-1 error max/RMS and max in 8-12 s [m], level-2 error max and final
         [rad], :math:`\int \sum_i |\tau_i \dot q_i| dt` [J], :math:`\int \|\tau\|^2 dt`
         [N^2 m^2 s], the smallest level-2 singular value, ``completed`` (1.0 or 0.0) and
