@@ -97,6 +97,11 @@ class ThrustAllocator:
         if np.any(self.weights <= 0):
             raise TaskprioError("thrust weights must be positive")
         self.priorities = None if priorities is None else [list(map(int, g)) for g in priorities]
+        # B_0 of a hull's thrusters does not change with q: its pseudo-inverse is cached
+        # (keyed on the exact matrix) and so are the priority groups (keyed on m)
+        self._pinv_key: bytes | None = None
+        self._pinv = np.zeros((0, 0))
+        self._groups_cache: dict[int, list[list[int]]] = {}
 
     @classmethod
     def for_model(
@@ -111,6 +116,11 @@ class ThrustAllocator:
         return cls(lo, hi, priorities=priorities, weights=weights)
 
     def _groups(self, m: int) -> list[list[int]]:
+        if m not in self._groups_cache:
+            self._groups_cache[m] = self._make_groups(m)
+        return self._groups_cache[m]
+
+    def _make_groups(self, m: int) -> list[list[int]]:
         if self.priorities is None:
             return [list(range(m))]
         seen: set[int] = set()
@@ -133,7 +143,11 @@ class ThrustAllocator:
         b = as_matrix(matrix, "matrix", cols=self.lower.size)
         w = as_vector(wrench, "wrench", size=b.shape[0])
         groups = self._groups(b.shape[0])
-        u = weighted_pinv(b, np.diag(self.weights)) @ w
+        key = b.tobytes() + bytes(str(b.shape), "ascii")
+        if key != self._pinv_key:
+            self._pinv = weighted_pinv(b, np.diag(self.weights))
+            self._pinv_key = key
+        u = self._pinv @ w
         saturated = bool(np.any(u < self.lower - LIMIT_TOL) or np.any(u > self.upper + LIMIT_TOL))
         if saturated:
             fallback = u

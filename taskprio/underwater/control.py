@@ -140,7 +140,8 @@ class UnderwaterTaskController:
         robot = self.robot
         robot.update(q, v)
         self.stack.update_references(t)
-        dyn = self.model.terms(q, v, t)
+        # robot.update validated (q, v): the model's unchecked per-tick path
+        dyn = self.model._terms(robot.q, robot.v, float(t), None)
         mass, bias = dyn.mass_matrix, dyn.bias
 
         def solve(asm: Assembly) -> tuple[Array, TorqueResult]:

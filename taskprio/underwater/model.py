@@ -74,13 +74,13 @@ def _crf_times(twist: Array, wrench: Array) -> Array:
     return np.asarray(pin.Motion(twist).cross(pin.Force(wrench)).vector)
 
 
+#: Cyclic index permutations of the cross product: (a x b)_k = a_{k+1} b_{k+2} - a_{k+2} b_{k+1}.
+_NEXT, _AFTER = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
 def _cross_pairs(a: Array, b: Array) -> Array:
-    """a_k x b_k row by row for (n, 3) arrays."""
-    out = np.empty_like(a)
-    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    return out
+    """a_k x b_k row by row for (n, 3) arrays (4 gathers: cheaper than numpy.cross)."""
+    return a[:, _NEXT] * b[:, _AFTER] - a[:, _AFTER] * b[:, _NEXT]
 
 
 def _cross(a: Array, b: Array) -> Array:
@@ -163,6 +163,14 @@ class UnderwaterModel:
             else np.zeros((6, 0))
         )
         self._zero = np.zeros(robot.nv)
+        # thrusters grouped by frame: one frame Jacobian per frame for B(q)
+        groups: dict[int, list[int]] = {}
+        for j, fid in enumerate(self._thruster_ids):
+            groups.setdefault(fid, []).append(j)
+        self._thruster_groups = [
+            (fid, np.array(js, dtype=int), self._thruster_wrenches[:, js])
+            for fid, js in groups.items()
+        ]
         self._stack_links()
 
     def _stack_links(self) -> None:
@@ -175,6 +183,8 @@ class UnderwaterModel:
         self._buoyancy = np.array([lk.buoyancy for lk in links], dtype=float)
         self._center_b = np.array([lk.center_of_buoyancy for lk in links]).reshape(nl, 3)
         self._has_added_mass = bool(np.any(self._added_mass))
+        # [D_L, D_Q] side by side: one batched product with [V_r; |V_r| V_r]
+        self._damping_lq = np.concatenate([self._linear_damping, self._quadratic_damping], axis=2)
         self._has_buoyancy = bool(np.any(self._buoyancy))
         owner, points, axis, cn, ca = [], [], [], [], []
         for i, lk in enumerate(links):
@@ -275,6 +285,11 @@ class UnderwaterModel:
         """
         qq = self.robot.check_configuration(q)
         vv = as_vector(v, "v", size=self.nv)
+        u = None if thrust is None else as_vector(thrust, "thrust", size=self.n_thrusters)
+        return self._terms(qq, vv, float(t), u)
+
+    def _terms(self, qq: Array, vv: Array, t: float, thrust: Array | None) -> DynamicsTerms:
+        """:meth:`terms` on validated inputs (the per-tick path of plants and controllers)."""
         self._kinematics(qq, vv)
         model, data = self._model, self._data
         nv, nl = self.nv, len(self.links)
@@ -292,28 +307,30 @@ class UnderwaterModel:
             jflat = jac.reshape(6 * nl, nv)
             twist = (jflat @ vv).reshape(nl, 6)
             rel = twist.copy()
-            vc_world = self.current.velocity(t)
-            ac_world = self.current.acceleration(t)
-            if np.any(vc_world) or np.any(ac_world):
-                vc = np.einsum("lji,j->li", rot, vc_world)
+            if not self.current.is_zero:
+                rot_t = rot.transpose(0, 2, 1)
+                vc = rot_t @ self.current.velocity(t)
                 rel[:, :3] -= vc
-                drift[:, :3] += _cross_pairs(twist[:, 3:], vc) - np.einsum(
-                    "lji,j->li", rot, ac_world
+                drift[:, :3] += _cross_pairs(twist[:, 3:], vc) - rot_t @ self.current.acceleration(
+                    t
                 )
             if self._has_added_mass:
                 ma = self._added_mass
-                mj = np.einsum("lij,ljk->lik", ma, jac).reshape(6 * nl, nv)
-                mass += jflat.T @ mj
-                mom = np.einsum("lij,lj->li", ma, rel)
-                wa = np.einsum("lij,lj->li", ma, drift)
-                # crf(V) h = [w x p; v x p + w x n]
-                wa[:, :3] += _cross_pairs(rel[:, 3:], mom[:, :3])
-                wa[:, 3:] += _cross_pairs(rel[:, :3], mom[:, :3]) + _cross_pairs(
-                    rel[:, 3:], mom[:, 3:]
+                mass += jflat.T @ (ma @ jac).reshape(6 * nl, nv)
+                mom = (ma @ rel[:, :, None])[:, :, 0]
+                wa = (ma @ drift[:, :, None])[:, :, 0]
+                # crf(V) h = [w x p; v x p + w x n]: the three cross products in one call
+                w_, v_ = rel[:, 3:], rel[:, :3]
+                cr = _cross_pairs(
+                    np.concatenate([w_, v_, w_]),
+                    np.concatenate([mom[:, :3], mom[:, :3], mom[:, 3:]]),
                 )
+                wa[:, :3] += cr[:nl]
+                wa[:, 3:] += cr[nl : 2 * nl] + cr[2 * nl :]
                 coriolis += jflat.T @ wa.reshape(-1)
-            wd = np.einsum("lij,lj->li", self._linear_damping, rel)
-            wd += np.einsum("lij,lj->li", self._quadratic_damping, np.abs(rel) * rel)
+            wd = (self._damping_lq @ np.concatenate([rel, np.abs(rel) * rel], axis=1)[:, :, None])[
+                :, :, 0
+            ]
             if self._strip_owner.size:
                 wd -= self._strip_wrenches(rel)
             damping += jflat.T @ wd.reshape(-1)
@@ -330,16 +347,15 @@ class UnderwaterModel:
         coriolis += pin.rnea(self._model_ng, self._data_ng, qq, vv, self._zero)
         return DynamicsTerms(mass, coriolis, damping, restoring, thrust_force)
 
-    def _thrust_force(self, thrust: ArrayLike | None) -> Array:
+    def _thrust_force(self, thrust: Array | None) -> Array:
         """B(q) u from the current kinematics pass (zeros without thrust)."""
-        if thrust is None or not self.thrusters:
-            return np.zeros(self.nv)
-        u = as_vector(thrust, "thrust", size=self.n_thrusters)
         out = np.zeros(self.nv)
+        if thrust is None or not self.thrusters:
+            return out
         model, data = self._model, self._data
-        for j, fid in enumerate(self._thruster_ids):
-            jac = np.asarray(pin.getFrameJacobian(model, data, fid, pin.LOCAL))
-            out += jac.T @ (self._thruster_wrenches[:, j] * u[j])
+        for fid, js, wrenches in self._thruster_groups:
+            jac = pin.getFrameJacobian(model, data, fid, pin.LOCAL)
+            out += jac.T @ (wrenches @ thrust[js])
         return out
 
     def _strip_wrenches(self, rel: Array) -> Array:
@@ -473,10 +489,11 @@ class UnderwaterModel:
         qq = self.robot.check_configuration(q)
         model, data = self._model, self._data
         pin.computeJointJacobians(model, data, qq)
-        pin.updateFramePlacements(model, data)
         out = np.zeros((self.nv, self.n_thrusters))
-        for j, fid in enumerate(self._thruster_ids):
-            out[:, j] = self._frame_jacobian(fid).T @ self._thruster_wrenches[:, j]
+        for fid, js, wrenches in self._thruster_groups:
+            # LOCAL frame Jacobians need the frame placement only, not all frames
+            pin.updateFramePlacement(model, data, fid)
+            out[:, js] = self._frame_jacobian(fid).T @ wrenches
         return out
 
     # ------------------------------------------------------------------ energy

@@ -104,14 +104,14 @@ class UnderwaterPlant:
         if t0 is not None:
             self.t = float(t0)
 
-    def _actuate(self, command: Array) -> tuple[Array, Array | None]:
-        """Split a command into (generalized force without thrusters, thrust or None)."""
+    def _actuate(self, command: Array) -> tuple[Array, Array | None, Array | None]:
+        """Split a command into (generalized force without thrusters, thrust or None, B(q))."""
         if self.actuation == "generalized":
             tau = command.copy()
             tau[self._nb :] = np.clip(
                 tau[self._nb :], -self._tau_limits[self._nb :], self._tau_limits[self._nb :]
             )
-            return tau, None
+            return tau, None, None
         assert self.allocator is not None
         b = self.model.thruster_matrix(self._q)
         nb = self._nb if self._nb else self.model.nv
@@ -121,17 +121,15 @@ class UnderwaterPlant:
         if self._nb:
             lim = self._tau_limits[nb:]
             tau[nb:] = np.clip(command[nb:] - b[nb:] @ alloc.thrust, -lim, lim)
-        return tau, alloc.thrust
+        return tau, alloc.thrust, b
 
     def step(self, command: ArrayLike, dt: float) -> tuple[Array, Array]:
         """Advance by dt [s] under the command held constant; return copies of (q, v)."""
         cmd = as_vector(command, "command", size=self.model.nv)
         dt = positive(dt, "dt")
-        tau, thrust = self._actuate(cmd)
+        tau, thrust, b = self._actuate(cmd)
         self.last_thrust = np.zeros(self.model.n_thrusters) if thrust is None else thrust
-        self.last_tau = tau + (
-            self.model.thruster_matrix(self._q) @ thrust if thrust is not None else 0.0
-        )
+        self.last_tau = tau + (b @ thrust if b is not None and thrust is not None else 0.0)
         n = max(1, int(np.ceil(dt / self.max_step - 1e-9)))
         h = dt / n
         for _ in range(n):
@@ -148,7 +146,10 @@ class UnderwaterPlant:
         pm = model.robot.model
 
         def accel(q: Array, v: Array, s: float) -> Array:
-            return model.forward_dynamics(q, v, tau, s, thrust)
+            # the validated inputs of step(): the unchecked per-stage path of the model
+            terms = model._terms(q, v, s, thrust)
+            rhs = tau + terms.thrust - terms.bias
+            return np.asarray(np.linalg.solve(terms.mass_matrix, rhs), dtype=float)
 
         def pull_back(theta: Array, v: Array) -> Array:
             # theta' = J_r(theta)^{-1} v, J_r = d(q0 + theta)/d theta in the tangent at q.

@@ -20,6 +20,7 @@ frame origin (z down) [m].
 from __future__ import annotations
 
 import math
+import weakref
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -49,7 +50,32 @@ def _wrap(angle: Array) -> Array:
     return (angle + np.pi) % (2.0 * np.pi) - np.pi
 
 
+#: The last Euler terms per (robot, frame), keyed on the robot's state: the attitude and
+#: heading tasks of one stack share them.
+_EULER_MEMO: dict[
+    tuple[int, str], tuple[weakref.ref[Robot], bytes, tuple[Array, Array, Array]]
+] = {}
+
+
 def _euler_rate_terms(robot: Robot, frame: str) -> tuple[Array, Array, Array]:
+    """Euler angles, their Jacobian (3, nv) and drift (3,) for ``frame`` (memoized on the
+    robot's (q, v), so that tasks on the same frame compute them once per state)."""
+    key = (id(robot), frame)
+    state = robot.q.tobytes() + robot.v.tobytes()
+    hit = _EULER_MEMO.get(key)
+    # the weak reference guards against a new robot that reuses a collected one's id
+    if hit is not None and hit[0]() is robot and hit[1] == state:
+        angles, jac, drift = hit[2]
+        return angles.copy(), jac.copy(), drift.copy()
+    out = _euler_rate_terms_uncached(robot, frame)
+    if len(_EULER_MEMO) > 64:
+        _EULER_MEMO.clear()
+    _EULER_MEMO[key] = (weakref.ref(robot), state, out)
+    angles, jac, drift = out
+    return angles.copy(), jac.copy(), drift.copy()
+
+
+def _euler_rate_terms_uncached(robot: Robot, frame: str) -> tuple[Array, Array, Array]:
     """Euler angles, their Jacobian (3, nv) and drift (3,) for ``frame``."""
     phi, theta, psi = euler_zyx(robot.frame_rotation(frame))
     sp, cp = math.sin(phi), math.cos(phi)
