@@ -12,11 +12,13 @@ import pinocchio as pin
 import pytest
 
 from taskprio.control.wholebody import (
+    MIN_NORMAL_FORCE,
     Contact,
     WholeBodyController,
     contact_report,
     convex_hull,
     foot_contacts,
+    force_constraints,
     force_weights,
     resolve_wholebody,
     support_consistent_dynamics,
@@ -416,3 +418,62 @@ def test_mujoco_squat_tracks_com_height_g1() -> None:
     assert m["com_height_error_max"] < 0.005
     assert traj.extras["com"][:, 2].min() < traj.extras["com"][0, 2] - 0.04  # it did squat
     assert m["foot_slip_max"] < 0.005
+
+
+# ----------------------------------------------------------------------------- force level
+@pytest.mark.parametrize("name", ["g1", "talos"])
+def test_force_level_keeps_forces_inside_and_higher_levels_exact(
+    robots: dict[str, Robot], name: str, rng: np.random.Generator
+) -> None:
+    """Low friction and a demanding posture: the forces leave the cone without the level."""
+    robot, spec, _, q0 = humanoid(name)
+    contacts = foot_contacts(name, friction=0.3)
+    robot.update(q0)
+    Js, drift = support_jacobian(robot, contacts)
+    levels = [
+        (robot.com_jacobian, -robot.com_drift),
+        (robot.frame_jacobian(spec.pelvis)[3:], -robot.frame_drift(spec.pelvis)[3:]),
+        (np.eye(robot.nv)[6:], 30.0 * rng.normal(size=robot.nv - 6)),
+    ]
+    kw = {
+        "mass_matrix": robot.mass_matrix,
+        "bias": robot.nonlinear_effects,
+        "support": Js,
+        "support_acceleration": -drift,
+        "force_weights": force_weights(contacts),
+    }
+    free = resolve_wholebody(levels, **kw)  # type: ignore[arg-type]
+    fc = force_constraints(robot, contacts)
+    kept = resolve_wholebody(levels, force_constraints=fc, **kw)  # type: ignore[arg-type]
+    assert contact_report(robot, contacts, free.contact_forces).friction_violation.max() > 5.0
+    rep = contact_report(robot, contacts, kept.contact_forces)
+    assert max(rep.friction_violation.max(), rep.unilateral_violation.max()) < 1e-5
+    assert rep.cop_violation.max() < 1e-8
+    assert kept.force_slack < 1e-5
+    assert np.all(rep.normal_force >= MIN_NORMAL_FORCE - 1e-5)
+    for d in kept.levels[:2]:  # the strict levels still reach their accelerations
+        assert d.residual_norm < 1e-9
+    assert kept.levels[2].residual_norm >= free.levels[2].residual_norm - 1e-9  # posture gave
+    assert np.all(kept.tau[:6] == 0.0)
+    # Through Pinocchio's constrained dynamics: the contacts hold, the forces are those.
+    data = robot.model.createData()
+    v = np.zeros(robot.nv)
+    qdd = np.array(pin.forwardDynamics(robot.model, data, q0, v, kept.tau, Js, drift))
+    assert _rel(Js @ qdd + drift, float(np.abs(qdd).max())) < 1e-8
+    np.testing.assert_allclose(np.array(data.lambda_c), kept.contact_forces, atol=1e-6)
+    # Forces that satisfy the constraints are exactly those the report finds no fault with.
+    assert np.all(fc.matrix @ kept.contact_forces <= fc.bound + 1e-5)
+
+
+def test_mujoco_force_level_keeps_a_lateral_push_inside_the_cone_g1() -> None:
+    """mu = 0.15 in the controller, 1.5 N/kg lateral push: the cone is left without the
+    level, and kept with it (balance and posture relaxed together)."""
+    kw = {"push_time": 0.3, "direction": (0.0, 1.0, 0.0), "friction": 0.15}
+    _, free = push_recovery("g1", 0.8, **kw)  # type: ignore[arg-type]
+    traj, kept = push_recovery("g1", 0.8, keep_forces_inside=True, relax_levels=2, **kw)  # type: ignore[arg-type]
+    assert free["friction_violation_max"] > 5.0
+    assert kept["friction_violation_max"] < 1e-3
+    assert kept["unilateral_violation_max"] == 0.0 and kept["cop_violation_max"] < 1e-6
+    assert traj.extras["force_slack"].max() < 1e-3
+    assert kept["pelvis_height_min"] > 0.95 * kept["pelvis_height_start"]
+    assert kept["foot_slip_max"] < 0.005

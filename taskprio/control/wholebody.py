@@ -110,14 +110,17 @@ from taskprio.stack import Assembly, Stack
 
 __all__ = [
     "FOOT_CONTACTS",
+    "HQP_MISSING",
     "Contact",
     "ContactReport",
+    "ForceConstraints",
     "SupportFactorization",
     "WholeBodyController",
     "WholeBodyResult",
     "contact_report",
     "factorize_support",
     "foot_contacts",
+    "force_constraints",
     "resolve_wholebody",
     "support_consistent_dynamics",
     "support_jacobian",
@@ -387,6 +390,8 @@ class WholeBodyResult:
             :math:`J_k \ddot q - a_k`).
         support_rank: rank of :math:`J_s` (independent contact constraints).
         torque_rank: rank of :math:`\Phi` (independent accelerations the torques produce).
+        force_slack: with force constraints, the largest violation [N or N m] the QP had to
+            accept (0 when the strict levels leave room for forces inside the cone).
     """
 
     tau: Array
@@ -395,6 +400,7 @@ class WholeBodyResult:
     levels: tuple[LevelDiagnostics, ...]
     support_rank: int
     torque_rank: int
+    force_slack: float = 0.0
 
 
 def _svd_rank(a: Array, rcond: float) -> tuple[Array, Array, Array, int]:
@@ -493,6 +499,8 @@ def resolve_wholebody(
     inverse: InversePolicy | Sequence[InversePolicy] | None = None,
     force_weights: ArrayLike | None = None,
     factorization: SupportFactorization | None = None,
+    force_constraints: ForceConstraints | None = None,
+    relax_levels: int = 1,
 ) -> WholeBodyResult:
     r"""Actuated torques for prioritized task accelerations under contacts (Sentis 2005).
 
@@ -517,6 +525,13 @@ def resolve_wholebody(
         factorization: :func:`factorize_support` of these same inputs, to reuse between
             solves at one state (then ``mass_matrix``, ``bias``, ``support`` and
             ``support_acceleration`` are not decomposed again).
+        force_constraints: :math:`G f \le h_f` (:func:`force_constraints`): the force level of
+            the module docstring, solved as a QP over the internal forces and the freedom of
+            the lowest ``relax_levels`` levels (needs ``taskprio[hqp]``). None: forces only
+            reported.
+        relax_levels: how many of the lowest levels the force level may override (>= 0;
+            those levels are then met in the least-squares sense together, without priority
+            among them).
 
     Returns:
         :class:`WholeBodyResult`.
@@ -564,7 +579,15 @@ def resolve_wholebody(
     if mats:
         B_all = lsolve(np.vstack([J for J, _ in mats]).T).T
     row = 0
-    for (J, target), policy in zip(mats, policies):
+    constrained = force_constraints is not None and Js.shape[0] > 0
+    if relax_levels < 0:
+        raise TaskprioError(f"relax_levels must be >= 0, got {relax_levels}")
+    n_strict = max(0, len(mats) - relax_levels) if constrained else len(mats)
+    kept: list[Array] = []  # row spaces V_k taken by the strict levels
+    z_strict, row_strict = z0.copy(), 0
+    for k, ((J, target), policy) in enumerate(zip(mats, policies)):
+        if k == n_strict:
+            z_strict, row_strict = z.copy(), row
         m = J.shape[0]
         B = B_all[row : row + m]
         row += m
@@ -577,8 +600,12 @@ def resolve_wholebody(
             z = z + vt[:rank].T @ (f * (u[:, :rank].T @ (target - B @ z)))
             V = vt[:rank]
             P = P - V.T @ V
+            if k < n_strict:
+                kept.append(V)
         sigma = float(s[-1]) if rank == s.size and rank == m else 0.0
         diags.append((sigma, float(np.sqrt(lam2)), rank))
+    if n_strict == len(mats):
+        z_strict, row_strict = z.copy(), row
     # Gamma = C^+ (z - z0): the minimum-norm torque giving the accelerations.
     dz = z - z0
     gamma = vct[:rc].T @ ((Uc.T @ dz) / sc[:rc])
@@ -593,7 +620,41 @@ def resolve_wholebody(
         return np.asarray(Uw @ ((sw[:, None] if wx.ndim == 2 else sw) * wx))
 
     f = forces(gamma) if Js.shape[0] else np.zeros(0)
-    if force_weights is not None and Js.shape[0] and rc < n - n_base:
+    slack = 0.0
+    if constrained:
+        assert force_constraints is not None
+        d = (
+            np.ones(Js.shape[0])
+            if force_weights is None
+            else as_vector(force_weights, "force_weights", size=Js.shape[0])
+        )
+        # Free torques: those moving z within the range of P after the strict levels (U_f),
+        # and the internal-force torques N_c that move nothing.
+        Uf = Uc
+        if kept:
+            Vk = np.vstack(kept) @ Uc
+            Uf = Uc @ np.linalg.svd(Vk, full_matrices=True)[2][Vk.shape[0] :].T
+        Cp = vct[:rc].T @ ((Uc.T) / sc[:rc, None])  # C^+
+        gamma_s = Cp @ (z_strict - z0)
+        T = np.hstack([Cp @ Uf, vct[rc:].T])
+        K = -(Uw @ ((Uw.T @ W_apply(Linv_S @ T)) / sw[:, None] ** 2))  # df / dw
+        relaxed = B_all[row_strict:] if mats else np.zeros((0, n))
+        a_rel = (
+            np.concatenate([t for _, t in mats[n_strict:]]) if n_strict < len(mats) else np.zeros(0)
+        )
+        Bu = np.hstack([relaxed @ Uf, np.zeros((relaxed.shape[0], T.shape[1] - Uf.shape[1]))])
+        w, slack = _force_qp(
+            Bu,
+            relaxed @ z_strict - a_rel,
+            d[:, None] * K,
+            d * forces(gamma_s),
+            force_constraints.matrix @ K,
+            force_constraints.bound - force_constraints.matrix @ forces(gamma_s),
+        )
+        gamma = gamma_s + T @ w
+        z = z_strict + Uf @ w[: Uf.shape[1]]
+        f = forces(gamma)
+    elif force_weights is not None and Js.shape[0] and rc < n - n_base:
         d = as_vector(force_weights, "force_weights", size=Js.shape[0])
         Nc = vct[rc:].T  # torques that move nothing (internal forces)
         # f(gamma + Nc y) = f + K y with K = -Lambda_s W L^{-1} S^T Nc.
@@ -610,7 +671,154 @@ def resolve_wholebody(
         LevelDiagnostics(sigma, lam, rank, J @ qddot - target)
         for (J, target), (sigma, lam, rank) in zip(mats, diags)
     )
-    return WholeBodyResult(tau, qddot, f, out, rs, rc)
+    return WholeBodyResult(tau, qddot, f, out, rs, rc, slack)
+
+
+# ---------------------------------------------------------------------------------- force level
+#: Message when the optional QP dependency is missing.
+HQP_MISSING = (
+    "keep_forces_inside needs a QP solver: install it with `pip install taskprio[hqp]` "
+    "(qpsolvers with daqp)"
+)
+
+#: Weight of :math:`\|D f\|^2` [1/N^2 relative to the relaxed levels' squared residuals]
+#: in the force QP: small, so the relaxed levels are met first, enough to spread the forces.
+FORCE_COST = 1e-3
+
+#: Weight of the squared slack of a force constraint [per N^2]: a violation costs far more
+#: than any residual of the relaxed levels, so it is accepted only when the strict levels
+#: leave no other way.
+SLACK_COST = 1e6
+
+#: Tikhonov term of the force QP on the free torques: keeps the Hessian positive definite.
+QP_REGULARIZATION = 1e-9
+
+#: Default smallest normal force [N] the force level keeps per contact (per point for point
+#: contacts): a margin against a foot unloading completely.
+MIN_NORMAL_FORCE = 5.0
+
+
+@dataclass(frozen=True)
+class ForceConstraints:
+    r"""Linear inequalities :math:`G f \le h_f` on the contact forces (support coordinates).
+
+    Attributes:
+        matrix: G (m_c, m_s).
+        bound: :math:`h_f` (m_c,) [N, N m].
+    """
+
+    matrix: Array
+    bound: Array
+
+
+def force_constraints(
+    robot: Robot,
+    contacts: Sequence[Contact],
+    *,
+    min_normal_force: float = MIN_NORMAL_FORCE,
+) -> ForceConstraints:
+    r"""Unilaterality, linearized friction cones and CoP bounds at the robot's state.
+
+    Per contact with normal :math:`n` (world) and tangents :math:`t_1, t_2` (the frame's x
+    axis projected on the floor, and :math:`n \times t_1`):
+
+    - unilateral: :math:`n^T F \ge f_{min}` (per point for point contacts);
+    - friction: the inscribed pyramid :math:`|t_i^T F| \le \tfrac{\mu}{\sqrt 2}\, n^T F`,
+      which implies :math:`\|F_t\| \le \mu f_n` (per point for point contacts);
+    - centre of pressure (6-D contacts): inside the convex hull of the sole points, one row
+      per hull edge, in the sole frame's (x, y) as :class:`ContactReport` measures it:
+      :math:`\nu_e^T((c - a_e) f_n + [R^T (n \times M_c)]_{xy}) \ge 0` with :math:`M_c` the
+      moment about the sole centre c, :math:`a_e` a vertex and :math:`\nu_e` the inward
+      normal of edge e.
+
+    These are exactly the checks of :func:`contact_report` (the pyramid is inside its cone),
+    so forces satisfying them report no violation.
+    """
+    fmin = positive(min_normal_force, "min_normal_force", allow_zero=True)
+    m_s = sum(c.dim for c in contacts)
+    rows: list[Array] = []
+    bounds: list[float] = []
+    col = 0
+    for c in contacts:
+        T = robot.data.oMf[robot.frame_id(c.frame)]
+        R, o = np.asarray(T.rotation), np.asarray(T.translation)
+        n = c.normal
+        t1 = R[:, 0] - (R[:, 0] @ n) * n
+        t1 /= np.linalg.norm(t1)
+        t2 = np.cross(n, t1)
+        mu = c.friction / math.sqrt(2.0)
+        if c.kind == "6d":
+            centre = o + R @ c.sole_centre
+            # Mc = [skew(o - centre), I] f_c; the CoP offset in the sole's (x, y) is
+            # E R^T skew(n) Mc / f_n.
+            Mc = np.hstack([_skew(o - centre), np.eye(3)])
+            cop = (R.T @ _skew(n))[:2] @ Mc  # (2, 6)
+            Fn = np.concatenate([n, np.zeros(3)])
+            local: list[Array] = [-Fn]
+            lb: list[float] = [-fmin]
+            for t in (t1, t2):
+                Ft = np.concatenate([t, np.zeros(3)])
+                local += [Ft - mu * Fn, -Ft - mu * Fn]
+                lb += [0.0, 0.0]
+            hull = convex_hull(c.points[:, :2])
+            for i in range(len(hull)):
+                a, b = hull[i], hull[(i + 1) % len(hull)]
+                e = b - a
+                nu = np.array([-e[1], e[0]]) / float(np.hypot(e[0], e[1]))
+                local.append(-(float(nu @ (c.sole_centre[:2] - a)) * Fn + nu @ cop))
+                lb.append(0.0)
+            for r, h in zip(local, lb):
+                full = np.zeros(m_s)
+                full[col : col + 6] = r
+                rows.append(full)
+                bounds.append(h)
+        else:
+            for k in range(c.points.shape[0]):
+                sl = slice(col + 3 * k, col + 3 * k + 3)
+                for r, h in [(-n, -fmin)] + [
+                    (sgn * t - mu * n, 0.0) for t in (t1, t2) for sgn in (1.0, -1.0)
+                ]:
+                    full = np.zeros(m_s)
+                    full[sl] = r
+                    rows.append(full)
+                    bounds.append(h)
+        col += c.dim
+    G = np.vstack(rows) if rows else np.zeros((0, m_s))
+    return ForceConstraints(G, np.array(bounds))
+
+
+def _force_qp(
+    Bu: Array, r0: Array, Kd: Array, fd0: Array, G: Array, h: Array
+) -> tuple[Array, float]:
+    r"""Solve the force level over the free torques w (module docstring):
+
+    .. math::
+        \min_{w, s \ge 0} \tfrac12\|B_u w + r_0\|^2 + \tfrac{\epsilon}{2}\|K_d w + f_{d0}\|^2
+        + \tfrac{\rho}{2}\|s\|^2 \quad \text{s.t.} \quad G w - s \le h.
+
+    Returns:
+        (w, the largest slack).
+
+    Raises:
+        TaskprioError: qpsolvers or daqp missing, or the solver failing.
+    """
+    try:
+        import qpsolvers
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise TaskprioError(HQP_MISSING) from e
+    if "daqp" not in qpsolvers.available_solvers:  # pragma: no cover
+        raise TaskprioError(HQP_MISSING)
+    nw, nc = Bu.shape[1], G.shape[0]
+    H = np.zeros((nw + nc, nw + nc))
+    H[:nw, :nw] = Bu.T @ Bu + FORCE_COST * (Kd.T @ Kd) + QP_REGULARIZATION * np.eye(nw)
+    H[nw:, nw:] = SLACK_COST * np.eye(nc)
+    g = np.concatenate([Bu.T @ r0 + FORCE_COST * (Kd.T @ fd0), np.zeros(nc)])
+    A = np.hstack([G, -np.eye(nc)])
+    lb = np.concatenate([np.full(nw, -np.inf), np.zeros(nc)])
+    x = qpsolvers.solve_qp(H, g, A, h, lb=lb, solver="daqp")
+    if x is None:
+        raise TaskprioError("the force QP failed (daqp returned no solution)")
+    return np.asarray(x[:nw]), float(np.max(x[nw:], initial=0.0))
 
 
 # ---------------------------------------------------------------------------------- reports
@@ -838,12 +1046,19 @@ class WholeBodyController:
         torque_limits: (nv,) symmetric bounds [N m]; default the robot's (``inf`` where none);
             the command is clipped and the clipped joints counted in ``extras["saturated"]``.
         inactive: names of tasks that start switched off (activation 0).
+        keep_forces_inside: add the force level (:func:`force_constraints`): the contact
+            forces are kept unilateral, inside the linearized friction cones and with the CoP
+            inside the soles, by the internal forces and the freedom of the lowest
+            ``relax_levels`` levels (a QP; needs ``taskprio[hqp]``).
+        relax_levels: levels the force level may override, counted from the lowest.
+        min_normal_force: smallest normal force [N] the force level keeps per contact.
 
     Extras recorded per tick: ``com`` (3,) [m]; ``contact_wrench`` (n_c, 6); ``normal_force``,
     ``unilateral_violation``, ``friction_violation`` [N], ``cop_violation`` [m] (n_c,)
     (:class:`ContactReport`); ``support_margin`` (1,) [m] signed distance of the CoM's ground
     projection to the support polygon (> 0 inside); ``contact_speed`` (1,) [m/s, rad/s]
-    :math:`\|J_s v\|`; ``saturated`` (1,) number of clipped joints; ``activation``
+    :math:`\|J_s v\|`; ``saturated`` (1,) number of clipped joints; ``force_slack`` (1,)
+    the force level's largest accepted violation (0 without it); ``activation``
     (n_tasks,) in the order of ``stack.tasks``.
     """
 
@@ -860,6 +1075,9 @@ class WholeBodyController:
         distribute_forces: bool = True,
         torque_limits: ArrayLike | None = None,
         inactive: Sequence[str] = (),
+        keep_forces_inside: bool = False,
+        relax_levels: int = 1,
+        min_normal_force: float = MIN_NORMAL_FORCE,
     ) -> None:
         if not robot.floating_base:
             raise TaskprioError(
@@ -880,6 +1098,17 @@ class WholeBodyController:
         self.contact_damping = positive(contact_damping, "contact_damping", allow_zero=True)
         self.inverse = inverse
         self.distribute_forces = distribute_forces
+        self.keep_forces_inside = keep_forces_inside
+        if relax_levels < 0:
+            raise TaskprioError(f"relax_levels must be >= 0, got {relax_levels}")
+        self.relax_levels = int(relax_levels)
+        self.min_normal_force = positive(min_normal_force, "min_normal_force", allow_zero=True)
+        if keep_forces_inside:
+            try:
+                import qpsolvers  # noqa: F401
+            except ImportError as e:
+                raise TaskprioError(HQP_MISSING) from e
+        self._constraints: ForceConstraints | None = None
         lim = (
             robot.torque_limits
             if torque_limits is None
@@ -945,6 +1174,8 @@ class WholeBodyController:
                 inverse=inv,
                 force_weights=self._force_weights if self.distribute_forces else None,
                 factorization=factorization,
+                force_constraints=self._constraints,
+                relax_levels=self.relax_levels,
             )
             return res.qddot, res
 
@@ -963,6 +1194,11 @@ class WholeBodyController:
         Js, drift = support_jacobian(robot, self.contacts)
         cs = -drift - self.contact_damping * (Js @ robot.v)
         self._factorization = None  # one decomposition per state, shared by every solve
+        self._constraints = (
+            force_constraints(robot, self.contacts, min_normal_force=self.min_normal_force)
+            if self.keep_forces_inside and self.contacts
+            else None
+        )
         alpha = {name: r.value(t) for name, r in self._ramps.items()}
         full = {n for n, a in alpha.items() if a > 0.0}
         partial = [n for n, a in alpha.items() if 0.0 < a < 1.0]
@@ -983,7 +1219,8 @@ class WholeBodyController:
                 (a * (r.contact_forces - r0.contact_forces) for a, r in zip(w, r_all)),
                 np.zeros_like(r0.contact_forces),
             )
-            res = WholeBodyResult(tau, qdd, f, res.levels, res.support_rank, res.torque_rank)
+            slack = max([r0.force_slack] + [r.force_slack for r in r_all])
+            res = WholeBodyResult(tau, qdd, f, res.levels, res.support_rank, res.torque_rank, slack)
         return res, index, errors
 
     def __call__(self, t: float, q: Array, v: Array) -> ControlOutput:
@@ -1024,6 +1261,7 @@ class WholeBodyController:
             "support_margin": np.array([margin]),
             "contact_speed": np.array([float(np.linalg.norm(Js @ robot.v))]),
             "saturated": np.array([float(saturated)]),
+            "force_slack": np.array([res.force_slack]),
             "activation": np.array([self._ramps[tk.name].value(t) for tk in self.stack.tasks]),
         }
         return ControlOutput(tau, level_error, sigma, damping, extras)

@@ -29,7 +29,9 @@ Metrics (all SI): ``com_error_max``/``com_error_rms`` [m], ``pelvis_height_min``
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,6 +46,7 @@ from taskprio.sim import Trajectory, simulate
 from taskprio.sim.mujoco_contact import ContactPlant
 from taskprio.stack import Stack
 from taskprio.tasks import ComTask, JointLimitTask, OrientationTask, PositionTask, PostureTask
+from taskprio.tasks.gaze import GazeTask
 
 __all__ = ["HUMANOIDS", "Humanoid", "humanoid", "push_recovery", "reach", "squat"]
 
@@ -59,6 +62,8 @@ MUJOCO_DT = 1e-3
 BALANCE_KP = 40.0
 #: Hand position gain [1/s^2].
 HAND_KP = 50.0
+#: Gaze gain [1/s^2] (the error is the sine of the pointing angle).
+GAZE_KP = 20.0
 #: Posture gain [1/s^2].
 POSTURE_KP = 30.0
 
@@ -71,12 +76,16 @@ class Humanoid:
         name: example-robot-data name.
         pelvis: pelvis link (frame and MuJoCo body).
         left_hand: frame of the left hand.
+        head: the head camera frame whose +x axis the gaze task points (Talos: the RGB-D
+            camera on the neck; G1, which has no neck: the D435 camera on the torso, pitched
+            down about 48 deg, pointed by the waist).
         pose: joint name -> angle [rad] of the standing pose (other joints 0).
     """
 
     name: str
     pelvis: str
     left_hand: str
+    head: str
     pose: dict[str, float]
 
 
@@ -101,11 +110,12 @@ def _talos_pose() -> dict[str, float]:
 
 
 HUMANOIDS: dict[str, Humanoid] = {
-    "talos": Humanoid("talos", "base_link", "gripper_left_base_link", _talos_pose()),
+    "talos": Humanoid("talos", "base_link", "gripper_left_base_link", "rgbd_link", _talos_pose()),
     "g1": Humanoid(
         "g1",
         "pelvis",
         "left_rubber_hand",
+        "d435_link",
         {
             "left_hip_pitch_joint": -0.3,
             "left_knee_joint": 0.6,
@@ -136,6 +146,23 @@ def humanoid(name: str) -> tuple[Robot, Humanoid, list[Contact], Array]:
     q0[2] -= min(float(c.world_points(robot)[:, 2].min()) for c in contacts)
     robot.update(q0)
     return robot, spec, contacts, q0
+
+
+@contextlib.contextmanager
+def _single_threaded_blas() -> Iterator[None]:
+    """One BLAS thread while the case runs (threadpoolctl, if installed).
+
+    The controller's matrices are small (38 x 38 for Talos): a multithreaded BLAS spends more
+    time synchronizing than computing on them (Talos tick 6.2 ms with 2 threads, 2.2 ms with
+    one, on 2 cores).
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # optional: the case runs as fast as the default BLAS lets it
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 def _feet_centre(robot: Robot, contacts: list[Contact]) -> Array:
@@ -217,12 +244,18 @@ def push_recovery(
     push_per_kg: float = 1.5,
     direction: tuple[float, float, float] = (1.0, 0.0, 0.0),
     recovered_tol: float = 0.005,
+    friction: float | None = None,
+    keep_forces_inside: bool = False,
+    relax_levels: int = 1,
 ) -> tuple[Trajectory, dict[str, Any]]:
     r"""Standing balance under a push on the pelvis.
 
     A world-frame force of ``push_per_kg`` x total mass [N] along ``direction`` acts on the
     pelvis for ``push_duration`` s from ``push_time`` (1.5 N/kg for 0.1 s: an impulse of
-    0.15 m/s x mass). The balance level brings the CoM back over the feet.
+    0.15 m/s x mass). The balance level brings the CoM back over the feet. ``friction`` sets
+    the controller's friction coefficient of the contacts (the plant's stays 1),
+    ``keep_forces_inside`` the controller's force level and ``relax_levels`` the levels it
+    may override (1: posture; 2: posture and balance).
 
     Returns:
         The trajectory and the metrics of the module docstring plus ``push_force`` [N],
@@ -231,22 +264,27 @@ def push_recovery(
         ``recovered_tol``; ``inf`` if never), ``recovered`` (bool).
     """
     rb, spec, contacts, q0 = humanoid(robot)
+    if friction is not None:
+        contacts = foot_contacts(robot, friction=friction)
     rb.update(q0)
     stack, com = _standing_stack(rb, spec, contacts, q0, com_height=float(rb.com[2]))
-    ctrl = WholeBodyController(rb, stack, contacts)
+    ctrl = WholeBodyController(
+        rb, stack, contacts, keep_forces_inside=keep_forces_inside, relax_levels=relax_levels
+    )
     plant = ContactPlant(rb, contacts, timestep=MUJOCO_DT)
     d = np.asarray(direction, dtype=float)
     force = push_per_kg * rb.total_mass * d / np.linalg.norm(d)
     plant.apply_force(spec.pelvis, force, push_time, push_duration)
-    traj = simulate(
-        rb,
-        ctrl,
-        q0,
-        dt=CONTROL_DT,
-        duration=duration,
-        plant=plant,
-        meta={"scenario": "push_recovery", "push_force": force.tolist()},
-    )
+    with _single_threaded_blas():
+        traj = simulate(
+            rb,
+            ctrl,
+            q0,
+            dt=CONTROL_DT,
+            duration=duration,
+            plant=plant,
+            meta={"scenario": "push_recovery", "push_force": force.tolist()},
+        )
     m = _metrics(rb, traj, contacts, com.target)
     err = np.linalg.norm(traj.extras["com"] - com.target, axis=1)
     after = traj.t >= push_time
@@ -274,22 +312,35 @@ def reach(
     switch_on: float = 1.0,
     switch_off: float | None = None,
     ramp: float = 1.0,
+    gaze: bool | None = None,
+    friction: float | None = None,
+    keep_forces_inside: bool = False,
 ) -> tuple[Trajectory, dict[str, Any]]:
     r"""A hand reaches a target out of the support polygon while the CoM stays over the feet.
 
     The left-hand position task (level 3) starts off and is ramped on at ``switch_on`` over
     ``ramp`` s, and off again at ``switch_off`` (default: 0.7 x duration). The target lies
     ``reach_forward`` m (default 0.25 m for G1, 0.35 m for Talos) in front of the hand's
-    start, 5 cm higher, which is beyond the toes.
+    start, 5 cm higher, which is beyond the toes. With ``gaze`` (default: Talos only), a
+    :class:`~taskprio.tasks.gaze.GazeTask` on the head camera (:attr:`Humanoid.head`, its +x
+    axis) looks at the hand target from the start, on its own level below the hand. G1 has
+    no neck: its camera turns with the torso, and any level below the hand that holds the
+    torso's roll (the gaze of a tilted camera does, as does a plain torso-orientation task;
+    pitch and yaw alone do not) makes this case diverge after about 1.5 s, hence off.
+    ``friction`` sets the controller's friction coefficient of the contacts (the plant's
+    stays 1), ``keep_forces_inside`` the controller's force-constraint level.
 
     Returns:
         The trajectory and the metrics plus ``hand_target_x_beyond_toes`` [m] (> 0: the
         target is outside the support polygon), ``hand_error_at_switch_off`` [m],
         ``hand_error_min`` [m], ``torque_rate_max`` [N m/s] (largest change of a joint torque
         per second between ticks, within the switching windows) and ``support_margin_min``
-        [m] (> 0: the CoM's ground projection stayed inside the polygon).
+        [m] (> 0: the CoM's ground projection stayed inside the polygon); with ``gaze``,
+        ``gaze_angle_start``/``_final`` [rad] between the camera axis and the target.
     """
     rb, spec, contacts, q0 = humanoid(robot)
+    if friction is not None:
+        contacts = foot_contacts(robot, friction=friction)
     rb.update(q0)
     stack, com = _standing_stack(rb, spec, contacts, q0, com_height=float(rb.com[2]))
     forward = (0.25 if robot == "g1" else 0.35) if reach_forward is None else reach_forward
@@ -297,20 +348,27 @@ def reach(
     target = hand0 + np.array([forward, 0.0, 0.05])
     hand = PositionTask("left_hand", spec.left_hand, target, kp=HAND_KP)
     stack.add_level([hand], index=2)
-    ctrl = WholeBodyController(rb, stack, contacts, inactive=["left_hand"])
+    look = GazeTask("gaze", spec.head, target, kp=GAZE_KP)
+    gaze = (robot == "talos") if gaze is None else gaze
+    if gaze:
+        stack.add_level([look], index=3)
+    ctrl = WholeBodyController(
+        rb, stack, contacts, inactive=["left_hand"], keep_forces_inside=keep_forces_inside
+    )
     off = 0.7 * duration if switch_off is None else switch_off
     ctrl.switch("left_hand", True, start=switch_on, duration=ramp)
     ctrl.switch("left_hand", False, start=off, duration=ramp)
     plant = ContactPlant(rb, contacts, timestep=MUJOCO_DT)
-    traj = simulate(
-        rb,
-        ctrl,
-        q0,
-        dt=CONTROL_DT,
-        duration=duration,
-        plant=plant,
-        meta={"scenario": "reach", "hand_target": target.tolist()},
-    )
+    with _single_threaded_blas():
+        traj = simulate(
+            rb,
+            ctrl,
+            q0,
+            dt=CONTROL_DT,
+            duration=duration,
+            plant=plant,
+            meta={"scenario": "reach", "hand_target": target.tolist()},
+        )
     m = _metrics(rb, traj, contacts, com.target)
     toes = max(float(c.world_points(rb)[:, 0].max()) for c in contacts)
     model, data = rb.model, rb.model.createData()
@@ -331,6 +389,12 @@ def reach(
     rate = np.abs(np.diff(traj.tau[:, 6:], axis=0)) / max(traj.dt, 1e-12)
     sel = window[1:]
     m["torque_rate_max"] = float(rate[sel].max()) if sel.any() else math.nan
+    if gaze:
+        angles = []
+        for q in (traj.q[0], traj.q[-1]):
+            rb.update(q)
+            angles.append(look.pointing_angle(rb))
+        m["gaze_angle_start"], m["gaze_angle_final"] = angles
     return traj, m
 
 
@@ -367,9 +431,10 @@ def squat(
     com.follow(ref)
     ctrl = WholeBodyController(rb, stack, contacts)
     plant = ContactPlant(rb, contacts, timestep=MUJOCO_DT)
-    traj = simulate(
-        rb, ctrl, q0, dt=CONTROL_DT, duration=duration, plant=plant, meta={"scenario": "squat"}
-    )
+    with _single_threaded_blas():
+        traj = simulate(
+            rb, ctrl, q0, dt=CONTROL_DT, duration=duration, plant=plant, meta={"scenario": "squat"}
+        )
     targets = np.array([ref(float(t))[0] for t in traj.t])
     m = _metrics(rb, traj, contacts, None)
     err = np.linalg.norm(traj.extras["com"] - targets, axis=1)
