@@ -142,3 +142,26 @@ def test_controller_and_plant_run_under_taskprio_sim_simulate():
     assert not traj.partial
     assert traj.q[-1, 2] > 0.2  # diving towards 1 m
     assert traj.extras["thrust"].shape == (len(traj), 8)
+
+
+def test_allocation_cache_follows_the_matrix_and_euler_terms_follow_the_state():
+    """Fast paths against fresh computations: the cached pseudo-inverse is rebuilt when
+    B(q) changes (thrusters on a snake's links), and the shared Euler terms when the
+    robot's state does."""
+    snake = uw.eelume_snake(4)
+    rng = np.random.default_rng(3)
+    cached = ThrustAllocator.for_model(snake)
+    wrench = np.array([1.0, -2.0, 3.0, 0.0, 0.1, -0.2])
+    for _ in range(3):
+        b = snake.thruster_matrix(snake.robot.random_configuration(rng))[:6]
+        fresh = ThrustAllocator.for_model(snake).allocate(b, wrench)
+        np.testing.assert_allclose(cached.allocate(b, wrench).thrust, fresh.thrust, atol=1e-12)
+    from taskprio.underwater.tasks import _euler_rate_terms, _euler_rate_terms_uncached
+
+    robot = snake.robot
+    for _ in range(3):
+        robot.update(robot.random_configuration(rng), rng.normal(size=robot.nv))
+        for got, want in zip(
+            _euler_rate_terms(robot, "base"), _euler_rate_terms_uncached(robot, "base")
+        ):
+            np.testing.assert_array_equal(got, want)
