@@ -15,6 +15,7 @@ from taskprio.control.wholebody import (
     MIN_NORMAL_FORCE,
     Contact,
     WholeBodyController,
+    WholeBodyResult,
     contact_report,
     convex_hull,
     foot_contacts,
@@ -161,7 +162,7 @@ def test_point_contacts(robots: dict[str, Robot], rng: np.random.Generator) -> N
     q, v = _state_at_rest_feet(robot, six, rng)
     levels = _levels(robot, "g1", rng)
 
-    def solve(cs: list[Contact]):  # type: ignore[no-untyped-def]
+    def solve(cs: list[Contact]) -> tuple[np.ndarray, np.ndarray, WholeBodyResult]:
         Js, drift = support_jacobian(robot, cs)
         res = resolve_wholebody(
             levels,
@@ -284,7 +285,7 @@ def test_contact_report_checks(robots: dict[str, Robot]) -> None:
     assert rep.unilateral_violation[1] == pytest.approx(5.0)
     assert rep.friction_violation[0] == pytest.approx(0.9 * fz - c.friction * fz)
     assert rep.cop_violation[0] > 0.3
-    square = convex_hull([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5]])
+    square = convex_hull(np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5]], dtype=float))
     assert len(square) == 4
     assert support_margin([0.5, 0.5], square) == pytest.approx(0.5)
     assert support_margin([2.0, 0.5], square) == pytest.approx(-1.0)
