@@ -194,6 +194,13 @@ class Contact:
         if abs(np.linalg.norm(n) - 1.0) > 1e-9:
             raise TaskprioError(f"contact {self.name!r}: normal must be a unit vector")
         object.__setattr__(self, "normal", n.copy())
+        # The sole polygon is constant: computed once (the CoP check runs every tick).
+        object.__setattr__(self, "_sole_polygon", convex_hull(pts[:, :2]))
+
+    @property
+    def sole_polygon(self) -> Array:
+        """Convex hull (k, 2) of the points' (x, y) in the frame [m], counter-clockwise."""
+        return np.asarray(self._sole_polygon)  # type: ignore[attr-defined]
 
     @property
     def dim(self) -> int:
@@ -233,6 +240,13 @@ class Contact:
 
 def _skew(a: Array) -> Array:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+def _cross(a: Array, b: Array) -> Array:
+    """a x b of two 3-vectors (np.cross costs ~10 us of dispatch per call at this size)."""
+    return np.array(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
 
 
 def _rectangle(x_back: float, x_front: float, half_width: float, z: float) -> Array:
@@ -760,7 +774,7 @@ def force_constraints(
                 Ft = np.concatenate([t, np.zeros(3)])
                 local += [Ft - mu * Fn, -Ft - mu * Fn]
                 lb += [0.0, 0.0]
-            hull = convex_hull(c.points[:, :2])
+            hull = c.sole_polygon
             for i in range(len(hull)):
                 a, b = hull[i], hull[(i + 1) % len(hull)]
                 e = b - a
@@ -885,19 +899,19 @@ def support_margin(point: ArrayLike, polygon: ArrayLike) -> float:
     poly = np.asarray(polygon, dtype=float)
     if len(poly) < 3:
         return -math.inf
-    margin = math.inf
-    outside = 0.0
-    for i in range(len(poly)):
-        a, b = poly[i], poly[(i + 1) % len(poly)]
-        e = b - a
-        length = float(np.hypot(e[0], e[1]))
-        inward = np.array([-e[1], e[0]]) / length  # CCW: the interior is on the left
-        d = float(inward @ (p - a))
-        margin = min(margin, d)
-        # Distance to the edge segment, for the exact outside distance.
-        s = float(np.clip((p - a) @ e / length**2, 0.0, 1.0))
-        if d < 0:
-            outside = max(outside, float(np.linalg.norm(p - (a + s * e))))
+    a = poly
+    e = np.roll(poly, -1, axis=0) - poly
+    length2 = e[:, 0] ** 2 + e[:, 1] ** 2
+    rel = p - a
+    # CCW: the interior is on the left of every edge.
+    d = (e[:, 0] * rel[:, 1] - e[:, 1] * rel[:, 0]) / np.sqrt(length2)
+    margin = float(d.min())
+    if margin >= 0:
+        return margin
+    # Outside: the largest distance to an edge segment the point is outside of.
+    s = np.minimum(np.maximum((rel[:, 0] * e[:, 0] + rel[:, 1] * e[:, 1]) / length2, 0.0), 1.0)
+    gap = rel - s[:, None] * e
+    outside = float(np.sqrt(np.max(np.where(d < 0, gap[:, 0] ** 2 + gap[:, 1] ** 2, 0.0))))
     return margin if margin >= 0 else -outside
 
 
@@ -933,16 +947,16 @@ def contact_report(robot: Robot, contacts: Sequence[Contact], forces: ArrayLike)
         row += c.dim
         if c.kind == "6d":
             F, Mo = fc[:3], fc[3:]
-            Mc = Mo + np.cross(o - centre, F)
+            Mc = Mo + _cross(o - centre, F)
             fn_i = float(n @ F)
             ft = float(np.linalg.norm(F - fn_i * n))
             uni[i] = max(0.0, -fn_i)
             fric[i] = max(0.0, ft - c.friction * fn_i)
             if fn_i > NORMAL_FORCE_TOL:
-                cop_w = centre + np.cross(n, Mc) / fn_i
+                cop_w = centre + _cross(n, Mc) / fn_i
                 local = R.T @ (cop_w - o)
                 cop[i] = local[:2]
-                copv[i] = max(0.0, -support_margin(local[:2], convex_hull(c.points[:, :2])))
+                copv[i] = max(0.0, -support_margin(local[:2], c.sole_polygon))
         else:
             pw = c.world_points(robot)
             pf = fc.reshape(-1, 3)
@@ -954,7 +968,7 @@ def contact_report(robot: Robot, contacts: Sequence[Contact], forces: ArrayLike)
             uni[i] = float(np.max(np.maximum(0.0, -fn_pts)))
             fric[i] = float(np.max(np.maximum(0.0, ft_pts - c.friction * fn_pts)))
             if fn_i > NORMAL_FORCE_TOL:
-                cop_w = centre + np.cross(n, Mc) / fn_i
+                cop_w = centre + _cross(n, Mc) / fn_i
                 cop[i] = (R.T @ (cop_w - o))[:2]
         wrench[i] = np.concatenate([F, Mc])
         fn[i] = fn_i
@@ -1109,6 +1123,7 @@ class WholeBodyController:
             except ImportError as e:
                 raise TaskprioError(HQP_MISSING) from e
         self._constraints: ForceConstraints | None = None
+        self._support: Array = np.zeros((0, robot.nv))
         lim = (
             robot.torque_limits
             if torque_limits is None
@@ -1192,6 +1207,7 @@ class WholeBodyController:
         """
         robot = self.robot
         Js, drift = support_jacobian(robot, self.contacts)
+        self._support = Js
         cs = -drift - self.contact_damping * (Js @ robot.v)
         self._factorization = None  # one decomposition per state, shared by every solve
         self._constraints = (
@@ -1245,7 +1261,7 @@ class WholeBodyController:
             sigma[k] = d.sigma_min
             damping[k] = d.damping
         com = np.array(robot.com)
-        Js, _ = support_jacobian(robot, self.contacts)
+        Js = self._support
         margin = (
             support_margin(com[:2], support_polygon(robot, self.contacts))
             if self.contacts
