@@ -25,6 +25,11 @@ Metrics (all SI): ``com_error_max``/``com_error_rms`` [m], ``pelvis_height_min``
 ``foot_lift_max`` [m], ``peak_torque`` [N m] (and ``peak_torque_ratio`` to the limits),
 ``saturated_ticks``, ``unilateral_violation_max``/``friction_violation_max`` [N],
 ``cop_violation_max`` [m], ``support_margin_min`` [m], ``controller_us_median``/``_p95``.
+
+Measured figures (10 s, Talos and G1: CoM error, foot slip, peak torques, contact-force
+violations, controller time per tick) are in ``docs/wholebody.md``. In short: no fall, slip
+below 1.2 mm, base torques exactly 0, pushes recovered in 0.36-0.38 s, median tick 1.3-1.5 ms
+(G1) and 2.0-4.0 ms (Talos).
 """
 
 from __future__ import annotations
