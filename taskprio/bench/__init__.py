@@ -3,7 +3,9 @@ r"""``taskprio bench``: the full control tick of taskprio beside pink and mink, 
 A tick is: update the kinematics for the current q, evaluate the tasks, resolve, integrate
 :math:`q \leftarrow q \oplus \dot q\,\Delta t`. Each row times thousands of ticks after a
 warm-up, repeated (the variants interleaved so that they share the machine's noise), and
-reports the median and 90th percentile in microseconds. Variants of ours:
+reports the median and 90th percentile in microseconds (up to 5000 ticks per run, fewer
+for a variant slower than :data:`RUN_BUDGET_S` allows, never fewer than :data:`MIN_TICKS`).
+Variants of ours:
 
 * ``stack``: ``Robot.update(q)`` + ``Stack.velocity(robot)`` + integrate, as shipped;
 * ``stack+fast``: the same with the Stack's resolver switched to
@@ -110,11 +112,20 @@ def _lean_tick(sc: Scenario) -> tuple[Callable[[], None], float]:
     return tick, err
 
 
+#: Wall-clock budget of one timed run [s]: a slow variant (a peer on the 112-joint snake at
+#: ~7 ms per tick) runs fewer ticks, never fewer than :data:`MIN_TICKS`.
+RUN_BUDGET_S = 1.5
+MIN_TICKS = 200
+
+
 def _time(tick: Callable[[], None], warm: int, count: int) -> list[float]:
+    clock = time.perf_counter_ns
+    t0 = clock()
     for _ in range(warm):
         tick()
+    per_tick = (clock() - t0) * 1e-9 / max(warm, 1)
+    count = max(min(count, int(RUN_BUDGET_S / max(per_tick, 1e-9))), min(count, MIN_TICKS))
     out = []
-    clock = time.perf_counter_ns
     for _ in range(count):
         t0 = clock()
         tick()
@@ -136,7 +147,7 @@ def run(
     *, quick: bool = False, use_peers: bool = True, log: Callable[[str], None] | None = None
 ) -> tuple[list[Row], dict[str, float]]:
     """Run every row; returns the rows and memory figures (peak RSS, RSS growth) [MiB]."""
-    warm, count, repeats = (30, 200, 2) if quick else (300, 3000, 3)
+    warm, count, repeats = (30, 200, 2) if quick else (300, 5000, 3)
     fast.warm_up()
     rows: list[Row] = []
     growth = 0.0
