@@ -755,7 +755,12 @@ def test_diagnostics_lost_level_and_weighted_sigma():
     # Nothing of level 2 is inverted, so nothing is damped (the law at sigma_m = 0 would say 0.2).
     assert res.levels[1].damping == 0.0
     assert res.levels[2].sigma_min == 0.0 and res.levels[2].rank == 2
-    assert res.levels[2].damping == pytest.approx(0.2)  # sigma_m = 0, other directions left
+    # The lost direction is not the level's: the damping law reads the smallest singular value
+    # of the two directions left (computed here on an explicit null-space basis).
+    Z = sla.null_space(np.vstack([J1, J1[:2]]))
+    kept = sla.svdvals(levels[2][0] @ Z)[-1]
+    expected = 0.2**2 * (1 - (kept / 0.1) ** 2) if kept < 0.1 else 0.0
+    assert res.levels[2].damping == pytest.approx(np.sqrt(expected))
     # Weighted: singular values of J_k W^{-1/2} projected on the null space of the higher
     # levels in the same metric (any square root of W gives the same values).
     W = random_spd(rng, n, cond=50.0)

@@ -181,8 +181,8 @@ def test_variable_damping_speed_bound_in_the_planar_case():
 
 
 def test_arm7_case_pinv_saturates_while_variable_damping_recovers():
-    traj, pinv = cases.arm7_singularity("anthropomorphic7", "pinv", duration=4.0)
-    _, vd = cases.arm7_singularity("anthropomorphic7", "variable_damping", duration=4.0)
+    traj, pinv = cases.arm7_singularity("anthropomorphic7", "pinv", duration=10.0)
+    _, vd = cases.arm7_singularity("anthropomorphic7", "variable_damping", duration=10.0)
     limit = traj.meta.get("velocity_limit", 5.0)
     assert np.max(np.abs(traj.command)) <= limit + 1e-9
     assert pinv["saturated_fraction"] > 10 * vd["saturated_fraction"]

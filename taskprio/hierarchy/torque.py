@@ -47,7 +47,10 @@ them: :math:`f(\sigma) = 1/\sigma` (:class:`~taskprio.inverses.Pinv`) gives
 is always the exact (rank-based) one, so a damped level never disturbs the levels above it.
 
 A singular value below :data:`~taskprio.hierarchy.velocity.LOST_DIRECTION_TOL`
-:math:`\|J_k L^{-T}\|_F` counts as zero (a direction already fixed by the higher levels).
+:math:`\|J_k L^{-T}\|_F` (raised by the round-off that ill-conditioned higher levels leave in
+the projector, as in :mod:`taskprio.hierarchy.velocity`) counts as zero: a direction already
+fixed by the higher levels. The recursion itself is the velocity resolver's, run on
+:math:`J_k L^{-T}`.
 """
 
 from __future__ import annotations
@@ -61,9 +64,9 @@ from taskprio._validation import as_spd, as_vector
 from taskprio.errors import TaskprioError
 from taskprio.hierarchy.results import LevelDiagnostics, TorqueResult
 from taskprio.hierarchy.velocity import (
-    LOST_DIRECTION_TOL,
     InverseSpec,
     _policies,
+    _recursion,
     validate_levels,
 )
 
@@ -72,41 +75,6 @@ __all__ = ["resolve_torque"]
 Array = NDArray[np.float64]
 
 _TINY = np.finfo(float).tiny
-
-
-def _fast_inputs(
-    levels: Sequence[tuple[ArrayLike, ArrayLike]], mass_matrix: ArrayLike, bias: ArrayLike
-) -> tuple[list[tuple[Array, Array]], Array, Array, Array] | None:
-    """Validated (levels, stacked Jacobian, Cholesky factor of M, h) on the common path of
-    well-formed input, with one finiteness test for everything; None if anything is off (the
-    caller then runs the full checks, which raise the precise error)."""
-    try:
-        if isinstance(levels, np.ndarray) or len(levels) == 0:
-            return None
-        mats = [(np.asarray(J, dtype=float), np.asarray(a, dtype=float)) for J, a in levels]
-        n = mats[0][0].shape[1]
-        for J, a in mats:
-            if J.ndim != 2 or J.shape[1] != n or J.shape[0] == 0 or a.shape != (J.shape[0],):
-                return None
-        M = np.asarray(mass_matrix, dtype=float)
-        h = np.asarray(bias, dtype=float)
-        if M.shape != (n, n) or h.shape != (n,):
-            return None
-        stacked = np.vstack([J for J, _ in mats])
-        targets = np.concatenate([a for _, a in mats])
-        if not (
-            np.isfinite(stacked).all()
-            and np.isfinite(targets).all()
-            and np.isfinite(M).all()
-            and np.isfinite(h).all()
-        ):
-            return None
-        if np.abs(M - M.T).max() > 1e-9 * max(float(np.abs(M).max()), _TINY):
-            return None
-        chol = np.linalg.cholesky(M)
-    except (TypeError, ValueError, IndexError, np.linalg.LinAlgError):
-        return None
-    return mats, stacked, chol, h
 
 
 def resolve_torque(
@@ -147,41 +115,21 @@ def resolve_torque(
             entries, a mass matrix that is not symmetric positive definite, an unknown inverse.
             Singular or conflicting levels never raise.
     """
-    fast = _fast_inputs(levels, mass_matrix, bias)
-    if fast is None:
-        # Something is off: the full checks raise with a message naming it.
-        mats = validate_levels(levels)
-        n = mats[0][0].shape[1]
-        chol = as_spd(mass_matrix, "mass_matrix", size=n)
-        h = as_vector(bias, "bias", size=n)
-        stacked = np.vstack([J for J, _ in mats])
-    else:
-        mats, stacked, chol, h = fast
-    n = stacked.shape[1]
+    mats = validate_levels(levels)
+    n = mats[0][0].shape[1]
+    chol = as_spd(mass_matrix, "mass_matrix", size=n)
+    h = as_vector(bias, "bias", size=n)
+    stacked = np.vstack([J for J, _ in mats])
     policies = _policies(inverse, len(mats))
 
-    # A_k = J_k L^{-T} for all levels at once: solve L Y = [J_1; ...; J_L]^T.
+    # A_k = J_k L^{-T} for all levels at once: solve L Y = [J_1; ...; J_L]^T; then the
+    # Euclidean recursion of the velocity resolver on the A_k (exact projectors) gives z.
     a_all = np.linalg.solve(chol, stacked.T).T
-    z = np.zeros(n)
-    P = np.eye(n)
-    diags: list[tuple[float, float, int]] = []
-    row = 0
-    for (J, target), policy in zip(mats, policies):
-        m = J.shape[0]
-        A = a_all[row : row + m]
-        row += m
-        tol = LOST_DIRECTION_TOL * max(float(np.linalg.norm(A)), _TINY)
-        u, s, vt = np.linalg.svd(A @ P, full_matrices=False)
-        rank = int(np.count_nonzero(s > tol))
-        lam2 = 0.0
-        if rank > 0:
-            f, lam2 = policy.filter(s[:rank])
-            # z += V f(S) U^T (a_k - A_k z): the level's force F_k mapped to z coordinates.
-            z = z + vt[:rank].T @ (f * (u[:, :rank].T @ (target - A @ z)))
-            V = vt[:rank]
-            P = P - V.T @ V
-        sigma = float(s[-1]) if rank == s.size else 0.0
-        diags.append((sigma, float(np.sqrt(lam2)), rank))
+    rows = np.cumsum([0] + [J.shape[0] for J, _ in mats])
+    zmats: list[tuple[Array, Array]] = [
+        (np.asarray(a_all[rows[k] : rows[k + 1]], dtype=float), a) for k, (_, a) in enumerate(mats)
+    ]
+    z, diags = _recursion(zmats, "nakamura", policies, "exact")
     qddot: Array = np.asarray(np.linalg.solve(chol.T, z), dtype=float)
     # M qddot = L L^T L^{-T} z = L z.
     tau = chol @ z + h

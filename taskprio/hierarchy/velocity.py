@@ -23,17 +23,26 @@ projectors. A singular value of :math:`J_k N_{k-1}` below
 :data:`LOST_DIRECTION_TOL` :math:`\|J_k\|_F` counts as zero: that direction of level k is
 already fixed by the higher levels (an algorithmic singularity) and is neither inverted nor
 removed from the null space again. The threshold is per level, so levels of very different
-scales (metres, radians, weighted rows) do not disturb each other.
+scales (metres, radians, weighted rows) do not disturb each other. An ill-conditioned higher
+level j leaves round-off of about :math:`n\epsilon\kappa_j` in the projector,
+:math:`\kappa_j = \|J_j N_{j-1}\|_F / \sigma_{j,min}` over its kept directions; the threshold
+of the lower levels rises to that accumulated round-off divided by :data:`NOISE_MARGIN`.
 
-``projector="damped"`` (with ``method="chiaverini"`` only) builds instead :math:`N_k = N_{k-1} - (J_k N_{k-1})^\# J_k N_{k-1}`
-with the level's (damped) inverse, i.e. :math:`N_k = N_{k-1} - V_k \,
-\mathrm{diag}(\sigma_i f(\sigma_i))\, V_k^T`. It is smoother through singularities but not a
-projector: a lower-level contribution :math:`N_k y` then leaks into level k (when the higher
-projector is exact) by :math:`J_k N_k y = U_k\,\mathrm{diag}(\sigma_i \lambda^2 /
-(\sigma_i^2 + \lambda^2))\, V_k^T y`, at most :math:`(\lambda/2) \|y\|`. With ``"exact"`` (the
-default) lower levels never disturb higher ones. Nakamura's recursion rejects the damped
-projector: :math:`J_{k+1} N_k` would keep directions of level k with singular values of order
-:math:`\lambda^2`, which the next level's inverse amplifies by up to :math:`1/\lambda^2`.
+Tolerance of the priorities. With exact projectors a lower level changes :math:`J_i x` of a
+higher level i only by round-off: at most about
+:math:`(n\epsilon\sum_j\kappa_j + \eta)\,\|J_i\|_F\,\|\Delta x\|`, :math:`\eta` =
+:data:`NOISE_MARGIN`, plus the round-off of forming :math:`J_i x` itself.
+
+``projector="damped"`` (with ``method="chiaverini"`` only) builds instead
+:math:`N_k = N_{k-1} - (J_k N_{k-1})^\# J_k N_{k-1}` with the level's (damped) inverse,
+i.e. :math:`N_k = N_{k-1} - V_k \mathrm{diag}(\sigma_i f(\sigma_i)) V_k^T`. It is smoother
+through singularities but not a projector: a lower-level contribution :math:`N_k y` then
+leaks into level k (when the higher projector is exact) by
+:math:`J_k N_k y = U_k \mathrm{diag}(\sigma_i \lambda^2 / (\sigma_i^2 + \lambda^2)) V_k^T y`,
+at most :math:`(\lambda/2) \|y\|`. With ``"exact"`` (the default) lower levels never disturb
+higher ones. Nakamura's recursion rejects the damped projector: :math:`J_{k+1} N_k` would
+keep directions of level k with singular values of order :math:`\lambda^2`, which the next
+level's inverse amplifies by up to :math:`1/\lambda^2`.
 
 A weight W (SPD, e.g. the mass matrix) makes every inverse the W-weighted one: with
 :math:`W = L L^T` the hierarchy is solved in :math:`z = L^T x` on :math:`J_k L^{-T}` and mapped
@@ -60,9 +69,17 @@ Projector = str
 InverseSpec = str | _SpectralPolicy
 
 #: Relative size (to the level's Frobenius norm) below which a singular value of a projected
-#: Jacobian counts as zero: well above the ~1e-16 round-off of the projection, far below any
-#: physically meaningful direction.
+#: Jacobian counts as zero when the higher levels are well conditioned: well above the ~1e-16
+#: round-off of the projection, far below any physically meaningful direction.
 LOST_DIRECTION_TOL = 1e-10
+
+#: Largest ratio of projector round-off to a trusted singular value. An ill-conditioned higher
+#: level j leaves round-off of about :math:`n \epsilon \kappa_j` in the projector
+#: (:math:`\kappa_j = \|J_j N_{j-1}\|_F / \sigma_{min,kept}`), which shows up as spurious
+#: singular values of that size in the lower levels; a direction is trusted only when its
+#: singular value exceeds the accumulated round-off by 1 / NOISE_MARGIN, so inverting it moves
+#: the higher levels by at most NOISE_MARGIN times the lower level's request.
+NOISE_MARGIN = 1e-6
 
 METHODS = ("nakamura", "chiaverini")
 PROJECTORS = ("exact", "damped")
@@ -104,6 +121,8 @@ def validate_levels(
         except (TypeError, ValueError) as e:
             raise TaskprioError(f"{name}[{k}] must be a pair (J, b)") from e
         J = as_matrix(J_raw, f"{name}[{k}] J", cols=n)
+        if J.shape[1] == 0:
+            raise TaskprioError(f"{name}[{k}] J has zero columns")
         if J.shape[0] == 0:
             raise TaskprioError(f"{name}[{k}] has zero rows: drop inactive levels before resolving")
         n = J.shape[1]
@@ -112,21 +131,9 @@ def validate_levels(
     return out
 
 
-def _svd(a: Array, tol: float) -> tuple[Array, Array, Array]:
-    """Thin SVD with singular values below ``tol`` set to exactly zero."""
-    u, s, vt = np.linalg.svd(a, full_matrices=False)
-    s = np.where(s > tol, s, 0.0)
-    return u, s, vt
-
-
-def _spectral_inverse(
-    u: Array, s: Array, vt: Array, policy: _SpectralPolicy
-) -> tuple[Array, Array, float]:
-    """Return (J^#, f(s), lambda^2) of a decomposed matrix under ``policy``."""
-    if s[0] == 0.0:
-        return np.zeros((vt.shape[1], u.shape[0])), np.zeros_like(s), 0.0
-    f, lam2 = policy.filter(s)
-    return (vt.T * f) @ u.T, f, lam2
+def _apply(u: Array, s: Array, vt: Array, f: Array, r: Array) -> Array:
+    """V f(S) U^T r on the kept directions."""
+    return vt.T @ (f * (u.T @ r))
 
 
 def _recursion(
@@ -135,29 +142,44 @@ def _recursion(
     policies: list[_SpectralPolicy],
     projector: str,
 ) -> tuple[Array, list[tuple[float, float, int]]]:
-    """The prioritized recursion on unweighted matrices; returns x and (sigma, lambda, rank)."""
+    r"""The prioritized recursion on unweighted matrices; returns x and (sigma, lambda, rank).
+
+    Per level k: the singular values of :math:`J_k N_{k-1}` above the level's threshold
+    (:data:`LOST_DIRECTION_TOL`, raised to the accumulated projector round-off over
+    :data:`NOISE_MARGIN`, times :math:`\|J_k\|_F`) are the level's directions; the inverse
+    policy filters those, so a direction lost to the higher levels is neither inverted nor
+    counted as the level's smallest singular value by the damping law.
+    """
     n = mats[0][0].shape[1]
+    eps = np.finfo(float).eps
     x = np.zeros(n)
     N = np.eye(n)
+    noise = 0.0
     diags: list[tuple[float, float, int]] = []
     for (J, b), policy in zip(mats, policies):
-        tol = LOST_DIRECTION_TOL * max(float(np.linalg.norm(J)), np.finfo(float).tiny)
+        norm = max(float(np.linalg.norm(J)), np.finfo(float).tiny)
+        tol = max(LOST_DIRECTION_TOL, noise / NOISE_MARGIN) * norm
         Jp = J @ N
-        u, s, vt = _svd(Jp, tol)
-        inv_p, f_p, lam2_p = _spectral_inverse(u, s, vt, policy)
-        rank = int(np.count_nonzero(s))
+        u, s, vt = np.linalg.svd(Jp, full_matrices=False)
+        rank = int(np.count_nonzero(s > tol))
+        U, S, V = u[:, :rank], s[:rank], vt[:rank]
+        f, lam2 = policy.filter(S) if rank else (S, 0.0)
         if method == "nakamura":
-            x = x + inv_p @ (b - J @ x)
-            lam2 = lam2_p
+            if rank:
+                x = x + _apply(U, S, V, f, b - J @ x)
         else:
-            inv, _, lam2 = _spectral_inverse(*_svd(J, tol), policy)
-            x = x + N @ (inv @ b)
-        diags.append((float(s[-1]), float(np.sqrt(lam2)), rank))
-        if projector == "exact":
-            V = vt[:rank]
-            N = N - V.T @ V
-        else:
-            N = N - (vt.T * (s * f_p)) @ vt
+            uj, sj, vtj = np.linalg.svd(J, full_matrices=False)
+            rj = int(np.count_nonzero(sj > LOST_DIRECTION_TOL * norm))
+            if rj:
+                fj, lam2 = policy.filter(sj[:rj])
+                x = x + N @ _apply(uj[:, :rj], sj[:rj], vtj[:rj], fj, b)
+            else:
+                lam2 = 0.0
+        if rank:
+            noise += n * eps * float(np.linalg.norm(Jp)) / float(S[-1])
+            N = N - V.T @ V if projector == "exact" else N - (V.T * (S * f)) @ V
+        sigma = float(s[-1]) if rank == s.size else 0.0
+        diags.append((sigma, float(np.sqrt(lam2)), rank))
     return x, diags
 
 

@@ -50,8 +50,11 @@ PLANAR_PATH = np.array([[0.0, 0.75, 0.0], [1.0, 0.75, 0.0], [0.5, -0.15, 0.0]])
 
 #: Parameters of the damped inverses compared in the studies: singular region eps and maximum
 #: damping lambda_max in the units of the Jacobians' singular values (m/rad for positions).
-EPS = 0.04
-LAMBDA_MAX = 0.04
+#: lambda_max = 4 eps keeps the planar arm's joint speed near 10 rad/s through the
+#: algorithmic singularity with the top level still within 0.5 mm; lambda_max = eps
+#: (0.04/0.04) lets it reach 180 rad/s and lose the top level by 0.2 m.
+EPS = 0.05
+LAMBDA_MAX = 0.2
 DLS_DAMPING = 0.02
 BETA = 0.002
 
@@ -116,6 +119,30 @@ def summarize(traj: Trajectory) -> dict[str, Any]:
     }
 
 
+def _run(
+    robot: Robot,
+    ctrl: _Recording,
+    q0: Array,
+    plant: KinematicPlant,
+    *,
+    duration: float,
+    dt: float,
+    progress: Progress | None,
+    meta: dict[str, Any],
+) -> tuple[Trajectory, dict[str, Any]]:
+    """Simulate and summarise; a run that diverges (Nakamura's recursion with the
+    pseudo-inverse through the algorithmic singularity) returns its partial trajectory with
+    ``diverged_at`` [s] in the metrics: that is a finding of the study, not an error."""
+    try:
+        traj = simulate(
+            robot, ctrl, q0, dt=dt, duration=duration, plant=plant, progress=progress, meta=meta
+        )
+    except SimulationDiverged as e:
+        partial: Trajectory = e.trajectory  # type: ignore[assignment]
+        return partial, {**summarize(partial), "diverged_at": e.time}
+    return traj, summarize(traj)
+
+
 def _planar_stack(
     second: str, method: str, inverse: _SpectralPolicy
 ) -> tuple[Robot, Stack, PositionTask]:
@@ -165,17 +192,17 @@ def planar_singularity(
     robot, stack, ee = _planar_stack(second, method, inverse_by_name(inverse))
     ee.follow(_path(duration))
     ctrl = _Recording(CLIK(robot, stack), ee)
-    traj = simulate(
+    meta = {"case": "planar_singularity", "method": method, "inverse": inverse, "second": second}
+    return _run(
         robot,
         ctrl,
         PLANAR_Q0,
+        KinematicPlant(robot),
+        duration=duration,
         dt=dt,
         progress=progress,
-        duration=duration,
-        plant=KinematicPlant(robot),
-        meta={"case": "planar_singularity", "method": method, "inverse": inverse, "second": second},
+        meta=meta,
     )
-    return traj, summarize(traj)
 
 
 def planar_acceleration(
@@ -194,25 +221,10 @@ def planar_acceleration(
     ee.follow(_path(duration))
     ctrl = _Recording(AccelerationController(robot, stack), ee)
     meta = {"case": "planar_acceleration", "method": method, "inverse": inverse}
-    try:
-        traj = simulate(
-            robot,
-            ctrl,
-            PLANAR_Q0,
-            dt=dt,
-            progress=progress,
-            duration=duration,
-            plant=KinematicPlant(robot, input_kind="acceleration"),
-            meta=meta,
-        )
-    except SimulationDiverged as e:
-        # Nakamura's recursion with the pseudo-inverse diverges through the algorithmic
-        # singularity at acceleration level: that is the finding, so report it.
-        traj = e.trajectory  # type: ignore[assignment]
-        metrics = summarize(traj)
-        metrics["diverged_at"] = e.time
-        return traj, metrics
-    return traj, summarize(traj)
+    plant = KinematicPlant(robot, input_kind="acceleration")
+    return _run(
+        robot, ctrl, PLANAR_Q0, plant, duration=duration, dt=dt, progress=progress, meta=meta
+    )
 
 
 #: Per 7-DoF robot: (end-effector frame, elbow frame, shoulder frame, start configuration,
@@ -292,23 +304,23 @@ def arm7_singularity(
     # priorities kept): the pseudo-inverse's blow-up then shows as saturation and lost
     # tracking instead of joint speeds no actuator has.
     ctrl = _Recording(CLIK(robot, stack, velocity_limit=robot.velocity_limits), pose)
-    traj = simulate(
+    meta = {
+        "case": "arm7_singularity",
+        "robot": robot_name,
+        "method": method,
+        "inverse": inverse,
+        "reach": reach,
+    }
+    return _run(
         robot,
         ctrl,
         q0,
+        KinematicPlant(robot),
+        duration=duration,
         dt=dt,
         progress=progress,
-        duration=duration,
-        plant=KinematicPlant(robot),
-        meta={
-            "case": "arm7_singularity",
-            "robot": robot_name,
-            "method": method,
-            "inverse": inverse,
-            "reach": reach,
-        },
+        meta=meta,
     )
-    return traj, summarize(traj)
 
 
 INVERSES = ("pinv", "dls", "variable_damping", "low_isotropic")
