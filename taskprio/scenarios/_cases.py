@@ -205,45 +205,113 @@ def _underwater() -> None:
 
     from taskprio.underwater import scenarios as us
     from taskprio.underwater import vehicles
+    from taskprio.underwater.mismatch import DEFAULT_MODEL_ERROR
 
     # The replay needs the case's own snake: its number of links is the case's default.
     snake_links = inspect.signature(us.snake_head_hold).parameters["n_links"].default
 
+    def vms() -> Robot:
+        return vehicles.bluerov2_manipulator().robot
+
+    def rov() -> Robot:
+        return vehicles.bluerov2_heavy().robot
+
     def case(
-        name: str, fn: Callable[..., tuple[Trajectory, dict[str, Any]]], robot: Callable[[], Robot]
+        name: str,
+        fn: Callable[..., tuple[Trajectory, dict[str, Any]]],
+        robot: Callable[[], Robot],
+        plants: tuple[str, ...] = (),
+        **kwargs: Any,
     ) -> Callable[[RunOptions], RunResult]:
         def run(o: RunOptions) -> RunResult:
             d = o.duration or 30.0
-            out = _guarded(fn, duration=d)
+            plant = o.plant or "underwater"
+            extra = {"plant": plant} if plants else {}
+            out = _guarded(fn, duration=d, **extra, **kwargs)
             return _result(
-                out, robot(), {"case": name, "duration": d}, scenario=name, plant="underwater"
+                out, robot(), {"case": name, "duration": d, **extra}, scenario=name, plant=plant
             )
 
         return run
 
-    register_case(
-        "underwater-vms",
-        "BlueROV2 with a 4-DoF arm holds its end effector in a 0.3 m/s cross current",
-        "bluerov2_manipulator",
-        case("underwater-vms", us.vms_inspection, lambda: vehicles.bluerov2_manipulator().robot),
-        options=("duration",),
-    )
-    register_case(
-        "underwater-snake",
-        "Eelume-like snake holds its head pose while its tail swings",
-        "eelume_snake",
-        case(
-            "underwater-snake", us.snake_head_hold, lambda: vehicles.eelume_snake(snake_links).robot
+    entries: list[tuple[str, str, str, Callable[[RunOptions], RunResult], tuple[str, ...]]] = [
+        (
+            "underwater-vms",
+            "BlueROV2 with a 4-DoF arm holds its end effector in a 0.3 m/s cross current",
+            "bluerov2_manipulator",
+            case("underwater-vms", us.vms_inspection, vms, ("underwater", "mujoco")),
+            ("underwater", "mujoco"),
         ),
-        options=("duration",),
-    )
-    register_case(
-        "underwater-dive",
-        "BlueROV2 Heavy dives to 5 m and turns to 90 deg heading",
-        "bluerov2_heavy",
-        case("underwater-dive", us.vehicle_dive, lambda: vehicles.bluerov2_heavy().robot),
-        options=("duration",),
-    )
+        (
+            "underwater-vms-kinematic",
+            "the same at kinematic level: CLIK (joint limits > EE pose > roll/pitch > heading + "
+            "posture) tracked by a velocity loop",
+            "bluerov2_manipulator",
+            case(
+                "underwater-vms-kinematic",
+                us.vms_inspection_kinematic,
+                vms,
+                ("underwater", "mujoco", "kinematic"),
+            ),
+            ("underwater", "mujoco", "kinematic"),
+        ),
+        (
+            "underwater-vms-mismatch",
+            "VMS hold against a true plant with +20 % added mass, -20 % damping, CB 5 cm higher",
+            "bluerov2_manipulator",
+            case(
+                "underwater-vms-mismatch", us.vms_inspection, vms, model_error=DEFAULT_MODEL_ERROR
+            ),
+            (),
+        ),
+        (
+            "underwater-vms-dry",
+            "VMS hold with the hydrodynamics removed from the controller's model",
+            "bluerov2_manipulator",
+            case("underwater-vms-dry", us.vms_inspection, vms, controller_hydrodynamics=False),
+            (),
+        ),
+        (
+            "underwater-snake",
+            "Eelume-like snake holds its head pose while its tail swings",
+            "eelume_snake",
+            case(
+                "underwater-snake",
+                us.snake_head_hold,
+                lambda: vehicles.eelume_snake(snake_links).robot,
+            ),
+            (),
+        ),
+        (
+            "underwater-dive",
+            "BlueROV2 Heavy dives to 5 m and turns to 90 deg heading",
+            "bluerov2_heavy",
+            case("underwater-dive", us.vehicle_dive, rov, ("underwater", "mujoco")),
+            ("underwater", "mujoco"),
+        ),
+        (
+            "underwater-dive-current",
+            "BlueROV2 Heavy dive to 5 m / 90 deg heading in a (0.2, 0.2, 0) m/s current",
+            "bluerov2_heavy",
+            case(
+                "underwater-dive-current",
+                us.vehicle_dive,
+                rov,
+                ("underwater", "mujoco"),
+                current=(0.2, 0.2, 0.0),
+            ),
+            ("underwater", "mujoco"),
+        ),
+    ]
+    for name, text, robot_name, run, plants in entries:
+        register_case(
+            name,
+            text,
+            robot_name,
+            run,
+            options=("duration", "plant") if plants else ("duration",),
+            choices={"plant": plants} if plants else None,
+        )
 
 
 def _wholebody() -> None:

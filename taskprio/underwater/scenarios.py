@@ -258,7 +258,7 @@ def _vms_setup(current: Sequence[float]) -> tuple[UnderwaterModel, Array, pin.SE
 
 
 def _vms_metrics(traj: Trajectory, p_target: Array, sim: Plant) -> dict[str, float]:
-    pos_err = np.linalg.norm(traj.extras["ee_position"] - p_target, axis=1)
+    pos_err = np.linalg.norm(traj.extras["path_actual"] - p_target, axis=1)
     k = max(1, len(traj) // 4)
     return {
         "ee_position_error_m": _tail_mean(pos_err),
@@ -273,8 +273,8 @@ def _vms_record(target: pin.SE3) -> dict[str, Callable[[Robot], Array]]:
     p_target = np.array(target.translation)
     r_target = np.array(target.rotation)
     return {
-        "ee_position": lambda r: r.frame_position("ee"),
-        "ee_target": lambda r: p_target,
+        "path_actual": lambda r: r.frame_position("ee"),
+        "path_desired": lambda r: p_target,
         "ee_rotation_error": lambda r: np.array(
             [np.linalg.norm(pin.log3(r_target @ r.frame_rotation("ee").T))]
         ),
