@@ -8,6 +8,8 @@ projector combination, with and without a weight.
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections.abc import Callable
 
 import numpy as np
@@ -260,6 +262,8 @@ def test_errors_as_the_reference(backend: str) -> None:
         resolve_velocity_fast([(J, np.zeros(3))], method="x", backend=backend)
     with pytest.raises(TaskprioError, match="projectors are"):
         resolve_velocity_fast([(J, np.zeros(3))], projector="x", backend=backend)
+    with pytest.raises(TaskprioError, match="zero columns"):
+        resolve_velocity_fast([(np.zeros((2, 0)), np.zeros(2))], backend=backend)
     with pytest.raises(TaskprioError, match="zero rows"):
         resolve_velocity_fast([(np.zeros((0, 3)), np.zeros(0))], backend=backend)
 
@@ -293,3 +297,17 @@ def test_stacked_entry_rejects_mismatched_sizes() -> None:
         resolve_velocity_stacked(np.eye(3), np.zeros(3), (3, 0))
     with pytest.raises(TaskprioError, match="NaN"):
         resolve_velocity_stacked(np.eye(3), np.array([0.0, np.nan, 0.0]), (3,))
+
+
+def test_without_numba_falls_back_to_numpy() -> None:
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "import numpy as np\n"
+        "from taskprio.hierarchy import fast, resolve_velocity\n"
+        "assert not fast.HAVE_NUMBA and fast.BACKEND == 'numpy'\n"
+        "rng = np.random.default_rng(0)\n"
+        "lv = [(rng.normal(size=(6, 9)), rng.normal(size=6)), (np.eye(9), rng.normal(size=9))]\n"
+        "d = np.abs(fast.resolve_velocity_fast(lv).qdot - resolve_velocity(lv).qdot).max()\n"
+        "assert d < 1e-12, d\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)

@@ -23,8 +23,11 @@ diagnostics) with three changes of representation that make a control tick cheap
    :math:`J N J^T` (which squares the condition number, so a lost direction shows up as
    :math:`\sqrt{\epsilon}\,\sigma_1 \approx 10^{-8}\sigma_1` and defeats the
    :math:`10^{-10}` threshold), it resolves small singular values to
-   :math:`O(\epsilon\,\sigma_1)`, as LAPACK does. Levels with more than
-   :data:`JACOBI_MAX_ROWS` rows use LAPACK's SVD inside the compiled kernel.
+   :math:`O(\epsilon\,\sigma_1)`, as LAPACK does. Columns that are zero in every row (the
+   joints of other limbs in an unprojected humanoid foot task) are left out of the sweeps.
+   Levels with min(m, n) above :data:`JACOBI_MAX_ROWS` use LAPACK's SVD inside the kernel.
+   (A Householder-QR preconditioning of wide levels and a Gram-eigenvector preconditioning
+   of the sweeps were both measured slower at these sizes.)
 
 3. **Selection levels** (every row :math:`c\,e_j^T` for distinct joints j and one c > 0:
    posture, joint tasks, identity) with an exact projector, when they are the last level and
@@ -46,9 +49,13 @@ rank-deficient, conflicting and near-singular stacks and every method x inverse 
 combination, to :data:`EQUALITY_RTOL` relative to the solution's scale (``1e-12`` on
 well-conditioned stacks; a near-singular level amplifies round-off by its condition number in
 both implementations alike). Two cases are not bit-for-bit comparable with any SVD and are
-routed to the reference: a user-defined policy class, and :class:`~taskprio.inverses.LowIsotropic`
-on a selection level (its extra damping of "the smallest direction" is arbitrary when the
-smallest singular value is repeated).
+routed to the reference: a user-defined policy class, and
+:class:`~taskprio.inverses.LowIsotropic` damping a repeated smallest kept singular value (its
+extra damping of "the smallest direction" then depends on the SVD routine's choice of basis;
+a posture level is the common case).
+
+Entry points. :func:`resolve_velocity_stacked` takes all levels in one preallocated buffer
+(no per-tick concatenation), for an assembler that writes rows in place.
 
 Backends. With numba installed the kernel is compiled on first use (``cache=True``: the
 compiled code is stored next to this module and reused by later processes, so a CLI run pays
@@ -119,7 +126,11 @@ _JACOBI_EPS = 1e-15
 _JACOBI_MAX_SWEEPS = 60
 
 _TINY = float(np.finfo(float).tiny)
+_EPS = float(np.finfo(float).eps)
 _LOST = float(_ref.LOST_DIRECTION_TOL)
+_NOISE_MARGIN = float(_ref.NOISE_MARGIN)
+#: Relative gap below which two singular values count as one repeated value (see _ambiguous).
+_DEGENERATE_GAP = 1e-8
 
 # Policy codes of the kernel: (code, p1, p2, p3).
 _PINV, _DAMPED, _VARIABLE, _LOWISO = 0, 1, 2, 3
@@ -274,19 +285,6 @@ def _filter(s: Array, pol: Array) -> tuple[Array, float]:
     return _damped_filter(s, b2, lam2), b2 + lam2
 
 
-def _spectral(s: Array, pol: Array) -> tuple[Array, float]:
-    """As the reference ``_spectral_inverse``: all-zero filter when the level has no direction."""
-    if s[0] == 0.0:
-        return np.zeros(s.shape[0]), 0.0
-    return _filter(s, pol)
-
-
-def _threshold(s: Array, tol: float) -> None:
-    for i in range(s.shape[0]):
-        if not s[i] > tol:
-            s[i] = 0.0
-
-
 def _frobenius(a: Array) -> float:
     acc = 0.0
     for i in range(a.shape[0]):
@@ -330,6 +328,35 @@ def _selection_scale(J: Array, cols: NDArray[np.int64]) -> float:
     return c
 
 
+def _count_above(s: Array, tol: float) -> int:
+    k = 0
+    for i in range(s.shape[0]):
+        if s[i] > tol:
+            k += 1
+    return k
+
+
+def _ambiguous(s: Array, rank: int, pol: Array) -> bool:
+    """LowIsotropic's extra damping of "the smallest direction" on a repeated smallest kept value.
+
+    Which vector of a repeated singular value is "the smallest direction" is arbitrary (it
+    depends on the SVD routine's choice of basis), so no two implementations agree there;
+    such calls go to the reference, so that the fast path always returns its answer.
+    """
+    if int(pol[0]) != _LOWISO or rank < 2:
+        return False
+    if _vd_sq(s[rank - 1], pol[1], pol[2]) == 0.0:
+        return False
+    return s[rank - 2] - s[rank - 1] <= _DEGENERATE_GAP * s[rank - 2]
+
+
+def _kept_filter(s: Array, rank: int, pol: Array) -> tuple[Array, float]:
+    """f and lambda^2 of the policy on the kept singular values s[:rank] (as the reference)."""
+    if rank == 0:
+        return np.zeros(0), 0.0
+    return _filter(s[:rank].copy(), pol)
+
+
 def _kernel(
     J: Array,
     b: Array,
@@ -343,7 +370,8 @@ def _kernel(
 ) -> int:
     """The prioritized recursion; writes x (n,) and diag (L, 3) = (sigma_min, lambda, rank).
 
-    Returns 0, or 1 if J or b holds a non-finite entry (then nothing is meaningful).
+    Returns 0; 1 if J or b holds a non-finite entry; 2 if the call must go to the reference
+    (:func:`_ambiguous`). Nothing is meaningful unless it returns 0.
     """
     M, n = J.shape
     for i in range(M):
@@ -356,6 +384,7 @@ def _kernel(
     Q = np.zeros((max(M, 1), n))
     wq = np.zeros(max(M, 1))
     r = 0
+    noise = 0.0
     for t in range(n):
         x[t] = 0.0
     cols = np.zeros(n, dtype=np.int64)
@@ -364,12 +393,13 @@ def _kernel(
         bk = b[offs[k] : offs[k + 1]]
         m = Jk.shape[0]
         pol = pols[k]
-        tol = _LOST * max(_frobenius(Jk), _TINY)
+        norm = max(_frobenius(Jk), _TINY)
+        tol = max(_LOST, noise / _NOISE_MARGIN) * norm
         c = -1.0
         if k == L - 1 and not damped_projector and int(pol[0]) != _LOWISO and 2 * m > n and m <= n:
             c = _selection_scale(Jk, cols)
         if c > 0.0:
-            # ----- selection level: J = c S (see the module docstring) -----
+            # ----- selection level: J = c S (see the module docstring); the last level -----
             selected = np.zeros(n, dtype=np.bool_)
             for i in range(m):
                 selected[cols[i]] = True
@@ -413,40 +443,38 @@ def _kernel(
             order = np.argsort(-s_all, kind="mergesort")
             s = s_all[order][:m].copy()
             sid = ids[order][:m].copy()
-            _threshold(s, tol)
-            f, lam2_p = _spectral(s, pol)
+            rank = _count_above(s, tol)
+            f, lam2_p = _kept_filter(s, rank, pol)
             h_rest = 0.0
             hF = np.zeros(max(nF, 1))
-            for i in range(m):
-                hi = f[i] / s[i] if s[i] > 0.0 else 0.0
+            for i in range(rank):
+                hi = f[i] / s[i]
                 if sid[i] == -1:
                     h_rest = hi
                 elif sid[i] >= 0:
                     hF[sid[i]] = hi
-            rank = 0
-            for i in range(m):
-                if s[i] > 0.0:
-                    rank += 1
             if method == 0:
-                y = bk - c * x[cols[:m]]
-                w = np.zeros(n)
-                for i in range(m):
-                    w[cols[i]] = c * y[i]
-                z = _apply_n(w, Q, wq, r)
-                dx = h_rest * z
-                for j in range(nF):
-                    dx += (hF[j] - h_rest) * (F[j] @ z) * F[j]
-                x += dx
                 lam2 = lam2_p
+                if rank > 0:
+                    y = bk - c * x[cols[:m]]
+                    w = np.zeros(n)
+                    for i in range(m):
+                        w[cols[i]] = c * y[i]
+                    z = _apply_n(w, Q, wq, r)
+                    dx = h_rest * z
+                    for j in range(nF):
+                        dx += (hF[j] - h_rest) * (F[j] @ z) * F[j]
+                    x += dx
             else:
                 sJ = np.full(m, c)
-                _threshold(sJ, tol)
-                fJ, lam2 = _spectral(sJ, pol)
-                w = np.zeros(n)
-                for i in range(m):
-                    w[cols[i]] = fJ[i] * bk[i]
-                x += _apply_n(w, Q, wq, r)
-            diag[k, 0] = s[m - 1]
+                rj = _count_above(sJ, _LOST * norm)
+                fJ, lam2 = _kept_filter(sJ, rj, pol)
+                if rj > 0:
+                    w = np.zeros(n)
+                    for i in range(m):
+                        w[cols[i]] = fJ[i] * bk[i]
+                    x += _apply_n(w, Q, wq, r)
+            diag[k, 0] = s[m - 1] if rank == m else 0.0
             diag[k, 1] = math.sqrt(lam2)
             diag[k, 2] = rank
             continue
@@ -456,29 +484,37 @@ def _kernel(
         else:
             Jp = Jk.copy()
         u, s, vt = _svd_thin(Jp, lapack)
-        _threshold(s, tol)
-        f, lam2_p = _spectral(s, pol)
         kk = s.shape[0]
-        rank = 0
-        for i in range(kk):
-            if s[i] > 0.0:
-                rank += 1
+        rank = _count_above(s, tol)
+        if _ambiguous(s, rank, pol):
+            return 2
+        f, lam2_p = _kept_filter(s, rank, pol)
         if method == 0:
-            y = bk - Jk @ x
-            x += vt.T @ (f * (u.T @ y))
             lam2 = lam2_p
+            if rank > 0:
+                y = bk - Jk @ x
+                ur = np.ascontiguousarray(u[:, :rank])
+                vr = np.ascontiguousarray(vt[:rank])
+                x += vr.T @ (f * (ur.T @ y))
         else:
             uJ, sJ, vtJ = _svd_thin(Jk.copy(), lapack)
-            _threshold(sJ, tol)
-            fJ, lam2 = _spectral(sJ, pol)
-            x += _apply_n(vtJ.T @ (fJ * (uJ.T @ bk)), Q, wq, r)
-        diag[k, 0] = s[kk - 1]
+            rj = _count_above(sJ, _LOST * norm)
+            if _ambiguous(sJ, rj, pol):
+                return 2
+            fJ, lam2 = _kept_filter(sJ, rj, pol)
+            if rj > 0:
+                ur = np.ascontiguousarray(uJ[:, :rj])
+                vr = np.ascontiguousarray(vtJ[:rj])
+                x += _apply_n(vr.T @ (fJ * (ur.T @ np.ascontiguousarray(bk))), Q, wq, r)
+        diag[k, 0] = s[kk - 1] if rank == kk else 0.0
         diag[k, 1] = math.sqrt(lam2)
         diag[k, 2] = rank
-        if k == L - 1:
-            break
+        if k == L - 1 or rank == 0:
+            continue
+        # Projector round-off of this level raises the lower levels' thresholds.
+        noise += n * _EPS * _frobenius(Jp) / s[rank - 1]
         if damped_projector:
-            for i in range(kk):
+            for i in range(rank):
                 wi = s[i] * f[i]
                 if wi != 0.0:
                     Q[r] = vt[i]
@@ -498,11 +534,12 @@ _vd_sq = _njit(_vd_sq)
 _pinv_filter = _njit(_pinv_filter)
 _damped_filter = _njit(_damped_filter)
 _filter = _njit(_filter)
-_spectral = _njit(_spectral)
-_threshold = _njit(_threshold)
 _frobenius = _njit(_frobenius)
 _apply_n = _njit(_apply_n)
 _selection_scale = _njit(_selection_scale)
+_count_above = _njit(_count_above)
+_ambiguous = _njit(_ambiguous)
+_kept_filter = _njit(_kept_filter)
 _kernel_numba = _njit(_kernel)
 
 
@@ -524,50 +561,55 @@ def _numpy_recursion(
     L = offs.shape[0] - 1
     Q = np.zeros((0, n))
     wq = np.zeros(0)
+    noise = 0.0
     x[:] = 0.0
     for k in range(L):
         Jk = J[offs[k] : offs[k + 1]]
         bk = b[offs[k] : offs[k + 1]]
         pol = pols[k]
-        tol = _LOST * max(float(np.linalg.norm(Jk)), _TINY)
+        norm = max(float(np.linalg.norm(Jk)), _TINY)
+        tol = max(_LOST, noise / _NOISE_MARGIN) * norm
         Jp = Jk - ((Jk @ Q.T) * wq) @ Q if Q.shape[0] else Jk
         u, s, vt = np.linalg.svd(Jp, full_matrices=False)
-        s = np.where(s > tol, s, 0.0)
-        f, lam2 = _np_spectral(s, pol)
-        rank = int(np.count_nonzero(s))
+        rank = int(np.count_nonzero(s > tol))
+        if _ambiguous(s, rank, pol):
+            return 2
+        S, V = s[:rank], vt[:rank]
+        f, lam2 = _np_filter(S, pol) if rank else (S, 0.0)
         if method == 0:
-            x += vt.T @ (f * (u.T @ (bk - Jk @ x)))
+            if rank:
+                x += V.T @ (f * (u[:, :rank].T @ (bk - Jk @ x)))
         else:
             uJ, sJ, vtJ = np.linalg.svd(Jk, full_matrices=False)
-            sJ = np.where(sJ > tol, sJ, 0.0)
-            fJ, lam2 = _np_spectral(sJ, pol)
-            y = vtJ.T @ (fJ * (uJ.T @ bk))
-            x += y - Q.T @ (wq * (Q @ y)) if Q.shape[0] else y
-        diag[k] = (s[-1], math.sqrt(lam2), rank)
-        if damped_projector:
-            wk = s * f
-            keep = wk != 0.0
-            Q = np.vstack([Q, vt[keep]])
-            wq = np.concatenate([wq, wk[keep]])
-        else:
-            Q = np.vstack([Q, vt[:rank]])
-            wq = np.concatenate([wq, np.ones(rank)])
+            rj = int(np.count_nonzero(sJ > _LOST * norm))
+            if _ambiguous(sJ, rj, pol):
+                return 2
+            lam2 = 0.0
+            if rj:
+                fJ, lam2 = _np_filter(sJ[:rj], pol)
+                y = vtJ[:rj].T @ (fJ * (uJ[:, :rj].T @ bk))
+                x += y - Q.T @ (wq * (Q @ y)) if Q.shape[0] else y
+        diag[k] = (s[-1] if rank == s.size else 0.0, math.sqrt(lam2), rank)
+        if rank:
+            noise += n * _EPS * float(np.linalg.norm(Jp)) / float(S[-1])
+            wk = S * f if damped_projector else np.ones(rank)
+            Q = np.vstack([Q, V])
+            wq = np.concatenate([wq, wk])
     return 0
 
 
-def _np_spectral(s: Array, pol: Array) -> tuple[Array, float]:
-    if s[0] == 0.0:
-        return np.zeros_like(s), 0.0
+def _np_filter(s: Array, pol: Array) -> tuple[Array, float]:
+    """The policy's filter on kept (positive) singular values, as :func:`_filter`."""
     code = int(pol[0])
     if code == _PINV:
-        return np.where(s > pol[1] * s[0], 1.0 / np.where(s > 0, s, 1.0), 0.0), 0.0
+        return np.where(s > pol[1] * s[0], 1.0 / s, 0.0), 0.0
     if code == _DAMPED:
         lam2 = float(pol[1]) ** 2
         return _np_damped(s, lam2, 0.0), lam2
     lam2 = _vd_sq_py(float(s[-1]), float(pol[1]), float(pol[2]))
     if code == _VARIABLE:
         if lam2 == 0.0:
-            return _np_spectral(s, np.array([_PINV, DEFAULT_RCOND, 0.0, 0.0]))[0], 0.0
+            return np.where(s > DEFAULT_RCOND * s[0], 1.0 / s, 0.0), 0.0
         return _np_damped(s, lam2, 0.0), lam2
     b2 = float(pol[3]) ** 2
     return _np_damped(s, b2, lam2), b2 + lam2
@@ -638,6 +680,7 @@ def _as_levels(levels: Sequence[tuple[ArrayLike, ArrayLike]]) -> list[tuple[Arra
             and J.ndim == 2
             and b.ndim == 1
             and J.shape[0] >= 1
+            and J.shape[1] >= 1
             and b.shape[0] == J.shape[0]
             and (n < 0 or J.shape[1] == n)
         ):
@@ -693,6 +736,7 @@ def _solve_stacked(
     b_all: Array,
     plan: tuple[NDArray[np.int64], Array, list[slice]],
     method: str,
+    inverse: _ref.InverseSpec | Sequence[_ref.InverseSpec],
     projector: str,
     weight: ArrayLike | None,
     backend: str,
@@ -716,6 +760,9 @@ def _solve_stacked(
         status = _numpy_recursion(Jz, b_all, offs, pols, m_code, damped, x, diag)
     else:
         status = _kernel_numba(Jz, b_all, offs, pols, m_code, damped, False, x, diag)
+    if status == 2:
+        levels = [(J_all[sl], b_all[sl]) for sl in slices]
+        return _ref._resolve(levels, method, inverse, projector, weight)
     if status != 0:
         _ref.validate_levels([(J_all[sl], b_all[sl]) for sl in slices])  # raises, naming it
         raise TaskprioError("levels contain NaN or infinite entries")  # pragma: no cover
@@ -748,7 +795,7 @@ def _resolve_fast(
     else:
         J_all = np.concatenate([m[0] for m in mats])
         b_all = np.concatenate([m[1] for m in mats])
-    return _solve_stacked(J_all, b_all, plan, method, projector, weight, be)
+    return _solve_stacked(J_all, b_all, plan, method, inverse, projector, weight, be)
 
 
 def resolve_velocity_stacked(
@@ -786,6 +833,7 @@ def resolve_velocity_stacked(
         and J.ndim == 2
         and b.ndim == 1
         and J.shape[0] == b.shape[0] == sum(sizes)
+        and J.shape[1] >= 1
         and len(sizes) > 0
         and min(sizes) >= 1
     ):
@@ -800,7 +848,7 @@ def resolve_velocity_stacked(
         offs = np.concatenate([[0], np.cumsum(sizes)])
         levels = [(J[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]]) for k in range(len(sizes))]
         return VelocityResult(*_ref._resolve(levels, method, inverse, projector, weight))
-    return VelocityResult(*_solve_stacked(J, b, plan, method, projector, weight, be))
+    return VelocityResult(*_solve_stacked(J, b, plan, method, inverse, projector, weight, be))
 
 
 def _resolve(
