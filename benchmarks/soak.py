@@ -354,7 +354,9 @@ def main(argv: list[str] | None = None) -> int:
             growth=args.error_growth,
             floor=args.error_floor,
             warmup=warmup,
+            dt=args.dt,
             strict=loop.strict,
+            period=loop.period,
         )
         print_report(report, loop.strict)
         sys.stdout.flush()
