@@ -136,6 +136,15 @@ def _apply(u: Array, s: Array, vt: Array, f: Array, r: Array) -> Array:
     return vt.T @ (f * (u.T @ r))
 
 
+def _thresholds(norm: float, noise: float) -> tuple[float, float]:
+    """(floor, trust) of a level: below floor a direction is round-off (lost), between the two
+    it is the level's but too close to the projector's round-off to invert (frozen)."""
+    return (
+        max(LOST_DIRECTION_TOL, noise) * norm,
+        max(LOST_DIRECTION_TOL, noise / NOISE_MARGIN) * norm,
+    )
+
+
 def _recursion(
     mats: list[tuple[Array, Array]],
     method: str,
@@ -144,41 +153,65 @@ def _recursion(
 ) -> tuple[Array, list[tuple[float, float, int]]]:
     r"""The prioritized recursion on unweighted matrices; returns x and (sigma, lambda, rank).
 
-    Per level k: the singular values of :math:`J_k N_{k-1}` above the level's threshold
-    (:data:`LOST_DIRECTION_TOL`, raised to the accumulated projector round-off over
-    :data:`NOISE_MARGIN`, times :math:`\|J_k\|_F`) are the level's directions; the inverse
-    policy filters those, so a direction lost to the higher levels is neither inverted nor
-    counted as the level's smallest singular value by the damping law.
+    The null space left by the levels above is kept as an orthonormal basis Z
+    (:math:`N_{k-1} = Z Z^T`, so it stays a projector whatever the round-off); per level the
+    SVD of :math:`J_k Z = U S W^T` gives the level's directions :math:`W^T Z^T`. A singular value
+    below the level's floor is round-off (lost to the higher levels); between floor and trust
+    (:func:`_thresholds`) the direction is the level's but is not inverted (frozen: the lower
+    levels may not use it either); above trust it is inverted by the policy. The damping law
+    reads only the inverted directions. The damped projector of the Chiaverini form is kept
+    as a matrix, since it is not a projector, and removes only what the level inverts.
     """
     n = mats[0][0].shape[1]
     eps = np.finfo(float).eps
     x = np.zeros(n)
-    N = np.eye(n)
+    Z = np.eye(n)
+    N = np.eye(n) if projector == "damped" else None
     noise = 0.0
     diags: list[tuple[float, float, int]] = []
     for (J, b), policy in zip(mats, policies):
+        m = J.shape[0]
         norm = max(float(np.linalg.norm(J)), np.finfo(float).tiny)
-        tol = max(LOST_DIRECTION_TOL, noise / NOISE_MARGIN) * norm
-        Jp = J @ N
-        u, s, vt = np.linalg.svd(Jp, full_matrices=False)
-        rank = int(np.count_nonzero(s > tol))
-        U, S, V = u[:, :rank], s[:rank], vt[:rank]
-        f, lam2 = policy.filter(S) if rank else (S, 0.0)
+        floor, trust = _thresholds(norm, noise)
+        if N is None:
+            Jz = J @ Z
+            if Jz.shape[1]:
+                u, s, wt = np.linalg.svd(Jz, full_matrices=True)
+            else:
+                u, s, wt = np.zeros((m, 0)), np.zeros(0), np.zeros((0, 0))
+            rows = wt @ Z.T  # the level's right singular directions in x coordinates
+        else:
+            u, s, rows = np.linalg.svd(J @ N, full_matrices=False)
+        rank = int(np.count_nonzero(s > floor))
+        used = int(np.count_nonzero(s > trust))
+        U, S, V = u[:, :used], s[:used], rows[:used]
+        f, lam2 = policy.filter(S) if used else (S, 0.0)
         if method == "nakamura":
-            if rank:
+            if used:
                 x = x + _apply(U, S, V, f, b - J @ x)
         else:
             uj, sj, vtj = np.linalg.svd(J, full_matrices=False)
             rj = int(np.count_nonzero(sj > LOST_DIRECTION_TOL * norm))
             if rj:
                 fj, lam2 = policy.filter(sj[:rj])
-                x = x + N @ _apply(uj[:, :rj], sj[:rj], vtj[:rj], fj, b)
+                y = _apply(uj[:, :rj], sj[:rj], vtj[:rj], fj, b)
+                x = x + (Z @ (Z.T @ y) if N is None else N @ y)
             else:
                 lam2 = 0.0
+        # Round-off the projector update leaves: set by the smallest direction it removes
+        # (every direction of the level for the exact projector, the inverted ones for the
+        # damped one).
+        removed = rank if N is None else used
+        if removed:
+            noise += n * eps * float(np.linalg.norm(s)) / float(s[removed - 1])
         if rank:
-            noise += n * eps * float(np.linalg.norm(Jp)) / float(S[-1])
-            N = N - V.T @ V if projector == "exact" else N - (V.T * (S * f)) @ V
-        sigma = float(s[-1]) if rank == s.size else 0.0
+            if N is None:
+                Z = Z @ wt[rank:].T
+            else:
+                # N - (J N)^# J N with the level's inverse: directions it does not invert are
+                # not removed (the damped projector leaks by construction; see above).
+                N = N - (V.T * (S * f)) @ V
+        sigma = float(s[-1]) if rank == min(m, n) else 0.0
         diags.append((sigma, float(np.sqrt(lam2)), rank))
     return x, diags
 
