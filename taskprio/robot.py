@@ -25,6 +25,7 @@ from typing import Literal
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dpotrf
 
 from taskprio._validation import as_vector
 from taskprio.errors import TaskprioError, UnknownNameError
@@ -171,7 +172,19 @@ class Robot:
         )
         self._frame_ids = {f.name: i for i, f in enumerate(model.frames)}
         self._unit_blocks = _unit_blocks(model)
+        # Vectorised unit-norm check of the fast path: one index row per block length.
+        groups: dict[int, list[list[int]]] = {}
+        for block in self._unit_blocks:
+            groups.setdefault(block.stop - block.start, []).append(
+                list(range(block.start, block.stop))
+            )
+        self._unit_index = [np.array(rows, dtype=np.intp) for rows in groups.values()]
+        self._nq = int(model.nq)
+        self._nv = int(model.nv)
+        # Whether data.v / data.a (drift accelerations) match the last update.
+        self._motion_ready = False
         self._zero_v = np.zeros(model.nv)
+        self._zero_v.flags.writeable = False
         self._q = self.neutral()
         self._v = np.zeros(model.nv)
         self._cache: dict[str, object] = {}
@@ -333,6 +346,20 @@ class Robot:
         Raises:
             TaskprioError: naming ``name`` and, for a unit-norm block, its slice and joint.
         """
+        if (
+            type(q) is np.ndarray
+            and q.dtype == np.float64
+            and q.ndim == 1
+            and q.shape[0] == self._nq
+            and math.isfinite(float(q.sum()))
+        ):
+            for idx in self._unit_index:
+                blocks = q[idx]
+                norms = np.sqrt(np.einsum("ij,ij->i", blocks, blocks))
+                if float(np.max(np.abs(norms - 1.0))) > QUATERNION_NORM_TOL:
+                    break
+            else:
+                return q
         qq = as_vector(q, name, size=self.nq)
         for block in self._unit_blocks:
             norm = float(np.linalg.norm(qq[block.start : block.stop]))
@@ -389,16 +416,33 @@ class Robot:
 
         Fills frame placements, joint Jacobians, twists and the drift accelerations
         (:math:`\ddot q = 0`). Inputs are validated first; on error nothing changes.
+        Without ``v`` (zero velocity) the twists and drifts are computed on their first
+        read (:meth:`frame_velocity`, :meth:`frame_drift`, :attr:`com_drift`): a
+        velocity-level tick pays for the placements and Jacobians only.
         """
         qq = self.check_configuration(q)
-        vv = self._zero_v if v is None else as_vector(v, "v", size=self.nv)
-        self._q = qq.copy()
-        self._v = vv.copy()
-        model, data = self.model, self.data
-        pin.forwardKinematics(model, data, self._q, self._v, self._zero_v)
-        pin.computeJointJacobians(model, data)
-        pin.updateFramePlacements(model, data)
+        if v is None:
+            self._q = qq.copy()
+            self._v = self._zero_v  # never written: a shared zero velocity
+            pin.computeJointJacobians(self.model, self.data, self._q)
+            pin.updateFramePlacements(self.model, self.data)
+            self._motion_ready = False
+        else:
+            vv = as_vector(v, "v", size=self.nv)
+            self._q = qq.copy()
+            self._v = vv.copy()
+            model, data = self.model, self.data
+            pin.forwardKinematics(model, data, self._q, self._v, self._zero_v)
+            pin.computeJointJacobians(model, data)
+            pin.updateFramePlacements(model, data)
+            self._motion_ready = True
         self._cache.clear()
+
+    def _ensure_motion(self) -> None:
+        """Run the velocity/acceleration pass of the last update if it was deferred."""
+        if not self._motion_ready:
+            pin.forwardKinematics(self.model, self.data, self._q, self._v, self._zero_v)
+            self._motion_ready = True
 
     @property
     def q(self) -> Array:
@@ -437,6 +481,7 @@ class Robot:
     def frame_velocity(self, name: str, frame: FrameName = "local_world_aligned") -> Array:
         """Twist of a frame [linear; angular] in ``frame``, shape (6,)."""
         rf = _reference(frame)
+        self._ensure_motion()
         return np.array(pin.getFrameVelocity(self.model, self.data, self.frame_id(name), rf).vector)
 
     def frame_drift(self, name: str, frame: FrameName = "local_world_aligned") -> Array:
@@ -449,11 +494,21 @@ class Robot:
         """
         rf = _reference(frame)
         fid = self.frame_id(name)
+        self._ensure_motion()
         if frame == "local_world_aligned":
             acc = pin.getFrameClassicalAcceleration(self.model, self.data, fid, rf)
         else:
             acc = pin.getFrameAcceleration(self.model, self.data, fid, rf)
         return np.array(acc.vector)
+
+    def _frame_drift_lwa(self, fid: int) -> Array:
+        """:meth:`frame_drift` in ``local_world_aligned`` by frame id (tasks' fast path)."""
+        self._ensure_motion()
+        return np.array(
+            pin.getFrameClassicalAcceleration(
+                self.model, self.data, fid, pin.LOCAL_WORLD_ALIGNED
+            ).vector
+        )
 
     # ------------------------------------------------------------------ dynamics (lazy)
     def _require_mass(self) -> None:
@@ -478,6 +533,18 @@ class Robot:
             self._cache["M"] = _read_only(m)
         return self._cache["M"]  # type: ignore[return-value]
 
+    def _mass_cholesky(self) -> Array:
+        """Lower Cholesky factor L of :attr:`mass_matrix` (M = L L^T), cached until the next
+        update (read-only)."""
+        got = self._cache.get("L")
+        if got is None:
+            c, info = dpotrf(self.mass_matrix, lower=1, clean=1)
+            if info != 0:
+                raise TaskprioError(f"mass matrix of {self.name!r} is not positive definite")
+            got = _read_only(np.asarray(c, dtype=np.float64))
+            self._cache["L"] = got
+        return got  # type: ignore[return-value]
+
     @property
     def nonlinear_effects(self) -> Array:
         r"""h(q, v) = C(q, v) v + g(q) (RNEA at zero acceleration), shape (nv,)."""
@@ -498,16 +565,17 @@ class Robot:
             )
         return self._cache["g"]  # type: ignore[return-value]
 
-    def _com_terms(self) -> tuple[Array, Array, Array]:
-        if "com" not in self._cache:
+    def _com_terms(self) -> tuple[Array, Array]:
+        """CoM position and Jacobian (from the joint Jacobians of the update, no drift)."""
+        got = self._cache.get("com")
+        if got is None:
             self._require_mass()
-            pin.centerOfMass(self.model, self.data, pin.ACCELERATION, True)
-            c = np.array(self.data.com[0])
-            drift = np.array(self.data.acom[0])
             jac = np.array(pin.jacobianCenterOfMass(self.model, self.data, False), dtype=float)
-            jac = jac.reshape(3, self.nv)  # a 3 x 1 Jacobian comes back as a vector
-            self._cache["com"] = (_read_only(c), _read_only(jac), _read_only(drift))
-        return self._cache["com"]  # type: ignore[return-value]
+            jac = jac.reshape(3, self._nv)  # a 3 x 1 Jacobian comes back as a vector
+            c = np.array(self.data.com[0])
+            got = (_read_only(c), _read_only(jac))
+            self._cache["com"] = got
+        return got  # type: ignore[return-value]
 
     @property
     def com(self) -> Array:
@@ -522,7 +590,15 @@ class Robot:
     @property
     def com_drift(self) -> Array:
         r"""Drift :math:`\dot J_{com} v` of the centre of mass, shape (3,)."""
-        return self._com_terms()[2]
+        got = self._cache.get("acom")
+        if got is None:
+            self._require_mass()
+            self._ensure_motion()
+            data = self.data
+            pin.centerOfMass(self.model, data, pin.ACCELERATION, True)
+            got = _read_only(np.array(data.acom[0]))
+            self._cache["acom"] = got
+        return got  # type: ignore[return-value]
 
     @property
     def total_mass(self) -> float:

@@ -28,10 +28,9 @@ from taskprio.hierarchy import (
     LevelDiagnostics,
     TorqueResult,
     VelocityResult,
-    resolve_acceleration,
-    resolve_velocity,
 )
-from taskprio.hierarchy.torque import resolve_torque
+from taskprio.hierarchy import fast as _fast
+from taskprio.hierarchy.torque import _resolve_torque_stacked, resolve_torque
 from taskprio.hierarchy.velocity import METHODS, PROJECTORS, InverseSpec, _policies
 from taskprio.robot import Robot
 from taskprio.tasks.base import Task, TaskTerms
@@ -85,6 +84,8 @@ class StackAccelerationResult(AccelerationResult):
 
 
 _INACTIVE = LevelDiagnostics(math.inf, 0.0, 0, np.zeros(0))
+_EMPTY = np.zeros(0)
+_EMPTY.flags.writeable = False
 R = TypeVar("R")
 
 
@@ -98,6 +99,10 @@ class Assembly:
         errors: every stack level's task errors (empty for a level without rows).
         inverse: the inverse policy, or one per level of ``mats``.
         count: the number of stack levels.
+        stacked: ``(J, b, sizes)``, the rows of ``mats`` in one buffer (``mats`` are views
+            of it), or None. The Stack reuses these buffers: ``mats`` and ``stacked`` hold
+            their values until the next :meth:`Stack.assemble` of the same stack; copy them
+            to keep them longer.
     """
 
     mats: list[tuple[Array, Array]]
@@ -105,13 +110,52 @@ class Assembly:
     errors: list[Array]
     inverse: InverseSpec | list[InverseSpec]
     count: int
+    stacked: tuple[Array, Array, tuple[int, ...]] | None = None
 
     def expand(self, levels: Sequence[LevelDiagnostics]) -> tuple[LevelDiagnostics, ...]:
         """Per-level diagnostics of ``mats`` spread over all stack levels (inactive: inf)."""
+        if len(self.index) == self.count and len(levels) == self.count:
+            return tuple(levels)
         full = [_INACTIVE] * self.count
         for k, d in zip(self.index, levels):
             full[k] = d
         return tuple(full)
+
+
+class _Layout:
+    """Preallocated rows of one assembly structure: the (M, n) buffers and their views."""
+
+    __slots__ = ("J", "b", "index", "level_of", "mats", "sizes", "stacked", "views")
+
+    def __init__(self, n: int, levels: list[list[Task]], rows: list[int]) -> None:
+        total = sum(rows)
+        self.J = np.zeros((total, n))
+        self.b = np.zeros(total)
+        sizes: list[int] = []
+        self.index: list[int] = []
+        self.views: list[tuple[Array, Array]] = []
+        self.level_of: list[int] = []
+        self.mats: list[tuple[Array, Array]] = []
+        r0 = 0
+        i = 0
+        for k, level in enumerate(levels):
+            start = r0
+            for _ in level:
+                m = rows[i]
+                self.views.append((self.J[r0 : r0 + m], self.b[r0 : r0 + m]))
+                self.level_of.append(k)
+                r0 += m
+                i += 1
+            if r0 > start:
+                sizes.append(r0 - start)
+                self.index.append(k)
+                self.mats.append((self.J[start:r0], self.b[start:r0]))
+        self.sizes = tuple(sizes)
+        self.stacked = (self.J, self.b, self.sizes)
+
+
+#: Layouts kept per stack (structures seen: active sets of set-based tasks, includes).
+_MAX_LAYOUTS = 64
 
 
 class Stack:
@@ -133,6 +177,7 @@ class Stack:
         projector: str = "exact",
     ) -> None:
         self._levels: list[list[Task]] = []
+        self._changed()
         for level in levels:
             tasks = [level] if isinstance(level, Task) else list(level)
             self.add_level(tasks)
@@ -179,6 +224,12 @@ class Stack:
         self._inverse = value
 
     # ----------------------------------------------------------------- structure
+    def _changed(self) -> None:
+        """Drop everything derived from the structure (levels and tasks)."""
+        self._layouts: dict[object, _Layout] = {}
+        self._limit_tasks: list[JointLimitTask] | None = None
+        self._flat: list[Task] | None = None
+
     @property
     def levels(self) -> list[list[Task]]:
         """The levels (copies of the lists; the tasks themselves are shared)."""
@@ -210,6 +261,7 @@ class Stack:
                 raise TaskprioError(f"task name {t.name!r} is already in the stack")
             names.add(t.name)
         self._levels.insert(len(self._levels) if index is None else index, new)
+        self._changed()
 
     def add(self, task: Task, level: int | None = None) -> None:
         """Add a task to an existing level, or as a new lowest level when ``level`` is None."""
@@ -221,6 +273,7 @@ class Stack:
         if task.name in {t.name for t in self.tasks}:
             raise TaskprioError(f"task name {task.name!r} is already in the stack")
         self._levels[level].append(task)
+        self._changed()
 
     def remove(self, name: str) -> Task:
         """Remove a task by name (an emptied level disappears) and return it."""
@@ -230,6 +283,7 @@ class Stack:
                     level.remove(t)
                     if not level:
                         self._levels.remove(level)
+                    self._changed()
                     return t
         raise UnknownNameError("task", name, [t.name for t in self.tasks])
 
@@ -272,12 +326,73 @@ class Stack:
         """
         if not self._levels:
             raise TaskprioError("the stack is empty: add at least one level")
+        if include is None:
+            levels = self._levels
+            key: tuple[object, ...] = (robot.nv,)
+        else:
+            levels = [[t for t in level if t.name in include] for level in self._levels]
+            key = (robot.nv, frozenset(t.name for level in levels for t in level))
+        flat = self._flat if include is None else None
+        if flat is None:
+            flat = [t for level in levels for t in level]
+            if include is None:
+                self._flat = flat
+        rows: list[int] = []
+        pre: list[TaskTerms | None] = []
+        nv = robot.nv
+        for t in flat:
+            m = t.fill_size(robot)
+            if m is None:
+                terms = t.evaluate(robot)
+                if terms.jacobian.shape != (terms.dim, nv) or terms.error.ndim != 1:
+                    return self._assemble_lists(robot, levels, acceleration)
+                pre.append(terms)
+                rows.append(terms.dim)
+            else:
+                pre.append(None)
+                rows.append(m)
+        key = (*key, *rows)
+        layout = self._layouts.get(key)
+        if layout is None:
+            if len(self._layouts) >= _MAX_LAYOUTS:
+                self._layouts.clear()
+            layout = _Layout(nv, levels, rows)
+            self._layouts[key] = layout
+        v = robot._v
+        errs: list[list[Array]] = [[] for _ in levels]
+        for t, done, (Jv, bv), k in zip(flat, pre, layout.views, layout.level_of):
+            if done is not None:
+                t.write_terms(done, Jv, bv, acceleration=acceleration, v=v)
+                errs[k].append(done.error)
+            elif Jv.shape[0]:
+                errs[k].append(t.fill(robot, Jv, bv, acceleration=acceleration, v=v))
+            else:
+                errs[k].append(_EMPTY)
+        errors = [
+            np.zeros(0)
+            if not e or (len(e) == 1 and e[0] is _EMPTY)
+            else (e[0] if len(e) == 1 else np.concatenate(e))
+            for e in errs
+        ]
+        index = layout.index
+        return Assembly(
+            list(layout.mats),
+            list(index),
+            errors,
+            self._level_inverse(index),
+            len(self._levels),
+            layout.stacked,
+        )
+
+    def _assemble_lists(
+        self, robot: Robot, levels: list[list[Task]], acceleration: bool
+    ) -> Assembly:
+        """Assembly by concatenation (tasks whose terms do not fit a preallocated layout)."""
         mats: list[tuple[Array, Array]] = []
         index: list[int] = []
         errors: list[Array] = []
         v = robot.v
-        for k, level in enumerate(self._levels):
-            tasks = [t for t in level if include is None or t.name in include]
+        for k, tasks in enumerate(levels):
             terms: list[TaskTerms] = [t.evaluate(robot) for t in tasks]
             e = np.concatenate([tt.error for tt in terms]) if terms else np.zeros(0)
             errors.append(e)
@@ -316,14 +431,20 @@ class Stack:
         Each guarded joint can activate once per call, so there are at most that many
         re-solves.
         """
-        limit_tasks = [
-            t
-            for t in self.tasks
-            if isinstance(t, JointLimitTask) and (include is None or t.name in include)
-        ]
+        limit_tasks = self._limit_tasks
+        if limit_tasks is None or include is not None:
+            limit_tasks = [
+                t
+                for t in self.tasks
+                if isinstance(t, JointLimitTask) and (include is None or t.name in include)
+            ]
+            if include is None:
+                self._limit_tasks = limit_tasks
+        guarded = 0
         for t in limit_tasks:
-            t.set_active(np.zeros_like(t.active))
-        guarded = sum(t.active.size for t in limit_tasks)
+            n_guarded = t.active.size
+            t.set_active(np.zeros(n_guarded, dtype=bool))
+            guarded += n_guarded
         for _ in range(guarded + 1):
             assembly = self.assemble(robot, acceleration=acceleration, include=include)
             x, res = solve(assembly)
@@ -354,6 +475,17 @@ class Stack:
         return grew
 
     # ----------------------------------------------------------------- public solves
+    def _solve(
+        self, asm: Assembly, weight: ArrayLike | None
+    ) -> tuple[Array, tuple[LevelDiagnostics, ...]]:
+        """The fast resolver (equal to the reference of taskprio.hierarchy.velocity)."""
+        if asm.stacked is not None:
+            J, b, sizes = asm.stacked
+            return _fast.solve_stacked(
+                J, b, sizes, self._method, asm.inverse, self._projector, weight
+            )
+        return _fast._resolve(asm.mats, self._method, asm.inverse, self._projector, weight, None)
+
     def velocity(self, robot: Robot, *, weight: ArrayLike | None = None) -> StackVelocityResult:
         r"""Joint velocity for the stack at the robot's cached state (velocity targets
         :math:`\dot x_d + K_p e`); ``weight`` (SPD) makes every inverse the weighted one."""
@@ -361,14 +493,8 @@ class Stack:
         def solve(asm: Assembly) -> tuple[Array, VelocityResult]:
             if not asm.mats:
                 return np.zeros(robot.nv), VelocityResult(np.zeros(robot.nv), ())
-            res = resolve_velocity(
-                asm.mats,
-                method=self._method,
-                inverse=asm.inverse,
-                projector=self._projector,
-                weight=weight,
-            )
-            return res.qdot, res
+            x, diags = self._solve(asm, weight)
+            return x, VelocityResult(x, diags)
 
         res, asm = self.resolve_with(robot, solve, acceleration=False)
         return StackVelocityResult(res.qdot, asm.expand(res.levels), tuple(asm.errors))
@@ -382,14 +508,8 @@ class Stack:
         def solve(asm: Assembly) -> tuple[Array, AccelerationResult]:
             if not asm.mats:
                 return np.zeros(robot.nv), AccelerationResult(np.zeros(robot.nv), ())
-            res = resolve_acceleration(
-                asm.mats,
-                method=self._method,
-                inverse=asm.inverse,
-                projector=self._projector,
-                weight=weight,
-            )
-            return res.qddot, res
+            x, diags = self._solve(asm, weight)
+            return x, AccelerationResult(x, diags)
 
         res, asm = self.resolve_with(robot, solve, acceleration=True)
         return StackAccelerationResult(res.qddot, asm.expand(res.levels), tuple(asm.errors))
@@ -417,7 +537,12 @@ class Stack:
         def solve(asm: Assembly) -> tuple[Array, TorqueResult]:
             if not asm.mats:
                 return np.zeros(robot.nv), TorqueResult(h.copy(), np.zeros(robot.nv), ())
-            res = resolve_torque(asm.mats, mass_matrix=M, bias=h, inverse=asm.inverse)
+            if asm.stacked is not None:
+                J, b, sizes = asm.stacked
+                chol = robot._mass_cholesky()
+                res = _resolve_torque_stacked(J, b, sizes, M, h, asm.inverse, chol)
+            else:
+                res = resolve_torque(asm.mats, mass_matrix=M, bias=h, inverse=asm.inverse)
             return res.qddot, res
 
         res, asm = self.resolve_with(robot, solve, acceleration=True)

@@ -24,14 +24,20 @@ def test_quick_json_without_peers(
     assert any(n.startswith("panda pose>elbow>posture") for n in names)
     assert any(n.startswith("talos") for n in names) and any(n.startswith("g1") for n in names)
     assert any(n.startswith("snake7") for n in names)
+    assert any(n.startswith("talos fixed torque 4 levels") for n in names)
+    assert any(n.startswith("panda torque osc+posture") for n in names)
     for r in rows:
         assert REQUIRED <= set(r)
-        assert r["peer"] in ("pink", "mink")
         assert r["peer_median_us"] is None and r["speedup"] is None
-        assert "not installed" in r["peer_status"]
+        if r["level"] == "torque":
+            assert r["peer"] == "none" and "no torque-level peer" in r["peer_status"]
+        else:
+            assert r["peer"] in ("pink", "mink")
+            assert "not installed" in r["peer_status"]
         assert r["median_us"] > 0 and r["p90_us"] >= r["median_us"]
-        # the lean prototype computes the Stack's joint velocity
-        assert r["lean_max_dqdot"] < 1e-9
+        assert r["ref_median_us"] > 0
+        # the shipped Stack computes what it computes on the reference resolver
+        assert r["ref_max_diff"] < 1e-9
     assert out["memory"]["peak_rss_mib"] > 0
 
 

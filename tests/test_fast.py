@@ -311,3 +311,73 @@ def test_without_numba_falls_back_to_numpy() -> None:
         "assert d < 1e-12, d\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def _spd(rng: np.random.Generator, n: int) -> np.ndarray:
+    a = rng.normal(size=(n, n))
+    return a @ a.T + n * np.eye(n)
+
+
+@pytest.mark.parametrize("stack", sorted(STACKS))
+@pytest.mark.parametrize("inverse", ["pinv", "damped", "variable", "low_isotropic"])
+def test_torque_fast_recursion_equals_reference(
+    stack: str, inverse: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """resolve_torque's compiled recursion on J L^-T equals the reference recursion."""
+    from taskprio.hierarchy import torque as torque_module
+
+    rng = np.random.default_rng(31)
+    levels = STACKS[stack](rng)
+    n = levels[0][0].shape[1]
+    M, h = _spd(rng, n), rng.normal(size=n)
+    kw = {"mass_matrix": M, "bias": h, "inverse": INVERSES[inverse]}
+    fast_res = torque_module.resolve_torque(levels, **kw)
+    calls: list[int] = []
+    real = torque_module.recursion_stacked
+    monkeypatch.setattr(torque_module, "recursion_stacked", lambda *a: calls.append(1) or real(*a))
+    torque_module.resolve_torque(levels, **kw)
+    assert calls  # the fast recursion is the one resolve_torque runs
+    monkeypatch.setattr(torque_module, "recursion_stacked", lambda *a: None)
+    ref = torque_module.resolve_torque(levels, **kw)
+    scale = max(1.0, float(np.max(np.abs(ref.tau))))
+    assert np.max(np.abs(fast_res.tau - ref.tau)) <= EQUALITY_RTOL * scale
+    qscale = max(1.0, float(np.max(np.abs(ref.qddot))))
+    assert np.max(np.abs(fast_res.qddot - ref.qddot)) <= EQUALITY_RTOL * qscale
+    for a, b in zip(fast_res.levels, ref.levels):
+        assert a.rank == b.rank
+        assert abs(a.sigma_min - b.sigma_min) <= EQUALITY_RTOL * max(1.0, b.sigma_min)
+        assert abs(a.damping - b.damping) <= EQUALITY_RTOL * max(1.0, b.damping)
+
+
+def test_stack_tick_equals_the_reference_resolver() -> None:
+    """The Stack's preallocated assembly + fast resolver give the reference's answer."""
+    import taskprio as tp
+    from taskprio.hierarchy import velocity as ref
+    from taskprio.stack import Stack
+    from taskprio.tasks import ComTask, FrameTask, JointTask, PositionTask, PostureTask
+
+    robot = tp.Robot.from_example_robot_data("g1")
+    rng = np.random.default_rng(4)
+    q = robot.random_configuration(rng)
+    v = rng.normal(size=robot.nv)
+    robot.update(q, v)
+    hand = robot.frame_names[-1]
+    stack = Stack(
+        [
+            FrameTask("foot", "left_ankle_roll_link", robot.frame_transform(hand), kp=2.0),
+            [
+                PositionTask("hand", hand, [0.2, 0.1, 0.9], mask=[1, 0, 1], weight=2.0),
+                JointTask("j", robot.joint_names[3], 0.3),
+            ],
+            ComTask("com", [0.0, 0.0, 0.7]),
+            PostureTask("posture", robot.neutral(), kp=0.5),
+        ]
+    )
+    for accel in (False, True):
+        res = stack.acceleration(robot) if accel else stack.velocity(robot)
+        asm = stack._assemble_lists(robot, stack._levels, accel)
+        expect = ref._resolve(asm.mats, "nakamura", "pinv", "exact", None)
+        got = res.qddot if accel else res.qdot  # type: ignore[attr-defined]
+        assert np.max(np.abs(got - expect[0])) <= EQUALITY_RTOL * max(1.0, np.abs(expect[0]).max())
+        for e, e_ref in zip(res.errors, asm.errors):
+            np.testing.assert_allclose(e, e_ref, rtol=0, atol=1e-15)

@@ -7,14 +7,18 @@ reports the median and 90th percentile in microseconds (up to 5000 ticks per run
 for a variant slower than :data:`RUN_BUDGET_S` allows, never fewer than :data:`MIN_TICKS`).
 Variants of ours:
 
-* ``stack``: ``Robot.update(q)`` + ``Stack.velocity(robot)`` + integrate, as shipped;
-* ``stack+fast``: the same with the Stack's resolver switched to
-  :func:`taskprio.hierarchy.fast.resolve_velocity_fast` (what the one-line wiring gives);
-* ``lean``: :class:`taskprio.bench.lean.LeanTick`, the prototype of the proposed assembly.
+* ``stack``: ``Robot.update(q)`` + ``Stack.velocity(robot)`` + integrate, as shipped (the
+  Stack's preallocated assembly and the compiled resolver of
+  :mod:`taskprio.hierarchy.fast`);
+* ``ref``: the same Stack with the plain NumPy reference resolver of
+  :mod:`taskprio.hierarchy.velocity` (:func:`reference_resolver`), for comparison.
+
+Torque-level rows (``Robot.update(q, v)`` + ``Stack.torque(robot)`` + a semi-implicit Euler
+step with the returned acceleration) have no peer: pink and mink are kinematic.
 
 Peers (optional ``bench`` extra): pink and mink on the same robot and tasks as weighted
 costs, with their default limits and the daqp QP solver; marked absent when not installed.
-The speedup of a row is peer median / our median (``stack+fast``; ``lean`` in its own column).
+The speedup of a row is peer median / our median.
 """
 
 from __future__ import annotations
@@ -26,20 +30,32 @@ import math
 import resource
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
 import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
 
+import taskprio.stack as stack_module
 from taskprio.bench import peers
-from taskprio.bench.lean import LeanTick
-from taskprio.bench.scenarios import DT, Scenario, all_scenarios
+from taskprio.bench.scenarios import (
+    DT,
+    Scenario,
+    TorqueScenario,
+    all_scenarios,
+    torque_scenarios,
+)
 from taskprio.hierarchy import fast
+from taskprio.hierarchy import torque as torque_module
+from taskprio.hierarchy import velocity as reference
+from taskprio.hierarchy.results import LevelDiagnostics, TorqueResult
+from taskprio.stack import Assembly, Stack
 
-__all__ = ["Row", "main", "run"]
+__all__ = ["Row", "main", "reference_resolver", "run"]
 
 PEERS = ("pink", "mink")
+Array = NDArray[np.float64]
 
 
 @dataclass
@@ -48,18 +64,20 @@ class Row:
 
     Attributes:
         name: scenario.
-        median_us, p90_us: our tick (``stack+fast``) [us].
-        peer: ``"pink"`` or ``"mink"``.
+        level: ``"velocity"`` or ``"torque"``.
+        median_us, p90_us: our tick (the Stack as shipped) [us].
+        peer: ``"pink"``, ``"mink"`` or ``"none"`` (torque rows).
         peer_median_us, peer_p90_us: the peer's tick [us], None when absent.
         speedup: peer_median_us / median_us, None when absent.
         peer_status: ``"ok"`` or why the peer did not run.
-        stack_median_us: our tick with the Stack as shipped [us].
-        lean_median_us, lean_p90_us: the lean prototype [us].
-        lean_speedup: peer_median_us / lean_median_us.
-        lean_max_dqdot: largest |qdot_lean - qdot_stack| on the start state.
+        ref_median_us: the same tick with the plain reference resolver [us].
+        ref_speedup: ref_median_us / median_us.
+        ref_max_diff: largest |x_stack - x_ref| (qdot, or tau for torque rows) on the
+            start state.
     """
 
     name: str
+    level: str
     median_us: float
     p90_us: float
     peer: str
@@ -67,27 +85,57 @@ class Row:
     peer_p90_us: float | None
     speedup: float | None
     peer_status: str
-    stack_median_us: float
-    lean_median_us: float
-    lean_p90_us: float
-    lean_speedup: float | None
-    lean_max_dqdot: float
+    ref_median_us: float
+    ref_speedup: float
+    ref_max_diff: float
+
+
+def _reference_solve(
+    self: Stack, asm: Assembly, weight: ArrayLike | None
+) -> tuple[Array, tuple[LevelDiagnostics, ...]]:
+    return reference._resolve(asm.mats, self.method, asm.inverse, self.projector, weight)
+
+
+def _reference_torque(
+    J: Array,
+    a: Array,
+    sizes: tuple[int, ...],
+    mass_matrix: ArrayLike,
+    bias: ArrayLike,
+    inverse: reference.InverseSpec | Sequence[reference.InverseSpec],
+    chol: Array | None = None,
+) -> TorqueResult:
+    offs = np.cumsum((0, *sizes))
+    levels = [(J[offs[k] : offs[k + 1]], a[offs[k] : offs[k + 1]]) for k in range(len(sizes))]
+    with _no_fast_torque():
+        return torque_module.resolve_torque(
+            levels, mass_matrix=mass_matrix, bias=bias, inverse=inverse
+        )
 
 
 @contextlib.contextmanager
-def fast_stack_resolver() -> Iterator[None]:
-    """Switch the Stack's velocity resolver to the fast one for the block (bench only)."""
-    import taskprio.stack as stack_module
-
-    saved = stack_module.resolve_velocity
-    stack_module.resolve_velocity = fast.resolve_velocity_fast
+def _no_fast_torque() -> Iterator[None]:
+    saved = torque_module.recursion_stacked
+    torque_module.recursion_stacked = lambda *args, **kwargs: None
     try:
         yield
     finally:
-        stack_module.resolve_velocity = saved
+        torque_module.recursion_stacked = saved
 
 
-def _stack_tick(sc: Scenario) -> Callable[[], None]:
+@contextlib.contextmanager
+def reference_resolver() -> Iterator[None]:
+    """Run every Stack on the plain NumPy reference resolvers for the block (bench only)."""
+    saved = Stack._solve, stack_module._resolve_torque_stacked
+    Stack._solve = _reference_solve  # type: ignore[method-assign]
+    stack_module._resolve_torque_stacked = _reference_torque
+    try:
+        yield
+    finally:
+        Stack._solve, stack_module._resolve_torque_stacked = saved  # type: ignore[method-assign]
+
+
+def _stack_tick(sc: Scenario) -> tuple[Callable[[], None], Callable[[], Array]]:
     robot = sc.robot
     stack = sc.stack()
     model = robot.model
@@ -98,18 +146,31 @@ def _stack_tick(sc: Scenario) -> Callable[[], None]:
         qdot = stack.velocity(robot).qdot
         state["q"] = pin.integrate(model, state["q"], qdot * DT)
 
-    return tick
+    def start() -> Array:
+        robot.update(sc.q0)
+        return stack.velocity(robot).qdot
+
+    return tick, start
 
 
-def _lean_tick(sc: Scenario) -> tuple[Callable[[], None], float]:
-    lean = LeanTick(sc.robot, sc.stack(), DT)
-    err = lean.check(sc.robot, sc.q0)
-    state = {"q": sc.q0.copy()}
+def _torque_tick(sc: TorqueScenario) -> tuple[Callable[[], None], Callable[[], Array]]:
+    robot = sc.robot
+    stack = sc.stack()
+    model = robot.model
+    state = {"q": sc.q0.copy(), "v": sc.v0.copy()}
 
     def tick() -> None:
-        state["q"] = lean.step(state["q"])
+        robot.update(state["q"], state["v"])
+        res = stack.torque(robot)
+        v = state["v"] + res.qddot * DT
+        state["v"] = v
+        state["q"] = pin.integrate(model, state["q"], v * DT)
 
-    return tick, err
+    def start() -> Array:
+        robot.update(sc.q0, sc.v0)
+        return stack.torque(robot).tau
+
+    return tick, start
 
 
 #: Wall-clock budget of one timed run [s]: a slow variant (a peer on the 112-joint snake at
@@ -151,15 +212,26 @@ def run(
     fast.warm_up()
     rows: list[Row] = []
     growth = 0.0
-    for build in all_scenarios(quick):
+    builds: list[Callable[[], Scenario | TorqueScenario]] = [*all_scenarios(quick)]
+    builds += torque_scenarios()
+    for build in builds:
         sc = build()
         if log:
             log(f"{sc.name} ...")
-        ticks: dict[str, Callable[[], None]] = {"stack": _stack_tick(sc)}
-        lean, lean_err = _lean_tick(sc)
-        ticks["lean"] = lean
+        torque = isinstance(sc, TorqueScenario)
+        tick, start = _torque_tick(sc) if isinstance(sc, TorqueScenario) else _stack_tick(sc)
+        ours_x = start()
+        with reference_resolver():
+            ref_x = start()
+        diff = float(np.max(np.abs(ours_x - ref_x)))
+        ticks: dict[str, Callable[[], None]] = {"stack": tick}
         status: dict[str, str] = {}
-        for peer in PEERS:
+        row_peers: tuple[str, ...] = ("none",) if torque else PEERS
+        for peer in row_peers:
+            if torque:
+                status[peer] = "no torque-level peer (pink and mink are kinematic)"
+                continue
+            assert isinstance(sc, Scenario)
             why = peers.available(peer) if use_peers else "disabled (--no-peers)"
             if why is None:
                 try:
@@ -171,26 +243,26 @@ def run(
                     why = f"failed: {type(e).__name__}: {e}"[:120]
                     ticks.pop(peer, None)
             status[peer] = why
-        samples: dict[str, list[float]] = {k: [] for k in [*ticks, "stack+fast"]}
+        samples: dict[str, list[float]] = {k: [] for k in [*ticks, "ref"]}
         for _ in range(repeats):
-            samples["stack"] += _time(ticks["stack"], warm, count)
-            with fast_stack_resolver():
-                samples["stack+fast"] += _time(ticks["stack"], warm, count)
             before = _rss_kib()
-            samples["lean"] += _time(ticks["lean"], warm, count)
+            samples["stack"] += _time(ticks["stack"], warm, count)
             growth = max(growth, (_rss_kib() - before) / 1024.0)
+            with reference_resolver():
+                samples["ref"] += _time(ticks["stack"], warm, count)
             for peer in PEERS:
                 if peer in ticks:
                     samples[peer] += _time(ticks[peer], warm, count)
         med = {k: _stats(v) for k, v in samples.items() if v}
-        ours, ours90 = med["stack+fast"]
-        lean_m, lean90 = med["lean"]
-        for peer in PEERS:
+        ours, ours90 = med["stack"]
+        ref_m = med["ref"][0]
+        for peer in row_peers:
             pm, p90 = med.get(peer, (math.nan, math.nan))
             present = peer in med
             rows.append(
                 Row(
                     sc.name,
+                    "torque" if torque else "velocity",
                     ours,
                     ours90,
                     peer,
@@ -198,15 +270,13 @@ def run(
                     p90 if present else None,
                     pm / ours if present else None,
                     status[peer],
-                    med["stack"][0],
-                    lean_m,
-                    lean90,
-                    pm / lean_m if present else None,
-                    lean_err,
+                    ref_m,
+                    ref_m / ours,
+                    diff,
                 )
             )
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    return rows, {"peak_rss_mib": peak, "lean_rss_growth_mib": growth}
+    return rows, {"peak_rss_mib": peak, "rss_growth_mib": growth}
 
 
 def _fmt(x: float | None, digits: int = 1) -> str:
@@ -215,25 +285,28 @@ def _fmt(x: float | None, digits: int = 1) -> str:
 
 def _table(rows: list[Row], memory: dict[str, float]) -> str:
     head = (
-        f"{'row':<30} {'stack':>7} {'+fast':>7} {'p90':>7} {'lean':>6} {'p90':>6} "
-        f"{'peer':>5} {'peer':>8} {'x fast':>7} {'x lean':>7}"
+        f"{'row':<30} {'stack':>7} {'p90':>7} {'ref':>7} {'x ref':>6} "
+        f"{'peer':>5} {'peer':>8} {'x peer':>7}"
     )
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
-            f"{r.name:<30} {r.stack_median_us:7.1f} {r.median_us:7.1f} {r.p90_us:7.1f} "
-            f"{r.lean_median_us:6.1f} {r.lean_p90_us:6.1f} {r.peer:>5} "
-            f"{_fmt(r.peer_median_us):>8} {_fmt(r.speedup, 2):>7} {_fmt(r.lean_speedup, 2):>7}"
+            f"{r.name:<30} {r.median_us:7.1f} {r.p90_us:7.1f} {r.ref_median_us:7.1f} "
+            f"{r.ref_speedup:6.2f} {r.peer:>5} {_fmt(r.peer_median_us):>8} "
+            f"{_fmt(r.speedup, 2):>7}"
         )
     lines.append("")
-    lines.append("medians in us per full tick (update, tasks, resolve, integrate); x = peer/ours")
+    lines.append(
+        "medians in us per full tick (update, tasks, resolve, integrate); stack = as shipped, "
+        "ref = the same Stack on the NumPy reference resolver; x = other/stack"
+    )
     absent = sorted({f"{r.peer}: {r.peer_status}" for r in rows if r.peer_status != "ok"})
     lines += [f"absent {a}" for a in absent]
-    worst = max(r.lean_max_dqdot for r in rows)
-    lines.append(f"lean vs Stack qdot: max |diff| {worst:.1e}")
+    worst = max(r.ref_max_diff for r in rows)
+    lines.append(f"stack vs reference resolver on the start states: max |diff| {worst:.1e}")
     lines.append(
         f"peak RSS {memory['peak_rss_mib']:.0f} MiB; RSS growth over a timed run "
-        f"{memory['lean_rss_growth_mib']:.2f} MiB; numba: {fast.HAVE_NUMBA}"
+        f"{memory['rss_growth_mib']:.2f} MiB; numba: {fast.HAVE_NUMBA}"
     )
     return "\n".join(lines)
 

@@ -191,3 +191,91 @@ def all_scenarios(quick: bool) -> list[Callable[[], Scenario]]:
     sizes = SNAKE_SIZES[:2] if quick else SNAKE_SIZES
     rows += [_snake_builder(n) for n in sizes]
     return rows
+
+
+@dataclass
+class TorqueScenario:
+    """A torque-level row: ``Robot.update(q, v)`` + ``Stack.torque(robot)`` per tick.
+
+    Attributes:
+        name: row name.
+        robot: our robot model (with masses).
+        q0, v0: start state.
+        build: the stack (Nakamura, exact projectors: what ``Stack.torque`` resolves).
+    """
+
+    name: str
+    robot: Robot
+    q0: Array
+    v0: Array
+    build: Callable[[], Stack]
+
+    def stack(self) -> Stack:
+        """A fresh stack of the row's tasks."""
+        return self.build()
+
+
+def _pose_near(robot: Robot, frame: str, name: str, kp: float = 100.0) -> FrameTask:
+    T = robot.frame_transform(frame)
+    T.translation[:] += [0.03, -0.02, 0.02]
+    return FrameTask(name, frame, T, kp=kp)
+
+
+def _position_near(robot: Robot, frame: str, name: str, kp: float = 100.0) -> PositionTask:
+    return PositionTask(
+        name, frame, robot.frame_position(frame) + np.array([0.02, 0.01, -0.02]), kp=kp
+    )
+
+
+def panda_torque(levels: int) -> TorqueScenario:
+    """Panda at torque level: OSC of the hand + posture (2 levels), or hand position > hand
+    orientation > elbow position > posture (4 levels)."""
+    from taskprio.tasks import OrientationTask
+
+    robot = Robot.from_example_robot_data("panda")
+    q0 = robot.neutral()
+    q0[:7] = [0.0, -0.4, 0.0, -2.0, 0.0, 1.6, 0.8]
+    v0 = 0.1 * np.sin(np.arange(robot.nv))
+    robot.update(q0)
+
+    def build() -> Stack:
+        posture = PostureTask("posture", q0, kp=10.0)
+        if levels == 2:
+            return Stack([_pose_near(robot, "panda_hand", "osc"), posture])
+        R = robot.frame_rotation("panda_hand")
+        return Stack(
+            [
+                _position_near(robot, "panda_hand", "hand"),
+                OrientationTask("hand_R", "panda_hand", R, kp=100.0),
+                _position_near(robot, "panda_link4", "elbow"),
+                posture,
+            ]
+        )
+
+    name = "panda torque osc+posture" if levels == 2 else "panda torque 4 levels"
+    return TorqueScenario(name, robot, q0, v0, build)
+
+
+def talos_torque() -> TorqueScenario:
+    """Talos, fixed base: left foot 6-D > right foot 6-D > left gripper position > posture."""
+    robot = Robot.from_example_robot_data("talos", floating_base=False)
+    q0 = robot.neutral()
+    v0 = 0.1 * np.sin(np.arange(robot.nv))
+    robot.update(q0)
+
+    def build() -> Stack:
+        return Stack(
+            [
+                _pose_near(robot, "left_sole_link", "lfoot"),
+                _pose_near(robot, "right_sole_link", "rfoot"),
+                _position_near(robot, "gripper_left_base_link", "lhand"),
+                PostureTask("posture", q0, kp=10.0),
+            ]
+        )
+
+    return TorqueScenario("talos fixed torque 4 levels", robot, q0, v0, build)
+
+
+def torque_scenarios() -> list[Callable[[], TorqueScenario]]:
+    """Builders of the torque-level rows (issue 6 item 6)."""
+    return [lambda: panda_torque(2), lambda: panda_torque(4), talos_torque]

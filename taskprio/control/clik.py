@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import positive
+from taskprio.hierarchy.fast import warm_up
 from taskprio.robot import Robot
 from taskprio.sim.base import CommandKind, ControlOutput
 from taskprio.stack import Stack
@@ -45,6 +46,7 @@ class CLIK:
 
     def __init__(self, robot: Robot, stack: Stack, *, velocity_limit: ArrayLike | None = None):
         stack.check(robot)
+        warm_up()  # compile or load the resolver kernels before the first tick
         self.robot = robot
         self.stack = stack
         self.level_names = stack.level_names
@@ -92,6 +94,7 @@ class AccelerationController:
 
     def __init__(self, robot: Robot, stack: Stack, *, weighted: bool = False) -> None:
         stack.check(robot)
+        warm_up()  # compile or load the resolver kernels before the first tick
         self.robot = robot
         self.stack = stack
         self.weighted = weighted

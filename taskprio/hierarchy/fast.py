@@ -3,8 +3,8 @@ r"""Fast path of the velocity/acceleration resolvers, equal to :mod:`taskprio.hi
 :func:`resolve_velocity_fast` and :func:`resolve_acceleration_fast` take the same arguments and
 return the same result types as :func:`~taskprio.hierarchy.velocity.resolve_velocity` and
 :func:`~taskprio.hierarchy.velocity.resolve_acceleration`; they compute the same recursion
-(same per-level thresholds :math:`\text{tol}_k = 10^{-10}\|J_k\|_F`, same spectral filters, same
-diagnostics) with three changes of representation that make a control tick cheap:
+(same per-level floor and trust thresholds, frozen directions between them, same spectral
+filters, same diagnostics) with three changes of representation that make a control tick cheap:
 
 1. **Rank-sized projectors.** The null-space projector is never an n x n matrix:
 
@@ -48,11 +48,12 @@ Equality. Every path is checked against the reference in ``tests/test_fast.py`` 
 rank-deficient, conflicting and near-singular stacks and every method x inverse x projector
 combination, to :data:`EQUALITY_RTOL` relative to the solution's scale (``1e-12`` on
 well-conditioned stacks; a near-singular level amplifies round-off by its condition number in
-both implementations alike). Two cases are not bit-for-bit comparable with any SVD and are
-routed to the reference: a user-defined policy class, and
+both implementations alike). Three cases are not bit-for-bit comparable with any SVD and are
+routed to the reference: a user-defined policy class,
 :class:`~taskprio.inverses.LowIsotropic` damping a repeated smallest kept singular value (its
 extra damping of "the smallest direction" then depends on the SVD routine's choice of basis;
-a posture level is the common case).
+a posture level is the common case), and a level that keeps a projected singular value below
+``1e-6`` times its norm (its directions are then round-off dominated).
 
 Entry points. :func:`resolve_velocity_stacked` takes all levels in one preallocated buffer
 (no per-tick concatenation), for an assembler that writes rows in place.
@@ -90,9 +91,11 @@ __all__ = [
     "EQUALITY_RTOL",
     "HAVE_NUMBA",
     "JACOBI_MAX_ROWS",
+    "recursion_stacked",
     "resolve_acceleration_fast",
     "resolve_velocity_fast",
     "resolve_velocity_stacked",
+    "solve_stacked",
     "warm_up",
 ]
 
@@ -129,6 +132,10 @@ _TINY = float(np.finfo(float).tiny)
 _EPS = float(np.finfo(float).eps)
 _LOST = float(_ref.LOST_DIRECTION_TOL)
 _NOISE_MARGIN = float(_ref.NOISE_MARGIN)
+#: A level keeping a projected singular value below this times ||J_k||_F goes to the
+#: reference: its directions are then defined only to ~eps / 1e-6 and no two SVD routines
+#: agree on them (both answers are round-off dominated; the reference's is the one checked).
+_ILL_CONDITIONED = 1e-6
 #: Relative gap below which two singular values count as one repeated value (see _ambiguous).
 _DEGENERATE_GAP = 1e-8
 
@@ -394,6 +401,7 @@ def _kernel(
         m = Jk.shape[0]
         pol = pols[k]
         norm = max(_frobenius(Jk), _TINY)
+        floor = max(_LOST, noise) * norm
         tol = max(_LOST, noise / _NOISE_MARGIN) * norm
         c = -1.0
         if k == L - 1 and not damped_projector and int(pol[0]) != _LOWISO and 2 * m > n and m <= n:
@@ -443,11 +451,12 @@ def _kernel(
             order = np.argsort(-s_all, kind="mergesort")
             s = s_all[order][:m].copy()
             sid = ids[order][:m].copy()
-            rank = _count_above(s, tol)
-            f, lam2_p = _kept_filter(s, rank, pol)
+            rank = _count_above(s, floor)
+            used = _count_above(s, tol)
+            f, lam2_p = _kept_filter(s, used, pol)
             h_rest = 0.0
             hF = np.zeros(max(nF, 1))
-            for i in range(rank):
+            for i in range(used):
                 hi = f[i] / s[i]
                 if sid[i] == -1:
                     h_rest = hi
@@ -455,7 +464,7 @@ def _kernel(
                     hF[sid[i]] = hi
             if method == 0:
                 lam2 = lam2_p
-                if rank > 0:
+                if used > 0:
                     y = bk - c * x[cols[:m]]
                     w = np.zeros(n)
                     for i in range(m):
@@ -485,16 +494,17 @@ def _kernel(
             Jp = Jk.copy()
         u, s, vt = _svd_thin(Jp, lapack)
         kk = s.shape[0]
-        rank = _count_above(s, tol)
-        if _ambiguous(s, rank, pol):
+        rank = _count_above(s, floor)
+        used = _count_above(s, tol)
+        if _ambiguous(s, used, pol) or (rank > 0 and s[rank - 1] < _ILL_CONDITIONED * norm):
             return 2
-        f, lam2_p = _kept_filter(s, rank, pol)
+        f, lam2_p = _kept_filter(s, used, pol)
         if method == 0:
             lam2 = lam2_p
-            if rank > 0:
+            if used > 0:
                 y = bk - Jk @ x
-                ur = np.ascontiguousarray(u[:, :rank])
-                vr = np.ascontiguousarray(vt[:rank])
+                ur = np.ascontiguousarray(u[:, :used])
+                vr = np.ascontiguousarray(vt[:used])
                 x += vr.T @ (f * (ur.T @ y))
         else:
             uJ, sJ, vtJ = _svd_thin(Jk.copy(), lapack)
@@ -509,12 +519,13 @@ def _kernel(
         diag[k, 0] = s[kk - 1] if rank == kk else 0.0
         diag[k, 1] = math.sqrt(lam2)
         diag[k, 2] = rank
-        if k == L - 1 or rank == 0:
+        removed = used if damped_projector else rank
+        if k == L - 1 or removed == 0:
             continue
         # Projector round-off of this level raises the lower levels' thresholds.
-        noise += n * _EPS * _frobenius(Jp) / s[rank - 1]
+        noise += n * _EPS * _frobenius(Jp) / s[removed - 1]
         if damped_projector:
-            for i in range(rank):
+            for i in range(used):
                 wi = s[i] * f[i]
                 if wi != 0.0:
                     Q[r] = vt[i]
@@ -568,17 +579,19 @@ def _numpy_recursion(
         bk = b[offs[k] : offs[k + 1]]
         pol = pols[k]
         norm = max(float(np.linalg.norm(Jk)), _TINY)
+        floor = max(_LOST, noise) * norm
         tol = max(_LOST, noise / _NOISE_MARGIN) * norm
         Jp = Jk - ((Jk @ Q.T) * wq) @ Q if Q.shape[0] else Jk
         u, s, vt = np.linalg.svd(Jp, full_matrices=False)
-        rank = int(np.count_nonzero(s > tol))
-        if _ambiguous(s, rank, pol):
+        rank = int(np.count_nonzero(s > floor))
+        used = int(np.count_nonzero(s > tol))
+        if _ambiguous(s, used, pol) or (rank > 0 and s[rank - 1] < _ILL_CONDITIONED * norm):
             return 2
-        S, V = s[:rank], vt[:rank]
-        f, lam2 = _np_filter(S, pol) if rank else (S, 0.0)
+        S, V = s[:used], vt[:used]
+        f, lam2 = _np_filter(S, pol) if used else (S, 0.0)
         if method == 0:
-            if rank:
-                x += V.T @ (f * (u[:, :rank].T @ (bk - Jk @ x)))
+            if used:
+                x += V.T @ (f * (u[:, :used].T @ (bk - Jk @ x)))
         else:
             uJ, sJ, vtJ = np.linalg.svd(Jk, full_matrices=False)
             rj = int(np.count_nonzero(sJ > _LOST * norm))
@@ -590,11 +603,15 @@ def _numpy_recursion(
                 y = vtJ[:rj].T @ (fJ * (uJ[:, :rj].T @ bk))
                 x += y - Q.T @ (wq * (Q @ y)) if Q.shape[0] else y
         diag[k] = (s[-1] if rank == s.size else 0.0, math.sqrt(lam2), rank)
-        if rank:
-            noise += n * _EPS * float(np.linalg.norm(Jp)) / float(S[-1])
-            wk = S * f if damped_projector else np.ones(rank)
-            Q = np.vstack([Q, V])
-            wq = np.concatenate([wq, wk])
+        removed = used if damped_projector else rank
+        if removed:
+            noise += n * _EPS * float(np.linalg.norm(Jp)) / float(s[removed - 1])
+            if damped_projector:
+                Q = np.vstack([Q, V])
+                wq = np.concatenate([wq, S * f])
+            else:
+                Q = np.vstack([Q, vt[:rank]])
+                wq = np.concatenate([wq, np.ones(rank)])
     return 0
 
 
@@ -629,6 +646,8 @@ def _np_damped(s: Array, lam2: float, extra_last: float) -> Array:
 
 
 # --------------------------------------------------------------------------- front end
+#: Whether :func:`warm_up` has run in this process.
+_WARM = False
 _POLICY_ROWS: dict[Any, Array] = {}
 #: Per (inverse, level sizes): row offsets, policy rows and level slices, reused every tick.
 _PLANS: dict[Any, tuple[NDArray[np.int64], Array, list[slice]]] = {}
@@ -731,6 +750,76 @@ def _plan(
     return plan
 
 
+def _run(
+    J: Array,
+    b: Array,
+    offs: NDArray[np.int64],
+    pols: Array,
+    m_code: int,
+    damped: bool,
+    backend: str,
+) -> tuple[int, Array, Array]:
+    """The recursion on stacked, C-contiguous float64 levels: (status, x, diag)."""
+    x = np.empty(J.shape[1])
+    diag = np.empty((offs.shape[0] - 1, 3))
+    if backend == "numpy":
+        status = _numpy_recursion(J, b, offs, pols, m_code, damped, x, diag)
+    else:
+        status = _kernel_numba(J, b, offs, pols, m_code, damped, False, x, diag)
+    return status, x, diag
+
+
+def solve_stacked(
+    J: Array,
+    b: Array,
+    sizes: tuple[int, ...],
+    method: str,
+    inverse: _ref.InverseSpec | Sequence[_ref.InverseSpec],
+    projector: str,
+    weight: ArrayLike | None = None,
+) -> tuple[Array, tuple[LevelDiagnostics, ...]]:
+    """(x, diagnostics) of the recursion on levels stacked in one float64 buffer.
+
+    The unchecked entry of :func:`resolve_velocity_stacked` for an assembler that owns
+    consistent buffers (the Stack): J (M, n), b (M,), sizes >= 1 summing to M. Cases the
+    fast path does not take (a user policy, an ambiguous LowIsotropic call, options the
+    reference rejects) go to the reference.
+    """
+    be = _check_options(method, projector, None)
+    plan = None if be is None else _plan(inverse, sizes)
+    if be is None or plan is None:
+        offs = np.zeros(len(sizes) + 1, dtype=np.int64)
+        offs[1:] = np.cumsum(sizes)
+        levels = [(J[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]]) for k in range(len(sizes))]
+        return _ref._resolve(levels, method, inverse, projector, weight)
+    return _solve_stacked(J, b, plan, method, inverse, projector, weight, be)
+
+
+def recursion_stacked(
+    A: Array,
+    a: Array,
+    sizes: tuple[int, ...],
+    inverse: _ref.InverseSpec | Sequence[_ref.InverseSpec],
+) -> tuple[Array, list[tuple[float, float, int]]] | None:
+    """Nakamura's recursion with exact projectors on stacked finite levels (A, a).
+
+    Returns (z, [(sigma_min, lambda, rank)] per level) equal to
+    :func:`taskprio.hierarchy.velocity._recursion`, or None when the call must go to the
+    reference (a user policy, an ambiguous LowIsotropic call, non-finite entries).
+    """
+    plan = _plan(inverse, sizes)
+    if plan is None:
+        return None
+    if not A.flags.c_contiguous:
+        A = np.ascontiguousarray(A)
+    if not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a)
+    status, z, diag = _run(A, a, plan[0], plan[1], 0, False, BACKEND)
+    if status != 0:
+        return None
+    return z, [(float(d[0]), float(d[1]), int(d[2])) for d in diag.tolist()]
+
+
 def _solve_stacked(
     J_all: Array,
     b_all: Array,
@@ -752,14 +841,8 @@ def _solve_stacked(
     if weight is not None:
         chol = as_spd(weight, "weight", size=n)
         Jz = np.ascontiguousarray(np.linalg.solve(chol, J_all.T).T)
-    x = np.empty(n)
-    diag = np.empty((len(slices), 3))
     m_code = 0 if method == "nakamura" else 1
-    damped = projector == "damped"
-    if backend == "numpy":
-        status = _numpy_recursion(Jz, b_all, offs, pols, m_code, damped, x, diag)
-    else:
-        status = _kernel_numba(Jz, b_all, offs, pols, m_code, damped, False, x, diag)
+    status, x, diag = _run(Jz, b_all, offs, pols, m_code, projector == "damped", backend)
     if status == 2:
         levels = [(J_all[sl], b_all[sl]) for sl in slices]
         return _ref._resolve(levels, method, inverse, projector, weight)
@@ -921,8 +1004,10 @@ def warm_up() -> None:
 
     Call it before the first control tick of a real-time loop; a no-op without numba.
     """
-    if not HAVE_NUMBA:
+    global _WARM
+    if not HAVE_NUMBA or _WARM:
         return
+    _WARM = True
     rng = np.random.default_rng(0)
     n = 9
     levels = [

@@ -30,7 +30,10 @@ algorithmic singularity) its pseudo-inverse is used (Khatib 2004 Eq. 37):
 :math:`F_k = (J_{k|p} M^{-1} J_{k|p}^T)^{+}(\cdot)`; the level then gets the
 M-weighted least-squares acceleration, and the higher levels are still untouched.
 
-**Computation.** With the Cholesky factor :math:`M = L L^T` and :math:`z = L^T \ddot q`,
+**Computation.** The recursion runs on the compiled fast path of
+:mod:`taskprio.hierarchy.fast` (equal to the reference recursion to ``1e-12``; a user policy
+or an ambiguous LowIsotropic call takes the reference). With the Cholesky factor
+:math:`M = L L^T` and :math:`z = L^T \ddot q`,
 :math:`\Lambda_{k|p}^{-1} = B_k B_k^T` with :math:`B_k = J_k L^{-T} P_{k-1}`, and
 :math:`P_k = L^T N_k L^{-T}` is an orthogonal projector. So the recursion is the Euclidean
 one on :math:`B_k`: one SVD :math:`B_k = U \Sigma V^T` per level,
@@ -59,9 +62,11 @@ from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.blas import dtrsm, dtrsv
 
 from taskprio._validation import as_spd, as_vector
 from taskprio.errors import TaskprioError
+from taskprio.hierarchy.fast import recursion_stacked
 from taskprio.hierarchy.results import LevelDiagnostics, TorqueResult
 from taskprio.hierarchy.velocity import (
     InverseSpec,
@@ -119,18 +124,76 @@ def resolve_torque(
     n = mats[0][0].shape[1]
     chol = as_spd(mass_matrix, "mass_matrix", size=n)
     h = as_vector(bias, "bias", size=n)
-    stacked = np.vstack([J for J, _ in mats])
-    policies = _policies(inverse, len(mats))
+    _policies(inverse, len(mats))  # unknown inverses raise here, naming the argument
+    if len(mats) == 1:
+        stacked, targets = mats[0]
+    else:
+        stacked = np.vstack([J for J, _ in mats])
+        targets = np.concatenate([a for _, a in mats])
+    sizes = tuple(J.shape[0] for J, _ in mats)
+    return _torque(stacked, targets, sizes, chol, h, inverse, blas=False)
 
+
+def _resolve_torque_stacked(
+    J: Array,
+    a: Array,
+    sizes: tuple[int, ...],
+    mass_matrix: ArrayLike,
+    bias: ArrayLike,
+    inverse: InverseSpec | Sequence[InverseSpec],
+    chol: Array | None = None,
+) -> TorqueResult:
+    """:func:`resolve_torque` on levels stacked in one buffer (the Stack's assembly);
+    ``chol``, if given, is the lower Cholesky factor of ``mass_matrix``."""
+    n = J.shape[1]
+    if chol is None:
+        chol = as_spd(mass_matrix, "mass_matrix", size=n)
+    h = as_vector(bias, "bias", size=n)
+    if not (np.isfinite(J).all() and np.isfinite(a).all()):
+        offs = np.cumsum((0, *sizes))
+        validate_levels(
+            [(J[offs[k] : offs[k + 1]], a[offs[k] : offs[k + 1]]) for k in range(len(sizes))]
+        )
+    _policies(inverse, len(sizes))
+    return _torque(J, a, sizes, chol, h, inverse, blas=True)
+
+
+def _torque(
+    stacked: Array,
+    targets: Array,
+    sizes: tuple[int, ...],
+    chol: Array,
+    h: Array,
+    inverse: InverseSpec | Sequence[InverseSpec],
+    *,
+    blas: bool,
+) -> TorqueResult:
+    """The recursion on J L^-T (one Cholesky factor L of M), fast path first.
+
+    ``blas``: the triangular solves by BLAS (the Stack's per-tick path) instead of LAPACK's
+    general solver (the public function; the same to round-off).
+    """
     # A_k = J_k L^{-T} for all levels at once: solve L Y = [J_1; ...; J_L]^T; then the
     # Euclidean recursion of the velocity resolver on the A_k (exact projectors) gives z.
-    a_all = np.linalg.solve(chol, stacked.T).T
-    rows = np.cumsum([0] + [J.shape[0] for J, _ in mats])
-    zmats: list[tuple[Array, Array]] = [
-        (np.asarray(a_all[rows[k] : rows[k + 1]], dtype=float), a) for k, (_, a) in enumerate(mats)
-    ]
-    z, diags = _recursion(zmats, "nakamura", policies, "exact")
-    qddot: Array = np.asarray(np.linalg.solve(chol.T, z), dtype=float)
+    if blas:  # triangular solves A L^T = J and L^T qddot = z
+        a_all = np.ascontiguousarray(dtrsm(1.0, chol, stacked, side=1, lower=1, trans_a=1))
+    else:
+        a_all = np.linalg.solve(chol, stacked.T).T
+    got = recursion_stacked(a_all, targets, sizes, inverse)
+    rows = np.cumsum((0, *sizes))
+    slices = [slice(int(rows[k]), int(rows[k + 1])) for k in range(len(sizes))]
+    if got is None:
+        policies = _policies(inverse, len(sizes))
+        zmats: list[tuple[Array, Array]] = [
+            (np.asarray(a_all[sl], dtype=float), targets[sl]) for sl in slices
+        ]
+        z, diags = _recursion(zmats, "nakamura", policies, "exact")
+    else:
+        z, diags = got
+    if blas:
+        qddot: Array = np.asarray(dtrsv(chol, z, lower=1, trans=1), dtype=float)
+    else:
+        qddot = np.asarray(np.linalg.solve(chol.T, z), dtype=float)
     # M qddot = L L^T L^{-T} z = L z.
     tau = chol @ z + h
     if not np.all(np.isfinite(tau)):
@@ -138,8 +201,8 @@ def resolve_torque(
         raise TaskprioError(
             "resolve_torque produced non-finite torques: ill-conditioned mass_matrix"
         )
+    res = stacked @ qddot - targets
     out = tuple(
-        LevelDiagnostics(sigma, lam, rank, J @ qddot - target)
-        for (J, target), (sigma, lam, rank) in zip(mats, diags)
+        LevelDiagnostics(sigma, lam, rank, res[sl]) for sl, (sigma, lam, rank) in zip(slices, diags)
     )
     return TorqueResult(tau, qddot, out)

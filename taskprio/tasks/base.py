@@ -146,6 +146,86 @@ class Task(ABC):
             return TaskTerms(w * e, w * J, w * drift, w * vref, w * aref)
         return TaskTerms(e, J, drift, vref, aref)
 
+    # -------------------------------------------------------------- in-place assembly
+    def fill_size(self, robot: Robot) -> int | None:
+        """Rows that :meth:`fill` writes at the robot's cached state, if known without
+        evaluating the task (None: the Stack evaluates it first to learn its size)."""
+        return None
+
+    def fill(
+        self, robot: Robot, J: Array, b: Array, *, acceleration: bool, v: Array | None = None
+    ) -> Array:
+        """Write the task's Jacobian rows into ``J`` (m, nv) and its targets into ``b`` (m,).
+
+        The rows are those of :meth:`evaluate` (weight included) and the targets those of
+        :meth:`velocity_target` or, with ``acceleration``, :meth:`acceleration_target` at
+        velocity ``v`` (default: the robot's). Returns the task error (a fresh array). The
+        default evaluates the task; built-in tasks override it to skip the intermediate
+        arrays.
+        """
+        terms = self.evaluate(robot)
+        self.write_terms(terms, J, b, acceleration=acceleration, v=robot.v if v is None else v)
+        return terms.error
+
+    def write_terms(
+        self, terms: TaskTerms, J: Array, b: Array, *, acceleration: bool, v: Array
+    ) -> None:
+        """Write evaluated terms into ``J`` and their targets into ``b`` (see :meth:`fill`)."""
+        J[...] = terms.jacobian
+        b[...] = self.acceleration_target(terms, v) if acceleration else self.velocity_target(terms)
+
+    def _fill_rows(
+        self,
+        e: Array,
+        Jt: Array,
+        drift: Array | None,
+        J: Array,
+        b: Array,
+        acceleration: bool,
+        v: Array,
+    ) -> Array:
+        """:meth:`fill` for terms computed by a built-in task (unweighted, no feed-forward):
+        the same arithmetic as :meth:`evaluate` and the targets, with no zero arrays."""
+        m = e.shape[0]
+        ffv, ffa = self._ff_velocity, self._ff_acceleration
+        vref = None if ffv is None else self._feedforward(ffv, m)
+        w = self.weight
+        if w != 1.0:
+            e = w * e
+            J[...] = Jt
+            J *= w
+            if vref is not None:
+                vref = w * vref
+        else:
+            J[...] = Jt
+        kp = self.kp
+        if not acceleration:
+            if kp.ndim == 0:
+                k = float(kp)
+                if vref is None:
+                    np.multiply(e, k, out=b)
+                else:
+                    np.add(vref, k * e, out=b)
+            else:
+                g = self._gain(kp, m)
+                b[...] = g * e if vref is None else vref + g * e
+            return e
+        if drift is None:  # pragma: no cover - built-in tasks pass their drift here
+            raise TaskprioError(f"task {self.name!r}: no drift for an acceleration target")
+        aref = None if ffa is None else self._feedforward(ffa, m)
+        if w != 1.0:
+            drift = w * drift
+            if aref is not None:
+                aref = w * aref
+        xdot = J @ v
+        kd = self._gain(self.kd, m)
+        dv = -xdot if vref is None else vref - xdot
+        out = kd * dv
+        if aref is not None:
+            out = aref + out
+        b[...] = out + self._gain(kp, m) * e - drift
+        return e
+
     def _gain(self, gain: Array, m: int) -> Array | float:
         if gain.ndim == 0:
             return float(gain)

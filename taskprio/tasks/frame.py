@@ -25,6 +25,13 @@ from taskprio.robot import Robot
 from taskprio.tasks.base import Task, axis_mask
 
 Array = NDArray[np.float64]
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+def _jacobian(robot: Robot, fid: int) -> Array:
+    """The frame's local-world-aligned Jacobian (6, nv) from the cached update."""
+    jac = pin.getFrameJacobian(robot.model, robot.data, fid, _LWA)
+    return jac if jac.ndim == 2 else jac.reshape(6, robot.nv)
 
 
 def _as_rotation(value: ArrayLike, name: str) -> Array:
@@ -54,14 +61,40 @@ class _FrameTask(Task):
         self.frame = frame
         self.axes = axes
         self._rows = axis_mask(mask, self._size, f"task {name!r}")
+        self._full = self._rows.size == self._size
+        self._id_cache: tuple[Robot, str, str, int, int] | None = None
+
+    def _ids(self, robot: Robot) -> tuple[int, int]:
+        """(frame id, axes frame id or -1), resolved once per robot and names."""
+        c = self._id_cache
+        if c is not None and c[0] is robot and c[1] == self.frame and c[2] == self.axes:
+            return c[3], c[4]
+        fid = robot.frame_id(self.frame)
+        aid = -1 if self.axes in ("world", "local") else robot.frame_id(self.axes)
+        self._id_cache = (robot, self.frame, self.axes, fid, aid)
+        return fid, aid
 
     def _axes_rotation(self, robot: Robot) -> Array | None:
         """R mapping world axes to task axes (None for the world)."""
         if self.axes == "world":
             return None
-        if self.axes == "local":
-            return robot.frame_rotation(self.frame).T
-        return robot.frame_rotation(self.axes).T
+        fid, aid = self._ids(robot)
+        return np.array(robot.data.oMf[fid if aid < 0 else aid].rotation).T
+
+    def _terms(self, robot: Robot, drift: bool) -> tuple[Array, Array, Array | None]:
+        """(error, Jacobian, drift or None) in task coordinates (masked rows)."""
+        return self.compute(robot)
+
+    def fill_size(self, robot: Robot) -> int | None:
+        return int(self._rows.size) if type(self) in _FAST_TYPES else None
+
+    def fill(
+        self, robot: Robot, J: Array, b: Array, *, acceleration: bool, v: Array | None = None
+    ) -> Array:
+        if type(self) not in _FAST_TYPES:
+            return super().fill(robot, J, b, acceleration=acceleration, v=v)
+        e, Jt, drift = self._terms(robot, acceleration)
+        return self._fill_rows(e, Jt, drift, J, b, acceleration, robot.v if v is None else v)
 
     def check(self, robot: Robot) -> None:
         """Raise if the frame names are unknown for ``robot``."""
@@ -69,14 +102,19 @@ class _FrameTask(Task):
         if self.axes not in ("world", "local"):
             robot.frame_id(self.axes)
 
-    def _finish(self, robot: Robot, e: Array, J: Array, drift: Array) -> tuple[Array, Array, Array]:
+    def _finish(
+        self, robot: Robot, e: Array, J: Array, drift: Array | None
+    ) -> tuple[Array, Array, Array | None]:
         R = self._axes_rotation(robot)
         if R is not None:
             blocks = self._size // 3
             Rb = np.kron(np.eye(blocks), R)
-            e, J, drift = Rb @ e, Rb @ J, Rb @ drift
+            e, J = Rb @ e, Rb @ J
+            drift = None if drift is None else Rb @ drift
+        if self._full:
+            return e, J, drift
         r = self._rows
-        return e[r], J[r], drift[r]
+        return e[r], J[r], None if drift is None else drift[r]
 
     def _feedforward(self, full: Array | None, m: int) -> Array:
         if full is None:
@@ -122,11 +160,14 @@ class PositionTask(_FrameTask):
         self.target = as_vector(target, f"task {self.name!r} target", size=3).copy()
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
-        fid = robot.frame_id(self.frame)
-        J = robot.frame_jacobian(self.frame)[:3]
+        return self._terms(robot, True)  # type: ignore[return-value]
+
+    def _terms(self, robot: Robot, drift: bool) -> tuple[Array, Array, Array | None]:
+        fid, _ = self._ids(robot)
+        J = _jacobian(robot, fid)[:3]
         p = robot.data.oMf[fid].translation
-        drift = robot.frame_drift(self.frame)[:3]
-        return self._finish(robot, self.target - p, J, drift)
+        d = robot._frame_drift_lwa(fid)[:3] if drift else None
+        return self._finish(robot, self.target - p, J, d)
 
 
 class OrientationTask(_FrameTask):
@@ -158,11 +199,15 @@ class OrientationTask(_FrameTask):
         self.target = _as_rotation(target, f"task {self.name!r} target").copy()
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
-        R = robot.frame_rotation(self.frame)
+        return self._terms(robot, True)  # type: ignore[return-value]
+
+    def _terms(self, robot: Robot, drift: bool) -> tuple[Array, Array, Array | None]:
+        fid, _ = self._ids(robot)
+        R = robot.data.oMf[fid].rotation
         e = np.asarray(pin.log3(self.target @ R.T))
-        J = robot.frame_jacobian(self.frame)[3:]
-        drift = robot.frame_drift(self.frame)[3:]
-        return self._finish(robot, e, J, drift)
+        J = _jacobian(robot, fid)[3:]
+        d = robot._frame_drift_lwa(fid)[3:] if drift else None
+        return self._finish(robot, e, J, d)
 
 
 class FrameTask(_FrameTask):
@@ -194,14 +239,16 @@ class FrameTask(_FrameTask):
         self.target_rotation, self.target_position = _parse_pose(target, self.name)
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
-        fid = robot.frame_id(self.frame)
+        return self._terms(robot, True)  # type: ignore[return-value]
+
+    def _terms(self, robot: Robot, drift: bool) -> tuple[Array, Array, Array | None]:
+        fid, _ = self._ids(robot)
         M = robot.data.oMf[fid]
-        e = np.concatenate(
-            [self.target_position - M.translation, pin.log3(self.target_rotation @ M.rotation.T)]
-        )
-        return self._finish(
-            robot, e, robot.frame_jacobian(self.frame), robot.frame_drift(self.frame)
-        )
+        e = np.empty(6)
+        np.subtract(self.target_position, M.translation, out=e[:3])
+        e[3:] = pin.log3(self.target_rotation @ M.rotation.T)
+        d = robot._frame_drift_lwa(fid) if drift else None
+        return self._finish(robot, e, _jacobian(robot, fid), d)
 
 
 def _parse_pose(target: pin.SE3 | ArrayLike, task: str) -> tuple[Array, Array]:
@@ -289,3 +336,8 @@ class RelativeFrameTask(_FrameTask):
         e = np.concatenate([self.target_position - p, pin.log3(self.target_rotation @ R.T)])
         r = self._rows
         return e[r], J[r], drift[r]
+
+
+_FAST_TYPES: frozenset[type] = frozenset(
+    {PositionTask, OrientationTask, FrameTask, RelativeFrameTask}
+)

@@ -12,6 +12,7 @@ one step's motion, and otherwise it takes no degree of freedom.
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import as_vector, positive
@@ -41,6 +42,7 @@ class ComTask(Task):
     ) -> None:
         super().__init__(name, **gains)
         self._rows = axis_mask(mask, 3, f"task {name!r}")
+        self._full = self._rows.size == 3
         self._set_value(target)
 
     def _set_value(self, target: ArrayLike) -> None:
@@ -54,6 +56,28 @@ class ComTask(Task):
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
         r = self._rows
         return (self.target - robot.com)[r], robot.com_jacobian[r], robot.com_drift[r]
+
+    def fill_size(self, robot: Robot) -> int | None:
+        return int(self._rows.size) if type(self) is ComTask else None
+
+    def fill(
+        self, robot: Robot, J: Array, b: Array, *, acceleration: bool, v: Array | None = None
+    ) -> Array:
+        if type(self) is not ComTask:
+            return super().fill(robot, J, b, acceleration=acceleration, v=v)
+        vv = robot.v if v is None else v
+        if self._full:
+            e = self.target - robot.com
+            drift = robot.com_drift if acceleration else None
+            return self._fill_rows(e, robot.com_jacobian, drift, J, b, acceleration, vv)
+        r = self._rows
+        drift = robot.com_drift[r] if acceleration else None
+        e = (self.target - robot.com)[r]
+        return self._fill_rows(e, robot.com_jacobian[r], drift, J, b, acceleration, vv)
+
+
+_ZERO1 = np.zeros(1)
+_ZERO1.flags.writeable = False
 
 
 def _actuated_slices(robot: Robot) -> tuple[int, int]:
@@ -72,6 +96,65 @@ class PostureTask(Task):
     def __init__(self, name: str, target: ArrayLike, **gains: float) -> None:
         super().__init__(name, **gains)
         self._set_value(target)
+        #: (model, nv, iv, the constant Jacobian (nv - iv, nv), zero drift) of the last robot.
+        self._const: tuple[object, int, int, Array, Array] | None = None
+        self._written: tuple[Array, float] | None = None
+
+    def _constant(self, robot: Robot) -> tuple[int, Array, Array]:
+        c = self._const
+        if c is not None and c[0] is robot.model and c[1] == robot.nv:
+            return c[2], c[3], c[4]
+        _, iv = _actuated_slices(robot)
+        nv = robot.nv
+        J = np.zeros((nv - iv, nv))
+        J[:, iv:] = np.eye(nv - iv)
+        J.flags.writeable = False
+        drift = np.zeros(nv - iv)
+        drift.flags.writeable = False
+        self._const = (robot.model, nv, iv, J, drift)
+        return iv, J, drift
+
+    def _error(self, robot: Robot, iv: int) -> Array:
+        iq = 7 if robot.floating_base else 0
+        q = robot._q
+        target = self.target
+        if target.size == robot.nq - iq and iq:
+            qd = q.copy()
+            qd[iq:] = target
+        elif target.size != robot.nq:
+            raise TaskprioError(
+                f"task {self.name!r}: target has {target.size} entries, robot has nq = "
+                f"{robot.nq} ({robot.nq - iq} joint coordinates)"
+            )
+        else:
+            qd = target
+            robot.check_configuration(qd, "q1")
+        d = pin.difference(robot.model, q, qd)
+        return np.array(d[iv:]) if iv else np.asarray(d)
+
+    def fill_size(self, robot: Robot) -> int | None:
+        if type(self) is not PostureTask:
+            return None
+        return robot.nv - (6 if robot.floating_base else 0)
+
+    def fill(
+        self, robot: Robot, J: Array, b: Array, *, acceleration: bool, v: Array | None = None
+    ) -> Array:
+        if type(self) is not PostureTask:
+            return super().fill(robot, J, b, acceleration=acceleration, v=v)
+        iv, Jc, drift = self._constant(robot)
+        e = self._error(robot, iv)
+        w = self.weight
+        # The Jacobian is constant: write it only when the buffer or the weight changed.
+        done = self._written
+        if done is not None and done[0] is J and done[1] == w and not acceleration:
+            if self._ff_velocity is None and self.kp.ndim == 0 and w == 1.0:
+                np.multiply(e, float(self.kp), out=b)
+                return e
+        vv = robot.v if v is None else v
+        out = self._fill_rows(e, Jc, drift if acceleration else None, J, b, acceleration, vv)
+        self._written = (J, w)
+        return out
 
     def _set_value(self, target: ArrayLike) -> None:
         self.target = as_vector(target, f"task {self.name!r} target").copy()
@@ -90,9 +173,8 @@ class PostureTask(Task):
                 f"{robot.nq} ({robot.nq - iq} joint coordinates)"
             )
         e = robot.difference(q, qd)[iv:]
-        J = np.zeros((robot.nv - iv, robot.nv))
-        J[:, iv:] = np.eye(robot.nv - iv)
-        return e, J, np.zeros(robot.nv - iv)
+        _, Jc, _ = self._constant(robot)
+        return e, Jc.copy(), np.zeros(robot.nv - iv)
 
 
 class JointTask(Task):
@@ -107,6 +189,7 @@ class JointTask(Task):
     def __init__(self, name: str, joint: str, target: float = 0.0, **gains: float) -> None:
         super().__init__(name, **gains)
         self.joint = joint
+        self._idx: tuple[Robot, str, int, int, Array] | None = None
         self._set_value(target)
 
     def _set_value(self, target: ArrayLike) -> None:
@@ -117,11 +200,33 @@ class JointTask(Task):
         robot.joint_v_index(self.joint)
         robot.joint_q_index(self.joint)
 
-    def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+    def _indices(self, robot: Robot) -> tuple[int, int, Array]:
+        c = self._idx
+        if c is not None and c[0] is robot and c[1] == self.joint:
+            return c[2], c[3], c[4]
         iv, iq = robot.joint_v_index(self.joint), robot.joint_q_index(self.joint)
         J = np.zeros((1, robot.nv))
         J[0, iv] = 1.0
-        return self.target - robot.q[iq], J, np.zeros(1)
+        J.flags.writeable = False
+        self._idx = (robot, self.joint, iv, iq, J)
+        return iv, iq, J
+
+    def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        _, iq, J = self._indices(robot)
+        return self.target - robot.q[iq], J.copy(), np.zeros(1)
+
+    def fill_size(self, robot: Robot) -> int | None:
+        return 1 if type(self) is JointTask else None
+
+    def fill(
+        self, robot: Robot, J: Array, b: Array, *, acceleration: bool, v: Array | None = None
+    ) -> Array:
+        if type(self) is not JointTask:
+            return super().fill(robot, J, b, acceleration=acceleration, v=v)
+        _, iq, Jc = self._indices(robot)
+        e = self.target - robot._q[iq]
+        drift = _ZERO1 if acceleration else None
+        return self._fill_rows(e, Jc, drift, J, b, acceleration, robot.v if v is None else v)
 
 
 class JointLimitTask(Task):
@@ -181,6 +286,17 @@ class JointLimitTask(Task):
     def guarded_v_indices(self) -> NDArray[np.intp]:
         """Velocity indices of the guarded joints."""
         return self._v_index.copy()
+
+    def fill_size(self, robot: Robot) -> int | None:
+        return int(np.count_nonzero(self._active)) if type(self) is JointLimitTask else None
+
+    def fill(
+        self, robot: Robot, J: Array, b: Array, *, acceleration: bool, v: Array | None = None
+    ) -> Array:
+        if type(self) is not JointLimitTask:
+            return super().fill(robot, J, b, acceleration=acceleration, v=v)
+        e, Jt, drift = self.compute(robot)
+        return self._fill_rows(e, Jt, drift, J, b, acceleration, robot.v if v is None else v)
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
         rows = np.flatnonzero(self._active)
