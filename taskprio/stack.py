@@ -455,6 +455,8 @@ class Stack:
     @staticmethod
     def _activate(robot: Robot, tasks: list[JointLimitTask], x: Array, acceleration: bool) -> bool:
         """Activate guarded joints that ``x`` drives outward; True if the active set grew."""
+        if not tasks:
+            return False
         grew = False
         v = robot.v
         for t in tasks:
@@ -474,6 +476,14 @@ class Stack:
             grew = grew or bool(np.any(after & ~before))
         return grew
 
+    def _without_limits(self) -> bool:
+        """Whether the stack holds no set-based task (no activation loop needed)."""
+        limits = self._limit_tasks
+        if limits is None:
+            limits = [t for t in self.tasks if isinstance(t, JointLimitTask)]
+            self._limit_tasks = limits
+        return not limits
+
     # ----------------------------------------------------------------- public solves
     def _solve(
         self, asm: Assembly, weight: ArrayLike | None
@@ -490,6 +500,13 @@ class Stack:
         r"""Joint velocity for the stack at the robot's cached state (velocity targets
         :math:`\dot x_d + K_p e`); ``weight`` (SPD) makes every inverse the weighted one."""
 
+        if self._without_limits():
+            asm = self.assemble(robot, acceleration=False)
+            if not asm.mats:
+                return StackVelocityResult(np.zeros(robot.nv), asm.expand(()), tuple(asm.errors))
+            x, diags = self._solve(asm, weight)
+            return StackVelocityResult(x, asm.expand(diags), tuple(asm.errors))
+
         def solve(asm: Assembly) -> tuple[Array, VelocityResult]:
             if not asm.mats:
                 return np.zeros(robot.nv), VelocityResult(np.zeros(robot.nv), ())
@@ -504,6 +521,15 @@ class Stack:
     ) -> StackAccelerationResult:
         r"""Joint acceleration for the stack (targets :math:`\ddot x^* - \dot J v`);
         ``weight`` (e.g. ``robot.mass_matrix``) makes every inverse the weighted one."""
+
+        if self._without_limits():
+            asm = self.assemble(robot, acceleration=True)
+            if not asm.mats:
+                return StackAccelerationResult(
+                    np.zeros(robot.nv), asm.expand(()), tuple(asm.errors)
+                )
+            x, diags = self._solve(asm, weight)
+            return StackAccelerationResult(x, asm.expand(diags), tuple(asm.errors))
 
         def solve(asm: Assembly) -> tuple[Array, AccelerationResult]:
             if not asm.mats:
