@@ -29,8 +29,9 @@ from taskprio.inverses import Damped, LowIsotropic, Pinv, VariableDamping
 Levels = list[tuple[np.ndarray, np.ndarray]]
 
 BACKENDS = ["numpy", *(["numba"] if HAVE_NUMBA else [])]
-METHODS = ["nakamura", "chiaverini"]
-PROJECTORS = ["exact", "damped"]
+#: The method x projector pairs the resolvers accept (nakamura refuses the damped projector;
+#: test_rejected_combination checks that both paths refuse it alike).
+COMBINATIONS = [("nakamura", "exact"), ("chiaverini", "exact"), ("chiaverini", "damped")]
 INVERSES = {
     "pinv": "pinv",
     "pinv_rcond": Pinv(rcond=1e-3),
@@ -117,11 +118,6 @@ STACKS: dict[str, Callable[[np.random.Generator], Levels]] = {
 }
 
 
-def _skip_rejected(method: str, projector: str) -> None:
-    if method == "nakamura" and projector == "damped":
-        pytest.skip("rejected by the reference; see test_rejected_combination")
-
-
 def test_rejected_combination() -> None:
     levels = _random(np.random.default_rng(0), 5, [2, 5])
     kw = {"method": "nakamura", "projector": "damped"}
@@ -146,14 +142,12 @@ def _assert_same(ref: object, got: object, rtol: float, x_attr: str) -> None:
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("projector", PROJECTORS)
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize(("method", "projector"), COMBINATIONS)
 @pytest.mark.parametrize("inverse", list(INVERSES))
 @pytest.mark.parametrize("stack", list(STACKS))
 def test_velocity_equals_reference(
     stack: str, inverse: str, method: str, projector: str, backend: str
 ) -> None:
-    _skip_rejected(method, projector)
     rng = np.random.default_rng(sorted(STACKS).index(stack))
     levels = STACKS[stack](rng)
     kw = {"method": method, "inverse": INVERSES[inverse], "projector": projector}
@@ -163,13 +157,11 @@ def test_velocity_equals_reference(
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("projector", PROJECTORS)
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize(("method", "projector"), COMBINATIONS)
 @pytest.mark.parametrize("inverse", ["pinv", "damped", "variable"])
 def test_near_singular_within_documented_tolerance(
     inverse: str, method: str, projector: str, backend: str
 ) -> None:
-    _skip_rejected(method, projector)
     levels = _near_singular(np.random.default_rng(3), 9)
     kw = {"method": method, "inverse": INVERSES[inverse], "projector": projector}
     _assert_same(
@@ -181,10 +173,8 @@ def test_near_singular_within_documented_tolerance(
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("method", METHODS)
-@pytest.mark.parametrize("projector", PROJECTORS)
+@pytest.mark.parametrize(("method", "projector"), COMBINATIONS)
 def test_weighted_acceleration_equals_reference(method: str, projector: str, backend: str) -> None:
-    _skip_rejected(method, projector)
     rng = np.random.default_rng(7)
     n = 9
     levels = [*_random(rng, n, [6, 3]), (np.eye(n), rng.normal(size=n))]
@@ -218,17 +208,14 @@ def test_many_random_stacks() -> None:
         n = int(rng.integers(3, 16))
         sizes = [int(rng.integers(1, n + 1)) for _ in range(int(rng.integers(1, 5)))]
         levels = _random(rng, n, sizes)
-        for method in METHODS:
-            for projector in PROJECTORS:
-                if method == "nakamura" and projector == "damped":
-                    continue
-                kw = {"method": method, "projector": projector}
-                _assert_same(
-                    resolve_velocity(levels, **kw),
-                    resolve_velocity_fast(levels, **kw),
-                    EQUALITY_RTOL,
-                    "qdot",
-                )
+        for method, projector in COMBINATIONS:
+            kw = {"method": method, "projector": projector}
+            _assert_same(
+                resolve_velocity(levels, **kw),
+                resolve_velocity_fast(levels, **kw),
+                EQUALITY_RTOL,
+                "qdot",
+            )
 
 
 def test_user_policy_goes_to_the_reference() -> None:
