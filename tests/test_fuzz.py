@@ -37,8 +37,8 @@ with one thing broken (NaN, inf, complex, wrong shapes, empty, unknown names).
    of the triangular solves (relative :math:`\epsilon\,\mathrm{cond}(L)`). The test asserts
 
    .. math:: \|J_i (x_L - x_i)\| \le \bigl(C(\tau + n \epsilon \kappa) + \eta\bigr)
-             \|\hat J_i\|_F \|\Delta z\| + C n \epsilon \|J_i\|_F \bigl(\mathrm{cond}(L)
-             \|L^{-1}\|_2 \|\Delta z\| + \|x_L\| + \|x_i\|\bigr)
+             \|\hat J_i\|_F \|\Delta z\| + C n \epsilon \|J_i\|_F \,\mathrm{cond}(L)
+             \bigl(\|L^{-1}\|_2 \|\Delta z\| + \|x_L\| + \|x_i\|\bigr)
 
    with the safety factor :math:`C` = ``PRIORITY_SAFETY`` and :math:`\eta` =
    ``PRIORITY_LEAK`` = 1e-6. (c) :math:`\eta` is the one second-order effect: the computed
@@ -372,7 +372,10 @@ def assert_priorities(
             n
             * EPS
             * jn
-            * (cond_l * inv_l * dz + float(np.linalg.norm(x_full)) + float(np.linalg.norm(x_i)))
+            * (
+                cond_l * inv_l * dz
+                + cond_l * (float(np.linalg.norm(x_full)) + float(np.linalg.norm(x_i)))
+            )
         )
         bound = leak * float(np.linalg.norm(hats[i])) * dz + PRIORITY_SAFETY * rounding
         assert got <= bound, (
