@@ -43,8 +43,19 @@ Array = NDArray[np.float64]
 ACTIVATION_TOL = 1e-9
 
 
+class _LevelErrors:
+    """The ``error_norms`` of a stack result (its dataclass holds ``errors``)."""
+
+    errors: tuple[Array, ...]
+
+    @property
+    def error_norms(self) -> Array:
+        """Norm of each level's error (0.0 for an inactive level), shape (L,)."""
+        return np.array([float(np.linalg.norm(e)) for e in self.errors])
+
+
 @dataclass(frozen=True)
-class StackVelocityResult(VelocityResult):
+class StackVelocityResult(_LevelErrors, VelocityResult):
     """:class:`VelocityResult` with one entry per stack level and the task errors.
 
     Attributes:
@@ -53,34 +64,19 @@ class StackVelocityResult(VelocityResult):
 
     errors: tuple[Array, ...] = ()
 
-    @property
-    def error_norms(self) -> Array:
-        """Norm of each level's error (0.0 for an inactive level), shape (L,)."""
-        return np.array([float(np.linalg.norm(e)) for e in self.errors])
-
 
 @dataclass(frozen=True)
-class StackTorqueResult(TorqueResult):
-    """:class:`TorqueResult` with one entry per stack level and the task errors."""
-
-    errors: tuple[Array, ...] = ()
-
-    @property
-    def error_norms(self) -> Array:
-        """Norm of each level's error (0.0 for an inactive level), shape (L,)."""
-        return np.array([float(np.linalg.norm(e)) for e in self.errors])
-
-
-@dataclass(frozen=True)
-class StackAccelerationResult(AccelerationResult):
+class StackAccelerationResult(_LevelErrors, AccelerationResult):
     """:class:`AccelerationResult` with one entry per stack level and the task errors."""
 
     errors: tuple[Array, ...] = ()
 
-    @property
-    def error_norms(self) -> Array:
-        """Norm of each level's error (0.0 for an inactive level), shape (L,)."""
-        return np.array([float(np.linalg.norm(e)) for e in self.errors])
+
+@dataclass(frozen=True)
+class StackTorqueResult(_LevelErrors, TorqueResult):
+    """:class:`TorqueResult` with one entry per stack level and the task errors."""
+
+    errors: tuple[Array, ...] = ()
 
 
 _INACTIVE = LevelDiagnostics(math.inf, 0.0, 0, np.zeros(0))

@@ -18,6 +18,9 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
+from taskprio import models
+from taskprio.robot import Robot
+
 # tests/ on sys.path whatever the import mode, so test modules can `import helpers`.
 _TESTS_DIR = str(Path(__file__).resolve().parent)
 if _TESTS_DIR not in sys.path:
@@ -34,3 +37,15 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 def rng() -> np.random.Generator:
     """A fresh generator with a fixed seed for each test."""
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="module")
+def arm() -> Robot:
+    """The built-in 7-DoF anthropomorphic arm (one per test module)."""
+    return models.anthropomorphic7()
+
+
+@pytest.fixture(scope="module")
+def panda() -> Robot:
+    """The Franka Panda from example-robot-data (one per test module)."""
+    return Robot.from_example_robot_data("panda")

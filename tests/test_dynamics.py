@@ -18,16 +18,6 @@ from taskprio.inverses import Damped
 from taskprio.robot import Robot
 
 
-@pytest.fixture(scope="module")
-def arm() -> Robot:
-    return models.anthropomorphic7()
-
-
-@pytest.fixture(scope="module")
-def panda() -> Robot:
-    return Robot.from_example_robot_data("panda")
-
-
 def _state(robot: Robot, seed: int) -> None:
     rng = np.random.default_rng(seed)
     robot.update(robot.random_configuration(rng), rng.normal(scale=0.5, size=robot.nv))

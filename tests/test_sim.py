@@ -48,16 +48,6 @@ class Constant:
         )
 
 
-@pytest.fixture(scope="module")
-def arm() -> Robot:
-    return models.anthropomorphic7()
-
-
-@pytest.fixture(scope="module")
-def panda() -> Robot:
-    return Robot.from_example_robot_data("panda")
-
-
 def _passive(robot, plant, q0, v0, dt, duration):
     return simulate(
         robot, Constant("torque", np.zeros(robot.nv)), q0, v0, dt=dt, duration=duration, plant=plant

@@ -18,16 +18,6 @@ from taskprio.robot import Robot
 DECOUPLING_RTOL = 1e-8
 
 
-@pytest.fixture(scope="module")
-def arm() -> Robot:
-    return models.anthropomorphic7()
-
-
-@pytest.fixture(scope="module")
-def panda() -> Robot:
-    return Robot.from_example_robot_data("panda")
-
-
 def _levels(robot: Robot, rng: np.random.Generator):
     """Random state and a 4-level stack: EE position, EE orientation, elbow/fingers, posture.
 

@@ -37,7 +37,7 @@ from taskprio.errors import SimulationDiverged, TaskprioError
 from taskprio.robot import Robot
 from taskprio.sim.base import Controller, ControlOutput, Plant
 from taskprio.sim.plants import make_plant
-from taskprio.sim.trajectory import Trajectory
+from taskprio.sim.trajectory import ARRAY_FIELDS, Trajectory
 
 __all__ = ["DEFAULT_MAX_ENERGY_CHANGE", "DEFAULT_MAX_SPEED", "simulate"]
 
@@ -57,20 +57,7 @@ class _Recorder:
     """Growing per-tick buffers turned into a :class:`Trajectory`."""
 
     def __init__(self) -> None:
-        self.rows: dict[str, list[Array]] = {
-            k: []
-            for k in (
-                "t",
-                "q",
-                "v",
-                "command",
-                "tau",
-                "level_error",
-                "sigma_min",
-                "damping",
-                "controller_us",
-            )
-        }
+        self.rows: dict[str, list[Array]] = {k: [] for k in ARRAY_FIELDS}
         self.extras: dict[str, list[Array]] = {}
 
     def add(self, t: float, q: Array, v: Array, out: ControlOutput, tau: Array, us: float) -> None:

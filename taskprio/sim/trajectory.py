@@ -40,7 +40,8 @@ from taskprio.errors import TaskprioError
 
 Array = NDArray[np.float64]
 
-_ARRAY_FIELDS = (
+#: The per-tick array fields, in the order of the table above.
+ARRAY_FIELDS = (
     "t",
     "q",
     "v",
@@ -74,7 +75,7 @@ class Trajectory:
 
     def __post_init__(self) -> None:
         n = len(self.t)
-        for name in _ARRAY_FIELDS:
+        for name in ARRAY_FIELDS:
             a = np.asarray(getattr(self, name), dtype=float)
             if a.shape[:1] != (n,):
                 raise TaskprioError(f"Trajectory.{name} must have {n} rows, got shape {a.shape}")
@@ -97,7 +98,7 @@ class Trajectory:
         """Write to ``path`` (``.npz``) atomically: a temporary file renamed into place."""
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        arrays: dict[str, Any] = {name: getattr(self, name) for name in _ARRAY_FIELDS}
+        arrays: dict[str, Any] = {name: getattr(self, name) for name in ARRAY_FIELDS}
         arrays.update({f"extras__{k}": np.asarray(a) for k, a in self.extras.items()})
         header = {
             "level_names": self.level_names,
@@ -127,7 +128,7 @@ class Trajectory:
         try:
             with np.load(Path(path), allow_pickle=False) as z:
                 header = json.loads(str(z["header"]))
-                kwargs = {name: z[name] for name in _ARRAY_FIELDS}
+                kwargs = {name: z[name] for name in ARRAY_FIELDS}
                 extras = {k[len("extras__") :]: z[k] for k in z.files if k.startswith("extras__")}
         except (OSError, KeyError, ValueError) as e:
             raise TaskprioError(f"cannot read trajectory {str(path)!r}: {e}") from e
