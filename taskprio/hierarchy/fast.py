@@ -53,7 +53,7 @@ routed to the reference: a user-defined policy class,
 :class:`~taskprio.inverses.LowIsotropic` damping a repeated smallest kept singular value (its
 extra damping of "the smallest direction" then depends on the SVD routine's choice of basis;
 a posture level is the common case), and a level that keeps a projected singular value below
-``1e-6`` times its norm (its directions are then round-off dominated).
+``1e-3`` times its norm (its directions are then round-off dominated).
 
 Entry points. :func:`resolve_velocity_stacked` takes all levels in one preallocated buffer
 (no per-tick concatenation), for an assembler that writes rows in place.
@@ -133,9 +133,12 @@ _EPS = float(np.finfo(float).eps)
 _LOST = float(_ref.LOST_DIRECTION_TOL)
 _NOISE_MARGIN = float(_ref.NOISE_MARGIN)
 #: A level keeping a projected singular value below this times ||J_k||_F goes to the
-#: reference: its directions are then defined only to ~eps / 1e-6 and no two SVD routines
+#: reference: its directions are then defined only to ~eps / 1e-3 and no two SVD routines
 #: agree on them (both answers are round-off dominated; the reference's is the one checked).
-_ILL_CONDITIONED = 1e-6
+#: The answers of two routines differ by about eps / sigma^2, so 1e-3 keeps a stack and its
+#: prefixes within ~1e-10 of each other whichever path each one takes (the fuzz tests compare
+#: them); 1e-6 let them differ by 1e-4 on a 10^4-example run.
+_ILL_CONDITIONED = 1e-3
 #: Relative gap below which two singular values count as one repeated value (see _ambiguous).
 _DEGENERATE_GAP = 1e-8
 
