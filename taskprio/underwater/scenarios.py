@@ -282,6 +282,35 @@ def _vms_record(target: pin.SE3) -> dict[str, Callable[[Robot], Array]]:
     }
 
 
+def _run_vms(
+    controller: Any,
+    sim: Plant,
+    true: Any,
+    q0: Array,
+    target: pin.SE3,
+    duration: float,
+    current: Sequence[float],
+    meta: dict[str, Any],
+    plant: str,
+    model_error: ModelError | None,
+) -> tuple[Trajectory, dict[str, float]]:
+    """Run a vehicle-manipulator hold from rest and measure it (both control levels)."""
+    traj = run(
+        controller,
+        sim,
+        q0,
+        np.zeros(true.nv),
+        duration=duration,
+        record=_vms_record(target),
+        meta={
+            **meta,
+            "current": list(map(float, current)),
+            **_case_meta(plant, model_error),
+        },
+    )
+    return traj, _vms_metrics(traj, np.array(target.translation), sim)
+
+
 def vms_inspection(
     *,
     duration: float = 30.0,
@@ -316,21 +345,8 @@ def vms_inspection(
         _controller_model(true, controller_hydrodynamics), levels, allocator=allocator
     )
     sim = _plant(true, allocator, plant, model_error)
-    traj = run(
-        controller,
-        sim,
-        q0,
-        np.zeros(true.nv),
-        duration=duration,
-        record=_vms_record(target),
-        meta={
-            "scenario": "vms_inspection",
-            "current": list(map(float, current)),
-            "controller_hydrodynamics": controller_hydrodynamics,
-            **_case_meta(plant, model_error),
-        },
-    )
-    return traj, _vms_metrics(traj, np.array(target.translation), sim)
+    meta = {"scenario": "vms_inspection", "controller_hydrodynamics": controller_hydrodynamics}
+    return _run_vms(controller, sim, true, q0, target, duration, current, meta, plant, model_error)
 
 
 #: Plants of the kinematic-level VMS case: the dynamic ones and the kinematic plant.
@@ -401,22 +417,12 @@ def vms_inspection_kinematic(
             velocity_gain=velocity_gain,
         )
         sim = _plant(true, allocator, plant, model_error)
-    traj = run(
-        controller,
-        sim,
-        q0,
-        np.zeros(true.nv),
-        duration=duration,
-        record=_vms_record(target),
-        meta={
-            "scenario": "vms_inspection_kinematic",
-            "current": list(map(float, current)),
-            "controller_hydrodynamics": controller_hydrodynamics,
-            "velocity_gain": float(velocity_gain),
-            **_case_meta(plant, model_error),
-        },
-    )
-    return traj, _vms_metrics(traj, np.array(target.translation), sim)
+    meta = {
+        "scenario": "vms_inspection_kinematic",
+        "controller_hydrodynamics": controller_hydrodynamics,
+        "velocity_gain": float(velocity_gain),
+    }
+    return _run_vms(controller, sim, true, q0, target, duration, current, meta, plant, model_error)
 
 
 # ---------------------------------------------------------------------------- 2: snake

@@ -95,7 +95,28 @@ def _euler_rate_terms_uncached(robot: Robot, frame: str) -> tuple[Array, Array, 
     return np.array([phi, theta, psi]), t_mat @ jac, drift
 
 
-class AttitudeTask(Task):
+class _EulerTask(Task):
+    """Rows ``_rows`` of the ZYX Euler angles (roll, pitch, yaw) of a vehicle frame [rad];
+    errors wrapped to (-pi, pi]."""
+
+    _rows = slice(0, 3)
+
+    def __init__(self, name: str, frame: str, target: ArrayLike, **gains: float) -> None:
+        super().__init__(name, **gains)
+        self.frame = frame
+        self._set_value(target)
+
+    def _set_value(self, target: ArrayLike) -> None:
+        size = len(range(3)[self._rows])
+        self.target = as_vector(target, f"task {self.name!r} target", size=size).copy()
+
+    def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        angles, jac, drift = _euler_rate_terms(robot, self.frame)
+        r = self._rows
+        return _wrap(self.target - angles[r]), jac[r], drift[r]
+
+
+class AttitudeTask(_EulerTask):
     """Roll and pitch of a vehicle frame (2 rows) [rad]; level by default.
 
     Args:
@@ -105,22 +126,15 @@ class AttitudeTask(Task):
         **gains: ``kp``, ``kd``, ``weight`` of :class:`taskprio.tasks.Task`.
     """
 
+    _rows = slice(0, 2)
+
     def __init__(
         self, name: str, frame: str = "base", target: ArrayLike = (0.0, 0.0), **gains: float
     ) -> None:
-        super().__init__(name, **gains)
-        self.frame = frame
-        self._set_value(target)
-
-    def _set_value(self, target: ArrayLike) -> None:
-        self.target = as_vector(target, f"task {self.name!r} target", size=2).copy()
-
-    def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
-        angles, jac, drift = _euler_rate_terms(robot, self.frame)
-        return _wrap(self.target - angles[:2]), jac[:2], drift[:2]
+        super().__init__(name, frame, target, **gains)
 
 
-class HeadingTask(Task):
+class HeadingTask(_EulerTask):
     """Heading (yaw) of a vehicle frame (1 row) [rad]; the error is wrapped to (-pi, pi].
 
     Args:
@@ -129,17 +143,10 @@ class HeadingTask(Task):
         target: heading [rad] (0: north, pi/2: east).
     """
 
+    _rows = slice(2, 3)
+
     def __init__(self, name: str, frame: str = "base", target: float = 0.0, **gains: float) -> None:
-        super().__init__(name, **gains)
-        self.frame = frame
-        self._set_value(target)
-
-    def _set_value(self, target: ArrayLike) -> None:
-        self.target = as_vector(target, f"task {self.name!r} target", size=1).copy()
-
-    def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
-        angles, jac, drift = _euler_rate_terms(robot, self.frame)
-        return _wrap(self.target - angles[2:]), jac[2:], drift[2:]
+        super().__init__(name, frame, target, **gains)
 
 
 class DepthTask(Task):
