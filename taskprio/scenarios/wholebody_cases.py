@@ -188,6 +188,20 @@ def _standing_stack(
     return stack, com
 
 
+def _run(
+    rb: Robot,
+    ctrl: WholeBodyController,
+    q0: Array,
+    plant: ContactPlant,
+    duration: float,
+    meta: dict[str, Any],
+) -> Trajectory:
+    """Simulate a case at the control period on single-threaded BLAS (faster for these
+    small matrices)."""
+    with _single_threaded_blas():
+        return simulate(rb, ctrl, q0, dt=CONTROL_DT, duration=duration, plant=plant, meta=meta)
+
+
 def _metrics(
     robot: Robot, traj: Trajectory, contacts: list[Contact], com_target: Array | None
 ) -> dict[str, Any]:
@@ -280,16 +294,9 @@ def push_recovery(
     d = np.asarray(direction, dtype=float)
     force = push_per_kg * rb.total_mass * d / np.linalg.norm(d)
     plant.apply_force(spec.pelvis, force, push_time, push_duration)
-    with _single_threaded_blas():
-        traj = simulate(
-            rb,
-            ctrl,
-            q0,
-            dt=CONTROL_DT,
-            duration=duration,
-            plant=plant,
-            meta={"scenario": "push_recovery", "push_force": force.tolist()},
-        )
+    traj = _run(
+        rb, ctrl, q0, plant, duration, {"scenario": "push_recovery", "push_force": force.tolist()}
+    )
     m = _metrics(rb, traj, contacts, com.target)
     err = np.linalg.norm(traj.extras["com"] - com.target, axis=1)
     after = traj.t >= push_time
@@ -364,16 +371,9 @@ def reach(
     ctrl.switch("left_hand", True, start=switch_on, duration=ramp)
     ctrl.switch("left_hand", False, start=off, duration=ramp)
     plant = ContactPlant(rb, contacts, timestep=MUJOCO_DT)
-    with _single_threaded_blas():
-        traj = simulate(
-            rb,
-            ctrl,
-            q0,
-            dt=CONTROL_DT,
-            duration=duration,
-            plant=plant,
-            meta={"scenario": "reach", "hand_target": target.tolist()},
-        )
+    traj = _run(
+        rb, ctrl, q0, plant, duration, {"scenario": "reach", "hand_target": target.tolist()}
+    )
     m = _metrics(rb, traj, contacts, com.target)
     toes = max(float(c.world_points(rb)[:, 0].max()) for c in contacts)
     model, data = rb.model, rb.model.createData()
@@ -436,10 +436,7 @@ def squat(
     com.follow(ref)
     ctrl = WholeBodyController(rb, stack, contacts)
     plant = ContactPlant(rb, contacts, timestep=MUJOCO_DT)
-    with _single_threaded_blas():
-        traj = simulate(
-            rb, ctrl, q0, dt=CONTROL_DT, duration=duration, plant=plant, meta={"scenario": "squat"}
-        )
+    traj = _run(rb, ctrl, q0, plant, duration, {"scenario": "squat"})
     targets = np.array([ref(float(t))[0] for t in traj.t])
     m = _metrics(rb, traj, contacts, None)
     err = np.linalg.norm(traj.extras["com"] - targets, axis=1)
