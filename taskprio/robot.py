@@ -172,13 +172,7 @@ class Robot:
         )
         self._frame_ids = {f.name: i for i, f in enumerate(model.frames)}
         self._unit_blocks = _unit_blocks(model)
-        # Vectorised unit-norm check of the fast path: one index row per block length.
-        groups: dict[int, list[list[int]]] = {}
-        for block in self._unit_blocks:
-            groups.setdefault(block.stop - block.start, []).append(
-                list(range(block.start, block.stop))
-            )
-        self._unit_index = [np.array(rows, dtype=np.intp) for rows in groups.values()]
+        self._unit_spans = [(block.start, block.stop) for block in self._unit_blocks]
         self._nq = int(model.nq)
         self._nv = int(model.nv)
         # Whether data.v / data.a (drift accelerations) match the last update.
@@ -351,12 +345,11 @@ class Robot:
             and q.dtype == np.float64
             and q.ndim == 1
             and q.shape[0] == self._nq
-            and math.isfinite(float(q.sum()))
+            and math.isfinite(q.dot(q))  # inf/NaN (or overflow: then the slow path)
         ):
-            for idx in self._unit_index:
-                blocks = q[idx]
-                norms = np.sqrt(np.einsum("ij,ij->i", blocks, blocks))
-                if float(np.max(np.abs(norms - 1.0))) > QUATERNION_NORM_TOL:
+            for start, stop in self._unit_spans:
+                block = q[start:stop]
+                if abs(math.sqrt(block.dot(block)) - 1.0) > QUATERNION_NORM_TOL:
                     break
             else:
                 return q
