@@ -317,14 +317,14 @@ def _selection_scale(J: Array, cols: NDArray[np.int64]) -> float:
     c = -1.0
     used = np.zeros(n, dtype=np.bool_)
     for i in range(m):
-        col = -1
+        # Branch-free count and position of the nonzeros (the loop vectorizes).
+        cnt = 0
+        col = 0
         for j in range(n):
-            v = J[i, j]
-            if v != 0.0:
-                if col >= 0:
-                    return -1.0
-                col = j
-        if col < 0 or used[col]:
+            nz = J[i, j] != 0.0
+            cnt += nz
+            col += j if nz else 0
+        if cnt != 1 or used[col]:
             return -1.0
         v = J[i, col]
         if c < 0.0:
@@ -336,6 +336,17 @@ def _selection_scale(J: Array, cols: NDArray[np.int64]) -> float:
         used[col] = True
         cols[i] = col
     return c
+
+
+def _all_finite(J: Array, b: Array) -> bool:
+    """Whether every entry of J and b is finite (v - v is 0 exactly then, NaN otherwise)."""
+    M, n = J.shape
+    ok = True
+    for i in range(M):
+        ok &= b[i] - b[i] == 0.0
+        for j in range(n):
+            ok &= J[i, j] - J[i, j] == 0.0
+    return ok
 
 
 def _count_above(s: Array, tol: float) -> int:
@@ -384,12 +395,8 @@ def _kernel(
     (:func:`_ambiguous`). Nothing is meaningful unless it returns 0.
     """
     M, n = J.shape
-    for i in range(M):
-        if not math.isfinite(b[i]):
-            return 1
-        for j in range(n):
-            if not math.isfinite(J[i, j]):
-                return 1
+    if not _all_finite(J, b):
+        return 1
     L = offs.shape[0] - 1
     Q = np.zeros((max(M, 1), n))
     wq = np.zeros(max(M, 1))
@@ -403,12 +410,19 @@ def _kernel(
         bk = b[offs[k] : offs[k + 1]]
         m = Jk.shape[0]
         pol = pols[k]
-        norm = max(_frobenius(Jk), _TINY)
-        floor = max(_LOST, noise) * norm
-        tol = max(_LOST, noise / _NOISE_MARGIN) * norm
         c = -1.0
         if k == L - 1 and not damped_projector and int(pol[0]) != _LOWISO and 2 * m > n and m <= n:
             c = _selection_scale(Jk, cols)
+        if c > 0.0:
+            # The Frobenius sum over the m nonzeros (the zeros add nothing).
+            acc = 0.0
+            for _i in range(m):
+                acc += c * c
+            norm = max(math.sqrt(acc), _TINY)
+        else:
+            norm = max(_frobenius(Jk), _TINY)
+        floor = max(_LOST, noise) * norm
+        tol = max(_LOST, noise / _NOISE_MARGIN) * norm
         if c > 0.0:
             # ----- selection level: J = c S (see the module docstring); the last level -----
             selected = np.zeros(n, dtype=np.bool_)
@@ -551,6 +565,7 @@ _filter = _njit(_filter)
 _frobenius = _njit(_frobenius)
 _apply_n = _njit(_apply_n)
 _selection_scale = _njit(_selection_scale)
+_all_finite = _njit(_all_finite)
 _count_above = _njit(_count_above)
 _ambiguous = _njit(_ambiguous)
 _kept_filter = _njit(_kept_filter)
