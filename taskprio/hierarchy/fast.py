@@ -19,7 +19,10 @@ filters, same diagnostics) with three changes of representation that make a cont
 2. **A one-sided Jacobi SVD** (Hestenes 1958) of the small projected Jacobians, compiled
    with numba: rotations :math:`W \leftarrow G^T W` of the rows of :math:`W = J_k N_{k-1}`
    until they are pairwise orthogonal; then :math:`\sigma_i = \|w_i\|`, :math:`v_i = w_i /
-   \sigma_i`, :math:`U = \prod G`. Unlike an eigen-decomposition of the Gram matrix
+   \sigma_i`, :math:`U = \prod G`. U itself is never formed: the kernel only needs
+   :math:`U^T y` for the level's right-hand side y, and the same rotations applied to y
+   give it (m entries rotated per pair instead of an m x m accumulation). Unlike an
+   eigen-decomposition of the Gram matrix
    :math:`J N J^T` (which squares the condition number, so a lost direction shows up as
    :math:`\sqrt{\epsilon}\,\sigma_1 \approx 10^{-8}\sigma_1` and defeats the
    :math:`10^{-10}` threshold), it resolves small singular values to
@@ -153,11 +156,16 @@ def _njit(func: Any) -> Any:
 
 
 # --------------------------------------------------------------------------- numerics kernels
-def _jacobi_rows(a: Array) -> tuple[Array, Array, Array]:
-    """Thin SVD of a (m x n), m <= n, by one-sided Jacobi on the rows: (u, s, vt), s descending."""
+def _jacobi_rows(a: Array, y: Array) -> tuple[Array, Array, Array]:
+    """Thin SVD a = U diag(s) V^T (m x n, m <= n) by one-sided Jacobi on the rows.
+
+    Returns (s, vt, U^T y), s descending, for y (m, p): U is never formed, the rows of y are
+    rotated with those of a (each rotation W <- G^T W is applied to y too).
+    """
     m, n = a.shape
+    p = y.shape[1]
     w = a.copy()
-    u = np.eye(m)
+    z = y.copy()
     nrm = np.empty(m)
     for _sweep in range(_JACOBI_MAX_SWEEPS):
         # Squared row norms, recomputed every sweep and updated by the rotations within it
@@ -190,11 +198,11 @@ def _jacobi_rows(a: Array) -> tuple[Array, Array, Array]:
                     wj = w[j, t]
                     w[i, t] = cs * wi - sn * wj
                     w[j, t] = sn * wi + cs * wj
-                for t in range(m):
-                    ui = u[t, i]
-                    uj = u[t, j]
-                    u[t, i] = cs * ui - sn * uj
-                    u[t, j] = sn * ui + cs * uj
+                for t in range(p):
+                    zi = z[i, t]
+                    zj = z[j, t]
+                    z[i, t] = cs * zi - sn * zj
+                    z[j, t] = sn * zi + cs * zj
         if not rotated:
             break
     s = np.empty(m)
@@ -205,23 +213,25 @@ def _jacobi_rows(a: Array) -> tuple[Array, Array, Array]:
         s[i] = math.sqrt(acc)
     order = np.argsort(-s, kind="mergesort")
     s_out = s[order]
-    u_out = u[:, order]
     vt = np.zeros((m, n))
+    uty = np.empty((m, p))
     for k in range(m):
         src = order[k]
+        for t in range(p):
+            uty[k, t] = z[src, t]
         if s_out[k] > 0.0:
             inv = 1.0 / s_out[k]
             for t in range(n):
                 vt[k, t] = w[src, t] * inv
-    return u_out, s_out, vt
+    return s_out, vt, uty
 
 
-def _svd_thin(a: Array, lapack: bool) -> tuple[Array, Array, Array]:
-    """Thin SVD (u (m,k), s (k,), vt (k,n)), k = min(m, n), s descending."""
+def _svd_thin(a: Array, y: Array, lapack: bool) -> tuple[Array, Array, Array]:
+    """Thin SVD of a (m x n) as (s (k,), vt (k, n), U^T y (k, p)), k = min(m, n), s descending."""
     m, n = a.shape
     if lapack or min(m, n) > JACOBI_MAX_ROWS:
         u, s, vt = np.linalg.svd(a, full_matrices=False)
-        return np.ascontiguousarray(u), s, np.ascontiguousarray(vt)
+        return s, np.ascontiguousarray(vt), np.ascontiguousarray(u.T) @ y
     if m <= n:
         # Columns that are zero (joints a task does not involve: the other limbs of a
         # humanoid) take no part in the rotations: sweep over the others only.
@@ -238,15 +248,16 @@ def _svd_thin(a: Array, lapack: bool) -> tuple[Array, Array, Array]:
             for i in range(m):
                 for t in range(nu):
                     ac[i, t] = a[i, used[t]]
-            u, s, vtc = _jacobi_rows(ac)
+            s, vtc, uty = _jacobi_rows(ac, y)
             vt = np.zeros((m, n))
             for i in range(m):
                 for t in range(nu):
                     vt[i, used[t]] = vtc[i, t]
-            return u, s, vt
-        return _jacobi_rows(a)
-    u2, s2, vt2 = _jacobi_rows(np.ascontiguousarray(a.T))
-    return np.ascontiguousarray(vt2.T), s2, np.ascontiguousarray(u2.T)
+            return s, vt, uty
+        return _jacobi_rows(a, y)
+    # Tall: the rows of a^T = U2 diag(s) V2^T, rotated with the identity, give V^T = U2^T.
+    s2, vt2, ut2 = _jacobi_rows(np.ascontiguousarray(a.T), np.eye(n))
+    return s2, ut2, vt2 @ y
 
 
 def _vd_sq(sigma_min: float, eps: float, lambda_max: float) -> float:
@@ -445,7 +456,7 @@ def _kernel(
             F = np.zeros((max(nc, 1), n))
             sF = np.zeros(max(nc, 1))
             if nc > 0:
-                _, tau, vtK = _svd_thin(K, lapack)
+                tau, vtK, _ = _svd_thin(K, np.zeros((nc, 0)), lapack)
                 for j in range(tau.shape[0]):
                     if tau[j] > _TAU_CUT:
                         acc = 0.0
@@ -509,7 +520,15 @@ def _kernel(
             Jp = Jk - ((Jk @ Q[:r].T) * wq[:r]) @ Q[:r]
         else:
             Jp = Jk.copy()
-        u, s, vt = _svd_thin(Jp, lapack)
+        # The right-hand side rotated with the SVD: U^T (b_k - J_k x) (nakamura), or nothing.
+        yk = np.empty((m, 1 if method == 0 else 0))
+        if method == 0:
+            for i in range(m):
+                acc = bk[i]
+                for t in range(n):
+                    acc -= Jk[i, t] * x[t]
+                yk[i, 0] = acc
+        s, vt, uty = _svd_thin(Jp, yk, lapack)
         kk = s.shape[0]
         rank = _count_above(s, floor)
         used = _count_above(s, tol)
@@ -519,20 +538,26 @@ def _kernel(
         if method == 0:
             lam2 = lam2_p
             if used > 0:
-                y = bk - Jk @ x
-                ur = np.ascontiguousarray(u[:, :used])
-                vr = np.ascontiguousarray(vt[:used])
-                x += vr.T @ (f * (ur.T @ y))
+                for i in range(used):
+                    g = f[i] * uty[i, 0]
+                    for t in range(n):
+                        x[t] += g * vt[i, t]
         else:
-            uJ, sJ, vtJ = _svd_thin(Jk.copy(), lapack)
+            yb = np.empty((m, 1))
+            for i in range(m):
+                yb[i, 0] = bk[i]
+            sJ, vtJ, utb = _svd_thin(Jk.copy(), yb, lapack)
             rj = _count_above(sJ, _LOST * norm)
             if _ambiguous(sJ, rj, pol):
                 return 2
             fJ, lam2 = _kept_filter(sJ, rj, pol)
             if rj > 0:
-                ur = np.ascontiguousarray(uJ[:, :rj])
-                vr = np.ascontiguousarray(vtJ[:rj])
-                x += _apply_n(vr.T @ (fJ * (ur.T @ np.ascontiguousarray(bk))), Q, wq, r)
+                g = np.zeros(n)
+                for i in range(rj):
+                    gi = fJ[i] * utb[i, 0]
+                    for t in range(n):
+                        g[t] += gi * vtJ[i, t]
+                x += _apply_n(g, Q, wq, r)
         diag[k, 0] = s[kk - 1] if rank == kk else 0.0
         diag[k, 1] = math.sqrt(lam2)
         diag[k, 2] = rank
