@@ -149,10 +149,17 @@ _DEGENERATE_GAP = 1e-8
 _PINV, _DAMPED, _VARIABLE, _LOWISO = 0, 1, 2, 3
 
 
-def _njit(func: Any) -> Any:
+#: Floating-point relaxations of the inner-loop helpers: reassociation (vectorized dot
+#: products), contraction to FMA, no signed zeros, reciprocals. Never "nnan"/"ninf": the
+#: kernel relies on NaN and inf semantics.
+_FASTMATH = frozenset({"contract", "reassoc", "nsz", "arcp"})
+
+
+def _njit(func: Any, fastmath: bool = False) -> Any:
     if _numba is None:
         return func
-    return _numba.njit(cache=True, nogil=True)(func)
+    flags = set(_FASTMATH) if fastmath else False
+    return _numba.njit(cache=True, nogil=True, fastmath=flags)(func)
 
 
 # --------------------------------------------------------------------------- numerics kernels
@@ -581,13 +588,13 @@ def _kernel(
     return 0
 
 
-_jacobi_rows = _njit(_jacobi_rows)
+_jacobi_rows = _njit(_jacobi_rows, fastmath=True)
 _svd_thin = _njit(_svd_thin)
 _vd_sq = _njit(_vd_sq)
 _pinv_filter = _njit(_pinv_filter)
 _damped_filter = _njit(_damped_filter)
 _filter = _njit(_filter)
-_frobenius = _njit(_frobenius)
+_frobenius = _njit(_frobenius, fastmath=True)
 _apply_n = _njit(_apply_n)
 _selection_scale = _njit(_selection_scale)
 _all_finite = _njit(_all_finite)
