@@ -348,8 +348,8 @@ class Robot:
             and math.isfinite(q.dot(q))  # inf/NaN (or overflow: then the slow path)
         ):
             for start, stop in self._unit_spans:
-                block = q[start:stop]
-                if abs(math.sqrt(block.dot(block)) - 1.0) > QUATERNION_NORM_TOL:
+                part = q[start:stop]
+                if abs(math.sqrt(part.dot(part)) - 1.0) > QUATERNION_NORM_TOL:
                     break
             else:
                 return q

@@ -22,6 +22,7 @@ from typing import TypeVar
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from taskprio.compiled import Program
 from taskprio.errors import TaskprioError, UnknownNameError
 from taskprio.hierarchy import (
     AccelerationResult,
@@ -77,6 +78,38 @@ class StackTorqueResult(_LevelErrors, TorqueResult):
     """:class:`TorqueResult` with one entry per stack level and the task errors."""
 
     errors: tuple[Array, ...] = ()
+
+
+class _CompiledVelocityResult(StackVelocityResult):
+    """A :class:`StackVelocityResult` of the compiled tick (:mod:`taskprio.compiled`): its
+    per-level diagnostics and errors are built from the kernel's arrays on first read."""
+
+    def __init__(
+        self, qdot: Array, diag: Array, res: Array, errs: Array, offs: NDArray[np.int64]
+    ) -> None:
+        object.__setattr__(self, "qdot", qdot)
+        object.__setattr__(self, "_raw", (diag, res, errs, offs))
+
+    @property
+    def levels(self) -> tuple[LevelDiagnostics, ...]:
+        got = self.__dict__.get("_levels")
+        if got is None:
+            diag, res, _, offs = self.__dict__["_raw"]
+            got = tuple(
+                LevelDiagnostics(d[0], d[1], int(d[2]), res[offs[k] : offs[k + 1]])
+                for k, d in enumerate(diag.tolist())
+            )
+            object.__setattr__(self, "_levels", got)
+        return got
+
+    @property
+    def errors(self) -> tuple[Array, ...]:  # type: ignore[override]
+        got = self.__dict__.get("_errors")
+        if got is None:
+            _, _, errs, offs = self.__dict__["_raw"]
+            got = tuple(errs[offs[k] : offs[k + 1]] for k in range(len(offs) - 1))
+            object.__setattr__(self, "_errors", got)
+        return got
 
 
 _INACTIVE = LevelDiagnostics(math.inf, 0.0, 0, np.zeros(0))
@@ -192,6 +225,7 @@ class Stack:
         if value not in METHODS:
             raise TaskprioError(f"method {value!r} unknown; methods are: {', '.join(METHODS)}")
         self._method = value
+        self._drop_program()
 
     @property
     def projector(self) -> str:
@@ -205,6 +239,7 @@ class Stack:
                 f"projector {value!r} unknown; projectors are: {', '.join(PROJECTORS)}"
             )
         self._projector = value
+        self._drop_program()
 
     @property
     def inverse(self) -> InverseSpec | Sequence[InverseSpec]:
@@ -218,10 +253,17 @@ class Stack:
         else:
             _policies(value, 1)
         self._inverse = value
+        self._drop_program()
 
     # ----------------------------------------------------------------- structure
+    def _drop_program(self) -> None:
+        """Forget the compiled tick (structure or settings changed)."""
+        self._program: Program | None = None
+        self._no_program: Robot | None = None  # the robot a program could not be built for
+
     def _changed(self) -> None:
         """Drop everything derived from the structure (levels and tasks)."""
+        self._drop_program()
         self._layouts: dict[object, _Layout] = {}
         self._limit_tasks: list[JointLimitTask] | None = None
         self._flat: list[Task] | None = None
@@ -492,11 +534,32 @@ class Stack:
             )
         return _fast._resolve(asm.mats, self._method, asm.inverse, self._projector, weight, None)
 
+    def _compiled_velocity(self, robot: Robot) -> StackVelocityResult | None:
+        """The compiled tick of :mod:`taskprio.compiled`, or None for the Python path."""
+        prog = self._program
+        if prog is None or not prog.matches(robot):
+            if robot is self._no_program:
+                return None
+            prog = Program.build(robot, self._levels, self._method, self._inverse, self._projector)
+            self._program = prog
+            if prog is None:
+                self._no_program = robot
+                return None
+        out = prog.run(robot)
+        if out is None:
+            return None
+        x, diag, res, errs = out
+        return _CompiledVelocityResult(x, diag, res, errs, prog.offs)
+
     def velocity(self, robot: Robot, *, weight: ArrayLike | None = None) -> StackVelocityResult:
         r"""Joint velocity for the stack at the robot's cached state (velocity targets
         :math:`\dot x_d + K_p e`); ``weight`` (SPD) makes every inverse the weighted one."""
 
         if self._without_limits():
+            if weight is None:
+                fast = self._compiled_velocity(robot)
+                if fast is not None:
+                    return fast
             asm = self.assemble(robot, acceleration=False)
             if not asm.mats:
                 return StackVelocityResult(np.zeros(robot.nv), asm.expand(()), tuple(asm.errors))

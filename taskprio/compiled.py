@@ -1,0 +1,602 @@
+r"""Compiled velocity tick of a :class:`~taskprio.stack.Stack` of built-in tasks.
+
+For a stack whose tasks are all of the kinds below, :meth:`Stack.velocity` runs one numba
+function per tick that writes every task's Jacobian rows, errors and velocity targets
+:math:`\dot x^* = w\,\dot x_d + K_p\, w\, e` and resolves the hierarchy with the recursion of
+:mod:`taskprio.hierarchy.fast`, instead of one Python fill per task and a separate solve.
+It computes what the tasks' own ``fill`` methods and the resolver compute, in the same
+order of operations; ``tests/test_compiled.py`` checks it against them (the Python fills
+with the NumPy reference resolver) to 1e-12.
+
+Kinds: :class:`~taskprio.tasks.FrameTask`, :class:`~taskprio.tasks.PositionTask`,
+:class:`~taskprio.tasks.OrientationTask` (any ``axes``, any mask),
+:class:`~taskprio.tasks.ComTask` (any mask), :class:`~taskprio.tasks.PostureTask` (robots
+whose joints after the base are 1-DoF vector-space joints) and
+:class:`~taskprio.tasks.JointTask`. A stack holding anything else (set-based joint limits,
+user tasks, a weighted solve, a user inverse policy) takes the Python path, as does every
+call without numba.
+
+Inputs are read where Pinocchio keeps them, without copies:
+
+* ``data.J`` (6, nv), the joint Jacobians of :func:`pinocchio.computeJointJacobians` as
+  spatial twists at the world origin :math:`[v_O; \omega]`. The frame's world-aligned
+  Jacobian has, in the columns of the joints between the root and the frame's parent joint,
+  :math:`[v_O + \omega \times p;\ \omega]` (the velocity of the frame origin p of a rigid
+  body moving with twist :math:`(v_O, \omega)`), and zeros elsewhere; this is what
+  ``pinocchio.getFrameJacobian(..., LOCAL_WORLD_ALIGNED)`` returns.
+* ``data.oMf``: Pinocchio stores the frame placements contiguously (rotation column-major,
+  then translation); one strided view reads them all. The layout is verified against
+  ``data.oMf[i]`` when a program is built, else the stack takes the Python path.
+* ``data.com[0]`` and ``data.Jcom`` after ``pinocchio.jacobianCenterOfMass(model, data,
+  False)`` (the call :attr:`taskprio.Robot.com_jacobian` makes), for a stack with a CoM task.
+
+Orientation errors are :math:`\log_{SO(3)}(R_d R^T)` by :func:`_log3` (the same map as
+``pinocchio.log3``; near :math:`\pi` the axis comes from the symmetric part of R). The task
+targets, gains, weights and feed-forward velocities are copied into the program's parameter
+buffer at every tick, so in-place edits of a task's arrays take effect as on the Python path.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from taskprio.hierarchy import fast as _fast
+from taskprio.robot import QUATERNION_NORM_TOL, Robot
+from taskprio.tasks.base import Task
+from taskprio.tasks.frame import FrameTask, OrientationTask, PositionTask
+from taskprio.tasks.joint import ComTask, JointTask, PostureTask
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+# Task kinds of the kernel.
+_POSE, _POSITION, _ORIENTATION, _COM, _POSTURE, _JOINT = range(6)
+# Columns of the task table: kind, frame id, axes (-2 world, -1 the frame's own, else a frame
+# id), first row in the stacked buffers, rows, offset of the selected rows in ``sel``, offset
+# of the parameters in P, offset and count of the support columns in ``sup`` (posture: the
+# offset of the joints in its target), q index, v index.
+_KIND, _FRAME, _AXES, _ROW0, _ROWS, _SEL, _PAR, _SUP, _NSUP, _IQ, _IV = range(11)
+_COLUMNS = 11
+_WORLD, _LOCAL = -2, -1
+#: Status of a posture target whose base quaternion is not unit (the Python path raises).
+_BAD_TARGET = 3
+
+#: Size of an SE3 in ``data.oMf`` as this module reads it: 9 rotation + 3 translation doubles.
+_SE3_DOUBLES = 12
+#: Below this angle [rad] log3 uses the series of theta / sin(theta).
+_SMALL_ANGLE = 1e-4
+#: Above this cosine magnitude on the negative side, log3 takes the axis from the symmetric part.
+_NEAR_PI_COS = -0.95
+
+
+# --------------------------------------------------------------------------- kernels
+def _log3(R: Array, out: Array) -> None:
+    r"""Rotation vector :math:`\theta a` of a rotation matrix R, written into ``out`` (3,):
+    :math:`R = \exp([\theta a]_\times)`, :math:`0 \le \theta \le \pi`."""
+    sx = 0.5 * (R[2, 1] - R[1, 2])
+    sy = 0.5 * (R[0, 2] - R[2, 0])
+    sz = 0.5 * (R[1, 0] - R[0, 1])
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    c = min(1.0, max(-1.0, c))
+    sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+    theta = math.atan2(sn, c)
+    if c > _NEAR_PI_COS:
+        if theta < _SMALL_ANGLE:
+            t2 = theta * theta
+            k = 1.0 + t2 / 6.0 + 7.0 * t2 * t2 / 360.0
+        else:
+            k = theta / sn
+        out[0] = k * sx
+        out[1] = k * sy
+        out[2] = k * sz
+        return
+    # Near pi: (R + R^T)/2 - c I = (1 - c) a a^T; take the column of the largest diagonal.
+    d = 1.0 - c
+    b00 = (R[0, 0] - c) / d
+    b11 = (R[1, 1] - c) / d
+    b22 = (R[2, 2] - c) / d
+    if b00 >= b11 and b00 >= b22:
+        ax = math.sqrt(max(b00, 0.0))
+        ay = 0.5 * (R[0, 1] + R[1, 0]) / (d * ax)
+        az = 0.5 * (R[0, 2] + R[2, 0]) / (d * ax)
+    elif b11 >= b22:
+        ay = math.sqrt(max(b11, 0.0))
+        ax = 0.5 * (R[0, 1] + R[1, 0]) / (d * ay)
+        az = 0.5 * (R[1, 2] + R[2, 1]) / (d * ay)
+    else:
+        az = math.sqrt(max(b22, 0.0))
+        ax = 0.5 * (R[0, 2] + R[2, 0]) / (d * az)
+        ay = 0.5 * (R[1, 2] + R[2, 1]) / (d * az)
+    if ax * sx + ay * sy + az * sz < 0.0:
+        ax, ay, az = -ax, -ay, -az
+    nrm = math.sqrt(ax * ax + ay * ay + az * az)
+    out[0] = theta * ax / nrm
+    out[1] = theta * ay / nrm
+    out[2] = theta * az / nrm
+
+
+def _rotate_blocks(Rt: Array, v: Array) -> None:
+    """v[0:3] <- Rt v[0:3] and v[3:6] <- Rt v[3:6], in place."""
+    for blk in range(2):
+        o = 3 * blk
+        a0, a1, a2 = v[o], v[o + 1], v[o + 2]
+        for i in range(3):
+            v[o + i] = Rt[i, 0] * a0 + Rt[i, 1] * a1 + Rt[i, 2] * a2
+
+
+def _program(
+    tab: IntArray,
+    sel: IntArray,
+    sup: IntArray,
+    P: Array,
+    Jw: Array,
+    F: Array,
+    com: Array,
+    Jcom: Array,
+    q: Array,
+    J: Array,
+    b: Array,
+    E: Array,
+    offs: IntArray,
+    pols: Array,
+    method: int,
+    damped: bool,
+    x: Array,
+    diag: Array,
+    res: Array,
+) -> int:
+    """Write every task's rows (J, b, errors E) and resolve; returns the recursion's status
+    (0, or nonzero when the call must take the Python path).
+
+    Per task t (row of ``tab``) with weight w = P[par], gains K_p = P[par+1 : par+1+m],
+    feed-forward P[par+1+m : par+1+2m] and target from P[par+1+2m]: rows w J_t, errors w e_t,
+    targets w xdot_d + K_p w e_t. Then x, diag as :func:`taskprio.hierarchy.fast._kernel`,
+    and res = J x - b.
+    """
+    M, n = J.shape
+    for i in range(M):
+        for j in range(n):
+            J[i, j] = 0.0
+    R = np.empty((3, 3))
+    Rt = np.empty((3, 3))
+    Rerr = np.empty((3, 3))
+    e6 = np.zeros(6)
+    v6 = np.zeros(6)
+    w3 = np.empty(3)
+    for t in range(tab.shape[0]):
+        kind = tab[t, _KIND]
+        row0 = tab[t, _ROW0]
+        m = tab[t, _ROWS]
+        s0 = tab[t, _SEL]
+        par = tab[t, _PAR]
+        w = P[par]
+        kp = par + 1
+        ff = kp + m
+        tg = ff + m
+        if kind <= _ORIENTATION:
+            f = tab[t, _FRAME]
+            for r in range(3):
+                for c in range(3):
+                    R[r, c] = F[f, 3 * c + r]
+            px, py, pz = F[f, 9], F[f, 10], F[f, 11]
+            if kind != _ORIENTATION:
+                e6[0] = P[tg] - px
+                e6[1] = P[tg + 1] - py
+                e6[2] = P[tg + 2] - pz
+            if kind != _POSITION:
+                rt = tg + 3 if kind == _POSE else tg
+                for i in range(3):
+                    for j in range(3):
+                        Rerr[i, j] = (
+                            P[rt + 3 * i] * R[j, 0]
+                            + P[rt + 3 * i + 1] * R[j, 1]
+                            + P[rt + 3 * i + 2] * R[j, 2]
+                        )
+                _log3(Rerr, w3)
+                e6[3] = w3[0]
+                e6[4] = w3[1]
+                e6[5] = w3[2]
+            axes = tab[t, _AXES]
+            rotate = axes != _WORLD
+            if rotate:
+                a = f if axes == _LOCAL else axes
+                for i in range(3):
+                    for j in range(3):
+                        Rt[i, j] = F[a, 3 * i + j]  # (R_a^T)[i, j] = R_a[j, i]
+                _rotate_blocks(Rt, e6)
+            off = 3 if kind == _ORIENTATION else 0
+            for i in range(m):
+                e = w * e6[sel[s0 + i] + off]
+                E[row0 + i] = e
+                b[row0 + i] = w * P[ff + i] + P[kp + i] * e
+            c0 = tab[t, _SUP]
+            for jj in range(tab[t, _NSUP]):
+                c = sup[c0 + jj]
+                ax, ay, az = Jw[3, c], Jw[4, c], Jw[5, c]
+                v6[0] = Jw[0, c] + (ay * pz - az * py)
+                v6[1] = Jw[1, c] + (az * px - ax * pz)
+                v6[2] = Jw[2, c] + (ax * py - ay * px)
+                v6[3] = ax
+                v6[4] = ay
+                v6[5] = az
+                if rotate:
+                    _rotate_blocks(Rt, v6)
+                for i in range(m):
+                    J[row0 + i, c] = w * v6[sel[s0 + i] + off]
+        elif kind == _COM:
+            for i in range(m):
+                k = sel[s0 + i]
+                e = w * (P[tg + k] - com[k])
+                E[row0 + i] = e
+                b[row0 + i] = w * P[ff + i] + P[kp + i] * e
+                for j in range(n):
+                    J[row0 + i, j] = w * Jcom[k, j]
+        else:  # posture (m joints from iv) or one joint
+            iq = tab[t, _IQ]
+            iv = tab[t, _IV]
+            base = tab[t, _SUP]
+            if base == 7:  # a full-size target: its base quaternion must have unit norm
+                nq2 = 0.0
+                for i in range(3, 7):
+                    nq2 += P[tg + i] * P[tg + i]
+                if abs(math.sqrt(nq2) - 1.0) > QUATERNION_NORM_TOL:
+                    return _BAD_TARGET
+            tg += base
+            for i in range(m):
+                e = w * (P[tg + i] - q[iq + i])
+                E[row0 + i] = e
+                b[row0 + i] = w * P[ff + i] + P[kp + i] * e
+                J[row0 + i, iv + i] = w
+    status: int = _fast._kernel_numba(J, b, offs, pols, method, damped, False, x, diag)
+    if status != 0:
+        return status
+    for i in range(M):
+        acc = 0.0
+        for j in range(n):
+            acc += J[i, j] * x[j]
+        res[i] = acc - b[i]
+    return 0
+
+
+if _fast.HAVE_NUMBA:
+    _log3 = _fast._njit(_log3)
+    _rotate_blocks = _fast._njit(_rotate_blocks)
+    _program_numba: Any = _fast._njit(_program)
+else:  # pragma: no cover - exercised where numba is absent
+    _program_numba = None
+
+
+# --------------------------------------------------------------------------- Pinocchio views
+def _address(a: Array) -> int:
+    return int(a.__array_interface__["data"][0])
+
+
+def frame_placements_view(data: pin.Data) -> Array | None:
+    """A live (nframes, 12) view of ``data.oMf``: row i = [R_i column-major, p_i] (read only).
+
+    None when Pinocchio's storage is not the contiguous layout this reads (checked against
+    ``data.oMf[i]`` for every frame).
+    """
+    nf = len(data.oMf)
+    if nf == 0:
+        return None
+    rot = [data.oMf[i].rotation for i in range(nf)]
+    base = _address(rot[0])
+    stride = _address(rot[1]) - base if nf > 1 else _SE3_DOUBLES * 8
+    if stride < _SE3_DOUBLES * 8 or stride % 8:
+        return None
+    for i in range(nf):
+        Ri, ti = rot[i], data.oMf[i].translation
+        if (
+            _address(Ri) != base + i * stride
+            or _address(ti) != base + i * stride + 72
+            or not Ri.flags.f_contiguous
+        ):
+            return None
+    raw = (ctypes.c_double * ((nf - 1) * (stride // 8) + _SE3_DOUBLES)).from_address(base)
+    flat = np.ctypeslib.as_array(raw)
+    view = np.lib.stride_tricks.as_strided(flat, shape=(nf, _SE3_DOUBLES), strides=(stride, 8))
+    view.flags.writeable = False
+    for i in range(nf):
+        M = data.oMf[i]
+        if not (
+            np.array_equal(view[i, :9], M.rotation.ravel(order="F"))
+            and np.array_equal(view[i, 9:], M.translation)
+        ):
+            return None
+    return view
+
+
+# --------------------------------------------------------------------------- program
+_FRAME_KINDS: dict[type, int] = {
+    FrameTask: _POSE,
+    PositionTask: _POSITION,
+    OrientationTask: _ORIENTATION,
+}
+_FRAME_TARGET_SIZES: dict[type, int] = {FrameTask: 12, PositionTask: 3, OrientationTask: 9}
+_KINDS = frozenset({*_FRAME_KINDS, ComTask, PostureTask, JointTask})
+
+
+def _vector_space_joints(robot: Robot) -> bool:
+    """Whether every joint after a floating base has nq == nv == 1 (difference = q1 - q0)."""
+    first = 2 if robot.floating_base else 1
+    return all(
+        robot.model.joints[j].nq == 1 and robot.model.joints[j].nv == 1
+        for j in range(first, robot.model.njoints)
+    )
+
+
+class _Binding:
+    """One task's slot in the program: what it copies into P per tick and what it checks.
+
+    P[par] holds the weight, then m gains, m feed-forward velocities and the target, whose
+    arrays ``copies`` pairs with the task attributes they are copied from.
+    """
+
+    __slots__ = ("copies", "ff", "ff_src", "kp", "kp_value", "m", "par", "structure", "task")
+
+    def __init__(self, task: Task, m: int, par: int, P: Array, target_size: int) -> None:
+        self.task = task
+        self.m = m
+        self.par = par
+        self.kp = P[par + 1 : par + 1 + m]
+        self.kp_value = math.nan  # the scalar gain in kp (NaN: none yet, or a vector)
+        self.ff = P[par + 1 + m : par + 1 + 2 * m]
+        self.ff_src: object = False  # never a task's feed-forward: copied on the first tick
+        target = P[par + 1 + 2 * m : par + 1 + 2 * m + target_size]
+        self.copies: tuple[tuple[Array, str], ...]
+        if type(task) is FrameTask:
+            self.copies = (
+                (target[:3], "target_position"),
+                (target[3:].reshape(3, 3), "target_rotation"),
+            )
+        elif type(task) is OrientationTask:
+            self.copies = ((target.reshape(3, 3), "target"),)
+        else:
+            self.copies = ((target, "target"),)
+        self.structure = _structure(task)
+
+
+def _structure(task: Task) -> tuple[object, ...]:
+    """What a compiled program fixes of a task (a change rebuilds the program)."""
+    if isinstance(task, PostureTask):
+        return (task.target.shape,)
+    if isinstance(task, JointTask):
+        return (task.joint,)
+    if isinstance(task, ComTask):
+        return ()
+    return (task.frame, task.axes)  # type: ignore[attr-defined]
+
+
+class Program:
+    """The compiled tick of one stack structure on one robot (see the module docstring).
+
+    Build it with :meth:`build` (None when the stack or robot is not supported); then
+    :meth:`run` per tick returns (x, diag, res, E, offs) or None when this tick must take
+    the Python path (a changed structure, or a level the kernel hands to the reference).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        frames: Array,
+        tab: IntArray,
+        sel: IntArray,
+        sup: IntArray,
+        bindings: list[_Binding],
+        P: Array,
+        sizes: tuple[int, ...],
+        plan: tuple[IntArray, Array, list[slice]],
+        method: int,
+        damped: bool,
+        has_com: bool,
+    ) -> None:
+        self.robot = robot
+        self.data = robot.data
+        self.frames = frames
+        self.tab, self.sel, self.sup = tab, sel, sup
+        self.bindings = bindings
+        self.P = P
+        self.sizes = sizes
+        self.offs, self.pols, self.slices = plan
+        self.method = method
+        self.damped = damped
+        self.has_com = has_com
+        M = int(self.offs[-1])
+        self.J = np.zeros((M, robot.nv))
+        self.b = np.zeros(M)
+        self.Jw = robot.data.J
+        self.com = robot.data.com[0]
+        self.Jcom = robot.data.Jcom
+
+    @classmethod
+    def build(
+        cls,
+        robot: Robot,
+        levels: list[list[Task]],
+        method: str,
+        inverse: object,
+        projector: str,
+    ) -> Program | None:
+        """The program of ``levels`` on ``robot``, or None when a part is not supported."""
+        if _program_numba is None or _fast._check_options(method, projector, None) != "numba":
+            return None
+        tasks = [t for level in levels for t in level]
+        if not tasks or any(type(t) not in _KINDS for t in tasks):
+            return None
+        if any(type(t) is ComTask for t in tasks) and not robot._has_mass:
+            return None
+        if any(type(t) is PostureTask for t in tasks) and not _vector_space_joints(robot):
+            return None
+        frames = frame_placements_view(robot.data)
+        if frames is None:
+            return None
+        model = robot.model
+        rows: list[list[int]] = []
+        sel: list[int] = []
+        sup: list[int] = []
+        tab = np.zeros((len(tasks), _COLUMNS), dtype=np.int64)
+        sizes: list[int] = []
+        spans: list[tuple[Task, int, int]] = []
+        row0 = 0
+        par = 0
+        i = 0
+        for level in levels:
+            start = row0
+            for t in level:
+                kind, m, target_size, picked = _layout(robot, t)
+                if m is None:
+                    return None
+                tab[i, _KIND] = kind
+                tab[i, _ROW0] = row0
+                tab[i, _ROWS] = m
+                tab[i, _SEL] = len(sel)
+                sel.extend(picked)
+                tab[i, _PAR] = par
+                if kind <= _ORIENTATION:
+                    fid = robot.frame_id(t.frame)  # type: ignore[attr-defined]
+                    axes = t.axes  # type: ignore[attr-defined]
+                    tab[i, _FRAME] = fid
+                    tab[i, _AXES] = (
+                        _WORLD
+                        if axes == "world"
+                        else _LOCAL
+                        if axes == "local"
+                        else robot.frame_id(axes)
+                    )
+                    joint = model.frames[fid].parentJoint
+                    cols = [
+                        int(model.joints[j].idx_v) + k
+                        for j in model.supports[joint]
+                        if j > 0
+                        for k in range(model.joints[j].nv)
+                    ]
+                    tab[i, _SUP] = len(sup)
+                    tab[i, _NSUP] = len(cols)
+                    sup.extend(cols)
+                elif kind == _POSTURE:
+                    tab[i, _IQ], tab[i, _IV] = (7, 6) if robot.floating_base else (0, 0)
+                    tab[i, _SUP] = target_size - m  # a full-size target starts with the base
+                elif kind == _JOINT:
+                    tab[i, _IQ] = robot.joint_q_index(t.joint)  # type: ignore[attr-defined]
+                    tab[i, _IV] = robot.joint_v_index(t.joint)  # type: ignore[attr-defined]
+                spans.append((t, m, target_size))
+                row0 += m
+                par += 1 + 2 * m + target_size
+                i += 1
+            rows.append([start, row0])
+            sizes.append(row0 - start)
+        plan = _fast._plan(inverse, tuple(sizes))  # type: ignore[arg-type]
+        if plan is None:
+            return None
+        P = np.zeros(max(par, 1))
+        bindings = []
+        p = 0
+        for t, m, target_size in spans:
+            bnd = _Binding(t, m, p, P, target_size)
+            bindings.append(bnd)
+            p += 1 + 2 * m + target_size
+        return cls(
+            robot,
+            frames,
+            tab,
+            np.array(sel, dtype=np.int64),
+            np.array(sup, dtype=np.int64),
+            bindings,
+            P,
+            tuple(sizes),
+            plan,
+            0 if method == "nakamura" else 1,
+            projector == "damped",
+            any(type(t) is ComTask for t in tasks),
+        )
+
+    def matches(self, robot: Robot) -> bool:
+        """Whether this program still describes the stack's tasks on ``robot``."""
+        if robot is not self.robot or robot.data is not self.data:
+            return False
+        return all(_structure(bnd.task) == bnd.structure for bnd in self.bindings)
+
+    def _gather(self) -> None:
+        """Copy every task's current target, gains, weight and feed-forward into P."""
+        P = self.P
+        for bnd in self.bindings:
+            t = bnd.task
+            P[bnd.par] = t.weight
+            kp = t.kp
+            if kp.ndim == 0:
+                k = float(kp)
+                if k != bnd.kp_value:
+                    bnd.kp[...] = k
+                    bnd.kp_value = k
+            else:
+                bnd.kp[...] = t._gain(kp, bnd.m)
+                bnd.kp_value = math.nan
+            ffv = t._ff_velocity
+            if ffv is not bnd.ff_src:
+                bnd.ff[...] = 0.0 if ffv is None else t._feedforward(ffv, bnd.m)
+                bnd.ff_src = ffv
+            for dst, name in bnd.copies:
+                dst[...] = getattr(t, name)
+
+    def run(self, robot: Robot) -> tuple[Array, Array, Array, Array] | None:
+        """(x, diag (L, 3), residuals J x - b, errors) at the robot's cached state, or None."""
+        self._gather()
+        data = self.data
+        if self.has_com:
+            pin.jacobianCenterOfMass(robot.model, data, False)
+        M, n = self.J.shape
+        x = np.empty(n)
+        diag = np.empty((len(self.sizes), 3))
+        res = np.empty(M)
+        E = np.empty(M)
+        status = _program_numba(
+            self.tab,
+            self.sel,
+            self.sup,
+            self.P,
+            self.Jw,
+            self.frames,
+            self.com,
+            self.Jcom,
+            robot._q,
+            self.J,
+            self.b,
+            E,
+            self.offs,
+            self.pols,
+            self.method,
+            self.damped,
+            x,
+            diag,
+            res,
+        )
+        if status != 0:
+            return None
+        return x, diag, res, E
+
+
+def _layout(robot: Robot, t: Task) -> tuple[int, int | None, int, list[int]]:
+    """(kind, rows, target size, selected rows within the task) of a supported task."""
+    tp = type(t)
+    if tp in _FRAME_KINDS:
+        rows = [int(r) for r in t._rows]  # type: ignore[attr-defined]
+        size = _FRAME_TARGET_SIZES[tp]
+        return _FRAME_KINDS[tp], len(rows), size, rows
+    if tp is ComTask:
+        rows = [int(r) for r in t._rows]  # type: ignore[attr-defined]
+        return _COM, len(rows), 3, rows
+    if tp is JointTask:
+        return _JOINT, 1, 1, [0]
+    iq = 7 if robot.floating_base else 0
+    size = t.target.size  # type: ignore[attr-defined]
+    if size not in (robot.nq, robot.nq - iq):
+        return _POSTURE, None, 0, []
+    m = robot.nq - iq
+    return _POSTURE, m, size, list(range(m))
