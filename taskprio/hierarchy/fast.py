@@ -323,10 +323,59 @@ def _frobenius(a: Array) -> float:
 
 def _apply_n(y: Array, Q: Array, wq: Array, r: int) -> Array:
     """N y = y - Q^T diag(w) Q y over the first r rows of Q."""
-    if r == 0:
-        return y.copy()
-    Qr = Q[:r]
-    return y - Qr.T @ (wq[:r] * (Qr @ y))
+    n = y.shape[0]
+    out = y.copy()
+    for k in range(r):
+        acc = 0.0
+        for t in range(n):
+            acc += Q[k, t] * y[t]
+        g = wq[k] * acc
+        for t in range(n):
+            out[t] -= g * Q[k, t]
+    return out
+
+
+def _project(Jk: Array, Q: Array, wq: Array, r: int) -> Array:
+    """J_k N = J_k - ((J_k Q^T) diag(w)) Q over the first r rows of Q."""
+    m, n = Jk.shape
+    Jp = np.empty((m, n))
+    for i in range(m):
+        for t in range(n):
+            Jp[i, t] = Jk[i, t]
+        for k in range(r):
+            acc = 0.0
+            for t in range(n):
+                acc += Jk[i, t] * Q[k, t]
+            g = wq[k] * acc
+            for t in range(n):
+                Jp[i, t] -= g * Q[k, t]
+    return Jp
+
+
+def _complement_rows(Q: Array, comp: NDArray[np.int64], r: int) -> Array:
+    """K = S_c N = S_c - (Q[:r, comp])^T Q[:r] (exact projector), S_c selecting ``comp``."""
+    nc = comp.shape[0]
+    n = Q.shape[1]
+    K = np.zeros((nc, n))
+    for i in range(nc):
+        K[i, comp[i]] = 1.0
+        for k in range(r):
+            g = Q[k, comp[i]]
+            for t in range(n):
+                K[i, t] -= g * Q[k, t]
+    return K
+
+
+def _residual(Jk: Array, bk: Array, x: Array) -> Array:
+    """b_k - J_k x as an (m, 1) array."""
+    m, n = Jk.shape
+    y = np.empty((m, 1))
+    for i in range(m):
+        acc = 0.0
+        for t in range(n):
+            acc += Jk[i, t] * x[t]
+        y[i, 0] = bk[i] - acc
+    return y
 
 
 def _selection_scale(J: Array, cols: NDArray[np.int64]) -> float:
@@ -454,11 +503,7 @@ def _kernel(
                     comp[p_i] = j
                     p_i += 1
             # K = S_c N = S_c - (Q[:, comp])^T Q  (nc x n)
-            K = np.zeros((nc, n))
-            for i in range(nc):
-                K[i, comp[i]] = 1.0
-            if r > 0 and nc > 0:
-                K -= Q[:r, comp].T @ Q[:r]
+            K = _complement_rows(Q, comp, r)
             nF = 0
             F = np.zeros((max(nc, 1), n))
             sF = np.zeros(max(nc, 1))
@@ -507,7 +552,12 @@ def _kernel(
                     z = _apply_n(w, Q, wq, r)
                     dx = h_rest * z
                     for j in range(nF):
-                        dx += (hF[j] - h_rest) * (F[j] @ z) * F[j]
+                        acc = 0.0
+                        for t in range(n):
+                            acc += F[j, t] * z[t]
+                        g = (hF[j] - h_rest) * acc
+                        for t in range(n):
+                            dx[t] += g * F[j, t]
                     x += dx
             else:
                 sJ = np.full(m, c)
@@ -523,18 +573,9 @@ def _kernel(
             diag[k, 2] = rank
             continue
         # ----- generic level -----
-        if r > 0:
-            Jp = Jk - ((Jk @ Q[:r].T) * wq[:r]) @ Q[:r]
-        else:
-            Jp = Jk.copy()
+        Jp = _project(Jk, Q, wq, r)
         # The right-hand side rotated with the SVD: U^T (b_k - J_k x) (nakamura), or nothing.
-        yk = np.empty((m, 1 if method == 0 else 0))
-        if method == 0:
-            for i in range(m):
-                acc = bk[i]
-                for t in range(n):
-                    acc -= Jk[i, t] * x[t]
-                yk[i, 0] = acc
+        yk = _residual(Jk, bk, x) if method == 0 else np.empty((m, 0))
         s, vt, uty = _svd_thin(Jp, yk, lapack)
         kk = s.shape[0]
         rank = _count_above(s, floor)
@@ -595,7 +636,10 @@ _pinv_filter = _njit(_pinv_filter)
 _damped_filter = _njit(_damped_filter)
 _filter = _njit(_filter)
 _frobenius = _njit(_frobenius, fastmath=True)
-_apply_n = _njit(_apply_n)
+_apply_n = _njit(_apply_n, fastmath=True)
+_project = _njit(_project, fastmath=True)
+_complement_rows = _njit(_complement_rows, fastmath=True)
+_residual = _njit(_residual, fastmath=True)
 _selection_scale = _njit(_selection_scale)
 _all_finite = _njit(_all_finite)
 _count_above = _njit(_count_above)
