@@ -7,11 +7,10 @@ reports the median and 90th percentile in microseconds (up to 5000 ticks per run
 for a variant slower than :data:`RUN_BUDGET_S` allows, never fewer than :data:`MIN_TICKS`).
 Variants of ours:
 
-* ``stack``: ``Robot.update(q)`` + ``Stack.velocity(robot)`` + integrate, as shipped (the
-  Stack's preallocated assembly and the compiled resolver of
-  :mod:`taskprio.hierarchy.fast`);
-* ``ref``: the same Stack with the plain NumPy reference resolver of
-  :mod:`taskprio.hierarchy.velocity` (:func:`reference_resolver`), for comparison.
+* ``stack``: ``Robot.update(q)`` + ``Stack.velocity(robot)`` + integrate, as shipped (for
+  these stacks of built-in tasks: the compiled tick of :mod:`taskprio.compiled`);
+* ``ref``: the same Stack with the Python task fills and the plain NumPy reference resolver
+  of :mod:`taskprio.hierarchy.velocity` (:func:`reference_resolver`), for comparison.
 
 Torque-level rows (``Robot.update(q, v)`` + ``Stack.torque(robot)`` + a semi-implicit Euler
 step with the returned acceleration) have no peer: pink and mink are kinematic.
@@ -123,16 +122,24 @@ def _no_fast_torque() -> Iterator[None]:
         torque_module.recursion_stacked = saved
 
 
+def _no_compiled_tick(self: Stack, robot: object) -> None:
+    return None
+
+
 @contextlib.contextmanager
 def reference_resolver() -> Iterator[None]:
-    """Run every Stack on the plain NumPy reference resolvers for the block (bench only)."""
-    saved = Stack._solve, stack_module._resolve_torque_stacked
+    """Run every Stack on the Python task fills and the plain NumPy reference resolvers for
+    the block (no compiled tick of :mod:`taskprio.compiled`; bench and tests only)."""
+    saved = Stack._solve, Stack._compiled_velocity, stack_module._resolve_torque_stacked
     Stack._solve = _reference_solve  # type: ignore[method-assign]
+    Stack._compiled_velocity = _no_compiled_tick  # type: ignore[method-assign]
     stack_module._resolve_torque_stacked = _reference_torque
     try:
         yield
     finally:
-        Stack._solve, stack_module._resolve_torque_stacked = saved  # type: ignore[method-assign]
+        Stack._solve = saved[0]  # type: ignore[method-assign]
+        Stack._compiled_velocity = saved[1]  # type: ignore[method-assign]
+        stack_module._resolve_torque_stacked = saved[2]
 
 
 def _stack_tick(sc: Scenario) -> tuple[Callable[[], None], Callable[[], Array]]:
