@@ -21,7 +21,9 @@ filters, same diagnostics) with three changes of representation that make a cont
    until they are pairwise orthogonal; then :math:`\sigma_i = \|w_i\|`, :math:`v_i = w_i /
    \sigma_i`, :math:`U = \prod G`. U itself is never formed: the kernel only needs
    :math:`U^T y` for the level's right-hand side y, and the same rotations applied to y
-   give it (m entries rotated per pair instead of an m x m accumulation). Unlike an
+   give it (m entries rotated per pair instead of an m x m accumulation). The pairs are
+   visited in round-robin order (each round rotates disjoint pairs, whose angle
+   computations overlap on the CPU). Unlike an
    eigen-decomposition of the Gram matrix
    :math:`J N J^T` (which squares the condition number, so a lost direction shows up as
    :math:`\sqrt{\epsilon}\,\sigma_1 \approx 10^{-8}\sigma_1` and defeats the
@@ -174,6 +176,14 @@ def _jacobi_rows(a: Array, y: Array) -> tuple[Array, Array, Array]:
     w = a.copy()
     z = y.copy()
     nrm = np.empty(m)
+    # Round-robin ordering (circle method): each sweep is mm - 1 rounds of mm / 2 disjoint
+    # pairs (seat m is a bye when m is odd). The pairs of a round are independent, so their
+    # dot products and rotation angles (a latency-bound chain of divisions and square roots)
+    # overlap on the CPU instead of queueing as in the row-cyclic order.
+    mm = m + (m & 1)
+    half = mm // 2
+    seat = np.arange(mm)
+    rot = np.empty((3, half))  # gamma, cos, sin of each pair of the round
     for _sweep in range(_JACOBI_MAX_SWEEPS):
         # Squared row norms, recomputed every sweep and updated by the rotations within it
         # (as LAPACK's dgesvj): one dot product per pair instead of three.
@@ -183,23 +193,40 @@ def _jacobi_rows(a: Array, y: Array) -> tuple[Array, Array, Array]:
                 acc += w[i, t] * w[i, t]
             nrm[i] = acc
         rotated = False
-        for i in range(m - 1):
-            for j in range(i + 1, m):
-                alpha = nrm[i]
-                beta = nrm[j]
+        for _round in range(mm - 1):
+            for q in range(half):
+                i = seat[q]
+                j = seat[mm - 1 - q]
                 gamma = 0.0
-                for t in range(n):
-                    gamma += w[i, t] * w[j, t]
-                if gamma == 0.0 or abs(gamma) <= _JACOBI_EPS * math.sqrt(alpha * beta):
+                if i < m and j < m:
+                    for t in range(n):
+                        gamma += w[i, t] * w[j, t]
+                rot[0, q] = gamma
+            for q in range(half):
+                i = min(seat[q], seat[mm - 1 - q])
+                j = max(seat[q], seat[mm - 1 - q])
+                gamma = rot[0, q]
+                rot[2, q] = 0.0
+                if gamma == 0.0 or abs(gamma) <= _JACOBI_EPS * math.sqrt(nrm[i] * nrm[j]):
                     continue
                 rotated = True
+                alpha = nrm[i]
+                beta = nrm[j]
                 zeta = (beta - alpha) / (2.0 * gamma)
                 tt = math.copysign(1.0, zeta) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
                 cs = 1.0 / math.sqrt(1.0 + tt * tt)
-                sn = cs * tt
+                rot[1, q] = cs
+                rot[2, q] = cs * tt
                 # The rotation zeroes gamma: alpha -> alpha - t gamma, beta -> beta + t gamma.
                 nrm[i] = max(alpha - tt * gamma, 0.0)
                 nrm[j] = max(beta + tt * gamma, 0.0)
+            for q in range(half):
+                sn = rot[2, q]
+                if sn == 0.0:
+                    continue
+                cs = rot[1, q]
+                i = min(seat[q], seat[mm - 1 - q])
+                j = max(seat[q], seat[mm - 1 - q])
                 for t in range(n):
                     wi = w[i, t]
                     wj = w[j, t]
@@ -210,6 +237,11 @@ def _jacobi_rows(a: Array, y: Array) -> tuple[Array, Array, Array]:
                     zj = z[j, t]
                     z[i, t] = cs * zi - sn * zj
                     z[j, t] = sn * zi + cs * zj
+            # Next round: seat 0 stays, the others move one place round the circle.
+            last = seat[mm - 1]
+            for q in range(mm - 1, 1, -1):
+                seat[q] = seat[q - 1]
+            seat[1] = last
         if not rotated:
             break
     s = np.empty(m)
