@@ -20,19 +20,21 @@ filters, same diagnostics) with three changes of representation that make a cont
    with numba: rotations :math:`W \leftarrow G^T W` of the rows of :math:`W = J_k N_{k-1}`
    until they are pairwise orthogonal; then :math:`\sigma_i = \|w_i\|`, :math:`v_i = w_i /
    \sigma_i`, :math:`U = \prod G`. U itself is never formed: the kernel only needs
-   :math:`U^T y` for the level's right-hand side y, and the same rotations applied to y
-   give it (m entries rotated per pair instead of an m x m accumulation). The pairs are
-   visited in round-robin order (each round rotates disjoint pairs, whose angle
-   computations overlap on the CPU). Unlike an
-   eigen-decomposition of the Gram matrix
-   :math:`J N J^T` (which squares the condition number, so a lost direction shows up as
-   :math:`\sqrt{\epsilon}\,\sigma_1 \approx 10^{-8}\sigma_1` and defeats the
-   :math:`10^{-10}` threshold), it resolves small singular values to
-   :math:`O(\epsilon\,\sigma_1)`, as LAPACK does. Columns that are zero in every row (the
-   joints of other limbs in an unprojected humanoid foot task) are left out of the sweeps.
-   Levels with min(m, n) above :data:`JACOBI_MAX_ROWS` use LAPACK's SVD inside the kernel.
-   (A Householder-QR preconditioning of wide levels and a Gram-eigenvector preconditioning
-   of the sweeps were both measured slower at these sizes.)
+   :math:`U^T y` for the level's right-hand side y, and the same rotations applied to y give
+   it (m entries rotated per pair instead of an m x m accumulation). The pairs are visited in
+   round-robin order: each round rotates disjoint pairs, whose angle computations (a
+   latency-bound chain of divisions and square roots) then overlap on the CPU. Unlike an
+   eigen-decomposition of the Gram matrix :math:`J N J^T` (which squares the condition
+   number, so a lost direction shows up as :math:`\sqrt{\epsilon}\,\sigma_1 \approx
+   10^{-8}\sigma_1` and defeats the :math:`10^{-10}` threshold), it resolves small singular
+   values to :math:`O(\epsilon\,\sigma_1)`, as LAPACK does. Columns that are zero in every
+   row (the joints of other limbs in an unprojected humanoid foot task) are left out of the
+   sweeps. Levels with min(m, n) above :data:`JACOBI_MAX_ROWS` use LAPACK's SVD inside the
+   kernel. The inner loops (sweeps, projections, norms) are compiled with floating-point
+   reassociation and contraction (:data:`_FASTMATH`), which vectorizes their dot products;
+   NaN and inf keep their meaning. (A pivoted Householder-LQ preconditioning of wide levels,
+   Jacobi on :math:`L^T` as Drmac and Veselic, and a Gram-eigenvector preconditioning of
+   the sweeps were both measured slower at these sizes, 3 x 9 to 6 x 38.)
 
 3. **Selection levels** (every row :math:`c\,e_j^T` for distinct joints j and one c > 0:
    posture, joint tasks, identity) with an exact projector, when they are the last level and
