@@ -58,8 +58,8 @@ IntArray = NDArray[np.int64]
 # Task kinds of the kernel.
 _POSE, _POSITION, _ORIENTATION, _COM, _POSTURE, _JOINT = range(6)
 # Columns of the task table: kind, frame id, axes (-2 world, -1 the frame's own, else a frame
-# id), first row in the stacked buffers, rows, offset of the selected rows in ``sel``, offset
-# of the parameters in P, offset and count of the support columns in ``sup`` (posture: the
+# id), first row in the stacked buffers, rows, offset of the selected rows in ``idx``, offset
+# of the parameters in P, offset and count of the support columns in ``idx`` (posture: the
 # offset of the joints in its target), q index, v index.
 _KIND, _FRAME, _AXES, _ROW0, _ROWS, _SEL, _PAR, _SUP, _NSUP, _IQ, _IV = range(11)
 _COLUMNS = 11
@@ -132,8 +132,7 @@ def _rotate_blocks(Rt: Array, v: Array) -> None:
 
 def _program(
     tab: IntArray,
-    sel: IntArray,
-    sup: IntArray,
+    idx: IntArray,
     P: Array,
     Jw: Array,
     F: Array,
@@ -142,14 +141,11 @@ def _program(
     q: Array,
     J: Array,
     b: Array,
-    E: Array,
     offs: IntArray,
     pols: Array,
     method: int,
     damped: bool,
-    x: Array,
-    diag: Array,
-    res: Array,
+    out: Array,
 ) -> int:
     """Write every task's rows (J, b, errors E) and resolve; returns the recursion's status
     (0, or nonzero when the call must take the Python path).
@@ -157,9 +153,14 @@ def _program(
     Per task t (row of ``tab``) with weight w = P[par], gains K_p = P[par+1 : par+1+m],
     feed-forward P[par+1+m : par+1+2m] and target from P[par+1+2m]: rows w J_t, errors w e_t,
     targets w xdot_d + K_p w e_t. Then x, diag as :func:`taskprio.hierarchy.fast._kernel`,
-    and res = J x - b.
+    and res = J x - b, written into ``out`` = [x (n), diag (3 L), res (M), errors (M)].
     """
     M, n = J.shape
+    L = offs.shape[0] - 1
+    x = out[:n]
+    diag = out[n : n + 3 * L].reshape(L, 3)
+    res = out[n + 3 * L : n + 3 * L + M]
+    E = out[n + 3 * L + M :]
     for i in range(M):
         for j in range(n):
             J[i, j] = 0.0
@@ -212,12 +213,12 @@ def _program(
                 _rotate_blocks(Rt, e6)
             off = 3 if kind == _ORIENTATION else 0
             for i in range(m):
-                e = w * e6[sel[s0 + i] + off]
+                e = w * e6[idx[s0 + i] + off]
                 E[row0 + i] = e
                 b[row0 + i] = w * P[ff + i] + P[kp + i] * e
             c0 = tab[t, _SUP]
             for jj in range(tab[t, _NSUP]):
-                c = sup[c0 + jj]
+                c = idx[c0 + jj]
                 ax, ay, az = Jw[3, c], Jw[4, c], Jw[5, c]
                 v6[0] = Jw[0, c] + (ay * pz - az * py)
                 v6[1] = Jw[1, c] + (az * px - ax * pz)
@@ -228,10 +229,10 @@ def _program(
                 if rotate:
                     _rotate_blocks(Rt, v6)
                 for i in range(m):
-                    J[row0 + i, c] = w * v6[sel[s0 + i] + off]
+                    J[row0 + i, c] = w * v6[idx[s0 + i] + off]
         elif kind == _COM:
             for i in range(m):
-                k = sel[s0 + i]
+                k = idx[s0 + i]
                 e = w * (P[tg + k] - com[k])
                 E[row0 + i] = e
                 b[row0 + i] = w * P[ff + i] + P[kp + i] * e
@@ -336,10 +337,11 @@ class _Binding:
     """One task's slot in the program: what it copies into P per tick and what it checks.
 
     P[par] holds the weight, then m gains, m feed-forward velocities and the target, whose
-    arrays ``copies`` pairs with the task attributes they are copied from.
+    arrays ``copies`` pairs with the task attributes they are copied from. ``fixed`` lists
+    the attributes (name, value) that the program's structure was built from.
     """
 
-    __slots__ = ("copies", "ff", "ff_src", "kp", "kp_value", "m", "par", "structure", "task")
+    __slots__ = ("copies", "ff", "ff_src", "fixed", "kp", "kp_value", "m", "par", "task")
 
     def __init__(self, task: Task, m: int, par: int, P: Array, target_size: int) -> None:
         self.task = task
@@ -351,6 +353,7 @@ class _Binding:
         self.ff_src: object = False  # never a task's feed-forward: copied on the first tick
         target = P[par + 1 + 2 * m : par + 1 + 2 * m + target_size]
         self.copies: tuple[tuple[Array, str], ...]
+        self.fixed: tuple[tuple[str, object], ...] = ()
         if type(task) is FrameTask:
             self.copies = (
                 (target[:3], "target_position"),
@@ -360,26 +363,17 @@ class _Binding:
             self.copies = ((target.reshape(3, 3), "target"),)
         else:
             self.copies = ((target, "target"),)
-        self.structure = _structure(task)
-
-
-def _structure(task: Task) -> tuple[object, ...]:
-    """What a compiled program fixes of a task (a change rebuilds the program)."""
-    if isinstance(task, PostureTask):
-        return (task.target.shape,)
-    if isinstance(task, JointTask):
-        return (task.joint,)
-    if isinstance(task, ComTask):
-        return ()
-    return (task.frame, task.axes)  # type: ignore[attr-defined]
+        if type(task) in _FRAME_KINDS:
+            self.fixed = (("frame", task.frame), ("axes", task.axes))  # type: ignore[attr-defined]
+        elif type(task) is JointTask:
+            self.fixed = (("joint", task.joint),)
 
 
 class Program:
     """The compiled tick of one stack structure on one robot (see the module docstring).
 
     Build it with :meth:`build` (None when the stack or robot is not supported); then
-    :meth:`run` per tick returns (x, diag, res, E, offs) or None when this tick must take
-    the Python path (a changed structure, or a level the kernel hands to the reference).
+    :meth:`run` per tick.
     """
 
     def __init__(
@@ -387,11 +381,9 @@ class Program:
         robot: Robot,
         frames: Array,
         tab: IntArray,
-        sel: IntArray,
-        sup: IntArray,
+        idx: IntArray,
         bindings: list[_Binding],
         P: Array,
-        sizes: tuple[int, ...],
         plan: tuple[IntArray, Array, list[slice]],
         method: int,
         damped: bool,
@@ -400,17 +392,17 @@ class Program:
         self.robot = robot
         self.data = robot.data
         self.frames = frames
-        self.tab, self.sel, self.sup = tab, sel, sup
+        self.tab, self.idx = tab, idx
         self.bindings = bindings
         self.P = P
-        self.sizes = sizes
-        self.offs, self.pols, self.slices = plan
+        self.offs, self.pols, _ = plan
         self.method = method
         self.damped = damped
         self.has_com = has_com
         M = int(self.offs[-1])
         self.J = np.zeros((M, robot.nv))
         self.b = np.zeros(M)
+        self.out_size = robot.nv + 3 * (len(self.offs) - 1) + 2 * M
         self.Jw = robot.data.J
         self.com = robot.data.com[0]
         self.Jcom = robot.data.Jcom
@@ -437,27 +429,27 @@ class Program:
         frames = frame_placements_view(robot.data)
         if frames is None:
             return None
+        layouts = [_layout(robot, t) for t in tasks]
+        if any(m < 0 for _, m, _, _ in layouts):
+            return None
         model = robot.model
-        rows: list[list[int]] = []
-        sel: list[int] = []
-        sup: list[int] = []
+        idx: list[int] = []
         tab = np.zeros((len(tasks), _COLUMNS), dtype=np.int64)
         sizes: list[int] = []
-        spans: list[tuple[Task, int, int]] = []
+        bindings: list[_Binding] = []
+        P = np.zeros(sum(1 + 2 * m + size for _, m, size, _ in layouts))
         row0 = 0
         par = 0
         i = 0
         for level in levels:
             start = row0
             for t in level:
-                kind, m, target_size, picked = _layout(robot, t)
-                if m is None:
-                    return None
+                kind, m, target_size, picked = layouts[i]
                 tab[i, _KIND] = kind
                 tab[i, _ROW0] = row0
                 tab[i, _ROWS] = m
-                tab[i, _SEL] = len(sel)
-                sel.extend(picked)
+                tab[i, _SEL] = len(idx)
+                idx.extend(picked)
                 tab[i, _PAR] = par
                 if kind <= _ORIENTATION:
                     fid = robot.frame_id(t.frame)  # type: ignore[attr-defined]
@@ -477,57 +469,45 @@ class Program:
                         if j > 0
                         for k in range(model.joints[j].nv)
                     ]
-                    tab[i, _SUP] = len(sup)
+                    tab[i, _SUP] = len(idx)
                     tab[i, _NSUP] = len(cols)
-                    sup.extend(cols)
+                    idx.extend(cols)
                 elif kind == _POSTURE:
                     tab[i, _IQ], tab[i, _IV] = (7, 6) if robot.floating_base else (0, 0)
                     tab[i, _SUP] = target_size - m  # a full-size target starts with the base
                 elif kind == _JOINT:
                     tab[i, _IQ] = robot.joint_q_index(t.joint)  # type: ignore[attr-defined]
                     tab[i, _IV] = robot.joint_v_index(t.joint)  # type: ignore[attr-defined]
-                spans.append((t, m, target_size))
+                bindings.append(_Binding(t, m, par, P, target_size))
                 row0 += m
                 par += 1 + 2 * m + target_size
                 i += 1
-            rows.append([start, row0])
             sizes.append(row0 - start)
         plan = _fast._plan(inverse, tuple(sizes))  # type: ignore[arg-type]
         if plan is None:
             return None
-        P = np.zeros(max(par, 1))
-        bindings = []
-        p = 0
-        for t, m, target_size in spans:
-            bnd = _Binding(t, m, p, P, target_size)
-            bindings.append(bnd)
-            p += 1 + 2 * m + target_size
         return cls(
             robot,
             frames,
             tab,
-            np.array(sel, dtype=np.int64),
-            np.array(sup, dtype=np.int64),
+            np.array(idx, dtype=np.int64),
             bindings,
             P,
-            tuple(sizes),
             plan,
             0 if method == "nakamura" else 1,
             projector == "damped",
             any(type(t) is ComTask for t in tasks),
         )
 
-    def matches(self, robot: Robot) -> bool:
-        """Whether this program still describes the stack's tasks on ``robot``."""
-        if robot is not self.robot or robot.data is not self.data:
-            return False
-        return all(_structure(bnd.task) == bnd.structure for bnd in self.bindings)
-
-    def _gather(self) -> None:
-        """Copy every task's current target, gains, weight and feed-forward into P."""
+    def _gather(self) -> bool:
+        """Copy every task's current target, gains, weight and feed-forward into P; False
+        (P then partly updated, and unused) when a task's structure changed."""
         P = self.P
         for bnd in self.bindings:
             t = bnd.task
+            for name, value in bnd.fixed:
+                if getattr(t, name) != value:
+                    return False
             P[bnd.par] = t.weight
             kp = t.kp
             if kp.ndim == 0:
@@ -543,23 +523,28 @@ class Program:
                 bnd.ff[...] = 0.0 if ffv is None else t._feedforward(ffv, bnd.m)
                 bnd.ff_src = ffv
             for dst, name in bnd.copies:
-                dst[...] = getattr(t, name)
+                src = getattr(t, name)
+                if src.shape != dst.shape:
+                    return False
+                dst[...] = src
+        return True
 
-    def run(self, robot: Robot) -> tuple[Array, Array, Array, Array] | None:
-        """(x, diag (L, 3), residuals J x - b, errors) at the robot's cached state, or None."""
-        self._gather()
-        data = self.data
+    def run(self, robot: Robot) -> Array | bool | None:
+        """One tick at the robot's cached state.
+
+        Returns [x (n), diag (3 L: sigma_min, damping, rank per level), residuals J x - b
+        (M), errors (M)] in one fresh array; None when the kernel hands the call to the
+        Python path (a level for the reference, a bad target); False when the program no
+        longer matches the robot or the tasks (rebuild it).
+        """
+        if robot is not self.robot or robot.data is not self.data or not self._gather():
+            return False
         if self.has_com:
-            pin.jacobianCenterOfMass(robot.model, data, False)
-        M, n = self.J.shape
-        x = np.empty(n)
-        diag = np.empty((len(self.sizes), 3))
-        res = np.empty(M)
-        E = np.empty(M)
+            pin.jacobianCenterOfMass(robot.model, self.data, False)
+        out = np.empty(self.out_size)
         status = _program_numba(
             self.tab,
-            self.sel,
-            self.sup,
+            self.idx,
             self.P,
             self.Jw,
             self.frames,
@@ -568,22 +553,18 @@ class Program:
             robot._q,
             self.J,
             self.b,
-            E,
             self.offs,
             self.pols,
             self.method,
             self.damped,
-            x,
-            diag,
-            res,
+            out,
         )
-        if status != 0:
-            return None
-        return x, diag, res, E
+        return out if status == 0 else None
 
 
-def _layout(robot: Robot, t: Task) -> tuple[int, int | None, int, list[int]]:
-    """(kind, rows, target size, selected rows within the task) of a supported task."""
+def _layout(robot: Robot, t: Task) -> tuple[int, int, int, list[int]]:
+    """(kind, rows, target size, selected rows within the task) of a supported task (rows
+    -1: a posture target of the wrong size, which the Python path reports)."""
     tp = type(t)
     if tp in _FRAME_KINDS:
         rows = [int(r) for r in t._rows]  # type: ignore[attr-defined]
@@ -597,6 +578,6 @@ def _layout(robot: Robot, t: Task) -> tuple[int, int | None, int, list[int]]:
     iq = 7 if robot.floating_base else 0
     size = t.target.size  # type: ignore[attr-defined]
     if size not in (robot.nq, robot.nq - iq):
-        return _POSTURE, None, 0, []
+        return _POSTURE, -1, 0, []
     m = robot.nq - iq
     return _POSTURE, m, size, list(range(m))

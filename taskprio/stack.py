@@ -81,23 +81,25 @@ class StackTorqueResult(_LevelErrors, TorqueResult):
 
 
 class _CompiledVelocityResult(StackVelocityResult):
-    """A :class:`StackVelocityResult` of the compiled tick (:mod:`taskprio.compiled`): its
-    per-level diagnostics and errors are built from the kernel's arrays on first read."""
+    """A :class:`StackVelocityResult` of the compiled tick (:mod:`taskprio.compiled`), read
+    from the kernel's output [qdot (n), diag (3 L), residuals (M), errors (M)]: its per-level
+    diagnostics and errors are built on first read."""
 
-    def __init__(
-        self, qdot: Array, diag: Array, res: Array, errs: Array, offs: NDArray[np.int64]
-    ) -> None:
-        object.__setattr__(self, "qdot", qdot)
-        object.__setattr__(self, "_raw", (diag, res, errs, offs))
+    def __init__(self, out: Array, n: int, offs: NDArray[np.int64]) -> None:
+        object.__setattr__(self, "qdot", out[:n])
+        object.__setattr__(self, "_raw", (out, n, offs))
 
     @property
     def levels(self) -> tuple[LevelDiagnostics, ...]:
         got = self.__dict__.get("_levels")
         if got is None:
-            diag, res, _, offs = self.__dict__["_raw"]
+            out, n, offs = self.__dict__["_raw"]
+            L = len(offs) - 1
+            diag = out[n : n + 3 * L].reshape(L, 3).tolist()
+            res = out[n + 3 * L : n + 3 * L + int(offs[-1])]
             got = tuple(
                 LevelDiagnostics(d[0], d[1], int(d[2]), res[offs[k] : offs[k + 1]])
-                for k, d in enumerate(diag.tolist())
+                for k, d in enumerate(diag)
             )
             object.__setattr__(self, "_levels", got)
         return got
@@ -106,8 +108,10 @@ class _CompiledVelocityResult(StackVelocityResult):
     def errors(self) -> tuple[Array, ...]:  # type: ignore[override]
         got = self.__dict__.get("_errors")
         if got is None:
-            _, _, errs, offs = self.__dict__["_raw"]
-            got = tuple(errs[offs[k] : offs[k + 1]] for k in range(len(offs) - 1))
+            out, n, offs = self.__dict__["_raw"]
+            L = len(offs) - 1
+            errs = out[n + 3 * L + int(offs[-1]) :]
+            got = tuple(errs[offs[k] : offs[k + 1]] for k in range(L))
             object.__setattr__(self, "_errors", got)
         return got
 
@@ -537,7 +541,8 @@ class Stack:
     def _compiled_velocity(self, robot: Robot) -> StackVelocityResult | None:
         """The compiled tick of :mod:`taskprio.compiled`, or None for the Python path."""
         prog = self._program
-        if prog is None or not prog.matches(robot):
+        out = False if prog is None else prog.run(robot)
+        if out is False:  # no program yet, or one of another robot or task structure
             if robot is self._no_program:
                 return None
             prog = Program.build(robot, self._levels, self._method, self._inverse, self._projector)
@@ -545,11 +550,10 @@ class Stack:
             if prog is None:
                 self._no_program = robot
                 return None
-        out = prog.run(robot)
-        if out is None:
+            out = prog.run(robot)
+        if prog is None or not isinstance(out, np.ndarray):
             return None
-        x, diag, res, errs = out
-        return _CompiledVelocityResult(x, diag, res, errs, prog.offs)
+        return _CompiledVelocityResult(out, robot.nv, prog.offs)
 
     def velocity(self, robot: Robot, *, weight: ArrayLike | None = None) -> StackVelocityResult:
         r"""Joint velocity for the stack at the robot's cached state (velocity targets

@@ -18,8 +18,12 @@ from taskprio.report.metrics import LEVEL_KEYS, TOP_LEVEL_KEYS, validate_metrics
 from taskprio.scenarios.loader import builtin_scenarios
 from taskprio.sim.trajectory import Trajectory
 
-#: Shortened durations [s] so that every built-in scenario runs in a few seconds.
+#: Shortened durations [s] so that every built-in scenario runs in a few seconds. The planar
+#: acceleration case scales its path to the duration: squeezed into 0.6 s it passes the
+#: singularity so fast that Nakamura's exact law amplifies round-off past the speed bound
+#: (a 1e-11 difference in one tick decides whether it diverges); 1 s keeps it well inside.
 SHORT = {
+    "planar-acceleration": 1.0,
     "panda-figure-eight": 0.2,
     "panda-singularity": 0.3,
     "panda-waypoints": 0.3,
