@@ -30,10 +30,12 @@ Inputs are read where Pinocchio keeps them, without copies:
 * ``data.com[0]`` and ``data.Jcom`` after ``pinocchio.jacobianCenterOfMass(model, data,
   False)`` (the call :attr:`taskprio.Robot.com_jacobian` makes), for a stack with a CoM task.
 
-Orientation errors are :math:`\log_{SO(3)}(R_d R^T)` by :func:`_log3` (the same map as
-``pinocchio.log3``; near :math:`\pi` the axis comes from the symmetric part of R). The task
-targets, gains, weights and feed-forward velocities are copied into the program's parameter
-buffer at every tick, so in-place edits of a task's arrays take effect as on the Python path.
+The kernel is compiled on first use and cached by numba (:func:`warm_up` compiles ahead of
+the first tick). Orientation errors are :math:`\log_{SO(3)}(R_d R^T)` by :func:`_log3` (the
+same map as ``pinocchio.log3``; near :math:`\pi` the axis comes from the symmetric part of
+R). The task targets, gains, weights and feed-forward velocities are copied into the
+program's parameter buffer at every tick, so in-place edits of a task's arrays take effect as
+on the Python path.
 """
 
 from __future__ import annotations
@@ -581,3 +583,27 @@ def _layout(robot: Robot, t: Task) -> tuple[int, int, int, list[int]]:
         return _POSTURE, -1, 0, []
     m = robot.nq - iq
     return _POSTURE, m, size, list(range(m))
+
+
+_WARM = False
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the resolver kernels and the compiled tick, so
+    that the first control tick of a real-time loop pays neither; a no-op without numba."""
+    global _WARM
+    _fast.warm_up()
+    if _program_numba is None or _WARM:
+        return
+    _WARM = True
+    from taskprio.models import snake
+    from taskprio.stack import Stack
+
+    robot = snake(4)
+    robot.update(robot.neutral())
+    tasks: list[Task] = [
+        FrameTask("pose", "ee", pin.SE3.Identity()),
+        ComTask("com", np.zeros(3)),
+        PostureTask("posture", robot.neutral()),
+    ]
+    Stack(tasks).velocity(robot)

@@ -37,6 +37,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 import taskprio.stack as stack_module
+from taskprio import compiled
 from taskprio.bench import peers
 from taskprio.bench.scenarios import (
     DT,
@@ -216,7 +217,7 @@ def run(
 ) -> tuple[list[Row], dict[str, float]]:
     """Run every row; returns the rows and memory figures (peak RSS, RSS growth) [MiB]."""
     warm, count, repeats = (30, 200, 2) if quick else (300, 5000, 3)
-    fast.warm_up()
+    compiled.warm_up()
     rows: list[Row] = []
     growth = 0.0
     builds: list[Callable[[], Scenario | TorqueScenario]] = [*all_scenarios(quick)]

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import positive
-from taskprio.hierarchy.fast import warm_up
+from taskprio.compiled import warm_up
 from taskprio.robot import Robot
 from taskprio.sim.base import CommandKind, ControlOutput
 from taskprio.stack import Stack
