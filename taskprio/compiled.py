@@ -157,6 +157,9 @@ def _program(
     targets w xdot_d + K_p w e_t. Then x, diag as :func:`taskprio.hierarchy.fast._kernel`,
     and res = J x - b, written into ``out`` = [x (n), diag (3 L), res (M), errors (M)].
     """
+    for i in range(P.shape[0]):
+        if not math.isfinite(P[i]):
+            return 1  # a non-finite target, gain or feed-forward: the Python path names it
     M, n = J.shape
     L = offs.shape[0] - 1
     x = out[:n]

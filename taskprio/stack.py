@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Collection, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import FrozenInstanceError, dataclass
 from typing import TypeVar
 
 import numpy as np
@@ -82,12 +82,30 @@ class StackTorqueResult(_LevelErrors, TorqueResult):
 
 class _CompiledVelocityResult(StackVelocityResult):
     """A :class:`StackVelocityResult` of the compiled tick (:mod:`taskprio.compiled`), read
-    from the kernel's output [qdot (n), diag (3 L), residuals (M), errors (M)]: its per-level
-    diagnostics and errors are built on first read."""
+    from the kernel's output ``raw`` = (out, n, offs), out = [qdot (n), diag (3 L), residuals
+    (M), errors (M)]: its per-level diagnostics and errors are built on first read. Given
+    ``levels`` and ``errors`` (as :func:`dataclasses.replace` passes them) it holds those."""
 
-    def __init__(self, out: Array, n: int, offs: NDArray[np.int64]) -> None:
-        object.__setattr__(self, "qdot", out[:n])
-        object.__setattr__(self, "_raw", (out, n, offs))
+    def __init__(
+        self,
+        qdot: Array,
+        levels: tuple[LevelDiagnostics, ...] | None = None,
+        errors: tuple[Array, ...] | None = None,
+        *,
+        raw: tuple[Array, int, NDArray[np.int64]] | None = None,
+    ) -> None:
+        d = self.__dict__
+        d["qdot"] = qdot
+        d["_raw"] = raw
+        if raw is None:
+            d["_levels"] = () if levels is None else tuple(levels)
+            d["_errors"] = () if errors is None else tuple(errors)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise FrozenInstanceError(f"cannot assign to field {name!r}")
+
+    def __delattr__(self, name: str) -> None:
+        raise FrozenInstanceError(f"cannot delete field {name!r}")
 
     @property
     def levels(self) -> tuple[LevelDiagnostics, ...]:
@@ -101,7 +119,7 @@ class _CompiledVelocityResult(StackVelocityResult):
                 LevelDiagnostics(d[0], d[1], int(d[2]), res[offs[k] : offs[k + 1]])
                 for k, d in enumerate(diag)
             )
-            object.__setattr__(self, "_levels", got)
+            self.__dict__["_levels"] = got
         return got
 
     @property
@@ -112,7 +130,7 @@ class _CompiledVelocityResult(StackVelocityResult):
             L = len(offs) - 1
             errs = out[n + 3 * L + int(offs[-1]) :]
             got = tuple(errs[offs[k] : offs[k + 1]] for k in range(L))
-            object.__setattr__(self, "_errors", got)
+            self.__dict__["_errors"] = got
         return got
 
 
@@ -553,7 +571,7 @@ class Stack:
             out = prog.run(robot)
         if prog is None or not isinstance(out, np.ndarray):
             return None
-        return _CompiledVelocityResult(out, robot.nv, prog.offs)
+        return _CompiledVelocityResult(out[: robot.nv], raw=(out, robot.nv, prog.offs))
 
     def velocity(self, robot: Robot, *, weight: ArrayLike | None = None) -> StackVelocityResult:
         r"""Joint velocity for the stack at the robot's cached state (velocity targets

@@ -1014,11 +1014,6 @@ def _near_home(robot: Robot) -> pin.SE3:
     return robot.frame_transform("panda_hand")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library: Task.kp is a plain attribute; `task.kp = 3.0` (a Python float) makes "
-    "both paths raise AttributeError: 'float' object has no attribute 'ndim'",
-)
 def test_assigning_a_float_gain(panda: Robot) -> None:
     """``task.kp = 3.0`` takes effect on the next tick, as on the Python path."""
     panda.update(panda.neutral() + 0.3)
@@ -1290,12 +1285,6 @@ NAN_EDITS: list[Any] = [
         "rotation inf",
         lambda k: k["ori"].target.__setitem__((2, 2), np.inf),  # type: ignore[attr-defined]
         id="rotation inf",
-        marks=pytest.mark.xfail(
-            strict=True,
-            reason="library: _log3 maps some non-finite matrices to finite vectors (e.g. "
-            "diag(1, nan, 1) -> (0, 0, pi)); the selected row comes out finite and the compiled "
-            "tick returns a result where the Python path (pin.log3 -> NaN) raises",
-        ),
     ),
     ("posture", lambda k: k["posture"].target.__setitem__(4, np.nan)),  # type: ignore[attr-defined]
     ("joint", lambda k: k["joint"].target.__setitem__(0, np.nan)),  # type: ignore[attr-defined]
@@ -1353,11 +1342,6 @@ def test_lazy_result_equals_and_is_frozen(panda: Robot) -> None:
     _assert_same(got, ref)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library: _CompiledVelocityResult is a plain subclass of the frozen dataclass, so "
-    "assigning a non-field attribute succeeds (the Python path's result raises)",
-)
 def test_lazy_result_rejects_new_attributes(panda: Robot) -> None:
     """Assigning any attribute on the compiled result raises FrozenInstanceError."""
     panda.update(panda.neutral() + 0.3)
@@ -1368,11 +1352,6 @@ def test_lazy_result_rejects_new_attributes(panda: Robot) -> None:
         got.note = 1  # type: ignore[attr-defined]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library: dataclasses.replace on the compiled result calls "
-    "_CompiledVelocityResult(qdot=..., levels=..., errors=...), which its __init__ rejects",
-)
 def test_lazy_result_supports_dataclasses_replace(panda: Robot) -> None:
     """dataclasses.replace works on the compiled result as on the Python path's."""
     panda.update(panda.neutral() + 0.3)

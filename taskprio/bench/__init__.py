@@ -306,7 +306,8 @@ def _table(rows: list[Row], memory: dict[str, float]) -> str:
     lines.append("")
     lines.append(
         "medians in us per full tick (update, tasks, resolve, integrate); stack = as shipped, "
-        "ref = the same Stack on the NumPy reference resolver; x = other/stack"
+        "ref = the same Stack on the Python task fills and the NumPy reference resolver; "
+        "x = other/stack"
     )
     absent = sorted({f"{r.peer}: {r.peer_status}" for r in rows if r.peer_status != "ok"})
     lines += [f"absent {a}" for a in absent]

@@ -76,16 +76,37 @@ class Task(ABC):
         if not isinstance(name, str) or not name:
             raise TaskprioError(f"task name must be a non-empty string, got {name!r}")
         self.name = name
-        self.kp = np.asarray(kp, dtype=float)
-        if not np.all(np.isfinite(self.kp)) or np.any(self.kp < 0):
-            raise TaskprioError(f"task {name!r}: kp must be finite and >= 0")
-        self.kd = 2.0 * np.sqrt(self.kp) if kd is None else np.asarray(kd, dtype=float)
-        if not np.all(np.isfinite(self.kd)) or np.any(self.kd < 0):
-            raise TaskprioError(f"task {name!r}: kd must be finite and >= 0")
+        self.kp = kp
+        self.kd = 2.0 * np.sqrt(self.kp) if kd is None else kd
         self.weight = positive(weight, f"task {name!r} weight")
         self._reference: Reference | None = None
         self._ff_velocity: Array | None = None
         self._ff_acceleration: Array | None = None
+
+    # -------------------------------------------------------------- gains
+    @property
+    def kp(self) -> Array:
+        """Proportional gain (a 0-d array, or one entry per row); assign a number or array."""
+        return self._kp
+
+    @kp.setter
+    def kp(self, value: ArrayLike) -> None:
+        self._kp = self._check_gain(value, "kp")
+
+    @property
+    def kd(self) -> Array:
+        """Derivative gain (a 0-d array, or one entry per row); assign a number or array."""
+        return self._kd
+
+    @kd.setter
+    def kd(self, value: ArrayLike) -> None:
+        self._kd = self._check_gain(value, "kd")
+
+    def _check_gain(self, value: ArrayLike, what: str) -> Array:
+        g = np.array(value, dtype=float)
+        if not np.all(np.isfinite(g)) or np.any(g < 0):
+            raise TaskprioError(f"task {self.name!r}: {what} must be finite and >= 0")
+        return g
 
     # -------------------------------------------------------------- reference handling
     def follow(self, reference: Reference | None) -> None:
