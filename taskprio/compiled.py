@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import operator
 from typing import Any
 
 import numpy as np
@@ -342,11 +343,23 @@ class _Binding:
     """One task's slot in the program: what it copies into P per tick and what it checks.
 
     P[par] holds the weight, then m gains, m feed-forward velocities and the target, whose
-    arrays ``copies`` pairs with the task attributes they are copied from. ``fixed`` lists
-    the attributes (name, value) that the program's structure was built from.
+    arrays ``copies`` pairs with the task attributes they are copied from. ``fixed`` reads
+    the attributes the program's structure was built from (their values: ``fixed_values``).
     """
 
-    __slots__ = ("copies", "ff", "ff_src", "fixed", "kp", "kp_value", "m", "par", "task")
+    __slots__ = (
+        "copies",
+        "ff",
+        "ff_src",
+        "fixed",
+        "fixed_values",
+        "kp",
+        "kp_value",
+        "m",
+        "par",
+        "sized",
+        "task",
+    )
 
     def __init__(self, task: Task, m: int, par: int, P: Array, target_size: int) -> None:
         self.task = task
@@ -358,7 +371,8 @@ class _Binding:
         self.ff_src: object = False  # never a task's feed-forward: copied on the first tick
         target = P[par + 1 + 2 * m : par + 1 + 2 * m + target_size]
         self.copies: tuple[tuple[Array, str], ...]
-        self.fixed: tuple[tuple[str, object], ...] = ()
+        # Only a posture target may change size (and with it the program's structure).
+        self.sized = type(task) is PostureTask
         if type(task) is FrameTask:
             self.copies = (
                 (target[:3], "target_position"),
@@ -368,10 +382,15 @@ class _Binding:
             self.copies = ((target.reshape(3, 3), "target"),)
         else:
             self.copies = ((target, "target"),)
-        if type(task) in _FRAME_KINDS:
-            self.fixed = (("frame", task.frame), ("axes", task.axes))  # type: ignore[attr-defined]
-        elif type(task) is JointTask:
-            self.fixed = (("joint", task.joint),)
+        names = (
+            ("frame", "axes")
+            if type(task) in _FRAME_KINDS
+            else ("joint",)
+            if type(task) is JointTask
+            else ()
+        )
+        self.fixed = operator.attrgetter(*names) if names else None
+        self.fixed_values = self.fixed(task) if self.fixed is not None else None
 
 
 class Program:
@@ -510,11 +529,10 @@ class Program:
         P = self.P
         for bnd in self.bindings:
             t = bnd.task
-            for name, value in bnd.fixed:
-                if getattr(t, name) != value:
-                    return False
+            if bnd.fixed is not None and bnd.fixed(t) != bnd.fixed_values:
+                return False
             P[bnd.par] = t.weight
-            kp = t.kp
+            kp = t._kp
             if kp.ndim == 0:
                 k = float(kp)
                 if k != bnd.kp_value:
@@ -529,7 +547,7 @@ class Program:
                 bnd.ff_src = ffv
             for dst, name in bnd.copies:
                 src = getattr(t, name)
-                if src.shape != dst.shape:
+                if bnd.sized and src.shape != dst.shape:
                     return False
                 dst[...] = src
         return True
