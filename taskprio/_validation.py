@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -35,7 +37,18 @@ def as_matrix(value: ArrayLike, name: str, *, cols: int | None = None) -> NDArra
 
 
 def as_vector(value: ArrayLike, name: str, *, size: int | None = None) -> NDArray[np.float64]:
-    """Return ``value`` as a finite 1-D float array of length ``size``, or raise naming ``name``."""
+    """Return ``value`` as a finite 1-D float array of length ``size``, or raise naming ``name``.
+
+    A finite float64 vector of the right length is returned as it is (the per-tick case).
+    """
+    if (
+        type(value) is np.ndarray
+        and value.dtype == np.float64
+        and value.ndim == 1
+        and (size is None or value.shape[0] == size)
+        and math.isfinite(value.dot(value))  # NaN, inf (or overflow: then the full check)
+    ):
+        return value
     a = _real_array(value, name, "vector")
     if a.ndim == 0:
         a = a.reshape(1)

@@ -78,6 +78,14 @@ def _unit_blocks(model: pin.Model) -> list[_UnitBlock]:
     return blocks
 
 
+def _crba_fills_both_triangles(model: pin.Model) -> bool:
+    """Whether ``pinocchio.crba`` returns the whole symmetric M (else only its upper part)."""
+    data = model.createData()
+    q = pin.randomConfiguration(model, -np.ones(model.nq), np.ones(model.nq))
+    M = np.asarray(pin.crba(model, data, q))
+    return bool(np.array_equal(M, M.T))
+
+
 def _read_only(a: Array) -> Array:
     a.flags.writeable = False
     return a
@@ -183,6 +191,8 @@ class Robot:
         self._v = np.zeros(model.nv)
         self._cache: dict[str, object] = {}
         self._has_mass = bool(sum(inertia.mass for inertia in model.inertias) > 0.0)
+        # Pinocchio 3 fills the upper triangle of M in crba, newer releases all of it.
+        self._crba_symmetric = _crba_fills_both_triangles(model)
         self.update(self._q)
 
     # ------------------------------------------------------------------ construction
@@ -521,8 +531,9 @@ class Robot:
         """
         if "M" not in self._cache:
             self._require_mass()
-            m = np.asarray(pin.crba(self.model, self.data, self._q)).reshape(self.nv, self.nv)
-            m = np.triu(m) + np.triu(m, 1).T
+            m = np.array(pin.crba(self.model, self.data, self._q)).reshape(self.nv, self.nv)
+            if not self._crba_symmetric:
+                m = np.triu(m) + np.triu(m, 1).T
             self._cache["M"] = _read_only(m)
         return self._cache["M"]  # type: ignore[return-value]
 

@@ -198,6 +198,24 @@ def test_mass_matrix(robot: Robot) -> None:
     assert 0.5 * v @ M @ v == pytest.approx(kinetic, rel=1e-10)
 
 
+def test_mass_matrix_from_an_upper_triangular_crba(
+    robot: Robot, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A Pinocchio whose crba fills only the upper triangle (3.x) gives the same symmetric M."""
+    q, v = state(robot, 8)
+    robot.update(q, v)
+    full = robot.mass_matrix.copy()
+    crba = pin.crba
+
+    def upper_only(model: pin.Model, data: pin.Data, qq: np.ndarray) -> np.ndarray:
+        return np.triu(np.array(crba(model, data, qq)))
+
+    monkeypatch.setattr(robot, "_crba_symmetric", False)
+    monkeypatch.setattr("taskprio.robot.pin.crba", upper_only)
+    robot.update(q, v)
+    np.testing.assert_array_equal(robot.mass_matrix, full)
+
+
 def test_nonlinear_effects_and_gravity(robot: Robot) -> None:
     q, v = state(robot, 8)
     robot.update(q, v)
