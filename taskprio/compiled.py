@@ -61,9 +61,9 @@ IntArray = NDArray[np.int64]
 # Task kinds of the kernel.
 _POSE, _POSITION, _ORIENTATION, _COM, _POSTURE, _JOINT = range(6)
 # Columns of the task table: kind, frame id, axes (-2 world, -1 the frame's own, else a frame
-# id), first row in the stacked buffers, rows, offset of the selected rows in ``idx``, offset
-# of the parameters in P, offset and count of the support columns in ``idx`` (posture: the
-# offset of the joints in its target), q index, v index.
+# id), first row in the stacked buffers, rows, position of the selected rows in ``code``,
+# offset of the parameters in P, position and count of the support columns in ``code``
+# (posture: the offset of the joints in its target), q index, v index.
 _KIND, _FRAME, _AXES, _ROW0, _ROWS, _SEL, _PAR, _SUP, _NSUP, _IQ, _IV = range(11)
 _COLUMNS = 11
 _WORLD, _LOCAL = -2, -1
@@ -134,18 +134,14 @@ def _rotate_blocks(Rt: Array, v: Array) -> None:
 
 
 def _program(
-    tab: IntArray,
-    idx: IntArray,
+    code: IntArray,
     P: Array,
     Jw: Array,
     F: Array,
     com: Array,
     Jcom: Array,
     q: Array,
-    J: Array,
-    b: Array,
-    offs: IntArray,
-    pols: Array,
+    W: Array,
     method: int,
     damped: bool,
     out: Array,
@@ -153,7 +149,10 @@ def _program(
     """Write every task's rows (J, b, errors E) and resolve; returns the recursion's status
     (0, or nonzero when the call must take the Python path).
 
-    Per task t (row of ``tab``) with weight w = P[par], gains K_p = P[par+1 : par+1+m],
+    ``code`` = [T, L, task table (T x 11), selected rows and support columns (indexed from
+    the table by their position in ``code``), level offsets (L + 1)]; ``P`` = [task
+    parameters, inverse policy rows (L x 4)]; ``W`` = [J (M x n), b (M)], the buffers the
+    rows are written to. Per task t with weight w = P[par], gains K_p = P[par+1 : par+1+m],
     feed-forward P[par+1+m : par+1+2m] and target from P[par+1+2m]: rows w J_t, errors w e_t,
     targets w xdot_d + K_p w e_t. Then x, diag as :func:`taskprio.hierarchy.fast._kernel`,
     and res = J x - b, written into ``out`` = [x (n), diag (3 L), res (M), errors (M)].
@@ -161,8 +160,16 @@ def _program(
     for i in range(P.shape[0]):
         if not math.isfinite(P[i]):
             return 1  # a non-finite target, gain or feed-forward: the Python path names it
-    M, n = J.shape
-    L = offs.shape[0] - 1
+    T = code[0]
+    L = code[1]
+    tab = code[2 : 2 + T * _COLUMNS].reshape(T, _COLUMNS)
+    offs = code[code.shape[0] - L - 1 :]
+    pols = P[P.shape[0] - 4 * L :].reshape(L, 4)
+    idx = code
+    n = Jw.shape[1]
+    M = offs[L]
+    J = W[: M * n].reshape(M, n)
+    b = W[M * n :]
     x = out[:n]
     diag = out[n : n + 3 * L].reshape(L, 3)
     res = out[n + 3 * L : n + 3 * L + M]
@@ -359,6 +366,7 @@ class _Binding:
         "par",
         "sized",
         "task",
+        "weight",
     )
 
     def __init__(self, task: Task, m: int, par: int, P: Array, target_size: int) -> None:
@@ -366,6 +374,7 @@ class _Binding:
         self.m = m
         self.par = par
         self.kp = P[par + 1 : par + 1 + m]
+        self.weight = math.nan  # the weight in P (NaN: none yet)
         self.kp_value = math.nan  # the scalar gain in kp (NaN: none yet, or a vector)
         self.ff = P[par + 1 + m : par + 1 + 2 * m]
         self.ff_src: object = False  # never a task's feed-forward: copied on the first tick
@@ -404,11 +413,10 @@ class Program:
         self,
         robot: Robot,
         frames: Array,
-        tab: IntArray,
-        idx: IntArray,
+        code: IntArray,
         bindings: list[_Binding],
         P: Array,
-        plan: tuple[IntArray, Array, list[slice]],
+        offs: IntArray,
         method: int,
         damped: bool,
         has_com: bool,
@@ -416,17 +424,20 @@ class Program:
         self.robot = robot
         self.data = robot.data
         self.frames = frames
-        self.tab, self.idx = tab, idx
+        self.code = code
         self.bindings = bindings
         self.P = P
-        self.offs, self.pols, _ = plan
+        self.offs = offs
         self.method = method
         self.damped = damped
         self.has_com = has_com
-        M = int(self.offs[-1])
-        self.J = np.zeros((M, robot.nv))
-        self.b = np.zeros(M)
-        self.out_size = robot.nv + 3 * (len(self.offs) - 1) + 2 * M
+        M = int(offs[-1])
+        n = robot.nv
+        self.W = np.zeros(M * n + M)
+        #: The rows and targets of the last tick (views of the kernel's buffer ``W``).
+        self.J = self.W[: M * n].reshape(M, n)
+        self.b = self.W[M * n :]
+        self.out_size = n + 3 * (len(offs) - 1) + 2 * M
         self.Jw = robot.data.J
         self.com = robot.data.com[0]
         self.Jcom = robot.data.Jcom
@@ -461,7 +472,8 @@ class Program:
         tab = np.zeros((len(tasks), _COLUMNS), dtype=np.int64)
         sizes: list[int] = []
         bindings: list[_Binding] = []
-        P = np.zeros(sum(1 + 2 * m + size for _, m, size, _ in layouts))
+        n_par = sum(1 + 2 * m + size for _, m, size, _ in layouts)
+        P = np.zeros(n_par + 4 * len(levels))
         row0 = 0
         par = 0
         i = 0
@@ -510,14 +522,20 @@ class Program:
         plan = _fast._plan(inverse, tuple(sizes))  # type: ignore[arg-type]
         if plan is None:
             return None
+        offs, pols, _ = plan
+        P[n_par:] = pols.ravel()
+        base = 2 + tab.size  # positions in ``code`` of the selected rows and support columns
+        tab[:, _SEL] += base
+        frame_rows = tab[:, _KIND] <= _ORIENTATION
+        tab[frame_rows, _SUP] += base
+        code = np.concatenate([[len(tasks), len(levels)], tab.ravel(), idx, offs]).astype(np.int64)
         return cls(
             robot,
             frames,
-            tab,
-            np.array(idx, dtype=np.int64),
+            code,
             bindings,
             P,
-            plan,
+            offs,
             0 if method == "nakamura" else 1,
             projector == "damped",
             any(type(t) is ComTask for t in tasks),
@@ -531,7 +549,10 @@ class Program:
             t = bnd.task
             if bnd.fixed is not None and bnd.fixed(t) != bnd.fixed_values:
                 return False
-            P[bnd.par] = t.weight
+            w = t.weight
+            if w != bnd.weight:
+                P[bnd.par] = w
+                bnd.weight = w
             kp = t._kp
             if kp.ndim == 0:
                 k = float(kp)
@@ -566,18 +587,14 @@ class Program:
             pin.jacobianCenterOfMass(robot.model, self.data, False)
         out = np.empty(self.out_size)
         status = _program_numba(
-            self.tab,
-            self.idx,
+            self.code,
             self.P,
             self.Jw,
             self.frames,
             self.com,
             self.Jcom,
             robot._q,
-            self.J,
-            self.b,
-            self.offs,
-            self.pols,
+            self.W,
             self.method,
             self.damped,
             out,

@@ -511,6 +511,13 @@ def _kernel(
         bk = b[offs[k] : offs[k + 1]]
         m = Jk.shape[0]
         pol = pols[k]
+        if r == n and method == 0 and not damped_projector:
+            # No freedom left (e.g. a posture level under 6 + 3 rows on 9 joints): the level
+            # has rank 0, no damping, and changes nothing.
+            diag[k, 0] = 0.0
+            diag[k, 1] = 0.0
+            diag[k, 2] = 0
+            continue
         c = -1.0
         if k == L - 1 and not damped_projector and int(pol[0]) != _LOWISO and 2 * m > n and m <= n:
             c = _selection_scale(Jk, cols)
