@@ -6,7 +6,8 @@ function per tick that writes every task's Jacobian rows, errors and velocity ta
 :mod:`taskprio.hierarchy.fast`, instead of one Python fill per task and a separate solve.
 It computes what the tasks' own ``fill`` methods and the resolver compute, in the same
 order of operations; ``tests/test_compiled.py`` checks it against them (the Python fills
-with the NumPy reference resolver) to 1e-12.
+with the NumPy reference resolver): the rows to 1e-14, the solution to 1e-12 relative on
+well-conditioned stacks (5e-12 on near-singular ones, where both amplify round-off).
 
 Kinds: :class:`~taskprio.tasks.FrameTask`, :class:`~taskprio.tasks.PositionTask`,
 :class:`~taskprio.tasks.OrientationTask` (any ``axes``, any mask),
@@ -74,7 +75,8 @@ _BAD_TARGET = 3
 _SE3_DOUBLES = 12
 #: Below this angle [rad] log3 uses the series of theta / sin(theta).
 _SMALL_ANGLE = 1e-4
-#: Above this cosine magnitude on the negative side, log3 takes the axis from the symmetric part.
+#: Below this cosine of the angle (theta above ~2.82 rad) log3 takes the axis from the
+#: symmetric part of R, where the antisymmetric part has lost its precision.
 _NEAR_PI_COS = -0.95
 
 
