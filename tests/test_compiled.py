@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
+import subprocess
+import sys
 import zlib
 from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
@@ -1379,3 +1382,33 @@ def test_earlier_results_keep_their_values(panda: Robot) -> None:
     for got, ref, qdot in kept:
         np.testing.assert_array_equal(got.qdot, qdot)
         _assert_same(got, ref)
+
+
+def test_without_numba_the_stack_takes_the_python_path(panda: Robot) -> None:
+    """Without numba no program is built (warm_up is a no-op) and the Python path gives the
+    compiled tick's answer."""
+    q = panda.neutral() + 0.3
+    panda.update(q)
+    stack = Stack([PositionTask("p", "panda_hand", [0.3, 0.2, 0.5]), PostureTask("q", q - 0.1)])
+    compiled_qdot = stack.velocity(panda).qdot
+    assert isinstance(stack._program, Program)
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "import json\n"
+        "from taskprio import compiled\n"
+        "from taskprio.robot import Robot\n"
+        "from taskprio.stack import Stack\n"
+        "from taskprio.tasks import PositionTask, PostureTask\n"
+        "assert compiled._program_numba is None\n"
+        "compiled.warm_up()\n"
+        "r = Robot.from_example_robot_data('panda'); q = r.neutral() + 0.3; r.update(q)\n"
+        "s = Stack([PositionTask('p', 'panda_hand', [0.3, 0.2, 0.5]), PostureTask('q', q - 0.1)])\n"
+        "x = s.velocity(r).qdot\n"
+        "assert s._program is None\n"
+        "print(json.dumps(x.tolist()))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, timeout=120, capture_output=True, text=True
+    )
+    python_qdot = np.array(json.loads(out.stdout.strip().splitlines()[-1]))
+    _close(compiled_qdot, python_qdot, "qdot without numba")
