@@ -68,18 +68,33 @@ The recursion above is then the Euclidean one on :math:`z` restricted to the ran
 :math:`C` (the accelerations torques can produce under the contacts): start from
 :math:`z = z_0` and the projector :math:`P_0 = C C^+`, and per level, with
 :math:`B_k = J_k L^{-T}` and one SVD of :math:`B_k P_{k-1} = U \Sigma V^T`,
-:math:`z \mathrel{+}= V f(\Sigma) U^T (a_k - B_k z)`, :math:`P_k = P_{k-1} - V_r V_r^T`;
-finally :math:`\Gamma = C^{+}(z - z_0)` (the minimum-norm torque, which is Sentis'
-:math:`\sum_k J^{*T}_{k|p} F_k`), :math:`\ddot q = L^{-T} z`. :math:`A^{-1}` and :math:`\Phi^+`
-are never formed; :func:`support_consistent_dynamics` gives the explicit matrices for
-inspection and tests.
+:math:`z \mathrel{+}= V f(\Sigma) U^T (a_k - B_k z)`, :math:`P_k = P_{k-1} - V_r V_r^T`
+(:math:`V_r` the directions of rank: singular values above ``LOST_DIRECTION_TOL``
+:math:`\|B_k\|_F`); finally :math:`\Gamma = C^{+}(z - z_0)` (the minimum-norm torque, which is
+Sentis' :math:`\sum_k J^{*T}_{k|p} F_k`), :math:`\ddot q = L^{-T} z` and the forces
+:math:`f = F\Gamma + f_0` (:math:`F = -\Lambda_s J_s A^{-1} S^T`, with
+:math:`\Lambda_s = U_w \Sigma_w^{-2} U_w^T`). :math:`A^{-1}` and :math:`\Phi^+` are never
+formed; :func:`support_consistent_dynamics` gives the explicit matrices for inspection and
+tests.
+
+The projectors are kept as orthonormal bases of their ranges, :math:`P_k = Z_k Z_k^T`, with
+:math:`Z_0` the left singular vectors of :math:`C` of nonzero singular value. Since
+:math:`B_k P_{k-1} = (B_k Z_{k-1}) Z_{k-1}^T`, the SVD of the small
+:math:`B_k Z_{k-1} = U \Sigma Y^T` (:math:`m_k \times d_{k-1}`) has the same nonzero singular
+values (hence the same rank test) and :math:`V = Z_{k-1} Y`, and
+:math:`Z_k = Z_{k-1} Y_{\perp}` (the right singular vectors beyond the rank): no
+:math:`n \times n` matrix is formed. What depends only on the state (the decompositions,
+:math:`C^+`, :math:`F`, :math:`f_0` and the internal-force distribution below) is computed
+once per state and shared by the solves of a tick (joint-limit activation, task blending).
 
 **Internal forces.** Torques in the null space of :math:`C` (that of :math:`\Phi`) move nothing
 and only change :math:`f`: with two feet on the ground they squeeze or twist the feet against
 each other. ``distribute_forces=True`` (default) adds a last least-squares level there that
 minimizes the weighted contact forces :math:`\|D f\|^2` (tangential forces and foot moments
 weighted up), which keeps the solution away from the friction-cone and centre-of-pressure
-bounds without changing the motion; violations are still checked and reported.
+bounds without changing the motion; violations are still checked and reported. With
+:math:`N_c` an orthonormal basis of that null space, :math:`\Gamma \mathrel{+}= N_c y`, y the
+minimum-norm least-squares solution of :math:`D(f + F N_c y) = 0`.
 
 **Task switching.** A task whose activation :math:`\alpha \in [0, 1]` is ramped over a set time
 (:meth:`WholeBodyController.switch`, a smoothstep) contributes
@@ -434,11 +449,14 @@ class SupportFactorization:
     Attributes:
         linv: :math:`L^{-1}` with :math:`A = L L^T`.
         uw, sw, vw: the nonzero part of the SVD of :math:`W = J_s L^{-T}`.
-        linv_s, linv_h: :math:`L^{-1} S^T`, :math:`L^{-1} h`.
-        support_acceleration: :math:`c_s`.
         z0: :math:`z_0 = -P_s L^{-1} h + W^+ c_s`.
-        uc, sc, vct: SVD of :math:`C = P_s L^{-1} S^T` (all singular triplets).
-        p0: :math:`C C^+`, the projector onto the accelerations torques can produce.
+        uc, sc, vct: SVD of :math:`C = P_s L^{-1} S^T`: ``uc`` (n, rank) the orthonormal
+            basis :math:`Z_0` of its range (the accelerations torques can produce), ``sc``
+            and ``vct`` all singular values and right singular vectors.
+        c_pinv: :math:`C^+` (n_a, n).
+        force_map, force_offset: the contact forces are affine in the torques,
+            :math:`f = F \Gamma + f_0` with :math:`F = -\Lambda_s J_s A^{-1} S^T` (m_s, n_a)
+            and :math:`f_0 = \Lambda_s (c_s + J_s A^{-1} h)` (m_s,).
         support_rank, torque_rank: ranks of :math:`W` and :math:`C`.
     """
 
@@ -446,14 +464,13 @@ class SupportFactorization:
     uw: Array
     sw: Array
     vw: Array
-    linv_s: Array
-    linv_h: Array
-    support_acceleration: Array
     z0: Array
     uc: Array
     sc: Array
     vct: Array
-    p0: Array
+    c_pinv: Array
+    force_map: Array
+    force_offset: Array
     support_rank: int
     torque_rank: int
 
@@ -493,13 +510,165 @@ def factorize_support(
     sw = sw[:rs]
     Linv_S = np.array(Linv[:, n_base:])  # L^{-1} S^T
     Linv_h = Linv @ h
-    C = Linv_S - Vw.T @ (Vw @ Linv_S)
-    z0 = -(Linv_h - Vw.T @ (Vw @ Linv_h)) + Vw.T @ ((Uw.T @ cs) / sw)
+    Vw_S, Vw_h = Vw @ Linv_S, Vw @ Linv_h
+    C = Linv_S - Vw.T @ Vw_S
+    z0 = -(Linv_h - Vw.T @ Vw_h) + Vw.T @ ((Uw.T @ cs) / sw)
     uc, sc, vct, rc = _svd_rank(C, RANK_RCOND)
     Uc = uc[:, :rc]
-    return SupportFactorization(
-        Linv, Uw, sw, Vw, Linv_S, Linv_h, cs, z0, Uc, sc, vct, Uc @ Uc.T, rs, rc
-    )
+    Cp = vct[:rc].T @ (Uc.T / sc[:rc, None])
+    # f = Lambda_s (c_s - W L^{-1} (S^T Gamma - h)), Lambda_s = U_w S_w^-2 U_w^T.
+    F = -(Uw / sw) @ Vw_S
+    f0 = Uw @ ((Uw.T @ cs) / sw**2 + Vw_h / sw)
+    return SupportFactorization(Linv, Uw, sw, Vw, z0, Uc, sc, vct, Cp, F, f0, rs, rc)
+
+
+def _torque_map(fac: SupportFactorization, weights: Array | None) -> tuple[Array, Array]:
+    r"""(T, c) with :math:`\Gamma = T (z - z_0) + c` for the accelerations z of a solve.
+
+    Without weights :math:`T = C^+`, c = 0: the minimum-norm torque. With the diagonal of D,
+    the internal-force distribution (module docstring) adds :math:`N_c y`, y the
+    minimum-norm least-squares solution of :math:`D(f + K y) = 0`, :math:`K = F N_c`,
+    that is :math:`\Gamma \mathrel{+}= G f` with :math:`G = -N_c (D K)^+ D`. It depends only
+    on the state, so it is formed once for every solve there.
+    """
+    Cp, F, rc = fac.c_pinv, fac.force_map, fac.torque_rank
+    n_a = Cp.shape[0]
+    if weights is None or not F.shape[0] or rc == n_a:
+        return Cp, np.zeros(n_a)
+    Nc = fac.vct[rc:].T  # torques that move nothing (internal forces)
+    u, s, vt, r = _svd_rank(weights[:, None] * (F @ Nc), RANK_RCOND)
+    G = -(Nc @ vt[:r].T) @ ((u[:, :r].T / s[:r, None]) * weights)
+    # Gamma + G f(Gamma) = (I + G F) Gamma + G f_0.
+    return Cp + G @ (F @ Cp), G @ fac.force_offset
+
+
+def _filter(policy: InversePolicy, s: Array) -> tuple[Array, float]:
+    """``policy.filter(s)``; for :class:`Pinv` with every value kept, 1/s directly."""
+    if type(policy) is Pinv and s[-1] > policy.rcond * s[0]:
+        return 1.0 / s, 0.0
+    return policy.filter(s)
+
+
+@dataclass(frozen=True)
+class _Solution:
+    """The accelerations of one solve; :meth:`finish` forms the torques, forces and level
+    diagnostics (skipped for solves whose result is not used: joint-limit activation)."""
+
+    z: Array
+    qddot: Array
+    gamma: Array | None  # set by the force level, else T (z - z0) + c
+    slack: float
+    diags: list[tuple[float, float, int]]
+    residual: Array  # J qddot - a, every level's rows
+    sizes: Sequence[int]
+
+    def finish(self, fac: SupportFactorization, torque_map: tuple[Array, Array]) -> WholeBodyResult:
+        T, c = torque_map
+        gamma = T @ (self.z - fac.z0) + c if self.gamma is None else self.gamma
+        f = fac.force_map @ gamma + fac.force_offset
+        n = self.qddot.size
+        tau = np.zeros(n)
+        tau[n - gamma.size :] = gamma
+        if not np.all(np.isfinite(tau)):
+            raise TaskprioError(
+                "resolve_wholebody produced non-finite torques: ill-conditioned model"
+            )
+        out = []
+        row = 0
+        for m, (sigma, lam, rank) in zip(self.sizes, self.diags):
+            out.append(LevelDiagnostics(sigma, lam, rank, self.residual[row : row + m]))
+            row += m
+        return WholeBodyResult(
+            tau,
+            self.qddot,
+            f,
+            tuple(out),
+            fac.support_rank,
+            fac.torque_rank,
+            self.slack,
+        )
+
+
+def _solve_levels(
+    J: Array,
+    target: Array,
+    sizes: Sequence[int],
+    policies: Sequence[InversePolicy],
+    fac: SupportFactorization,
+    constraints: ForceConstraints | None,
+    relax_levels: int,
+    weights: Array | None,
+) -> _Solution:
+    """The recursion of the module docstring on the stacked rows J (m, n), a (m,) of the
+    levels (``sizes`` rows each), then the force level if ``constraints`` (validated inputs;
+    ``weights`` the diagonal of D there, None for ones)."""
+    B_all = J @ fac.linv.T  # B_k = J_k L^{-T}, stacked
+    z0 = fac.z0
+    z, U = z0, fac.uc
+    n_strict = max(0, len(sizes) - relax_levels) if constraints is not None else len(sizes)
+    z_strict, row_strict, U_strict = z, 0, U
+    diags: list[tuple[float, float, int]] = []
+    row = 0
+    for k, (m, policy) in enumerate(zip(sizes, policies)):
+        if k == n_strict:
+            z_strict, row_strict, U_strict = z, row, U
+        B = B_all[row : row + m]
+        a = target[row : row + m]
+        row += m
+        tol = LOST_DIRECTION_TOL * max(math.sqrt(float(np.vdot(B, B))), np.finfo(float).tiny)
+        sigma, lam2, rank = 0.0, 0.0, 0
+        if U.shape[1]:
+            # B P = (B U) U^T with U^T U = I: the SVD of B U has the nonzero singular values
+            # of B P, and its right singular vectors w give those of B P, U w.
+            u, s, wt = np.linalg.svd(B @ U, full_matrices=m < U.shape[1])
+            rank = int(np.count_nonzero(s > tol))
+            if rank:
+                f, lam2 = _filter(policy, s[:rank])
+                z = z + U @ (wt[:rank].T @ (f * (u[:, :rank].T @ (a - B @ z))))
+                U = U @ wt[rank:].T
+                if rank == m:
+                    sigma = float(s[-1])
+        diags.append((sigma, math.sqrt(lam2), rank))
+    if n_strict == len(sizes):
+        z_strict, row_strict, U_strict = z, row, U
+    gamma: Array | None = None
+    slack = 0.0
+    if constraints is not None:
+        d = np.ones(fac.force_map.shape[0]) if weights is None else weights
+        # Free torques: those moving z within the range of P after the strict levels (its
+        # basis U_f), and the internal-force torques N_c that move nothing.
+        Uf = U_strict
+        F, f0, Cp = fac.force_map, fac.force_offset, fac.c_pinv
+        gamma_s = Cp @ (z_strict - z0)
+        f_s = F @ gamma_s + f0
+        T = np.hstack([Cp @ Uf, fac.vct[fac.torque_rank :].T])
+        K = F @ T  # df / dw
+        relaxed = B_all[row_strict:]
+        Bu = np.hstack([relaxed @ Uf, np.zeros((relaxed.shape[0], T.shape[1] - Uf.shape[1]))])
+        w, slack = _force_qp(
+            Bu,
+            relaxed @ z_strict - target[row_strict:],
+            d[:, None] * K,
+            d * f_s,
+            constraints.matrix @ K,
+            constraints.bound - constraints.matrix @ f_s,
+        )
+        gamma = gamma_s + T @ w
+        z = z_strict + Uf @ w[: Uf.shape[1]]
+    qddot = fac.linv.T @ z
+    return _Solution(z, qddot, gamma, slack, diags, J @ qddot - target, sizes)
+
+
+def _policies(
+    inverse: InversePolicy | Sequence[InversePolicy] | None, count: int
+) -> list[InversePolicy]:
+    if inverse is None:
+        return [Pinv()] * count
+    if isinstance(inverse, Sequence):
+        if len(inverse) != count:
+            raise TaskprioError(f"inverse has {len(inverse)} entries for {count} levels")
+        return list(inverse)
+    return [inverse] * count
 
 
 def resolve_wholebody(
@@ -551,7 +720,8 @@ def resolve_wholebody(
         :class:`WholeBodyResult`.
 
     Raises:
-        TaskprioError: bad shapes, non-finite entries, a mass matrix that is not SPD.
+        TaskprioError: bad shapes, a level without rows, non-finite entries, a mass matrix
+            that is not SPD.
     """
     A = as_matrix(mass_matrix, "mass_matrix")
     n = A.shape[0]
@@ -572,120 +742,19 @@ def resolve_wholebody(
     for k, (J, a) in enumerate(mats):
         if J.shape[0] != a.shape[0]:
             raise TaskprioError(f"levels[{k}]: Jacobian has {J.shape[0]} rows, target {a.shape[0]}")
-    if inverse is None:
-        policies: list[InversePolicy] = [Pinv()] * len(mats)
-    elif isinstance(inverse, Sequence):
-        if len(inverse) != len(mats):
-            raise TaskprioError(f"inverse has {len(inverse)} entries for {len(mats)} levels")
-        policies = list(inverse)
-    else:
-        policies = [inverse] * len(mats)
-    fac = factorize_support(A, h, Js, cs, n_base=n_base) if factorization is None else factorization
-    Linv, Uw, sw, Vw = fac.linv, fac.uw, fac.sw, fac.vw
-    Linv_S, Linv_h, z0, P = fac.linv_s, fac.linv_h, fac.z0, fac.p0
-    Uc, sc, vct, rc, rs = fac.uc, fac.sc, fac.vct, fac.torque_rank, fac.support_rank
-
-    def lsolve(b: Array) -> Array:
-        return np.asarray(Linv @ b)
-
-    z = z0.copy()
-    diags: list[tuple[float, float, int]] = []
-    if mats:
-        B_all = lsolve(np.vstack([J for J, _ in mats]).T).T
-    row = 0
-    constrained = force_constraints is not None and Js.shape[0] > 0
+        if J.shape[0] == 0:
+            raise TaskprioError(f"levels[{k}] has zero rows: drop inactive levels before resolving")
+    policies = _policies(inverse, len(mats))
     if relax_levels < 0:
         raise TaskprioError(f"relax_levels must be >= 0, got {relax_levels}")
-    n_strict = max(0, len(mats) - relax_levels) if constrained else len(mats)
-    kept: list[Array] = []  # row spaces V_k taken by the strict levels
-    z_strict, row_strict = z0.copy(), 0
-    for k, ((J, target), policy) in enumerate(zip(mats, policies)):
-        if k == n_strict:
-            z_strict, row_strict = z.copy(), row
-        m = J.shape[0]
-        B = B_all[row : row + m]
-        row += m
-        tol = LOST_DIRECTION_TOL * max(float(np.linalg.norm(B)), np.finfo(float).tiny)
-        u, s, vt = np.linalg.svd(B @ P, full_matrices=False)
-        rank = int(np.count_nonzero(s > tol))
-        lam2 = 0.0
-        if rank > 0:
-            f, lam2 = policy.filter(s[:rank])
-            z = z + vt[:rank].T @ (f * (u[:, :rank].T @ (target - B @ z)))
-            V = vt[:rank]
-            P = P - V.T @ V
-            if k < n_strict:
-                kept.append(V)
-        sigma = float(s[-1]) if rank == s.size and rank == m else 0.0
-        diags.append((sigma, float(np.sqrt(lam2)), rank))
-    if n_strict == len(mats):
-        z_strict, row_strict = z.copy(), row
-    # Gamma = C^+ (z - z0): the minimum-norm torque giving the accelerations.
-    dz = z - z0
-    gamma = vct[:rc].T @ ((Uc.T @ dz) / sc[:rc])
-
-    def forces(g: Array) -> Array:
-        y = W_apply(Linv_S @ g - Linv_h)
-        return np.asarray(Uw @ ((Uw.T @ (cs - y)) / sw**2))
-
-    def W_apply(x: Array) -> Array:
-        # W x = U_w S_w V_w^T x
-        wx = Vw @ x
-        return np.asarray(Uw @ ((sw[:, None] if wx.ndim == 2 else sw) * wx))
-
-    f = forces(gamma) if Js.shape[0] else np.zeros(0)
-    slack = 0.0
-    if constrained:
-        assert force_constraints is not None
-        d = (
-            np.ones(Js.shape[0])
-            if force_weights is None
-            else as_vector(force_weights, "force_weights", size=Js.shape[0])
-        )
-        # Free torques: those moving z within the range of P after the strict levels (U_f),
-        # and the internal-force torques N_c that move nothing.
-        Uf = Uc
-        if kept:
-            Vk = np.vstack(kept) @ Uc
-            Uf = Uc @ np.linalg.svd(Vk, full_matrices=True)[2][Vk.shape[0] :].T
-        Cp = vct[:rc].T @ ((Uc.T) / sc[:rc, None])  # C^+
-        gamma_s = Cp @ (z_strict - z0)
-        T = np.hstack([Cp @ Uf, vct[rc:].T])
-        K = -(Uw @ ((Uw.T @ W_apply(Linv_S @ T)) / sw[:, None] ** 2))  # df / dw
-        relaxed = B_all[row_strict:] if mats else np.zeros((0, n))
-        a_rel = (
-            np.concatenate([t for _, t in mats[n_strict:]]) if n_strict < len(mats) else np.zeros(0)
-        )
-        Bu = np.hstack([relaxed @ Uf, np.zeros((relaxed.shape[0], T.shape[1] - Uf.shape[1]))])
-        w, slack = _force_qp(
-            Bu,
-            relaxed @ z_strict - a_rel,
-            d[:, None] * K,
-            d * forces(gamma_s),
-            force_constraints.matrix @ K,
-            force_constraints.bound - force_constraints.matrix @ forces(gamma_s),
-        )
-        gamma = gamma_s + T @ w
-        z = z_strict + Uf @ w[: Uf.shape[1]]
-        f = forces(gamma)
-    elif force_weights is not None and Js.shape[0] and rc < n - n_base:
-        d = as_vector(force_weights, "force_weights", size=Js.shape[0])
-        Nc = vct[rc:].T  # torques that move nothing (internal forces)
-        # f(gamma + Nc y) = f + K y with K = -Lambda_s W L^{-1} S^T Nc.
-        K = -(Uw @ ((Uw.T @ W_apply(Linv_S @ Nc)) / sw[:, None] ** 2))
-        y, *_ = np.linalg.lstsq(d[:, None] * K, -(d * f), rcond=RANK_RCOND)
-        gamma = gamma + Nc @ y
-        f = forces(gamma)
-    qddot = np.asarray(Linv.T @ z)
-    tau = np.zeros(n)
-    tau[n_base:] = gamma
-    if not np.all(np.isfinite(tau)):
-        raise TaskprioError("resolve_wholebody produced non-finite torques: ill-conditioned model")
-    out = tuple(
-        LevelDiagnostics(sigma, lam, rank, J @ qddot - target)
-        for (J, target), (sigma, lam, rank) in zip(mats, diags)
-    )
-    return WholeBodyResult(tau, qddot, f, out, rs, rc, slack)
+    d = None if force_weights is None else as_vector(force_weights, "force_weights", size=cs.size)
+    fac = factorize_support(A, h, Js, cs, n_base=n_base) if factorization is None else factorization
+    constraints = force_constraints if Js.shape[0] else None
+    J_all = np.vstack([J for J, _ in mats]) if mats else np.zeros((0, n))
+    a_all = np.concatenate([a for _, a in mats]) if mats else np.zeros(0)
+    sizes = [J.shape[0] for J, _ in mats]
+    sol = _solve_levels(J_all, a_all, sizes, policies, fac, constraints, relax_levels, d)
+    return sol.finish(fac, _torque_map(fac, d if constraints is None else None))
 
 
 # ---------------------------------------------------------------------------------- force level
@@ -1141,6 +1210,7 @@ class WholeBodyController:
         self.last_result: WholeBodyResult | None = None
         self.last_report: ContactReport | None = None
         self._factorization: SupportFactorization | None = None
+        self._torque_map: tuple[Array, Array] = (np.zeros((0, 0)), np.zeros(0))
         #: Names of the stack's levels (refreshed every tick).
         self.level_names: list[str] = stack.level_names
 
@@ -1164,38 +1234,30 @@ class WholeBodyController:
         self._ramps[name].add(float(start), duration, 1.0 if on else 0.0)
 
     # ------------------------------------------------------------------ solve
-    def _solve(
-        self, active: set[str], Js: Array, cs: Array
-    ) -> tuple[WholeBodyResult, list[int], list[Array]]:
+    def _solve(self, active: set[str]) -> tuple[WholeBodyResult, list[int], list[Array]]:
         """Solve the active tasks on the support, set-based joint limits activated as the
-        Stack does (Moe et al. 2016)."""
-        robot = self.robot
-        if self._factorization is None:
-            self._factorization = factorize_support(
-                robot.mass_matrix, robot.nonlinear_effects, Js, cs
-            )
-        factorization = self._factorization
+        Stack does (Moe et al. 2016), on this tick's factorization."""
+        fac, constraints = self._factorization, self._constraints
+        assert fac is not None
+        weights = self._force_weights if self.distribute_forces else None
+        nv = self.robot.nv
 
-        def solve(asm: Assembly) -> tuple[Array, WholeBodyResult]:
+        def solve(asm: Assembly) -> tuple[Array, _Solution]:
+            if asm.stacked is not None:
+                J, a, sizes = asm.stacked
+            else:
+                J = np.vstack([J for J, _ in asm.mats]) if asm.mats else np.zeros((0, nv))
+                a = np.concatenate([a for _, a in asm.mats]) if asm.mats else np.zeros(0)
+                sizes = tuple(J.shape[0] for J, _ in asm.mats)
             inv = self.inverse
             if inv is not None and isinstance(inv, Sequence):
                 inv = [inv[k] for k in asm.index]
-            res = resolve_wholebody(
-                asm.mats,
-                mass_matrix=robot.mass_matrix,
-                bias=robot.nonlinear_effects,
-                support=Js,
-                support_acceleration=cs,
-                inverse=inv,
-                force_weights=self._force_weights if self.distribute_forces else None,
-                factorization=factorization,
-                force_constraints=self._constraints,
-                relax_levels=self.relax_levels,
-            )
-            return res.qddot, res
+            policies = _policies(inv, len(sizes))
+            sol = _solve_levels(J, a, sizes, policies, fac, constraints, self.relax_levels, weights)
+            return sol.qddot, sol
 
-        res, asm = self.stack.resolve_with(robot, solve, acceleration=True, include=active)
-        return res, asm.index, asm.errors
+        sol, asm = self.stack.resolve_with(self.robot, solve, acceleration=True, include=active)
+        return sol.finish(fac, self._torque_map), asm.index, asm.errors
 
     def solve(self, t: float) -> tuple[WholeBodyResult, list[int], list[Array]]:
         """Solve at the robot's current (updated) state for time t, activations blended.
@@ -1209,23 +1271,27 @@ class WholeBodyController:
         Js, drift = support_jacobian(robot, self.contacts)
         self._support = Js
         cs = -drift - self.contact_damping * (Js @ robot.v)
-        self._factorization = None  # one decomposition per state, shared by every solve
         self._constraints = (
             force_constraints(robot, self.contacts, min_normal_force=self.min_normal_force)
             if self.keep_forces_inside and self.contacts
             else None
         )
+        # One decomposition per state, shared by every solve.
+        fac = factorize_support(robot.mass_matrix, robot.nonlinear_effects, Js, cs)
+        self._factorization = fac
+        distribute = self.distribute_forces and self._constraints is None
+        self._torque_map = _torque_map(fac, self._force_weights if distribute else None)
         alpha = {name: r.value(t) for name, r in self._ramps.items()}
         full = {n for n, a in alpha.items() if a > 0.0}
         partial = [n for n, a in alpha.items() if 0.0 < a < 1.0]
-        res, index, errors = self._solve(full, Js, cs)
+        res, index, errors = self._solve(full)
         if partial:
             base = {n for n, a in alpha.items() if a >= 1.0}
-            r0, _, _ = self._solve(base, Js, cs)
+            r0, _, _ = self._solve(base)
             if len(partial) == 1:
                 r_all = [res]
             else:
-                r_all = [self._solve(base | {n}, Js, cs)[0] for n in partial]
+                r_all = [self._solve(base | {n})[0] for n in partial]
             w = [alpha[n] for n in partial]
             tau = r0.tau + sum((a * (r.tau - r0.tau) for a, r in zip(w, r_all)), np.zeros(robot.nv))
             qdd = r0.qddot + sum(
