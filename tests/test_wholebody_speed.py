@@ -20,10 +20,13 @@ from taskprio.control.wholebody import (
     RANK_RCOND,
     WholeBodyController,
     WholeBodyResult,
+    contact_report,
+    convex_hull,
     factorize_support,
     force_weights,
     resolve_wholebody,
     support_jacobian,
+    support_margin,
 )
 from taskprio.errors import TaskprioError
 from taskprio.hierarchy.velocity import LOST_DIRECTION_TOL
@@ -256,3 +259,65 @@ def test_controller_tick_equals_public_resolver(name: str, rng: np.random.Genera
         assert [d.rank for d in res.levels] == [d.rank for d in ref.levels]
         clipped = np.clip(ref.tau, -ctrl.torque_limits, ctrl.torque_limits)
         np.testing.assert_allclose(out.command, clipped, rtol=0, atol=REL * scale)
+
+
+# ----------------------------------------------------------------------------- geometry
+def _margin_reference(p: Array, poly: Array) -> float:
+    """Signed distance to a convex CCW polygon: min over the edges' lines inside; outside,
+    the largest distance to an edge segment the point is outside of."""
+    e = np.roll(poly, -1, axis=0) - poly
+    rel = p - poly
+    d = (e[:, 0] * rel[:, 1] - e[:, 1] * rel[:, 0]) / np.linalg.norm(e, axis=1)
+    if d.min() >= 0:
+        return float(d.min())
+    s = np.clip(np.sum(rel * e, axis=1) / np.sum(e * e, axis=1), 0.0, 1.0)
+    gap = np.linalg.norm(rel - s[:, None] * e, axis=1)
+    return -float(np.max(np.where(d < 0, gap, 0.0)))
+
+
+def test_hull_and_margin_against_references(rng: np.random.Generator) -> None:
+    from scipy.spatial import ConvexHull
+
+    for k in (3, 5, 8, 20):
+        pts = rng.normal(size=(k, 2))
+        hull = convex_hull(pts)
+        ref = pts[ConvexHull(pts).vertices]  # counter-clockwise
+        start = int(np.flatnonzero(np.all(ref == hull[0], axis=1))[0])
+        np.testing.assert_array_equal(hull, np.roll(ref, -start, axis=0))
+        for p in rng.normal(scale=1.5, size=(20, 2)):
+            assert support_margin(p, hull) == pytest.approx(_margin_reference(p, hull), abs=1e-14)
+    # Duplicates and collinear points.
+    square = convex_hull([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0], [1, 1], [0.5, 0.5]])
+    np.testing.assert_array_equal(square, [[0, 0], [1, 0], [1, 1], [0, 1]])
+    assert convex_hull([[1.0, 2.0], [1.0, 2.0]]).shape == (1, 2)
+    assert convex_hull(np.zeros((0, 2))).shape == (0, 2)
+    assert support_margin([0.0, 0.0], square[:2]) == -np.inf
+
+
+def test_flat_foot_report_against_numpy(rng: np.random.Generator) -> None:
+    robot, _, contacts, q0 = humanoid("talos")
+    q = q0.copy()
+    q[7:] += 0.1 * rng.normal(size=q.size - 7)
+    robot.update(q)
+    for _ in range(5):
+        # Some forces leave the friction cone, some CoPs the sole.
+        scale, mean = [150, 150, 100, 30, 30, 30], [0, 0, 300, 0, 0, 0]
+        f = rng.normal(size=12) * np.tile(scale, 2) + np.tile(mean, 2)
+        rep = contact_report(robot, contacts, f)
+        for i, c in enumerate(contacts):
+            T = robot.data.oMf[robot.frame_id(c.frame)]
+            R, o = np.asarray(T.rotation), np.asarray(T.translation)
+            centre = o + R @ c.points.mean(axis=0)
+            F, M = f[6 * i : 6 * i + 3], f[6 * i + 3 : 6 * i + 6]
+            Mc = M + np.cross(o - centre, F)
+            fn = float(c.normal @ F)
+            ft = float(np.linalg.norm(F - fn * c.normal))
+            cop = (R.T @ (centre + np.cross(c.normal, Mc) / fn - o))[:2]
+            np.testing.assert_allclose(rep.wrench[i], np.concatenate([F, Mc]), rtol=1e-13)
+            assert rep.normal_force[i] == pytest.approx(fn, rel=1e-13)
+            assert rep.friction_violation[i] == pytest.approx(
+                max(0.0, ft - c.friction * fn), rel=1e-12, abs=1e-12
+            )
+            np.testing.assert_allclose(rep.cop[i], cop, rtol=1e-12, atol=1e-14)
+            want = max(0.0, -_margin_reference(cop, c.sole_polygon))
+            assert rep.cop_violation[i] == pytest.approx(want, abs=1e-14)

@@ -192,6 +192,11 @@ class Contact:
     points: Array = field(default_factory=lambda: np.zeros((1, 3)))
     friction: float = FRICTION
     normal: Array = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    # Constant, so computed once (the CoP check runs every tick): the sole polygon, its
+    # vertices and the sole centre as Python floats.
+    _polygon: Array = field(init=False, repr=False, compare=False)
+    _polygon_list: list[list[float]] = field(init=False, repr=False, compare=False)
+    _centre: list[float] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.kind not in ("6d", "point"):
@@ -209,13 +214,15 @@ class Contact:
         if abs(np.linalg.norm(n) - 1.0) > 1e-9:
             raise TaskprioError(f"contact {self.name!r}: normal must be a unit vector")
         object.__setattr__(self, "normal", n.copy())
-        # The sole polygon is constant: computed once (the CoP check runs every tick).
-        object.__setattr__(self, "_sole_polygon", convex_hull(pts[:, :2]))
+        polygon = convex_hull(pts[:, :2])
+        object.__setattr__(self, "_polygon", polygon)
+        object.__setattr__(self, "_polygon_list", polygon.tolist())
+        object.__setattr__(self, "_centre", pts.mean(axis=0).tolist())
 
     @property
     def sole_polygon(self) -> Array:
         """Convex hull (k, 2) of the points' (x, y) in the frame [m], counter-clockwise."""
-        return np.asarray(self._sole_polygon)  # type: ignore[attr-defined]
+        return self._polygon
 
     @property
     def dim(self) -> int:
@@ -225,7 +232,7 @@ class Contact:
     @property
     def sole_centre(self) -> Array:
         """Mean of :attr:`points` in frame coordinates [m] (where a 6-D wrench is reported)."""
-        return np.asarray(self.points.mean(axis=0))
+        return np.array(self._centre)
 
     def rows(self, robot: Robot) -> tuple[Array, Array]:
         r"""Jacobian rows (dim, nv) and drift :math:`\dot J v` (dim,) at the robot's state.
@@ -942,20 +949,21 @@ class ContactReport:
 
 def convex_hull(points: ArrayLike) -> Array:
     """Convex hull of 2-D points, counter-clockwise, shape (k, 2) (Andrew's monotone chain)."""
-    pts = np.unique(np.asarray(points, dtype=float).reshape(-1, 2), axis=0)
+    # Python floats: a few points, for which NumPy's per-call cost dominates.
+    pts = sorted(set(map(tuple, np.asarray(points, dtype=float).reshape(-1, 2).tolist())))
     if len(pts) <= 2:
-        return pts
+        return np.array(pts, dtype=float).reshape(-1, 2)
 
-    def cross(o: Array, a: Array, b: Array) -> float:
-        return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+    def cross(o: tuple[float, ...], a: tuple[float, ...], b: tuple[float, ...]) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 
-    lower: list[Array] = []
+    lower: list[tuple[float, ...]] = []
     for p in pts:
         while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
             lower.pop()
         lower.append(p)
-    upper: list[Array] = []
-    for p in pts[::-1]:
+    upper: list[tuple[float, ...]] = []
+    for p in reversed(pts):
         while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
             upper.pop()
         upper.append(p)
@@ -968,20 +976,27 @@ def support_margin(point: ArrayLike, polygon: ArrayLike) -> float:
     poly = np.asarray(polygon, dtype=float)
     if len(poly) < 3:
         return -math.inf
-    a = poly
-    e = np.roll(poly, -1, axis=0) - poly
-    length2 = e[:, 0] ** 2 + e[:, 1] ** 2
-    rel = p - a
-    # CCW: the interior is on the left of every edge.
-    d = (e[:, 0] * rel[:, 1] - e[:, 1] * rel[:, 0]) / np.sqrt(length2)
-    margin = float(d.min())
-    if margin >= 0:
-        return margin
-    # Outside: the largest distance to an edge segment the point is outside of.
-    s = np.minimum(np.maximum((rel[:, 0] * e[:, 0] + rel[:, 1] * e[:, 1]) / length2, 0.0), 1.0)
-    gap = rel - s[:, None] * e
-    outside = float(np.sqrt(np.max(np.where(d < 0, gap[:, 0] ** 2 + gap[:, 1] ** 2, 0.0))))
-    return margin if margin >= 0 else -outside
+    return _margin(float(p[0]), float(p[1]), poly.tolist())
+
+
+def _margin(px: float, py: float, polygon: list[list[float]]) -> float:
+    """:func:`support_margin` on Python floats (a polygon of at least 3 vertices)."""
+    margin = math.inf
+    outside2 = 0.0  # the largest squared distance to an edge segment the point is outside of
+    ax, ay = polygon[-1]
+    for bx, by in polygon:
+        ex, ey = bx - ax, by - ay
+        length2 = ex * ex + ey * ey
+        rx, ry = px - ax, py - ay
+        # CCW: the interior is on the left of every edge.
+        d = (ex * ry - ey * rx) / math.sqrt(length2)
+        margin = min(margin, d)
+        if d < 0:
+            s = min(max((rx * ex + ry * ey) / length2, 0.0), 1.0)
+            gx, gy = rx - s * ex, ry - s * ey
+            outside2 = max(outside2, gx * gx + gy * gy)
+        ax, ay = bx, by
+    return margin if margin >= 0 else -math.sqrt(outside2)
 
 
 def support_polygon(robot: Robot, contacts: Sequence[Contact]) -> Array:
@@ -1009,39 +1024,71 @@ def contact_report(robot: Robot, contacts: Sequence[Contact], forces: ArrayLike)
     row = 0
     for i, c in enumerate(contacts):
         T = robot.data.oMf[robot.frame_id(c.frame)]
-        R, o = np.asarray(T.rotation), np.asarray(T.translation)
-        centre = o + R @ c.sole_centre
-        n = c.normal
         fc = f[row : row + c.dim]
         row += c.dim
         if c.kind == "6d":
-            F, Mo = fc[:3], fc[3:]
-            Mc = Mo + _cross(o - centre, F)
-            fn_i = float(n @ F)
-            ft = float(np.linalg.norm(F - fn_i * n))
-            uni[i] = max(0.0, -fn_i)
-            fric[i] = max(0.0, ft - c.friction * fn_i)
-            if fn_i > NORMAL_FORCE_TOL:
-                cop_w = centre + _cross(n, Mc) / fn_i
-                local = R.T @ (cop_w - o)
-                cop[i] = local[:2]
-                copv[i] = max(0.0, -support_margin(local[:2], c.sole_polygon))
-        else:
-            pw = c.world_points(robot)
-            pf = fc.reshape(-1, 3)
-            F = pf.sum(axis=0)
-            Mc = np.sum(np.cross(pw - centre, pf), axis=0)
-            fn_pts = pf @ n
-            ft_pts = np.linalg.norm(pf - fn_pts[:, None] * n, axis=1)
-            fn_i = float(fn_pts.sum())
-            uni[i] = float(np.max(np.maximum(0.0, -fn_pts)))
-            fric[i] = float(np.max(np.maximum(0.0, ft_pts - c.friction * fn_pts)))
-            if fn_i > NORMAL_FORCE_TOL:
-                cop_w = centre + _cross(n, Mc) / fn_i
-                cop[i] = (R.T @ (cop_w - o))[:2]
+            w, fn_i, uni[i], fric[i], local = _flat_foot(
+                T.rotation.tolist(), T.translation.tolist(), c, fc.tolist()
+            )
+            wrench[i] = w
+            fn[i] = fn_i
+            if local is not None:
+                cop[i] = local
+                copv[i] = max(0.0, -_margin(local[0], local[1], c._polygon_list))
+            continue
+        R, o = np.asarray(T.rotation), np.asarray(T.translation)
+        centre = o + R @ c.sole_centre
+        n = c.normal
+        pw = c.world_points(robot)
+        pf = fc.reshape(-1, 3)
+        F = pf.sum(axis=0)
+        Mc = np.sum(np.cross(pw - centre, pf), axis=0)
+        fn_pts = pf @ n
+        ft_pts = np.linalg.norm(pf - fn_pts[:, None] * n, axis=1)
+        fn_i = float(fn_pts.sum())
+        uni[i] = float(np.max(np.maximum(0.0, -fn_pts)))
+        fric[i] = float(np.max(np.maximum(0.0, ft_pts - c.friction * fn_pts)))
+        if fn_i > NORMAL_FORCE_TOL:
+            cop_w = centre + _cross(n, Mc) / fn_i
+            cop[i] = (R.T @ (cop_w - o))[:2]
         wrench[i] = np.concatenate([F, Mc])
         fn[i] = fn_i
     return ContactReport(wrench, fn, uni, fric, cop, copv)
+
+
+def _flat_foot(
+    R: list[list[float]], o: list[float], c: Contact, fc: list[float]
+) -> tuple[list[float], float, float, float, tuple[float, float] | None]:
+    """:func:`contact_report` of one 6-D contact on Python floats (rotation R and origin o
+    of its frame, wrench fc = [F; M about o]): the wrench [F; M about the sole centre], the
+    normal force, the unilateral and friction violations and the CoP in the sole frame's
+    (x, y) (None when the normal force is below :data:`NORMAL_FORCE_TOL`)."""
+    sx, sy, sz = c._centre
+    nx, ny, nz = c.normal.tolist()
+    fx, fy, fz, mx, my, mz = fc
+    # centre = o + R s; Mc = Mo + (o - centre) x F
+    cx = o[0] + (R[0][0] * sx + R[0][1] * sy + R[0][2] * sz)
+    cy = o[1] + (R[1][0] * sx + R[1][1] * sy + R[1][2] * sz)
+    cz = o[2] + (R[2][0] * sx + R[2][1] * sy + R[2][2] * sz)
+    dx, dy, dz = o[0] - cx, o[1] - cy, o[2] - cz
+    mcx = mx + (dy * fz - dz * fy)
+    mcy = my + (dz * fx - dx * fz)
+    mcz = mz + (dx * fy - dy * fx)
+    fn = nx * fx + ny * fy + nz * fz
+    tx, ty, tz = fx - fn * nx, fy - fn * ny, fz - fn * nz
+    ft = math.sqrt(tx * tx + ty * ty + tz * tz)
+    local: tuple[float, float] | None = None
+    if fn > NORMAL_FORCE_TOL:
+        # CoP = centre + n x Mc / fn, in the frame: R^T (CoP - o).
+        wx = cx + (ny * mcz - nz * mcy) / fn - o[0]
+        wy = cy + (nz * mcx - nx * mcz) / fn - o[1]
+        wz = cz + (nx * mcy - ny * mcx) / fn - o[2]
+        local = (
+            R[0][0] * wx + R[1][0] * wy + R[2][0] * wz,
+            R[0][1] * wx + R[1][1] * wy + R[2][1] * wz,
+        )
+    wrench = [fx, fy, fz, mcx, mcy, mcz]
+    return wrench, fn, max(0.0, -fn), max(0.0, ft - c.friction * fn), local
 
 
 def force_weights(contacts: Sequence[Contact]) -> Array:
