@@ -321,3 +321,29 @@ def test_flat_foot_report_against_numpy(rng: np.random.Generator) -> None:
             np.testing.assert_allclose(rep.cop[i], cop, rtol=1e-12, atol=1e-14)
             want = max(0.0, -_margin_reference(cop, c.sole_polygon))
             assert rep.cop_violation[i] == pytest.approx(want, abs=1e-14)
+
+
+def test_svd_fallback_and_not_spd(
+    rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """When LAPACK's gesdd reports no convergence the solver takes NumPy's SVD (same
+    result); a mass matrix that is not SPD is an error."""
+    import taskprio.control.wholebody as wb
+
+    n = 20
+    A, h = _spd(rng, n), rng.normal(size=n)
+    Js, cs = rng.normal(size=(12, n)), rng.normal(size=12)
+    mats = _levels(rng, n, "full")
+    kw = {"mass_matrix": A, "bias": h, "support": Js, "support_acceleration": cs}
+    ref = reference(mats, A, h, Js, cs, 6, [Pinv()] * 3, None)
+    gesdd = wb._gesdd
+
+    def failing(a: Array, full_matrices: int) -> tuple[Array, Array, Array, int]:
+        u, s, vt, _ = gesdd(a, full_matrices=full_matrices)
+        return u, s, vt, 1
+
+    monkeypatch.setattr(wb, "_gesdd", failing)
+    _check(resolve_wholebody(mats, **kw), ref)  # type: ignore[arg-type]
+    monkeypatch.undo()
+    with pytest.raises(TaskprioError, match="positive definite"):
+        resolve_wholebody(mats, **{**kw, "mass_matrix": A - 2.0 * np.eye(n)})  # type: ignore[arg-type]

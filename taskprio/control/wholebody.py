@@ -146,6 +146,8 @@ __all__ = [
 Array = NDArray[np.float64]
 ContactKind = Literal["6d", "point"]
 
+_gesdd = scipy.linalg.lapack.dgesdd
+
 #: Number of velocity coordinates of a free-flyer base (unactuated).
 BASE_DOF = 6
 
@@ -439,11 +441,21 @@ class WholeBodyResult:
     force_slack: float = 0.0
 
 
+def _svd(a: Array, full_matrices: bool) -> tuple[Array, Array, Array]:
+    """``np.linalg.svd(a, full_matrices)`` of a nonempty matrix by LAPACK's gesdd directly
+    (NumPy's wrapper costs 4-8 us per call at these sizes), applied to :math:`a^T`, which is
+    in Fortran order for a C-ordered a. NumPy (which raises) if gesdd does not converge."""
+    ut, s, vtt, info = _gesdd(a.T, full_matrices=int(full_matrices))
+    if info != 0:
+        return np.linalg.svd(a, full_matrices=full_matrices)
+    return vtt.T, s, ut.T
+
+
 def _svd_rank(a: Array, rcond: float) -> tuple[Array, Array, Array, int]:
     if a.size == 0:
         k = min(a.shape)
         return np.zeros((a.shape[0], k)), np.zeros(k), np.zeros((k, a.shape[1])), 0
-    u, s, vt = np.linalg.svd(a, full_matrices=False)
+    u, s, vt = _svd(a, False)
     rank = int(np.count_nonzero(s > rcond * s[0])) if s[0] > 0 else 0
     return u, s, vt, rank
 
@@ -497,10 +509,9 @@ def factorize_support(
     """
     A, h, Js, cs = mass_matrix, bias, support, support_acceleration
     n = A.shape[0]
-    try:
-        L = np.linalg.cholesky(0.5 * (A + A.T))
-    except np.linalg.LinAlgError as e:
-        raise TaskprioError("mass_matrix must be symmetric positive definite") from e
+    L, info = scipy.linalg.lapack.dpotrf(0.5 * (A + A.T), lower=1, clean=1)
+    if info != 0:
+        raise TaskprioError("mass_matrix must be symmetric positive definite")
     # L^{-1} once (LAPACK trtri, a few microseconds); every solve is then a product, which
     # is far cheaper than repeated triangular solves at these sizes.
     Linv, info = scipy.linalg.lapack.dtrtri(L, lower=1)
@@ -508,7 +519,7 @@ def factorize_support(
         raise TaskprioError("mass_matrix must be symmetric positive definite")
     # W = J_s L^{-T}; P_s = I - V_w V_w^T projects z onto the contact-consistent subspace.
     uw, sw, vwt, rs = (
-        _svd_rank((Linv @ Js.T).T, RANK_RCOND)
+        _svd_rank(Js @ Linv.T, RANK_RCOND)
         if Js.shape[0]
         else (np.zeros((0, 0)), np.zeros(0), np.zeros((0, n)), 0)
     )
@@ -627,7 +638,7 @@ def _solve_levels(
         if U.shape[1]:
             # B P = (B U) U^T with U^T U = I: the SVD of B U has the nonzero singular values
             # of B P, and its right singular vectors w give those of B P, U w.
-            u, s, wt = np.linalg.svd(B @ U, full_matrices=m < U.shape[1])
+            u, s, wt = _svd(B @ U, m < U.shape[1])
             rank = int(np.count_nonzero(s > tol))
             if rank:
                 f, lam2 = _filter(policy, s[:rank])
