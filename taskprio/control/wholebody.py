@@ -1268,7 +1268,7 @@ class WholeBodyController:
         self.last_result: WholeBodyResult | None = None
         self.last_report: ContactReport | None = None
         self._factorization: SupportFactorization | None = None
-        self._torque_map: tuple[Array, Array] = (np.zeros((0, 0)), np.zeros(0))
+        self._torques: tuple[Array, Array] = (np.zeros((0, 0)), np.zeros(0))
         #: Names of the stack's levels (refreshed every tick).
         self.level_names: list[str] = stack.level_names
 
@@ -1315,7 +1315,7 @@ class WholeBodyController:
             return sol.qddot, sol
 
         sol, asm = self.stack.resolve_with(self.robot, solve, acceleration=True, include=active)
-        return sol.finish(fac, self._torque_map), asm.index, asm.errors
+        return sol.finish(fac, self._torques), asm.index, asm.errors
 
     def solve(self, t: float) -> tuple[WholeBodyResult, list[int], list[Array]]:
         """Solve at the robot's current (updated) state for time t, activations blended.
@@ -1338,7 +1338,7 @@ class WholeBodyController:
         fac = factorize_support(robot.mass_matrix, robot.nonlinear_effects, Js, cs)
         self._factorization = fac
         distribute = self.distribute_forces and self._constraints is None
-        self._torque_map = _torque_map(fac, self._force_weights if distribute else None)
+        self._torques = _torque_map(fac, self._force_weights if distribute else None)
         alpha = {name: r.value(t) for name, r in self._ramps.items()}
         full = {n for n, a in alpha.items() if a > 0.0}
         partial = [n for n, a in alpha.items() if 0.0 < a < 1.0]
