@@ -147,6 +147,7 @@ def _program(
     method: int,
     damped: bool,
     out: Array,
+    ws: Array,
 ) -> int:
     """Write every task's rows (J, b, errors E) and resolve; returns the recursion's status
     (0, or nonzero when the call must take the Python path).
@@ -156,8 +157,9 @@ def _program(
     parameters, inverse policy rows (L x 4)]; ``W`` = [J (M x n), b (M)], the buffers the
     rows are written to. Per task t with weight w = P[par], gains K_p = P[par+1 : par+1+m],
     feed-forward P[par+1+m : par+1+2m] and target from P[par+1+2m]: rows w J_t, errors w e_t,
-    targets w xdot_d + K_p w e_t. Then x, diag as :func:`taskprio.hierarchy.fast._kernel`,
-    and res = J x - b, written into ``out`` = [x (n), diag (3 L), res (M), errors (M)].
+    targets w xdot_d + K_p w e_t. Then x, diag as :func:`taskprio.hierarchy.fast._kernel_ws`
+    with the workspace ``ws``, and res = J x - b, written into ``out`` = [x (n), diag (3 L),
+    res (M), errors (M)].
     """
     for i in range(P.shape[0]):
         if not math.isfinite(P[i]):
@@ -269,7 +271,7 @@ def _program(
                 E[row0 + i] = e
                 b[row0 + i] = w * P[ff + i] + P[kp + i] * e
                 J[row0 + i, iv + i] = w
-    status: int = _fast._kernel_numba(J, b, offs, pols, method, damped, False, x, diag)
+    status: int = _fast._kernel_ws(J, b, offs, pols, method, damped, False, x, diag, ws)
     if status != 0:
         return status
     for i in range(M):
@@ -439,6 +441,7 @@ class Program:
         #: The rows and targets of the last tick (views of the kernel's buffer ``W``).
         self.J = self.W[: M * n].reshape(M, n)
         self.b = self.W[M * n :]
+        self.ws = np.empty(_fast._workspace_size(M, n))  # the recursion's workspace
         self.out_size = n + 3 * (len(offs) - 1) + 2 * M
         self.Jw = robot.data.J
         self.com = robot.data.com[0]
@@ -600,6 +603,7 @@ class Program:
             self.method,
             self.damped,
             out,
+            self.ws,
         )
         return out if status == 0 else None
 

@@ -63,7 +63,11 @@ a posture level is the common case), and a level that keeps a projected singular
 ``1e-3`` times its norm (its directions are then round-off dominated).
 
 Entry points. :func:`resolve_velocity_stacked` takes all levels in one preallocated buffer
-(no per-tick concatenation), for an assembler that writes rows in place.
+(no per-tick concatenation), for an assembler that writes rows in place. The compiled
+recursion :func:`_kernel_ws` takes every buffer it needs (projector, SVD scratch and outputs,
+filters, index arrays) as views of one float64 workspace of :func:`_workspace_size` entries,
+so it allocates nothing per level; the compiled tick (:mod:`taskprio.compiled`) owns one
+workspace, :func:`_kernel` allocates one per call.
 
 Backends. With numba installed the kernel is compiled on first use (``cache=True``: the
 compiled code is stored next to this module and reused by later processes, so a CLI run pays
@@ -107,6 +111,7 @@ __all__ = [
 ]
 
 Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 try:  # numba is optional (the ``fast`` extra)
     import numba as _numba
@@ -167,25 +172,22 @@ def _njit(func: Any, fastmath: bool = False) -> Any:
 
 
 # --------------------------------------------------------------------------- numerics kernels
-def _jacobi_rows(a: Array, y: Array) -> tuple[Array, Array, Array]:
-    """Thin SVD a = U diag(s) V^T (m x n, m <= n) by one-sided Jacobi on the rows.
+def _jacobi_sweeps(w: Array, z: Array, nrm: Array, seat: IntArray, rot: Array) -> None:
+    """One-sided Jacobi on the rows of w (m x n), in place: rotations W <- G^T W until the rows
+    are pairwise orthogonal; the rows of z (m x p) get the same rotations (z <- G^T z).
 
-    Returns (s, vt, U^T y), s descending, for y (m, p): U is never formed, the rows of y are
-    rotated with those of a (each rotation W <- G^T W is applied to y too).
+    Scratch: nrm (m), seat (m + 1), rot (3, (m + 1) // 2).
     """
-    m, n = a.shape
-    p = y.shape[1]
-    w = a.copy()
-    z = y.copy()
-    nrm = np.empty(m)
+    m, n = w.shape
+    p = z.shape[1]
     # Round-robin ordering (circle method): each sweep is mm - 1 rounds of mm / 2 disjoint
     # pairs (seat m is a bye when m is odd). The pairs of a round are independent, so their
     # dot products and rotation angles (a latency-bound chain of divisions and square roots)
     # overlap on the CPU instead of queueing as in the row-cyclic order.
     mm = m + (m & 1)
     half = mm // 2
-    seat = np.arange(mm)
-    rot = np.empty((3, half))  # gamma, cos, sin of each pair of the round
+    for i in range(mm):
+        seat[i] = i
     for _sweep in range(_JACOBI_MAX_SWEEPS):
         # Squared row norms, recomputed every sweep and updated by the rotations within it
         # (as LAPACK's dgesvj): one dot product per pair instead of three.
@@ -246,37 +248,59 @@ def _jacobi_rows(a: Array, y: Array) -> tuple[Array, Array, Array]:
             seat[1] = last
         if not rotated:
             break
-    s = np.empty(m)
-    for i in range(m):
+
+
+def _row_norms(w: Array, out: Array) -> None:
+    """out[i] = ||w_i||, the norms of the rows of w."""
+    for i in range(w.shape[0]):
         acc = 0.0
-        for t in range(n):
+        for t in range(w.shape[1]):
             acc += w[i, t] * w[i, t]
-        s[i] = math.sqrt(acc)
-    order = np.argsort(-s, kind="mergesort")
-    s_out = s[order]
-    vt = np.zeros((m, n))
-    uty = np.empty((m, p))
-    for k in range(m):
-        src = order[k]
-        for t in range(p):
-            uty[k, t] = z[src, t]
-        if s_out[k] > 0.0:
-            inv = 1.0 / s_out[k]
-            for t in range(n):
-                vt[k, t] = w[src, t] * inv
-    return s_out, vt, uty
+        out[i] = math.sqrt(acc)
 
 
-def _svd_thin(a: Array, y: Array, lapack: bool) -> tuple[Array, Array, Array]:
-    """Thin SVD of a (m x n) as (s (k,), vt (k, n), U^T y (k, p)), k = min(m, n), s descending."""
+def _order_desc(s: Array, k: int, order: IntArray) -> None:
+    """order[:k] = the stable descending order of s[:k], as ``argsort(-s, kind="mergesort")``.
+
+    An insertion sort: k is small (a Jacobi level's rows, a selection level's F directions).
+    """
+    for i in range(k):
+        v = s[i]
+        j = i
+        while j > 0 and s[order[j - 1]] < v:
+            order[j] = order[j - 1]
+            j -= 1
+        order[j] = i
+
+
+def _svd_scratch(M: int, n: int) -> tuple[int, int]:
+    """(float, int) scratch lengths of :func:`_svd_into` for at most M rows, n columns, p <= 1."""
+    r = min(M, n)
+    return 2 * M * n + 2 * r + 3 * ((r + 1) // 2), n + 2 * r + 1
+
+
+def _svd_into(
+    a: Array, y: Array, lapack: bool, s: Array, vt: Array, uty: Array, fs: Array, iw: IntArray
+) -> int:
+    """Thin SVD a = U diag(s) V^T of a (m x n) and U^T y for y (m, p): writes s[:k] (descending),
+    vt[:k] (k x n) and uty[:k] (k x p), k = min(m, n), and returns k.
+
+    Scratch: fs and iw of the lengths :func:`_svd_scratch`. The compiled Jacobi SVD
+    (:func:`_jacobi_sweeps`) below :data:`JACOBI_MAX_ROWS`, LAPACK above or when ``lapack``.
+    """
     m, n = a.shape
-    if lapack or min(m, n) > JACOBI_MAX_ROWS:
-        u, s, vt = np.linalg.svd(a, full_matrices=False)
-        return s, np.ascontiguousarray(vt), np.ascontiguousarray(u.T) @ y
+    p = y.shape[1]
+    k = min(m, n)
+    if lapack or k > JACOBI_MAX_ROWS:
+        u, sl, vtl = np.linalg.svd(a, full_matrices=False)
+        s[:k] = sl
+        vt[:k] = vtl
+        uty[:k] = np.ascontiguousarray(u.T) @ y
+        return k
     if m <= n:
         # Columns that are zero (joints a task does not involve: the other limbs of a
         # humanoid) take no part in the rotations: sweep over the others only.
-        used = np.zeros(n, dtype=np.int64)
+        used = iw[:n]
         nu = 0
         for t in range(n):
             for i in range(m):
@@ -284,21 +308,62 @@ def _svd_thin(a: Array, y: Array, lapack: bool) -> tuple[Array, Array, Array]:
                     used[nu] = t
                     nu += 1
                     break
-        if m <= nu < n:
-            ac = np.empty((m, nu))
-            for i in range(m):
-                for t in range(nu):
-                    ac[i, t] = a[i, used[t]]
-            s, vtc, uty = _jacobi_rows(ac, y)
-            vt = np.zeros((m, n))
-            for i in range(m):
-                for t in range(nu):
-                    vt[i, used[t]] = vtc[i, t]
-            return s, vt, uty
-        return _jacobi_rows(a, y)
-    # Tall: the rows of a^T = U2 diag(s) V2^T, rotated with the identity, give V^T = U2^T.
-    s2, vt2, ut2 = _jacobi_rows(np.ascontiguousarray(a.T), np.eye(n))
-    return s2, ut2, vt2 @ y
+        if not m <= nu < n:
+            nu = n
+            for t in range(n):
+                used[t] = t
+        w = fs[: m * nu].reshape(m, nu)
+        for i in range(m):
+            for t in range(nu):
+                w[i, t] = a[i, used[t]]
+        o = m * nu
+        z = fs[o : o + m * p].reshape(m, p)
+        for i in range(m):
+            for t in range(p):
+                z[i, t] = y[i, t]
+        o += m * p
+    else:
+        # Tall: the rows of a^T = U2 diag(s) V2^T, rotated with the identity, give V^T = U2^T.
+        w = fs[: n * m].reshape(n, m)
+        for i in range(n):
+            for t in range(m):
+                w[i, t] = a[t, i]
+        o = n * m
+        z = fs[o : o + n * n].reshape(n, n)
+        for i in range(n):
+            for t in range(n):
+                z[i, t] = 1.0 if i == t else 0.0
+        o += n * n
+    half = (k + 1) // 2
+    nrm = fs[o : o + k]
+    rot = fs[o + k : o + k + 3 * half].reshape(3, half)
+    norms = fs[o + k + 3 * half : o + 2 * k + 3 * half]
+    order = iw[n : n + k]
+    seat = iw[n + k : n + 2 * k + 1]
+    _jacobi_sweeps(w, z, nrm, seat, rot)
+    _row_norms(w, norms)
+    _order_desc(norms, k, order)
+    for i in range(k):
+        src = order[i]
+        si = norms[src]
+        s[i] = si
+        inv = 1.0 / si if si > 0.0 else 0.0
+        if m > n:
+            for t in range(n):
+                vt[i, t] = z[src, t]
+            for t in range(p):
+                acc = 0.0
+                for j in range(m):
+                    acc += (w[src, j] * inv) * y[j, t]
+                uty[i, t] = acc
+            continue
+        for t in range(p):
+            uty[i, t] = z[src, t]
+        for t in range(n):
+            vt[i, t] = 0.0
+        for t in range(w.shape[1]):
+            vt[i, used[t]] = w[src, t] * inv
+    return k
 
 
 def _vd_sq(sigma_min: float, eps: float, lambda_max: float) -> float:
@@ -308,43 +373,45 @@ def _vd_sq(sigma_min: float, eps: float, lambda_max: float) -> float:
     return (1.0 - r * r) * lambda_max * lambda_max
 
 
-def _pinv_filter(s: Array, rcond: float) -> Array:
-    f = np.zeros(s.shape[0])
+def _pinv_filter(s: Array, k: int, rcond: float, f: Array) -> None:
+    for i in range(k):
+        f[i] = 0.0
     if s[0] > 0.0:
         cut = rcond * s[0]
-        for i in range(s.shape[0]):
+        for i in range(k):
             if s[i] > cut:
                 f[i] = 1.0 / s[i]
-    return f
 
 
-def _damped_filter(s: Array, lam2: float, extra_last: float) -> Array:
-    f = np.zeros(s.shape[0])
-    k = s.shape[0]
+def _damped_filter(s: Array, k: int, lam2: float, extra_last: float, f: Array) -> None:
     for i in range(k):
         den = s[i] * s[i] + lam2
         if i == k - 1:
             den += extra_last
-        if den > 0.0:
-            f[i] = s[i] / den
-    return f
+        f[i] = s[i] / den if den > 0.0 else 0.0
 
 
-def _filter(s: Array, pol: Array) -> tuple[Array, float]:
-    """The spectral filter f(s) and lambda^2 of a policy row (code, p1, p2, p3)."""
+def _filter(s: Array, k: int, pol: Array, f: Array) -> float:
+    """f[:k] = the spectral filter f(s[:k]) of a policy row (code, p1, p2, p3), k >= 1;
+    returns lambda^2."""
     code = int(pol[0])
     if code == _PINV:
-        return _pinv_filter(s, pol[1]), 0.0
+        _pinv_filter(s, k, pol[1], f)
+        return 0.0
     if code == _DAMPED:
         lam2 = pol[1] * pol[1]
-        return _damped_filter(s, lam2, 0.0), lam2
-    lam2 = _vd_sq(s[s.shape[0] - 1], pol[1], pol[2])
+        _damped_filter(s, k, lam2, 0.0, f)
+        return lam2
+    lam2 = _vd_sq(s[k - 1], pol[1], pol[2])
     if code == _VARIABLE:
         if lam2 == 0.0:
-            return _pinv_filter(s, DEFAULT_RCOND), 0.0
-        return _damped_filter(s, lam2, 0.0), lam2
+            _pinv_filter(s, k, DEFAULT_RCOND, f)
+            return 0.0
+        _damped_filter(s, k, lam2, 0.0, f)
+        return lam2
     b2 = pol[3] * pol[3]
-    return _damped_filter(s, b2, lam2), b2 + lam2
+    _damped_filter(s, k, b2, lam2, f)
+    return b2 + lam2
 
 
 def _frobenius(a: Array) -> float:
@@ -355,10 +422,11 @@ def _frobenius(a: Array) -> float:
     return math.sqrt(acc)
 
 
-def _apply_n(y: Array, Q: Array, wq: Array, r: int) -> Array:
-    """N y = y - Q^T diag(w) Q y over the first r rows of Q."""
+def _apply_n(y: Array, Q: Array, wq: Array, r: int, out: Array) -> None:
+    """out = N y = y - Q^T diag(w) Q y over the first r rows of Q (out and y distinct)."""
     n = y.shape[0]
-    out = y.copy()
+    for t in range(n):
+        out[t] = y[t]
     for k in range(r):
         acc = 0.0
         for t in range(n):
@@ -366,13 +434,11 @@ def _apply_n(y: Array, Q: Array, wq: Array, r: int) -> Array:
         g = wq[k] * acc
         for t in range(n):
             out[t] -= g * Q[k, t]
-    return out
 
 
-def _project(Jk: Array, Q: Array, wq: Array, r: int) -> Array:
-    """J_k N = J_k - ((J_k Q^T) diag(w)) Q over the first r rows of Q."""
+def _project(Jk: Array, Q: Array, wq: Array, r: int, Jp: Array) -> None:
+    """Jp = J_k N = J_k - ((J_k Q^T) diag(w)) Q over the first r rows of Q."""
     m, n = Jk.shape
-    Jp = np.empty((m, n))
     for i in range(m):
         for t in range(n):
             Jp[i, t] = Jk[i, t]
@@ -383,40 +449,40 @@ def _project(Jk: Array, Q: Array, wq: Array, r: int) -> Array:
             g = wq[k] * acc
             for t in range(n):
                 Jp[i, t] -= g * Q[k, t]
-    return Jp
 
 
-def _complement_rows(Q: Array, comp: NDArray[np.int64], r: int) -> Array:
+def _complement_rows(Q: Array, comp: IntArray, r: int, K: Array) -> None:
     """K = S_c N = S_c - (Q[:r, comp])^T Q[:r] (exact projector), S_c selecting ``comp``."""
-    nc = comp.shape[0]
-    n = Q.shape[1]
-    K = np.zeros((nc, n))
+    nc, n = K.shape
     for i in range(nc):
+        for t in range(n):
+            K[i, t] = 0.0
         K[i, comp[i]] = 1.0
         for k in range(r):
             g = Q[k, comp[i]]
             for t in range(n):
                 K[i, t] -= g * Q[k, t]
-    return K
 
 
-def _residual(Jk: Array, bk: Array, x: Array) -> Array:
-    """b_k - J_k x as an (m, 1) array."""
+def _residual(Jk: Array, bk: Array, x: Array, y: Array) -> None:
+    """y = b_k - J_k x, y of shape (m, 1)."""
     m, n = Jk.shape
-    y = np.empty((m, 1))
     for i in range(m):
         acc = 0.0
         for t in range(n):
             acc += Jk[i, t] * x[t]
         y[i, 0] = bk[i] - acc
-    return y
 
 
-def _selection_scale(J: Array, cols: NDArray[np.int64]) -> float:
-    """c if every row of J is c e_j^T (distinct j, common c > 0), else -1.0; fills ``cols``."""
+def _selection_scale(J: Array, cols: IntArray, mark: IntArray) -> float:
+    """c if every row of J is c e_j^T (distinct j, common c > 0), else -1.0; fills ``cols``.
+
+    ``mark`` (n) flags the selected columns (exactly cols[:m] when it returns c > 0).
+    """
     m, n = J.shape
     c = -1.0
-    used = np.zeros(n, dtype=np.bool_)
+    for j in range(n):
+        mark[j] = 0
     for i in range(m):
         # Branch-free count and position of the nonzeros (the loop vectorizes).
         cnt = 0
@@ -425,7 +491,7 @@ def _selection_scale(J: Array, cols: NDArray[np.int64]) -> float:
             nz = J[i, j] != 0.0
             cnt += nz
             col += j if nz else 0
-        if cnt != 1 or used[col]:
+        if cnt != 1 or mark[col]:
             return -1.0
         v = J[i, col]
         if c < 0.0:
@@ -434,7 +500,7 @@ def _selection_scale(J: Array, cols: NDArray[np.int64]) -> float:
             c = v
         elif v != c:
             return -1.0
-        used[col] = True
+        mark[col] = 1
         cols[i] = col
     return c
 
@@ -450,12 +516,13 @@ def _all_finite(J: Array, b: Array) -> bool:
     return ok
 
 
-def _count_above(s: Array, tol: float) -> int:
-    k = 0
-    for i in range(s.shape[0]):
+def _count_above(s: Array, k: int, tol: float) -> int:
+    """How many of s[:k] exceed tol."""
+    c = 0
+    for i in range(k):
         if s[i] > tol:
-            k += 1
-    return k
+            c += 1
+    return c
 
 
 def _ambiguous(s: Array, rank: int, pol: Array) -> bool:
@@ -472,40 +539,86 @@ def _ambiguous(s: Array, rank: int, pol: Array) -> bool:
     return s[rank - 2] - s[rank - 1] <= _DEGENERATE_GAP * s[rank - 2]
 
 
-def _kept_filter(s: Array, rank: int, pol: Array) -> tuple[Array, float]:
-    """f and lambda^2 of the policy on the kept singular values s[:rank] (as the reference)."""
+def _kept_filter(s: Array, rank: int, pol: Array, f: Array) -> float:
+    """f[:rank] and lambda^2 of the policy on the kept singular values s[:rank] (as the
+    reference)."""
     if rank == 0:
-        return np.zeros(0), 0.0
-    return _filter(s[:rank].copy(), pol)
+        return 0.0
+    return _filter(s, rank, pol, f)
 
 
-def _kernel(
+def _workspace_size(M: int, n: int) -> int:
+    """Length of the float64 workspace of :func:`_kernel_ws` for levels of M rows in all on n
+    columns (its int64 buffers are views of its tail)."""
+    Mq = max(M, 1)
+    fsvd, isvd = _svd_scratch(Mq, n)
+    return 4 * Mq * n + 8 * Mq + 5 * n + fsvd + 4 * n + Mq + isvd
+
+
+def _kernel_ws(
     J: Array,
     b: Array,
-    offs: NDArray[np.int64],
+    offs: IntArray,
     pols: Array,
     method: int,
     damped_projector: bool,
     lapack: bool,
     x: Array,
     diag: Array,
+    ws: Array,
 ) -> int:
     """The prioritized recursion; writes x (n,) and diag (L, 3) = (sigma_min, lambda, rank).
+
+    Every buffer is a view of ``ws`` (float64, at least :func:`_workspace_size` (M, n)
+    entries; its contents are overwritten): nothing is allocated per call or per level, except
+    by the LAPACK SVD of a level above :data:`JACOBI_MAX_ROWS`.
 
     Returns 0; 1 if J or b holds a non-finite entry; 2 if the call must go to the reference
     (:func:`_ambiguous`). Nothing is meaningful unless it returns 0.
     """
     M, n = J.shape
+    if ws.shape[0] < _workspace_size(M, n):
+        raise ValueError("kernel workspace too small")
     if not _all_finite(J, b):
         return 1
     L = offs.shape[0] - 1
-    Q = np.zeros((max(M, 1), n))
-    wq = np.zeros(max(M, 1))
+    Mq = max(M, 1)
+    fsvd, isvd = _svd_scratch(Mq, n)
+    # The float buffers, then the int64 ones (views of the tail).
+    Q = ws[: Mq * n].reshape(Mq, n)
+    o = Mq * n
+    Jbuf = ws[o : o + Mq * n]  # J_k N, or K = S_c N of a selection level
+    vt = ws[o + Mq * n : o + 2 * Mq * n].reshape(Mq, n)  # V^T of J_k N (of K: F in its rows)
+    vtJ = ws[o + 2 * Mq * n : o + 3 * Mq * n].reshape(Mq, n)  # V^T of J_k (chiaverini)
+    o += 3 * Mq * n
+    wq = ws[o : o + Mq]
+    s = ws[o + Mq : o + 2 * Mq]
+    f = ws[o + 2 * Mq : o + 3 * Mq]
+    utyb = ws[o + 3 * Mq : o + 4 * Mq]
+    yb = ws[o + 4 * Mq : o + 5 * Mq]  # the level's right-hand side
+    sJ = ws[o + 5 * Mq : o + 6 * Mq]  # singular values of J_k (chiaverini), or of K
+    fJ = ws[o + 6 * Mq : o + 7 * Mq]
+    utbb = ws[o + 7 * Mq : o + 8 * Mq]
+    o += 8 * Mq
+    v1 = ws[o : o + n]
+    v2 = ws[o + n : o + 2 * n]
+    dx = ws[o + 2 * n : o + 3 * n]
+    sF = ws[o + 3 * n : o + 4 * n]
+    hF = ws[o + 4 * n : o + 5 * n]
+    o += 5 * n
+    fs = ws[o : o + fsvd]
+    o += fsvd
+    ints = ws[o : o + 4 * n + Mq + isvd].view(np.int64)
+    cols = ints[:n]
+    mark = ints[n : 2 * n]
+    comp = ints[2 * n : 3 * n]
+    order = ints[3 * n : 4 * n]
+    sid = ints[4 * n : 4 * n + Mq]
+    iw = ints[4 * n + Mq :]
     r = 0
     noise = 0.0
     for t in range(n):
         x[t] = 0.0
-    cols = np.zeros(n, dtype=np.int64)
     for k in range(L):
         Jk = J[offs[k] : offs[k + 1]]
         bk = b[offs[k] : offs[k + 1]]
@@ -520,7 +633,7 @@ def _kernel(
             continue
         c = -1.0
         if k == L - 1 and not damped_projector and int(pol[0]) != _LOWISO and 2 * m > n and m <= n:
-            c = _selection_scale(Jk, cols)
+            c = _selection_scale(Jk, cols, mark)
         if c > 0.0:
             # The Frobenius sum over the m nonzeros (the zeros add nothing).
             acc = 0.0
@@ -533,50 +646,53 @@ def _kernel(
         tol = max(_LOST, noise / _NOISE_MARGIN) * norm
         if c > 0.0:
             # ----- selection level: J = c S (see the module docstring); the last level -----
-            selected = np.zeros(n, dtype=np.bool_)
-            for i in range(m):
-                selected[cols[i]] = True
             nc = n - m
-            comp = np.empty(nc, dtype=np.int64)
             p_i = 0
             for j in range(n):
-                if not selected[j]:
+                if not mark[j]:
                     comp[p_i] = j
                     p_i += 1
-            # K = S_c N = S_c - (Q[:, comp])^T Q  (nc x n)
-            K = _complement_rows(Q, comp, r)
+            # K = S_c N = S_c - (Q[:, comp])^T Q  (nc x n); F: the rows of its V^T with tau
+            # above the cut, moved up in vt, with sF = c ||S F_j||.
             nF = 0
-            F = np.zeros((max(nc, 1), n))
-            sF = np.zeros(max(nc, 1))
             if nc > 0:
-                tau, vtK, _ = _svd_thin(K, np.zeros((nc, 0)), lapack)
-                for j in range(tau.shape[0]):
-                    if tau[j] > _TAU_CUT:
+                K = Jbuf[: nc * n].reshape(nc, n)
+                _complement_rows(Q, comp, r, K)
+                none = ws[:0]
+                kt = _svd_into(K, none.reshape(nc, 0), lapack, sJ, vt, none.reshape(nc, 0), fs, iw)
+                for j in range(kt):
+                    if sJ[j] > _TAU_CUT:
                         acc = 0.0
                         for i in range(m):
-                            acc += vtK[j, cols[i]] * vtK[j, cols[i]]
-                        F[nF] = vtK[j]
+                            acc += vt[j, cols[i]] * vt[j, cols[i]]
+                        for t in range(n):
+                            vt[nF, t] = vt[j, t]
                         sF[nF] = c * math.sqrt(acc)
                         nF += 1
-            d = n - r
-            n_rest = max(d - nF, 0)
-            # All n singular values with an id: rest (-1), F_j (j), range(Q) (-2); sorted.
-            s_all = np.zeros(n)
-            ids = np.full(n, -2, dtype=np.int64)
-            for i in range(n_rest):
-                s_all[i] = c
-                ids[i] = -1
-            for j in range(nF):
-                s_all[n_rest + j] = sF[j]
-                ids[n_rest + j] = j
-            order = np.argsort(-s_all, kind="mergesort")
-            s = s_all[order][:m].copy()
-            sid = ids[order][:m].copy()
-            rank = _count_above(s, floor)
-            used = _count_above(s, tol)
-            f, lam2_p = _kept_filter(s, used, pol)
+            # The singular values of J N: c (n_rest "rest" directions, id -1), sF_j (id j),
+            # 0 (range(Q), id -2); their first m in stable descending order (a merge).
+            n_rest = max(n - r - nF, 0)
+            _order_desc(sF, nF, order)
+            ia = 0
+            ib = 0
+            for i in range(m):
+                if ia < n_rest and (ib == nF or sF[order[ib]] <= c):
+                    s[i] = c
+                    sid[i] = -1
+                    ia += 1
+                elif ib < nF:
+                    s[i] = sF[order[ib]]
+                    sid[i] = order[ib]
+                    ib += 1
+                else:
+                    s[i] = 0.0
+                    sid[i] = -2
+            rank = _count_above(s, m, floor)
+            used = _count_above(s, m, tol)
+            lam2_p = _kept_filter(s, used, pol, f)
             h_rest = 0.0
-            hF = np.zeros(max(nF, 1))
+            for j in range(nF):
+                hF[j] = 0.0
             for i in range(used):
                 hi = f[i] / s[i]
                 if sid[i] == -1:
@@ -586,67 +702,82 @@ def _kernel(
             if method == 0:
                 lam2 = lam2_p
                 if used > 0:
-                    y = bk - c * x[cols[:m]]
-                    w = np.zeros(n)
+                    # dx = h_rest z + sum_j (h_j - h_rest) F_j F_j^T z, z = c N S^T (b - c S x).
+                    for t in range(n):
+                        v1[t] = 0.0
                     for i in range(m):
-                        w[cols[i]] = c * y[i]
-                    z = _apply_n(w, Q, wq, r)
-                    dx = h_rest * z
+                        v1[cols[i]] = c * (bk[i] - c * x[cols[i]])
+                    _apply_n(v1, Q, wq, r, v2)
+                    for t in range(n):
+                        dx[t] = h_rest * v2[t]
                     for j in range(nF):
                         acc = 0.0
                         for t in range(n):
-                            acc += F[j, t] * z[t]
+                            acc += vt[j, t] * v2[t]
                         g = (hF[j] - h_rest) * acc
                         for t in range(n):
-                            dx[t] += g * F[j, t]
-                    x += dx
+                            dx[t] += g * vt[j, t]
+                    for t in range(n):
+                        x[t] += dx[t]
             else:
-                sJ = np.full(m, c)
-                rj = _count_above(sJ, _LOST * norm)
-                fJ, lam2 = _kept_filter(sJ, rj, pol)
+                for i in range(m):
+                    sJ[i] = c
+                rj = _count_above(sJ, m, _LOST * norm)
+                lam2 = _kept_filter(sJ, rj, pol, fJ)
                 if rj > 0:
-                    w = np.zeros(n)
+                    for t in range(n):
+                        v1[t] = 0.0
                     for i in range(m):
-                        w[cols[i]] = fJ[i] * bk[i]
-                    x += _apply_n(w, Q, wq, r)
+                        v1[cols[i]] = fJ[i] * bk[i]
+                    _apply_n(v1, Q, wq, r, v2)
+                    for t in range(n):
+                        x[t] += v2[t]
             diag[k, 0] = s[m - 1] if rank == m else 0.0
             diag[k, 1] = math.sqrt(lam2)
             diag[k, 2] = rank
             continue
         # ----- generic level -----
-        Jp = _project(Jk, Q, wq, r)
+        Jp = Jbuf[: m * n].reshape(m, n)
+        _project(Jk, Q, wq, r, Jp)
+        kk = min(m, n)
         # The right-hand side rotated with the SVD: U^T (b_k - J_k x) (nakamura), or nothing.
-        yk = _residual(Jk, bk, x) if method == 0 else np.empty((m, 0))
-        s, vt, uty = _svd_thin(Jp, yk, lapack)
-        kk = s.shape[0]
-        rank = _count_above(s, floor)
-        used = _count_above(s, tol)
+        p = 1 if method == 0 else 0
+        yk = yb[: m * p].reshape(m, p)
+        if method == 0:
+            _residual(Jk, bk, x, yk)
+        uty = utyb[: kk * p].reshape(kk, p)
+        _svd_into(Jp, yk, lapack, s, vt, uty, fs, iw)
+        rank = _count_above(s, kk, floor)
+        used = _count_above(s, kk, tol)
         if _ambiguous(s, used, pol) or (rank > 0 and s[rank - 1] < _ILL_CONDITIONED * norm):
             return 2
-        f, lam2_p = _kept_filter(s, used, pol)
+        lam2_p = _kept_filter(s, used, pol, f)
         if method == 0:
             lam2 = lam2_p
-            if used > 0:
-                for i in range(used):
-                    g = f[i] * uty[i, 0]
-                    for t in range(n):
-                        x[t] += g * vt[i, t]
+            for i in range(used):
+                g = f[i] * uty[i, 0]
+                for t in range(n):
+                    x[t] += g * vt[i, t]
         else:
-            yb = np.empty((m, 1))
+            ybk = yb[:m].reshape(m, 1)
             for i in range(m):
-                yb[i, 0] = bk[i]
-            sJ, vtJ, utb = _svd_thin(Jk.copy(), yb, lapack)
-            rj = _count_above(sJ, _LOST * norm)
+                ybk[i, 0] = bk[i]
+            utb = utbb[:kk].reshape(kk, 1)
+            _svd_into(Jk, ybk, lapack, sJ, vtJ, utb, fs, iw)
+            rj = _count_above(sJ, kk, _LOST * norm)
             if _ambiguous(sJ, rj, pol):
                 return 2
-            fJ, lam2 = _kept_filter(sJ, rj, pol)
+            lam2 = _kept_filter(sJ, rj, pol, fJ)
             if rj > 0:
-                g = np.zeros(n)
+                for t in range(n):
+                    v1[t] = 0.0
                 for i in range(rj):
                     gi = fJ[i] * utb[i, 0]
                     for t in range(n):
-                        g[t] += gi * vtJ[i, t]
-                x += _apply_n(g, Q, wq, r)
+                        v1[t] += gi * vtJ[i, t]
+                _apply_n(v1, Q, wq, r, v2)
+                for t in range(n):
+                    x[t] += v2[t]
         diag[k, 0] = s[kk - 1] if rank == kk else 0.0
         diag[k, 1] = math.sqrt(lam2)
         diag[k, 2] = rank
@@ -659,19 +790,40 @@ def _kernel(
             for i in range(used):
                 wi = s[i] * f[i]
                 if wi != 0.0:
-                    Q[r] = vt[i]
+                    for t in range(n):
+                        Q[r, t] = vt[i, t]
                     wq[r] = wi
                     r += 1
         else:
             for i in range(rank):
-                Q[r] = vt[i]
+                for t in range(n):
+                    Q[r, t] = vt[i, t]
                 wq[r] = 1.0
                 r += 1
     return 0
 
 
-_jacobi_rows = _njit(_jacobi_rows, fastmath=True)
-_svd_thin = _njit(_svd_thin)
+def _kernel(
+    J: Array,
+    b: Array,
+    offs: IntArray,
+    pols: Array,
+    method: int,
+    damped_projector: bool,
+    lapack: bool,
+    x: Array,
+    diag: Array,
+) -> int:
+    """:func:`_kernel_ws` with a workspace of its own (allocated per call)."""
+    ws = np.empty(_workspace_size(J.shape[0], J.shape[1]))
+    return _kernel_ws(J, b, offs, pols, method, damped_projector, lapack, x, diag, ws)
+
+
+_jacobi_sweeps = _njit(_jacobi_sweeps, fastmath=True)
+_row_norms = _njit(_row_norms, fastmath=True)
+_order_desc = _njit(_order_desc)
+_svd_scratch = _njit(_svd_scratch)
+_svd_into = _njit(_svd_into)
 _vd_sq = _njit(_vd_sq)
 _pinv_filter = _njit(_pinv_filter)
 _damped_filter = _njit(_damped_filter)
@@ -686,6 +838,8 @@ _all_finite = _njit(_all_finite)
 _count_above = _njit(_count_above)
 _ambiguous = _njit(_ambiguous)
 _kept_filter = _njit(_kept_filter)
+_workspace_size = _njit(_workspace_size)
+_kernel_ws = _njit(_kernel_ws)
 _kernel_numba = _njit(_kernel)
 
 
