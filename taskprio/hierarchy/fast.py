@@ -142,6 +142,8 @@ _JACOBI_MAX_SWEEPS = 60
 
 _TINY = float(np.finfo(float).tiny)
 _EPS = float(np.finfo(float).eps)
+#: The exponent bits of a float64: all ones for inf and NaN.
+_EXPONENT = 0x7FF0000000000000
 _LOST = float(_ref.LOST_DIRECTION_TOL)
 _NOISE_MARGIN = float(_ref.NOISE_MARGIN)
 #: A level keeping a projected singular value below this times ||J_k||_F goes to the
@@ -172,14 +174,14 @@ def _njit(func: Any, fastmath: bool = False) -> Any:
 
 
 # --------------------------------------------------------------------------- numerics kernels
-def _jacobi_sweeps(w: Array, z: Array, nrm: Array, seat: IntArray, rot: Array) -> None:
-    """One-sided Jacobi on the rows of w (m x n), in place: rotations W <- G^T W until the rows
-    are pairwise orthogonal; the rows of z (m x p) get the same rotations (z <- G^T z).
+def _jacobi_sweeps(
+    w: Array, m: int, n: int, z: Array, p: int, nrm: Array, seat: IntArray, rot: Array
+) -> None:
+    """One-sided Jacobi on the rows of W = w[:m, :n], in place: rotations W <- G^T W until the
+    rows are pairwise orthogonal; the rows of Z = z[:m, :p] get the same rotations.
 
-    Scratch: nrm (m), seat (m + 1), rot (3, (m + 1) // 2).
+    Scratch: nrm (m), seat (m + 1), rot (3 (m + 1) // 2).
     """
-    m, n = w.shape
-    p = z.shape[1]
     # Round-robin ordering (circle method): each sweep is mm - 1 rounds of mm / 2 disjoint
     # pairs (seat m is a bye when m is odd). The pairs of a round are independent, so their
     # dot products and rotation angles (a latency-bound chain of divisions and square roots)
@@ -205,12 +207,12 @@ def _jacobi_sweeps(w: Array, z: Array, nrm: Array, seat: IntArray, rot: Array) -
                 if i < m and j < m:
                     for t in range(n):
                         gamma += w[i, t] * w[j, t]
-                rot[0, q] = gamma
+                rot[q] = gamma
             for q in range(half):
                 i = min(seat[q], seat[mm - 1 - q])
                 j = max(seat[q], seat[mm - 1 - q])
-                gamma = rot[0, q]
-                rot[2, q] = 0.0
+                gamma = rot[q]
+                rot[2 * half + q] = 0.0
                 if gamma == 0.0 or abs(gamma) <= _JACOBI_EPS * math.sqrt(nrm[i] * nrm[j]):
                     continue
                 rotated = True
@@ -219,16 +221,16 @@ def _jacobi_sweeps(w: Array, z: Array, nrm: Array, seat: IntArray, rot: Array) -
                 zeta = (beta - alpha) / (2.0 * gamma)
                 tt = math.copysign(1.0, zeta) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
                 cs = 1.0 / math.sqrt(1.0 + tt * tt)
-                rot[1, q] = cs
-                rot[2, q] = cs * tt
+                rot[half + q] = cs
+                rot[2 * half + q] = cs * tt
                 # The rotation zeroes gamma: alpha -> alpha - t gamma, beta -> beta + t gamma.
                 nrm[i] = max(alpha - tt * gamma, 0.0)
                 nrm[j] = max(beta + tt * gamma, 0.0)
             for q in range(half):
-                sn = rot[2, q]
+                sn = rot[2 * half + q]
                 if sn == 0.0:
                     continue
-                cs = rot[1, q]
+                cs = rot[half + q]
                 i = min(seat[q], seat[mm - 1 - q])
                 j = max(seat[q], seat[mm - 1 - q])
                 for t in range(n):
@@ -250,11 +252,11 @@ def _jacobi_sweeps(w: Array, z: Array, nrm: Array, seat: IntArray, rot: Array) -
             break
 
 
-def _row_norms(w: Array, out: Array) -> None:
-    """out[i] = ||w_i||, the norms of the rows of w."""
-    for i in range(w.shape[0]):
+def _row_norms(w: Array, m: int, n: int, out: Array) -> None:
+    """out[i] = ||w[i, :n]||, i < m."""
+    for i in range(m):
         acc = 0.0
-        for t in range(w.shape[1]):
+        for t in range(n):
             acc += w[i, t] * w[i, t]
         out[i] = math.sqrt(acc)
 
@@ -273,34 +275,51 @@ def _order_desc(s: Array, k: int, order: IntArray) -> None:
         order[j] = i
 
 
-def _svd_scratch(M: int, n: int) -> tuple[int, int]:
-    """(float, int) scratch lengths of :func:`_svd_into` for at most M rows, n columns, p <= 1."""
+def _svd_scratch(M: int, n: int) -> tuple[int, int, int, int]:
+    """Scratch of :func:`_svd_into` for at most M rows and n columns: rows and columns of its
+    two matrices (W, Z), then the lengths of its float and int vectors."""
     r = min(M, n)
-    return 2 * M * n + 2 * r + 3 * ((r + 1) // 2), n + 2 * r + 1
+    return r, max(M, n), 2 * r + 3 * ((r + 1) // 2), n + 2 * r + 1
 
 
 def _svd_into(
-    a: Array, y: Array, lapack: bool, s: Array, vt: Array, uty: Array, fs: Array, iw: IntArray
+    a: Array,
+    y: Array,
+    with_y: bool,
+    lapack: bool,
+    s: Array,
+    vt: Array,
+    uty: Array,
+    w: Array,
+    z: Array,
+    fs: Array,
+    iw: IntArray,
 ) -> int:
-    """Thin SVD a = U diag(s) V^T of a (m x n) and U^T y for y (m, p): writes s[:k] (descending),
-    vt[:k] (k x n) and uty[:k] (k x p), k = min(m, n), and returns k.
+    """Thin SVD a = U diag(s) V^T of a (m x n): writes s[:k] (descending) and vt[:k] (k x n),
+    k = min(m, n), and with ``with_y`` uty[:k] = U^T y for y[:m]; returns k.
 
-    Scratch: fs and iw of the lengths :func:`_svd_scratch`. The compiled Jacobi SVD
-    (:func:`_jacobi_sweeps`) below :data:`JACOBI_MAX_ROWS`, LAPACK above or when ``lapack``.
+    Scratch: the matrices w, z and the vectors fs, iw of :func:`_svd_scratch`. The compiled
+    Jacobi SVD (:func:`_jacobi_sweeps`) below :data:`JACOBI_MAX_ROWS`, LAPACK above or when
+    ``lapack``.
     """
     m, n = a.shape
-    p = y.shape[1]
     k = min(m, n)
     if lapack or k > JACOBI_MAX_ROWS:
         u, sl, vtl = np.linalg.svd(a, full_matrices=False)
         s[:k] = sl
         vt[:k] = vtl
-        uty[:k] = np.ascontiguousarray(u.T) @ y
+        if with_y:
+            uty[:k] = np.ascontiguousarray(u.T) @ y[:m]
         return k
+    nrm = fs[:k]
+    rot = fs[k:]
+    norms = fs[k + 3 * ((k + 1) // 2) :]
+    used = iw[:n]
+    order = iw[n : n + k]
+    seat = iw[n + k :]
     if m <= n:
         # Columns that are zero (joints a task does not involve: the other limbs of a
         # humanoid) take no part in the rotations: sweep over the others only.
-        used = iw[:n]
         nu = 0
         for t in range(n):
             for i in range(m):
@@ -312,36 +331,22 @@ def _svd_into(
             nu = n
             for t in range(n):
                 used[t] = t
-        w = fs[: m * nu].reshape(m, nu)
         for i in range(m):
             for t in range(nu):
                 w[i, t] = a[i, used[t]]
-        o = m * nu
-        z = fs[o : o + m * p].reshape(m, p)
-        for i in range(m):
-            for t in range(p):
-                z[i, t] = y[i, t]
-        o += m * p
+            if with_y:
+                z[i, 0] = y[i]
+        _jacobi_sweeps(w, m, nu, z, 1 if with_y else 0, nrm, seat, rot)
+        _row_norms(w, m, nu, norms)
     else:
         # Tall: the rows of a^T = U2 diag(s) V2^T, rotated with the identity, give V^T = U2^T.
-        w = fs[: n * m].reshape(n, m)
         for i in range(n):
             for t in range(m):
                 w[i, t] = a[t, i]
-        o = n * m
-        z = fs[o : o + n * n].reshape(n, n)
-        for i in range(n):
             for t in range(n):
                 z[i, t] = 1.0 if i == t else 0.0
-        o += n * n
-    half = (k + 1) // 2
-    nrm = fs[o : o + k]
-    rot = fs[o + k : o + k + 3 * half].reshape(3, half)
-    norms = fs[o + k + 3 * half : o + 2 * k + 3 * half]
-    order = iw[n : n + k]
-    seat = iw[n + k : n + 2 * k + 1]
-    _jacobi_sweeps(w, z, nrm, seat, rot)
-    _row_norms(w, norms)
+        _jacobi_sweeps(w, n, m, z, n, nrm, seat, rot)
+        _row_norms(w, n, m, norms)
     _order_desc(norms, k, order)
     for i in range(k):
         src = order[i]
@@ -351,17 +356,17 @@ def _svd_into(
         if m > n:
             for t in range(n):
                 vt[i, t] = z[src, t]
-            for t in range(p):
+            if with_y:
                 acc = 0.0
-                for j in range(m):
-                    acc += (w[src, j] * inv) * y[j, t]
-                uty[i, t] = acc
+                for t in range(m):
+                    acc += (w[src, t] * inv) * y[t]
+                uty[i] = acc
             continue
-        for t in range(p):
-            uty[i, t] = z[src, t]
+        if with_y:
+            uty[i] = z[src, 0]
         for t in range(n):
             vt[i, t] = 0.0
-        for t in range(w.shape[1]):
+        for t in range(nu):
             vt[i, used[t]] = w[src, t] * inv
     return k
 
@@ -465,13 +470,13 @@ def _complement_rows(Q: Array, comp: IntArray, r: int, K: Array) -> None:
 
 
 def _residual(Jk: Array, bk: Array, x: Array, y: Array) -> None:
-    """y = b_k - J_k x, y of shape (m, 1)."""
+    """y = b_k - J_k x."""
     m, n = Jk.shape
     for i in range(m):
         acc = 0.0
         for t in range(n):
             acc += Jk[i, t] * x[t]
-        y[i, 0] = bk[i] - acc
+        y[i] = bk[i] - acc
 
 
 def _selection_scale(J: Array, cols: IntArray, mark: IntArray) -> float:
@@ -506,14 +511,14 @@ def _selection_scale(J: Array, cols: IntArray, mark: IntArray) -> float:
 
 
 def _all_finite(J: Array, b: Array) -> bool:
-    """Whether every entry of J and b is finite (v - v is 0 exactly then, NaN otherwise)."""
-    M, n = J.shape
-    ok = True
-    for i in range(M):
-        ok &= b[i] - b[i] == 0.0
-        for j in range(n):
-            ok &= J[i, j] - J[i, j] == 0.0
-    return ok
+    """Whether every entry of J and b is finite: its exponent bits are not all ones (an
+    integer reduction over the bit patterns, which vectorizes)."""
+    bad = 0
+    for u in J.view(np.int64).flat:
+        bad += (u & _EXPONENT) == _EXPONENT
+    for u in b.view(np.int64):
+        bad += (u & _EXPONENT) == _EXPONENT
+    return bad == 0
 
 
 def _count_above(s: Array, k: int, tol: float) -> int:
@@ -551,8 +556,8 @@ def _workspace_size(M: int, n: int) -> int:
     """Length of the float64 workspace of :func:`_kernel_ws` for levels of M rows in all on n
     columns (its int64 buffers are views of its tail)."""
     Mq = max(M, 1)
-    fsvd, isvd = _svd_scratch(Mq, n)
-    return 4 * Mq * n + 8 * Mq + 5 * n + fsvd + 4 * n + Mq + isvd
+    R, C, fsvd, isvd = _svd_scratch(Mq, n)
+    return 4 * Mq * n + 2 * R * C + 8 * Mq + 5 * n + fsvd + 4 * n + Mq + isvd
 
 
 def _kernel_ws(
@@ -583,22 +588,27 @@ def _kernel_ws(
         return 1
     L = offs.shape[0] - 1
     Mq = max(M, 1)
-    fsvd, isvd = _svd_scratch(Mq, n)
-    # The float buffers, then the int64 ones (views of the tail).
-    Q = ws[: Mq * n].reshape(Mq, n)
-    o = Mq * n
-    Jbuf = ws[o : o + Mq * n]  # J_k N, or K = S_c N of a selection level
-    vt = ws[o + Mq * n : o + 2 * Mq * n].reshape(Mq, n)  # V^T of J_k N (of K: F in its rows)
-    vtJ = ws[o + 2 * Mq * n : o + 3 * Mq * n].reshape(Mq, n)  # V^T of J_k (chiaverini)
-    o += 3 * Mq * n
+    R, C, fsvd, isvd = _svd_scratch(Mq, n)
+    # The matrices, the float vectors, then the int64 ones (views of the tail). The matrices
+    # are row slices of two reshaped blocks: a reshape costs a call, a slice nothing.
+    mats = ws[: 4 * Mq * n].reshape(4 * Mq, n)
+    Q = mats[:Mq]
+    Jbuf = mats[Mq : 2 * Mq]  # J_k N, or K = S_c N of a selection level
+    vt = mats[2 * Mq : 3 * Mq]  # V^T of J_k N (of K: F in its rows)
+    vtJ = mats[3 * Mq :]  # V^T of J_k (chiaverini)
+    o = 4 * Mq * n
+    svdm = ws[o : o + 2 * R * C].reshape(2 * R, C)
+    Ws = svdm[:R]
+    Zs = svdm[R:]
+    o += 2 * R * C
     wq = ws[o : o + Mq]
     s = ws[o + Mq : o + 2 * Mq]
     f = ws[o + 2 * Mq : o + 3 * Mq]
-    utyb = ws[o + 3 * Mq : o + 4 * Mq]
-    yb = ws[o + 4 * Mq : o + 5 * Mq]  # the level's right-hand side
+    uty = ws[o + 3 * Mq : o + 4 * Mq]
+    yk = ws[o + 4 * Mq : o + 5 * Mq]  # the level's residual b_k - J_k x
     sJ = ws[o + 5 * Mq : o + 6 * Mq]  # singular values of J_k (chiaverini), or of K
     fJ = ws[o + 6 * Mq : o + 7 * Mq]
-    utbb = ws[o + 7 * Mq : o + 8 * Mq]
+    utb = ws[o + 7 * Mq : o + 8 * Mq]
     o += 8 * Mq
     v1 = ws[o : o + n]
     v2 = ws[o + n : o + 2 * n]
@@ -656,10 +666,9 @@ def _kernel_ws(
             # above the cut, moved up in vt, with sF = c ||S F_j||.
             nF = 0
             if nc > 0:
-                K = Jbuf[: nc * n].reshape(nc, n)
+                K = Jbuf[:nc]
                 _complement_rows(Q, comp, r, K)
-                none = ws[:0]
-                kt = _svd_into(K, none.reshape(nc, 0), lapack, sJ, vt, none.reshape(nc, 0), fs, iw)
+                kt = _svd_into(K, yk, False, lapack, sJ, vt, uty, Ws, Zs, fs, iw)
                 for j in range(kt):
                     if sJ[j] > _TAU_CUT:
                         acc = 0.0
@@ -737,16 +746,12 @@ def _kernel_ws(
             diag[k, 2] = rank
             continue
         # ----- generic level -----
-        Jp = Jbuf[: m * n].reshape(m, n)
+        Jp = Jbuf[:m]
         _project(Jk, Q, wq, r, Jp)
-        kk = min(m, n)
         # The right-hand side rotated with the SVD: U^T (b_k - J_k x) (nakamura), or nothing.
-        p = 1 if method == 0 else 0
-        yk = yb[: m * p].reshape(m, p)
         if method == 0:
             _residual(Jk, bk, x, yk)
-        uty = utyb[: kk * p].reshape(kk, p)
-        _svd_into(Jp, yk, lapack, s, vt, uty, fs, iw)
+        kk = _svd_into(Jp, yk, method == 0, lapack, s, vt, uty, Ws, Zs, fs, iw)
         rank = _count_above(s, kk, floor)
         used = _count_above(s, kk, tol)
         if _ambiguous(s, used, pol) or (rank > 0 and s[rank - 1] < _ILL_CONDITIONED * norm):
@@ -755,15 +760,11 @@ def _kernel_ws(
         if method == 0:
             lam2 = lam2_p
             for i in range(used):
-                g = f[i] * uty[i, 0]
+                g = f[i] * uty[i]
                 for t in range(n):
                     x[t] += g * vt[i, t]
         else:
-            ybk = yb[:m].reshape(m, 1)
-            for i in range(m):
-                ybk[i, 0] = bk[i]
-            utb = utbb[:kk].reshape(kk, 1)
-            _svd_into(Jk, ybk, lapack, sJ, vtJ, utb, fs, iw)
+            _svd_into(Jk, bk, True, lapack, sJ, vtJ, utb, Ws, Zs, fs, iw)
             rj = _count_above(sJ, kk, _LOST * norm)
             if _ambiguous(sJ, rj, pol):
                 return 2
@@ -772,7 +773,7 @@ def _kernel_ws(
                 for t in range(n):
                     v1[t] = 0.0
                 for i in range(rj):
-                    gi = fJ[i] * utb[i, 0]
+                    gi = fJ[i] * utb[i]
                     for t in range(n):
                         v1[t] += gi * vtJ[i, t]
                 _apply_n(v1, Q, wq, r, v2)
