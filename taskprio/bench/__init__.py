@@ -187,19 +187,23 @@ RUN_BUDGET_S = 1.5
 MIN_TICKS = 200
 
 
-def _time(tick: Callable[[], None], warm: int, count: int) -> list[float]:
+def _time(tick: Callable[[], None], warm: int, count: int) -> tuple[list[float], float]:
+    """Durations [us] of ``count`` ticks after ``warm`` ones, and the RSS growth [MiB] over
+    the timed ticks (their sample buffer is allocated before: only the ticks count)."""
     clock = time.perf_counter_ns
     t0 = clock()
     for _ in range(warm):
         tick()
     per_tick = (clock() - t0) * 1e-9 / max(warm, 1)
     count = max(min(count, int(RUN_BUDGET_S / max(per_tick, 1e-9))), min(count, MIN_TICKS))
-    out = []
-    for _ in range(count):
+    out = np.zeros(count, dtype=np.int64)
+    rss0 = _rss_kib()
+    for i in range(count):
         t0 = clock()
         tick()
-        out.append((clock() - t0) * 1e-3)
-    return out
+        out[i] = clock() - t0
+    grown = (_rss_kib() - rss0) / 1024.0
+    return (out * 1e-3).tolist(), grown
 
 
 def _stats(samples: list[float]) -> tuple[float, float]:
@@ -253,14 +257,14 @@ def run(
             status[peer] = why
         samples: dict[str, list[float]] = {k: [] for k in [*ticks, "ref"]}
         for _ in range(repeats):
-            before = _rss_kib()
-            samples["stack"] += _time(ticks["stack"], warm, count)
-            growth = max(growth, (_rss_kib() - before) / 1024.0)
+            got, grown = _time(ticks["stack"], warm, count)
+            samples["stack"] += got
+            growth = max(growth, grown)
             with reference_resolver():
-                samples["ref"] += _time(ticks["stack"], warm, count)
+                samples["ref"] += _time(ticks["stack"], warm, count)[0]
             for peer in PEERS:
                 if peer in ticks:
-                    samples[peer] += _time(ticks[peer], warm, count)
+                    samples[peer] += _time(ticks[peer], warm, count)[0]
         med = {k: _stats(v) for k, v in samples.items() if v}
         ours, ours90 = med["stack"]
         ref_m = med["ref"][0]
@@ -314,7 +318,7 @@ def _table(rows: list[Row], memory: dict[str, float]) -> str:
     worst = max(r.ref_max_diff for r in rows)
     lines.append(f"stack vs reference resolver on the start states: max |diff| {worst:.1e}")
     lines.append(
-        f"peak RSS {memory['peak_rss_mib']:.0f} MiB; RSS growth over a timed run "
+        f"peak RSS {memory['peak_rss_mib']:.0f} MiB; largest RSS growth over a timed run of ours "
         f"{memory['rss_growth_mib']:.2f} MiB; numba: {fast.HAVE_NUMBA}"
     )
     return "\n".join(lines)
