@@ -28,8 +28,8 @@ Metrics (all SI): ``com_error_max``/``com_error_rms`` [m], ``pelvis_height_min``
 
 Measured figures (10 s, Talos and G1: CoM error, foot slip, peak torques, contact-force
 violations, controller time per tick) are in ``docs/wholebody.md``. In short: no fall, slip
-below 1.2 mm, base torques exactly 0, pushes recovered in 0.36-0.38 s, median tick 1.3-1.5 ms
-(G1) and 2.0-4.0 ms (Talos).
+below 1.2 mm, base torques exactly 0, pushes recovered in 0.36-0.38 s, median controller tick
+0.7-0.8 ms (G1) and 1.0-1.5 ms (Talos).
 """
 
 from __future__ import annotations
