@@ -277,6 +277,14 @@ class Stack:
         self._inverse = value
         self._drop_program()
 
+    def __getstate__(self) -> dict[str, object]:
+        """Copies and pickles leave the compiled tick behind: it reads the memory of one
+        robot's Pinocchio data, which a copy does not share (it is rebuilt on first use)."""
+        state = self.__dict__.copy()
+        state["_program"] = None
+        state["_no_program"] = None
+        return state
+
     # ----------------------------------------------------------------- structure
     def _drop_program(self) -> None:
         """Forget the compiled tick (structure or settings changed)."""

@@ -1412,3 +1412,26 @@ def test_without_numba_the_stack_takes_the_python_path(panda: Robot) -> None:
     )
     python_qdot = np.array(json.loads(out.stdout.strip().splitlines()[-1]))
     _close(compiled_qdot, python_qdot, "qdot without numba")
+
+
+def test_copies_rebuild_the_compiled_tick_for_their_own_robot(panda: Robot) -> None:
+    """A deep copy (or pickle) of a robot and its stack after a tick does not keep a program
+    reading the original's memory: the copy's tick equals the original's at the same state."""
+    import copy
+    import pickle
+
+    q = panda.neutral() + 0.3
+    panda.update(q)
+    stack = Stack([PositionTask("p", "panda_hand", [0.3, 0.2, 0.5]), PostureTask("q", q - 0.1)])
+    stack.velocity(panda)
+    for robot2, stack2 in (
+        copy.deepcopy((panda, stack)),
+        pickle.loads(pickle.dumps((panda, stack))),
+    ):
+        assert stack2._program is None
+        q2 = q + 0.2
+        robot2.update(q2)
+        panda.update(q2)
+        got = stack2.velocity(robot2)
+        assert isinstance(stack2._program, Program) and stack2._program.robot is robot2
+        np.testing.assert_allclose(got.qdot, stack.velocity(panda).qdot, rtol=0, atol=1e-12)
