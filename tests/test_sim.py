@@ -3,6 +3,7 @@ Pinocchio, joint mapping checks, divergence and interruption, commands of every 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -281,6 +282,33 @@ def test_keyboard_interrupt_returns_partial_trajectory(arm):
     assert len(tr) == 5 and tr.t[-1] == pytest.approx(0.04)
     assert [round(t, 9) for t, _ in ticks] == [0.01, 0.02, 0.03, 0.04, 0.05]
     assert all(total == pytest.approx(1.0) for _, total in ticks)
+
+
+class _InterruptOnRead:
+    """An array-like whose conversion raises KeyboardInterrupt (a Ctrl-C while recording)."""
+
+    def __array__(self, dtype=None, copy=None):
+        raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize("where", ["level_error", "extras"])
+def test_interrupt_while_recording_a_tick_keeps_complete_ticks(arm, where):
+    """A Ctrl-C between two appends of one tick's record drops that tick from every field."""
+    inner = Constant("torque", np.zeros(7))
+
+    def ctrl(t, q, v):
+        out = inner(t, q, v)
+        if inner.calls < 4:
+            return out
+        if where == "extras":
+            return dataclasses.replace(out, extras={"speed": _InterruptOnRead()})
+        return dataclasses.replace(out, level_error=_InterruptOnRead())
+
+    ctrl.level_names = inner.level_names  # type: ignore[attr-defined]
+    ctrl.command_kind = inner.command_kind  # type: ignore[attr-defined]
+    tr = simulate(arm, ctrl, Q0_ARM, dt=0.01, duration=1.0)
+    assert tr.partial and tr.stop_reason == "interrupted" and len(tr) == 3
+    assert tr.damping.shape == (3, 1) and tr.extras["speed"].shape == (3, 1)
 
 
 def test_trajectory_round_trip(arm, tmp_path):

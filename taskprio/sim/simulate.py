@@ -83,17 +83,18 @@ class _Recorder:
     def trajectory(
         self, level_names: list[str], meta: dict[str, Any], partial: bool, stop_reason: str
     ) -> Trajectory:
-        n = len(self.rows["t"])
+        # Complete ticks only: a Ctrl-C can land between two appends of one tick.
+        n = min(len(rows) for rows in [*self.rows.values(), *self.extras.values()])
         L = len(level_names)
         arrays: dict[str, Array] = {}
         for k, rows in self.rows.items():
-            if rows:
-                arrays[k] = np.stack(rows)
+            if n:
+                arrays[k] = np.stack(rows[:n])
             elif k in ("level_error", "sigma_min", "damping"):
                 arrays[k] = np.zeros((0, L))
             else:
                 arrays[k] = np.zeros((0,))
-        extras = {k: np.stack(v) for k, v in self.extras.items() if len(v) == n and n > 0}
+        extras = {k: np.stack(v[:n]) for k, v in self.extras.items() if n > 0}
         return Trajectory(
             **arrays,
             level_names=list(level_names),
