@@ -32,9 +32,11 @@ Inputs are read where Pinocchio keeps them, without copies:
   False)`` (the call :attr:`taskprio.Robot.com_jacobian` makes), for a stack with a CoM task.
 
 The kernel is compiled on first use and cached by numba (:func:`warm_up` compiles ahead of
-the first tick). Orientation errors are :math:`\log_{SO(3)}(R_d R^T)` by :func:`_log3` (the
-same map as ``pinocchio.log3``; near :math:`\pi` the axis comes from the symmetric part of
-R). The task targets, gains, weights and feed-forward velocities are copied into the
+the first tick). Orientation errors are :math:`\log_{SO(3)}(R_d R^T)` by :func:`_log3`, the
+map of ``pinocchio.log3`` (equal to 1e-15 up to 2.8 rad; nearer :math:`\pi` the axis comes
+from the symmetric part of R, and the two differ by up to 4e-11: there ``_log3`` re-exponentiates
+to R within 1e-15, ``pinocchio.log3`` within 4e-11, so the tests compare rows to 1e-14 below
+2.9 rad). The task targets, gains, weights and feed-forward velocities are copied into the
 program's parameter buffer at every tick, so in-place edits of a task's arrays take effect as
 on the Python path.
 """
@@ -466,7 +468,10 @@ class Program:
             return None
         if any(type(t) is PostureTask for t in tasks) and not _vector_space_joints(robot):
             return None
-        frames = frame_placements_view(robot.data)
+        data = robot.data
+        if data.J.ndim != 2 or data.Jcom.ndim != 2:
+            return None  # nv = 1: Pinocchio hands the Jacobians back as vectors
+        frames = frame_placements_view(data)
         if frames is None:
             return None
         layouts = [_layout(robot, t) for t in tasks]
@@ -524,6 +529,8 @@ class Program:
                 par += 1 + 2 * m + target_size
                 i += 1
             sizes.append(row0 - start)
+        if min(sizes) == 0:
+            return None  # a level without rows (a posture of no joints): the Python path skips it
         plan = _fast._plan(inverse, tuple(sizes))  # type: ignore[arg-type]
         if plan is None:
             return None

@@ -265,13 +265,15 @@ class Stack:
 
     @property
     def inverse(self) -> InverseSpec | Sequence[InverseSpec]:
-        """Inverse policy, one for all levels or one per level."""
+        """Inverse policy, one for all levels or one per level (a tuple: assign a new
+        sequence to change it)."""
         return self._inverse
 
     @inverse.setter
     def inverse(self, value: InverseSpec | Sequence[InverseSpec]) -> None:
         if not isinstance(value, str) and isinstance(value, Sequence):
             _policies(value, len(value))
+            value = tuple(value)  # a copy: the stack notices every change through the setter
         else:
             _policies(value, 1)
         self._inverse = value

@@ -1435,3 +1435,48 @@ def test_copies_rebuild_the_compiled_tick_for_their_own_robot(panda: Robot) -> N
         got = stack2.velocity(robot2)
         assert isinstance(stack2._program, Program) and stack2._program.robot is robot2
         np.testing.assert_allclose(got.qdot, stack.velocity(panda).qdot, rtol=0, atol=1e-12)
+
+
+def test_one_joint_robot_takes_the_python_path() -> None:
+    """nv = 1 (Pinocchio hands the Jacobians back as vectors): no program, the Python answer."""
+    robot = models.snake(1)
+    robot.update(robot.neutral() + 0.3)
+    stack = Stack([FrameTask("p", "ee", pin.SE3.Identity())])
+    got = stack.velocity(robot)
+    assert stack._program is None
+    _assert_same(got, _python_path(stack, robot))
+
+
+def test_a_level_without_rows_takes_the_python_path() -> None:
+    """A posture of no joints (a free flyer alone) leaves its level without rows: the Python
+    path reports it inactive (sigma_min inf), and the stack does not compile."""
+    model = pin.Model()
+    jid = model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "root")
+    model.appendBodyToJoint(jid, pin.Inertia.Random(), pin.SE3.Identity())
+    placement = pin.SE3(np.eye(3), np.array([0.1, 0.0, 0.0]))
+    model.addFrame(pin.Frame("f", jid, 0, placement, pin.FrameType.OP_FRAME))
+    robot = Robot(model)
+    q = robot.neutral()
+    q[:3] = [0.1, 0.2, 0.3]
+    robot.update(q)
+    stack = Stack([PositionTask("a", "f", [0.5, 0.0, 0.0]), PostureTask("p", robot.neutral())])
+    got = stack.velocity(robot)
+    assert stack._program is None
+    assert got.levels[1].sigma_min == math.inf and got.levels[1].rank == 0
+    _assert_same(got, _python_path(stack, robot))
+
+
+def test_per_level_inverses_change_only_through_the_setter(panda: Robot) -> None:
+    """The per-level inverses are kept as a tuple (an in-place edit cannot bypass the
+    compiled tick); assigning a new sequence takes effect on the next tick."""
+    panda.update(panda.neutral() + 0.3)
+    stack = Stack(
+        [PositionTask("p", "panda_hand", [0.3, 0.2, 0.5]), PostureTask("q", panda.neutral())],
+        inverse=[Pinv(), Pinv()],
+    )
+    before = stack.velocity(panda)
+    with pytest.raises(TypeError):
+        stack.inverse[0] = Damped(damping=0.5)  # type: ignore[index]
+    stack.inverse = [Damped(damping=0.5), Pinv()]
+    after = _check(stack, panda)
+    assert np.max(np.abs(after.qdot - before.qdot)) > 1e-3

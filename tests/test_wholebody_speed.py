@@ -347,3 +347,38 @@ def test_svd_fallback_and_not_spd(
     monkeypatch.undo()
     with pytest.raises(TaskprioError, match="positive definite"):
         resolve_wholebody(mats, **{**kw, "mass_matrix": A - 2.0 * np.eye(n)})  # type: ignore[arg-type]
+
+
+def test_controller_names_a_non_finite_task_row() -> None:
+    """A NaN in a task's target or Jacobian stops the controller's tick with a TaskprioError
+    that names the level, as resolve_wholebody does."""
+    from taskprio.control.wholebody import WholeBodyController
+    from taskprio.errors import TaskprioError
+    from taskprio.scenarios.wholebody_cases import humanoid
+    from taskprio.stack import Stack
+    from taskprio.tasks import ComTask, PostureTask
+    from taskprio.tasks.base import Task
+
+    robot, _, contacts, q0 = humanoid("g1")
+    robot.update(q0)
+    com = ComTask("com", robot.com.copy())
+    posture = PostureTask("posture", q0)
+    v0 = np.zeros(robot.nv)
+    ctl = WholeBodyController(robot, Stack([com, posture]), contacts)
+    ctl(0.0, q0, v0)
+    com.target[0] = np.nan
+    with pytest.raises(TaskprioError, match=r"levels\[0\] target contains NaN"):
+        ctl(0.002, q0, v0)
+
+    class NanJacobian(Task):
+        def _set_value(self, target: object) -> None:
+            pass
+
+        def compute(self, robot: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            J = np.zeros((1, robot.nv))  # type: ignore[attr-defined]
+            J[0, 7] = np.nan
+            return np.zeros(1), J, np.zeros(1)
+
+    bad = WholeBodyController(robot, Stack([NanJacobian("bad"), posture]), contacts)
+    with pytest.raises(TaskprioError, match=r"levels\[0\] J contains NaN"):
+        bad(0.0, q0, v0)

@@ -117,7 +117,7 @@ from numpy.typing import ArrayLike, NDArray
 from taskprio._validation import as_matrix, as_vector, positive
 from taskprio.errors import TaskprioError, UnknownNameError
 from taskprio.hierarchy.results import LevelDiagnostics
-from taskprio.hierarchy.velocity import LOST_DIRECTION_TOL
+from taskprio.hierarchy.velocity import LOST_DIRECTION_TOL, validate_levels
 from taskprio.inverses import InversePolicy, Pinv
 from taskprio.robot import Robot
 from taskprio.sim.base import CommandKind, ControlOutput
@@ -1307,6 +1307,8 @@ class WholeBodyController:
                 J = np.vstack([J for J, _ in asm.mats]) if asm.mats else np.zeros((0, nv))
                 a = np.concatenate([a for _, a in asm.mats]) if asm.mats else np.zeros(0)
                 sizes = tuple(J.shape[0] for J, _ in asm.mats)
+            if not (np.isfinite(J).all() and np.isfinite(a).all()):
+                validate_levels(asm.mats)  # raises, naming the level and its Jacobian or target
             inv = self.inverse
             if inv is not None and isinstance(inv, Sequence):
                 inv = [inv[k] for k in asm.index]
