@@ -475,8 +475,9 @@ class Program:
         if frames is None:
             return None
         layouts = [_layout(robot, t) for t in tasks]
-        if any(m < 0 for _, m, _, _ in layouts):
-            return None
+        for t, (_, m, _, _) in zip(tasks, layouts):
+            if m < 0:  # a posture target of the wrong size: the task's own error, raised
+                t.compute(robot)  # here rather than remembered as "not compilable"
         model = robot.model
         idx: list[int] = []
         tab = np.zeros((len(tasks), _COLUMNS), dtype=np.int64)
@@ -617,7 +618,7 @@ class Program:
 
 def _layout(robot: Robot, t: Task) -> tuple[int, int, int, list[int]]:
     """(kind, rows, target size, selected rows within the task) of a supported task (rows
-    -1: a posture target of the wrong size, which the Python path reports)."""
+    -1: a posture target of the wrong size, which the task's compute reports)."""
     tp = type(t)
     if tp in _FRAME_KINDS:
         rows = [int(r) for r in t._rows]  # type: ignore[attr-defined]

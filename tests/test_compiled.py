@@ -1480,3 +1480,23 @@ def test_per_level_inverses_change_only_through_the_setter(panda: Robot) -> None
     stack.inverse = [Damped(damping=0.5), Pinv()]
     after = _check(stack, panda)
     assert np.max(np.abs(after.qdot - before.qdot)) > 1e-3
+
+
+def test_a_fixed_posture_target_compiles_again(panda: Robot) -> None:
+    """A posture target of the wrong size raises the Python path's error; once fixed, the
+    next tick compiles (the failure is not remembered)."""
+    panda.update(panda.neutral() + 0.3)
+    posture = PostureTask("q", np.zeros(4))
+    stack = Stack([PositionTask("p", "panda_hand", [0.3, 0.2, 0.5]), posture])
+    twin = Stack(
+        [PositionTask("p2", "panda_hand", [0.3, 0.2, 0.5]), PostureTask("q2", np.zeros(4))]
+    )
+    twin._no_program = panda
+    with pytest.raises(TaskprioError) as python_error:
+        twin.velocity(panda)
+    with pytest.raises(TaskprioError) as compiled_error:
+        stack.velocity(panda)
+    assert str(compiled_error.value) == str(python_error.value).replace("q2", "q")
+    posture.set_target(panda.neutral())
+    stack.velocity(panda)
+    assert isinstance(stack._program, Program)
