@@ -107,17 +107,21 @@ class _CompiledVelocityResult(StackVelocityResult):
     def __delattr__(self, name: str) -> None:
         raise FrozenInstanceError(f"cannot delete field {name!r}")
 
+    def _parts(self) -> tuple[Array, Array, Array, NDArray[np.int64]]:
+        """(diag (L, 3), residuals (M,), errors (M,), level row offsets) of the output."""
+        out, n, offs = self.__dict__["_raw"]
+        L, M = len(offs) - 1, int(offs[-1])
+        diag = out[n : n + 3 * L].reshape(L, 3)
+        return diag, out[n + 3 * L : n + 3 * L + M], out[n + 3 * L + M :], offs
+
     @property
     def levels(self) -> tuple[LevelDiagnostics, ...]:
         got = self.__dict__.get("_levels")
         if got is None:
-            out, n, offs = self.__dict__["_raw"]
-            L = len(offs) - 1
-            diag = out[n : n + 3 * L].reshape(L, 3).tolist()
-            res = out[n + 3 * L : n + 3 * L + int(offs[-1])]
+            diag, res, _, offs = self._parts()
             got = tuple(
                 LevelDiagnostics(d[0], d[1], int(d[2]), res[offs[k] : offs[k + 1]])
-                for k, d in enumerate(diag)
+                for k, d in enumerate(diag.tolist())
             )
             self.__dict__["_levels"] = got
         return got
@@ -126,10 +130,8 @@ class _CompiledVelocityResult(StackVelocityResult):
     def errors(self) -> tuple[Array, ...]:  # type: ignore[override]
         got = self.__dict__.get("_errors")
         if got is None:
-            out, n, offs = self.__dict__["_raw"]
-            L = len(offs) - 1
-            errs = out[n + 3 * L + int(offs[-1]) :]
-            got = tuple(errs[offs[k] : offs[k + 1]] for k in range(L))
+            _, _, errs, offs = self._parts()
+            got = tuple(errs[offs[k] : offs[k + 1]] for k in range(len(offs) - 1))
             self.__dict__["_errors"] = got
         return got
 

@@ -1416,7 +1416,8 @@ def test_without_numba_the_stack_takes_the_python_path(panda: Robot) -> None:
 
 def test_copies_rebuild_the_compiled_tick_for_their_own_robot(panda: Robot) -> None:
     """A deep copy (or pickle) of a robot and its stack after a tick does not keep a program
-    reading the original's memory: the copy's tick equals the original's at the same state."""
+    reading the original's memory: the copy's tick equals the Python path on the copy, and
+    the original's tick at the same state."""
     import copy
     import pickle
 
@@ -1434,6 +1435,7 @@ def test_copies_rebuild_the_compiled_tick_for_their_own_robot(panda: Robot) -> N
         panda.update(q2)
         got = stack2.velocity(robot2)
         assert isinstance(stack2._program, Program) and stack2._program.robot is robot2
+        _assert_same(got, _python_path(stack2, robot2))  # the copy's own state
         np.testing.assert_allclose(got.qdot, stack.velocity(panda).qdot, rtol=0, atol=1e-12)
 
 
