@@ -7,16 +7,56 @@ rigid-body, underwater and MuJoCo plants.
 
 from taskprio import inverses, models
 from taskprio.errors import SimulationDiverged, TaskprioError, UnknownNameError
+from taskprio.hierarchy import resolve_acceleration, resolve_torque, resolve_velocity
+from taskprio.inverses import Damped, InversePolicy, LowIsotropic, Pinv, VariableDamping
 from taskprio.robot import Robot
+from taskprio.sim import simulate
+from taskprio.stack import Stack
+from taskprio.tasks import (
+    AngularMomentumTask,
+    ComTask,
+    CriterionTask,
+    FrameTask,
+    GazeTask,
+    JointLimitTask,
+    JointTask,
+    OrientationTask,
+    PositionTask,
+    PostureTask,
+    RelativeFrameTask,
+    Task,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "AngularMomentumTask",
+    "ComTask",
+    "CriterionTask",
+    "Damped",
+    "FrameTask",
+    "GazeTask",
+    "InversePolicy",
+    "JointLimitTask",
+    "JointTask",
+    "LowIsotropic",
+    "OrientationTask",
+    "Pinv",
+    "PositionTask",
+    "PostureTask",
+    "RelativeFrameTask",
     "Robot",
     "SimulationDiverged",
+    "Stack",
+    "Task",
     "TaskprioError",
     "UnknownNameError",
+    "VariableDamping",
     "__version__",
     "inverses",
     "models",
+    "resolve_acceleration",
+    "resolve_torque",
+    "resolve_velocity",
+    "simulate",
 ]
