@@ -323,6 +323,24 @@ def cmd_bench(argv: Sequence[str]) -> int:
 
 
 # ----------------------------------------------------------------------------- parser
+def _add_delegated(sub: Any, name: str, module: str, *, help: str, description: str) -> bool:
+    """Add subcommand ``name`` whose arguments and action belong to ``module``.
+
+    The module provides ``add_arguments(parser)`` and ``run(args) -> int``. Returns False,
+    adding nothing, when the module is not installed.
+    """
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as e:
+        if e.name is None or not module.startswith(e.name):
+            raise
+        return False
+    p = sub.add_parser(name, help=help, description=description)
+    mod.add_arguments(p)
+    p.set_defaults(func=mod.run)
+    return True
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``taskprio``."""
     from taskprio.scenarios.schema import INVERSES, METHODS, PLANTS
@@ -338,12 +356,25 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"taskprio {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser(
+    if not _add_delegated(
+        sub,
         "list",
+        "taskprio.scenarios.listing",
         help="list the built-in scenarios",
         description="List the built-in scenarios with their robot and a one-line description.",
+    ):
+        sub.add_parser(
+            "list",
+            help="list the built-in scenarios",
+            description="List the built-in scenarios with their robot and a one-line description.",
+        ).set_defaults(func=cmd_list)
+    _add_delegated(
+        sub,
+        "sweep",
+        "taskprio.sweep.command",
+        help="parameter sweep of a scenario file on Dask",
+        description="Parameter sweep of a scenario file on Dask.",
     )
-    p.set_defaults(func=cmd_list)
 
     p = sub.add_parser(
         "run",
