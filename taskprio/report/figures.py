@@ -47,8 +47,12 @@ Array = NDArray[np.float64]
 DPI = 110
 #: Size of a single-panel figure [in].
 FIGSIZE = (7.5, 3.4)
-#: Most samples drawn per series; longer runs are strided (the shape of a curve is kept).
-MAX_POINTS = 4000
+#: Most samples drawn per series; longer runs are strided (about two per pixel column).
+MAX_POINTS = 2000
+#: Axes margins of every figure, as fractions of its size.
+MARGINS = {"left": 0.1, "right": 0.97, "bottom": 0.14, "top": 0.9}
+#: Right edge of the axes when the legend sits outside them (one or two legend columns).
+OUTSIDE_LEGEND_RIGHT = (0.74, 0.56)
 #: Floor drawn for a zero error on a log axis (a level met to machine precision).
 LOG_FLOOR = 1e-16
 
@@ -88,10 +92,13 @@ def _rc() -> Any:
 
 
 def _figure(rows: int = 1, cols: int = 1, size: tuple[float, float] = FIGSIZE) -> Figure:
+    # Fixed margins, no layout engine: constrained layout measures every text and tick label
+    # in an extra draw pass, about 40 % of a figure's cost.
     with _rc():
-        fig = Figure(figsize=size, dpi=DPI, layout="constrained")
+        fig = Figure(figsize=size, dpi=DPI)
         FigureCanvasAgg(fig)
         fig.subplots(rows, cols, squeeze=False)
+        fig.subplots_adjust(**MARGINS)
     return fig
 
 
@@ -101,7 +108,9 @@ def _stride(n: int) -> slice:
 
 def _legend(ax: Any, n: int) -> None:
     if n > 5:
-        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), ncols=1 if n <= 14 else 2)
+        cols = 1 if n <= 14 else 2
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), ncols=cols)
+        ax.figure.subplots_adjust(right=OUTSIDE_LEGEND_RIGHT[cols - 1])
     elif n:
         ax.legend(loc="best")
 
@@ -281,6 +290,7 @@ def snapshots(traj: Trajectory, skel: Skeleton, *, count: int = 8) -> Figure:
         actual = tip
     with _rc():
         fig = _figure(size=(6.0, 5.0))
+        fig.subplots_adjust(left=0.14)
         ax = fig.axes[0]
         cmap = matplotlib.colormaps["viridis"]
         idx = np.linspace(0, len(traj) - 1, min(count, len(traj))).round().astype(int)

@@ -1,7 +1,8 @@
 """One self-contained ``report.html``: summary, figures, settings and a 3-D replay.
 
-Everything is inline (figures as base64 PNG, meshcat's viewer script, the replay commands), so
-the file opens offline, can be mailed or attached, and never refers to other files.
+Everything is inline (figures as base64 PNG; meshcat's viewer script and the replay commands
+gzip-compressed and base64-encoded, inflated by the browser's ``DecompressionStream``), so the
+file opens offline, can be mailed or attached, and never refers to other files.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from taskprio.report.replay import ReplayScene, meshcat_viewer_js, scene_payload
+from taskprio.report.replay import ReplayScene, compressed_viewer_js, scene_payload
 
 #: Captions of the known figures, by file name.
 CAPTIONS = {
@@ -228,82 +229,107 @@ footer { color:var(--muted); font-size:12px; text-align:center; padding:12px; }
 """
 
 _JS = """
-(function () {
+(async function () {
   // data-replay on <body>: "ready" once the scene is loaded, "error: ..." otherwise (read by
   // the browser test and handy when debugging a report).
-  window.addEventListener("error", function (e) {
-    document.body.dataset.replay = "error: " + e.message;
-  });
-  const scenes = JSON.parse(document.getElementById("replay-data").textContent);
+  function fail(message) { document.body.dataset.replay = "error: " + message; }
+  window.addEventListener("error", function (e) { fail(e.message); });
   const pane = document.getElementById("replay-pane");
-  const viewer = new MeshCat.Viewer(pane);
-  window.taskprioViewer = viewer;
-  // meshcat sizes its canvas to the window height; size it to the pane instead.
-  const resize = viewer.set_3d_pane_size.bind(viewer);
-  viewer.set_3d_pane_size = function (w, h) {
-    resize(w === undefined ? pane.offsetWidth : w, h === undefined ? pane.offsetHeight : h);
-  };
-  viewer.set_3d_pane_size();
-  const play = document.getElementById("replay-play");
-  const slider = document.getElementById("replay-time");
-  const label = document.getElementById("replay-clock");
-  const speed = document.getElementById("replay-speed");
-  const select = document.getElementById("replay-run");
-  let current = 0;
-  function bytes(b64) {
-    const bin = atob(b64); const out = new Uint8Array(bin.length);
-    for (let i = 0; i < bin.length; i++) { out[i] = bin.charCodeAt(i); }
-    return out;
+  if (typeof DecompressionStream === "undefined") {
+    pane.textContent = "This browser cannot inflate the embedded replay (no DecompressionStream).";
+    fail("no DecompressionStream");
+    return;
   }
-  function duration() { return scenes.length ? scenes[current].duration : 0; }
-  function show(t) {
-    slider.value = t;
-    label.textContent = "t = " + t.toFixed(2) + " / " + duration().toFixed(2) + " s";
+  async function inflate(b64) {
+    const bin = atob(b64); const raw = new Uint8Array(bin.length);
+    for (let i = 0; i < bin.length; i++) { raw[i] = bin.charCodeAt(i); }
+    const stream = new Blob([raw]).stream().pipeThrough(new DecompressionStream("gzip"));
+    return new Uint8Array(await new Response(stream).arrayBuffer());
   }
-  function load(k) {
-    current = k;
-    viewer.animator.pause();
-    viewer.handle_command({type: "delete", path: "/meshcat/robot"});
-    viewer.handle_command({type: "delete", path: "/meshcat/paths"});
-    for (const c of scenes[k].commands) { viewer.handle_command_bytearray(bytes(c)); }
-    viewer.animator.pause();
-    viewer.animator.seek(0);
-    const cam = scenes[k].camera;
-    if (cam && cam.target) {
-      viewer.controls.target.set(cam.target[0], cam.target[1], cam.target[2]);
-      viewer.camera.position.set(cam.position[0], cam.position[1], cam.position[2]);
-      viewer.controls.update(); viewer.set_dirty();
+  try {
+    const code = await inflate(document.getElementById("replay-viewer").textContent.trim());
+    (0, eval)(new TextDecoder().decode(code));
+    const payload = JSON.parse(document.getElementById("replay-data").textContent);
+    const all = await inflate(payload.data);
+    const blobs = []; let at = 0;
+    for (const n of payload.sizes) { blobs.push(all.subarray(at, at + n)); at += n; }
+    start(payload.scenes, blobs);
+  } catch (e) { fail(e.message || String(e)); return; }
+  if (!document.body.dataset.replay) { document.body.dataset.replay = "ready"; }
+
+  function start(scenes, blobs) {
+    const viewer = new MeshCat.Viewer(pane);
+    window.taskprioViewer = viewer;
+    // meshcat sizes its canvas to the window height; size it to the pane instead.
+    const resize = viewer.set_3d_pane_size.bind(viewer);
+    viewer.set_3d_pane_size = function (w, h) {
+      resize(w === undefined ? pane.offsetWidth : w, h === undefined ? pane.offsetHeight : h);
+    };
+    viewer.set_3d_pane_size();
+    const play = document.getElementById("replay-play");
+    const slider = document.getElementById("replay-time");
+    const label = document.getElementById("replay-clock");
+    const speed = document.getElementById("replay-speed");
+    const select = document.getElementById("replay-run");
+    let current = 0;
+    function duration() { return scenes.length ? scenes[current].duration : 0; }
+    function show(t) {
+      slider.value = t;
+      label.textContent = "t = " + t.toFixed(2) + " / " + duration().toFixed(2) + " s";
     }
-    slider.max = duration(); slider.step = Math.max(duration() / 1000, 0.001);
-    play.textContent = "Play"; show(0);
-  }
-  play.addEventListener("click", function () {
-    const a = viewer.animator;
-    if (a.playing) { a.pause(); play.textContent = "Play"; return; }
-    if (parseFloat(slider.value) >= duration() - 1e-6) { a.reset(); }
-    a.mixer.timeScale = parseFloat(speed.value);
-    a.play(); play.textContent = "Pause";
-  });
-  speed.addEventListener("change", function () {
-    viewer.animator.mixer.timeScale = parseFloat(speed.value);
-  });
-  slider.addEventListener("input", function () {
-    const a = viewer.animator; if (a.playing) { a.pause(); play.textContent = "Play"; }
-    a.seek(parseFloat(slider.value)); show(parseFloat(slider.value));
-  });
-  if (select) { select.addEventListener("change", function () { load(parseInt(select.value)); }); }
-  function tick() {
-    const a = viewer.animator;
-    if (a.playing) {
-      const t = a.actions.reduce(function (m, x) { return Math.max(m, x.time); }, 0);
-      show(t);
-      if (t >= duration() - 1e-6) { a.pause(); play.textContent = "Play"; }
+    function load(k) {
+      current = k;
+      viewer.animator.pause();
+      viewer.handle_command({type: "delete", path: "/meshcat/robot"});
+      viewer.handle_command({type: "delete", path: "/meshcat/paths"});
+      for (const c of scenes[k].commands) { viewer.handle_command_bytearray(blobs[c]); }
+      viewer.animator.pause();
+      viewer.animator.seek(0);
+      const cam = scenes[k].camera;
+      if (cam && cam.target) {
+        viewer.controls.target.set(cam.target[0], cam.target[1], cam.target[2]);
+        viewer.camera.position.set(cam.position[0], cam.position[1], cam.position[2]);
+        viewer.controls.update(); viewer.set_dirty();
+      }
+      slider.max = duration(); slider.step = Math.max(duration() / 1000, 0.001);
+      play.textContent = "Play"; show(0);
+    }
+    play.addEventListener("click", function () {
+      const a = viewer.animator;
+      if (a.playing) { a.pause(); play.textContent = "Play"; return; }
+      if (parseFloat(slider.value) >= duration() - 1e-6) { a.reset(); }
+      a.mixer.timeScale = parseFloat(speed.value);
+      a.play(); play.textContent = "Pause";
+    });
+    speed.addEventListener("change", function () {
+      viewer.animator.mixer.timeScale = parseFloat(speed.value);
+    });
+    slider.addEventListener("input", function () {
+      const a = viewer.animator; if (a.playing) { a.pause(); play.textContent = "Play"; }
+      a.seek(parseFloat(slider.value)); show(parseFloat(slider.value));
+      viewer.set_dirty();
+    });
+    if (select) {
+      select.addEventListener("change", function () { load(parseInt(select.value)); });
+    }
+    function tick() {
+      const a = viewer.animator;
+      if (a.playing) {
+        const t = a.actions.reduce(function (m, x) { return Math.max(m, x.time); }, 0);
+        show(t);
+        if (t >= duration() - 1e-6) { a.pause(); play.textContent = "Play"; }
+      }
+      requestAnimationFrame(tick);
+    }
+    if (scenes.length) { load(0); }
+    // "#t=SECONDS" in the address moves the time slider there (as a user dragging it would).
+    const at = /t=([0-9.]+)/.exec(location.hash);
+    if (at && scenes.length) {
+      slider.value = Math.min(parseFloat(at[1]), duration());
+      slider.dispatchEvent(new Event("input"));
     }
     requestAnimationFrame(tick);
   }
-  if (scenes.length) { load(0); }
-  requestAnimationFrame(tick);
-  if (!document.body.dataset.replay) { document.body.dataset.replay = "ready"; }
 })();
 """
 
@@ -375,7 +401,8 @@ def render_report(
     scripts = ""
     if scenes:
         scripts = (
-            f"<script>{meshcat_viewer_js()}</script>"
+            "<script type='application/octet-stream' id='replay-viewer'>"
+            f"{compressed_viewer_js()}</script>"
             f"<script type='application/json' id='replay-data'>{scene_payload(list(scenes))}"
             f"</script><script>{_JS}</script>"
         )
