@@ -119,6 +119,8 @@ class Scenario:
         options: which :class:`RunOptions` fields it honours.
         choices: allowed values of the choice options it honours (by option name).
         source: the scenario file, for file scenarios.
+        kind: the kind of experiment: ``fixed-base``, ``whole-body`` or ``underwater``.
+        level: the control level: ``velocity``, ``acceleration`` or ``torque``.
     """
 
     name: str
@@ -128,6 +130,8 @@ class Scenario:
     options: frozenset[str] = frozenset({"duration", "dt"})
     choices: Mapping[str, Sequence[str]] = field(default_factory=dict)
     source: str = ""
+    kind: str = "fixed-base"
+    level: str = "velocity"
 
     def check_options(self, opts: RunOptions) -> None:
         """Raise a :class:`TaskprioError` for an option this scenario does not take."""
@@ -182,7 +186,7 @@ def register_case(
 
 
 # ----------------------------------------------------------------------------- reading
-def _line_locator(text: str) -> Callable[[str], int | None]:
+def line_locator(text: str) -> Callable[[str], int | None]:
     """Map a field path (``levels[0].tasks[1].frame``) to its line in a TOML text."""
     header = re.compile(r"^\s*(\[\[?)\s*([A-Za-z0-9_.\-\s\"']+?)\s*\]\]?\s*(#.*)?$")
     key_re = re.compile(r"^\s*([A-Za-z0-9_\-]+)\s*=")
@@ -224,6 +228,29 @@ def _line_locator(text: str) -> Callable[[str], int | None]:
     return locate
 
 
+def read_text(path: str | Path) -> str:
+    """The text of a scenario file.
+
+    Raises:
+        ScenarioError: unreadable, larger than :data:`MAX_FILE_BYTES`, or not UTF-8.
+    """
+    p = Path(path)
+    name = str(p)
+    try:
+        size = p.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ScenarioError(
+                "",
+                f"file is {size} bytes; scenario files are limited to {MAX_FILE_BYTES} bytes",
+                file=name,
+            )
+        return p.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ScenarioError("", f"not UTF-8 text: {e}", file=name) from e
+    except OSError as e:
+        raise ScenarioError("", f"cannot read the scenario file: {e.strerror}", file=name) from e
+
+
 def read_scenario(path: str | Path) -> ScenarioSpec:
     """Read and validate a scenario file (no robot loaded yet).
 
@@ -232,40 +259,14 @@ def read_scenario(path: str | Path) -> ScenarioSpec:
             message names the file, the line and the field.
     """
     p = Path(path)
-    name = str(p)
-    try:
-        size = p.stat().st_size
-    except OSError as e:
-        raise ScenarioError("", f"cannot read the scenario file: {e.strerror}", file=name) from e
-    if size > MAX_FILE_BYTES:
-        raise ScenarioError(
-            "",
-            f"file is {size} bytes; scenario files are limited to {MAX_FILE_BYTES} bytes",
-            file=name,
-        )
-    try:
-        text = p.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise ScenarioError("", f"not UTF-8 text: {e}", file=name) from e
-    except OSError as e:
-        raise ScenarioError("", f"cannot read the scenario file: {e.strerror}", file=name) from e
-    return parse_scenario(text, file=name, base_dir=p.resolve().parent)
+    return parse_scenario(read_text(p), file=str(p), base_dir=p.resolve().parent)
 
 
 def parse_scenario(
     text: str, *, file: str = "<scenario>", base_dir: Path | None = None
 ) -> ScenarioSpec:
     """Parse and validate scenario TOML text; ``base_dir`` anchors a relative URDF path."""
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        m = re.search(r"line (\d+)", str(e))
-        raise ScenarioError(
-            "", f"not valid TOML: {e}", file=file, line=int(m.group(1)) if m else None
-        ) from e
-    except RecursionError as e:
-        raise ScenarioError("", "nesting too deep", file=file) from e
-    locate = _line_locator(text)
+    doc, locate = parse_document(text, file=file)
     spec = validate(doc, file=file, locate=locate)
     if "urdf" in spec.robot:
         spec.robot["urdf"] = str(_resolve_urdf(spec.robot["urdf"], base_dir, file, locate))
@@ -603,12 +604,56 @@ def run_spec(spec: ScenarioSpec, robot: Robot, opts: RunOptions | None = None) -
 
 
 # ----------------------------------------------------------------------------- registry
-def _file_scenario(path: Path) -> Scenario:
-    spec = read_scenario(path)
+def parse_document(text: str, *, file: str) -> tuple[dict[str, Any], Callable[[str], int | None]]:
+    """The parsed TOML of a scenario file's text and its line locator (nothing validated).
+
+    Raises:
+        ScenarioError: not valid TOML (with the line), or nested too deep.
+    """
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        m = re.search(r"line (\d+)", str(e))
+        raise ScenarioError(
+            "", f"not valid TOML: {e}", file=file, line=int(m.group(1)) if m else None
+        ) from e
+    except RecursionError as e:
+        raise ScenarioError("", "nesting too deep", file=file) from e
+    return doc, line_locator(text)
+
+
+def scenario_from_document(
+    doc: Mapping[str, Any],
+    *,
+    file: str,
+    base_dir: Path,
+    locate: Callable[[str], int | None] | None = None,
+) -> Scenario:
+    """The registry entry of a parsed scenario document, validated (robot not loaded yet).
+
+    The document is validated now; running the entry loads the robot, checks every name
+    against it and simulates. A sweep builds its runs this way from the edited document.
+
+    Args:
+        doc: the parsed file (``tomllib`` output), possibly edited.
+        file: the file name shown in errors and listed as the entry's source.
+        base_dir: the folder a robot file (URDF, MJCF) is looked for in.
+        locate: ``locate(field_path) -> line or None``.
+
+    Raises:
+        ScenarioError: the first field that does not follow the schema.
+    """
+    spec = validate(doc, file=file, locate=locate)
+    if "urdf" in spec.robot:
+        spec.robot["urdf"] = str(
+            _resolve_urdf(spec.robot["urdf"], base_dir, file, locate or (lambda _: None))
+        )
+    spec = replace(spec, raw={**spec.raw, "_locate": locate})
 
     def run(opts: RunOptions) -> RunResult:
-        s, robot = load_scenario(path)
-        return run_spec(s, robot, opts)
+        robot = load_robot(spec)
+        check_against_robot(spec, robot)
+        return run_spec(spec, robot, opts)
 
     robot = spec.robot.get("name") or Path(spec.robot["urdf"]).stem
     return Scenario(
@@ -618,8 +663,20 @@ def _file_scenario(path: Path) -> Scenario:
         run,
         frozenset({"duration", "dt", "method", "inverse", "plant", "seed"}),
         {"method": METHODS, "inverse": INVERSES, "plant": PLANTS},
-        str(path),
+        file,
+        level=spec.controller["level"],
     )
+
+
+def file_scenario(path: str | Path) -> Scenario:
+    """The registry entry of a scenario file (read and validated; robot not loaded yet).
+
+    Raises:
+        ScenarioError: unreadable, too large, not TOML, or not following the schema.
+    """
+    p = Path(path)
+    doc, locate = parse_document(read_text(p), file=str(p))
+    return scenario_from_document(doc, file=str(p), base_dir=p.resolve().parent, locate=locate)
 
 
 def builtin_files() -> list[Path]:
@@ -635,7 +692,7 @@ def builtin_scenarios() -> dict[str, Scenario]:
     _cases.register_all()
     out: dict[str, Scenario] = {}
     for f in builtin_files():
-        s = _file_scenario(f)
+        s = file_scenario(f)
         out[s.name] = s
     out.update(_CASES)
     return dict(sorted(out.items()))
@@ -653,7 +710,7 @@ def find_scenario(name_or_file: str) -> Scenario:
         if not p.is_file():
             raise ScenarioError("", "file does not exist", file=name_or_file)
         load_scenario(p)  # validate fully, robot included, before anything runs
-        return _file_scenario(p)
+        return file_scenario(p)
     scenarios = builtin_scenarios()
     if name_or_file not in scenarios:
         raise UnknownNameError("scenario", name_or_file, scenarios)

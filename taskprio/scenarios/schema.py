@@ -20,6 +20,8 @@ Layout (every table and key; ``?`` marks optional keys)::
     [levels.tasks.trajectory]  type, and per type: value | start?, end, duration, t0? |
                           center?, radius, period, normal? | center?, size, period, normal? |
                           points, times
+    [sweep]       the parameter sweep of ``taskprio sweep`` (:mod:`taskprio.sweep.spec`),
+                  ignored by ``taskprio run``
 
 Scenario files are data: nothing in them is evaluated, imported or executed.
 """
@@ -392,7 +394,7 @@ def validate(doc: Mapping[str, Any], *, file: str = "", locate: Any = None) -> S
         ctx,
         doc,
         "",
-        ("scenario", "robot", "controller", "simulation", "levels"),
+        ("scenario", "robot", "controller", "simulation", "levels", "sweep"),
         ("scenario", "robot", "simulation", "levels"),
     )
     sc = _table(ctx, top["scenario"], "scenario", ("name", "description"), ("name",))
