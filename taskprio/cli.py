@@ -1,10 +1,14 @@
-"""The ``taskprio`` command: ``list``, ``run``, ``demo`` and ``bench``.
+"""The ``taskprio`` command: ``list``, ``run``, ``demo``, ``sweep`` and ``bench``.
 
 ``taskprio run NAME_OR_FILE`` runs a built-in scenario or a scenario file and writes
-``metrics.json``, ``trajectory.npz``, the figures and ``report.html`` into a folder;
-``taskprio demo`` runs the singularity comparison; ``taskprio list`` shows the built-in
-scenarios. Exit status: 0 on success, 2 for a bad scenario or option, 130 after Ctrl-C (the
-partial results, when any tick was computed, are saved and marked partial).
+``metrics.json``, ``trajectory.npz``, the figures and ``report.html`` into a folder that
+taskprio owns (see :class:`taskprio.report.writer.RunOutput`); ``taskprio demo`` runs the
+singularity comparison; ``taskprio list`` shows the built-in scenarios; ``taskprio sweep`` runs
+a parameter sweep. The output folder is checked before anything is simulated. SIGINT (Ctrl-C)
+and SIGTERM end a run the same way: the ticks computed so far are saved, marked partial; a
+second signal while the files are written abandons them (the folder keeps what it had).
+Everything printed that comes from the user (names, paths, messages) is printed as it is,
+never read as rich markup. Exit status: :data:`EXIT_CODES`.
 """
 
 from __future__ import annotations
@@ -12,10 +16,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 from taskprio.errors import TaskprioError
@@ -24,18 +31,103 @@ from taskprio.errors import TaskprioError
 DEFAULT_OUT = Path("taskprio-out")
 #: Runs with more ticks than this show a progress bar (when stderr is a terminal).
 PROGRESS_MIN_TICKS = 2000
-#: Exit status for a bad scenario file or option, and after Ctrl-C (128 + SIGINT).
-EXIT_USAGE, EXIT_INTERRUPTED = 2, 130
+#: Estimated output size per recorded tick [bytes] (trajectory and replay; an upper bound),
+#: checked against the free disk space once the run's tick count is known (its first tick).
+OUTPUT_BYTES_PER_TICK = 2048
+
+#: Exit status: the run completed and was written.
+EXIT_OK = 0
+#: Exit status: bad input (scenario, option value, output folder); nothing was written.
+EXIT_BAD_INPUT = 1
+#: Exit status: the command line itself is wrong (unknown option, missing argument).
+EXIT_USAGE = 2
+#: Exit status: the run diverged; the partial run (the ticks until then) is written.
+EXIT_DIVERGED = 3
+#: Exit status after SIGINT (128 + 2) and SIGTERM (128 + 15); the partial run is written.
+EXIT_INTERRUPTED, EXIT_TERMINATED = 128 + signal.SIGINT, 128 + signal.SIGTERM
+#: The exit codes, as ``--help`` and the README list them.
+EXIT_CODES = (
+    f"exit status: {EXIT_OK} complete, {EXIT_BAD_INPUT} bad input (nothing written), "
+    f"{EXIT_USAGE} usage error, {EXIT_DIVERGED} diverged (partial run kept), "
+    f"{EXIT_INTERRUPTED} / {EXIT_TERMINATED} interrupted by SIGINT / SIGTERM (partial run kept)"
+)
+
+#: Messages of the command line's own errors (``str.format`` fields in braces).
+DURATION_TOO_LONG = "--duration {value:g} s exceeds the longest run, {limit:g} s"
+INTERRUPTED_BEFORE = "interrupted before any tick was recorded; nothing written"
+INTERRUPTED_WRITING = "interrupted while writing; the output folder keeps what it had"
+INTERRUPTED_AFTER_WRITING = "interrupted while writing, after the run was written in full"
+DIVERGED_NOTHING = "{reason}; no tick was recorded, nothing written"
+FORCE_HELP = "replace an earlier taskprio run in the output folder (never other files)"
+BENCH_MISSING = (
+    "the benchmarks are not available in this installation (module taskprio.bench is missing)"
+)
 
 
 def _console(stderr: bool = False) -> Any:
+    """A rich console that prints text as it is (no markup, emoji codes or highlighting)."""
     from rich.console import Console
 
-    console = Console(stderr=stderr, highlight=False, soft_wrap=False)
+    opts: dict[str, Any] = {"stderr": stderr, "highlight": False, "soft_wrap": False}
+    console = Console(markup=False, emoji=False, **opts)
     if not console.is_terminal:
         # Piped or logged output: wide enough that the tables are not cut.
-        console = Console(stderr=stderr, highlight=False, soft_wrap=False, width=160)
+        console = Console(markup=False, emoji=False, width=160, **opts)
     return console
+
+
+def _say(console: Any, text: str, style: str = "") -> None:
+    """Print ``text`` literally, in ``style`` (a rich style such as ``"red"``)."""
+    from rich.text import Text
+
+    console.print(Text(text, style=style))
+
+
+def _error(text: str) -> None:
+    from rich.text import Text
+
+    _console(stderr=True).print(Text("error: ", style="red") + Text(text))
+
+
+class _Stop:
+    """The handler of SIGINT and SIGTERM during a run.
+
+    While ``armed`` (the simulation) a signal raises ``KeyboardInterrupt``, which the
+    simulation turns into a partial run; afterwards (writing) the first signal is only
+    recorded, so the ticks so far are written, and a second one raises.
+
+    Attributes:
+        signum: the last signal received (None if none).
+        count: how many were received.
+        armed: whether the next signal raises.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.count = 0
+        self.armed = True
+
+    def __call__(self, signum: int, frame: FrameType | None) -> None:
+        self.signum = signum
+        self.count += 1
+        if self.armed or self.count > 1:
+            raise KeyboardInterrupt
+
+    def exit_code(self, default: int) -> int:
+        """128 + the signal received, or ``default`` without one."""
+        return default if self.signum is None else 128 + self.signum
+
+
+@contextmanager
+def _stop_signals() -> Iterator[_Stop]:
+    """Handle SIGINT and SIGTERM with one :class:`_Stop` inside the block."""
+    stop = _Stop()
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def _fmt(x: Any) -> str:
@@ -104,90 +196,142 @@ def summary_table(metrics: dict[str, Any]) -> Any:
     return table
 
 
+def _check_timing(args: argparse.Namespace) -> None:
+    """The command line's --duration and --dt against the limits every run obeys."""
+    from taskprio.scenarios.schema import MAX_DURATION
+    from taskprio.sim.simulate import check_dt, check_run_length
+
+    if args.duration is not None and args.duration > MAX_DURATION:
+        raise TaskprioError(DURATION_TOO_LONG.format(value=args.duration, limit=MAX_DURATION))
+    if args.dt is not None:
+        check_dt(args.dt, "--dt")
+        if args.duration is not None:
+            check_run_length(args.dt, args.duration)
+
+
+def _progress(output: Any, bar: Callable[[float, float], None] | None) -> Any:
+    """The run's progress callback: at the first tick (the tick count is then known) the
+    output's disk space is checked for the whole run, then ``bar`` is updated."""
+    state = {"ticks": 0}
+
+    def progress(t: float, total: float) -> None:
+        if state["ticks"] == 0 and t > 0:
+            output.check_space(round(total / t + 1) * OUTPUT_BYTES_PER_TICK)
+        state["ticks"] += 1
+        if bar is not None:
+            bar(t, total)
+
+    return progress
+
+
+def _simulate(scenario: Any, opts: Any, output: Any, err: Any, show_bar: bool) -> Any:
+    """Run the scenario with a progress callback (and a bar on a terminal)."""
+    from dataclasses import replace
+
+    if not show_bar:
+        return scenario.run(replace(opts, progress=_progress(output, None)))
+    from rich.markup import escape
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    with Progress(
+        TextColumn(f"[bold]{escape(scenario.name)}"),
+        BarColumn(),
+        TextColumn("{task.fields[t]:.2f} / {task.total:.2f} s"),
+        TimeRemainingColumn(),
+        console=err,
+        transient=True,
+    ) as bar:
+        task = bar.add_task("run", total=1.0, t=0.0)
+        shown = {"ticks": 0}
+
+        def update(t: float, total: float) -> None:
+            shown["ticks"] += 1
+            if shown["ticks"] % 50 == 0 or t >= total:
+                bar.update(task, total=total, completed=t, t=t)
+
+        return scenario.run(replace(opts, progress=_progress(output, update)))
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    """Run one scenario and write its outputs."""
-    from taskprio.report.writer import run_metrics, write_run
+    """Run one scenario and write its outputs; returns the exit status (:data:`EXIT_CODES`)."""
+    from taskprio.errors import SimulationDiverged
+    from taskprio.report.writer import RunOutput, run_metrics, safe_component, write_run
     from taskprio.scenarios.loader import RunOptions, find_scenario
 
     err = _console(stderr=True)
-    scenario = find_scenario(args.scenario)
-    opts = RunOptions(
-        duration=args.duration,
-        dt=args.dt,
-        method=args.method,
-        inverse=args.inverse,
-        plant=args.plant,
-        seed=args.seed,
-    )
-    scenario.check_options(opts)
-    out_dir = Path(args.out) if args.out else DEFAULT_OUT / scenario.name
-    show_progress = err.is_terminal and not args.json
-    start = time.perf_counter()
-    try:
-        if show_progress:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-            with Progress(
-                TextColumn(f"[bold]{scenario.name}"),
-                BarColumn(),
-                TextColumn("{task.fields[t]:.2f} / {task.total:.2f} s"),
-                TimeRemainingColumn(),
-                console=err,
-                transient=True,
-            ) as bar:
-                task = bar.add_task("run", total=1.0, t=0.0)
-                shown = {"ticks": 0}
-
-                def progress(t: float, total: float) -> None:
-                    shown["ticks"] += 1
-                    if shown["ticks"] % 50 == 0 or t >= total:
-                        bar.update(task, total=total, completed=t, t=t)
-
-                result = scenario.run(RunOptions(**{**opts.__dict__, "progress": progress}))
-        else:
-            result = scenario.run(opts)
-    except KeyboardInterrupt:
-        err.print("[red]interrupted before any result was recorded; nothing written[/red]")
-        return EXIT_INTERRUPTED
-    wall = time.perf_counter() - start
-    traj = result.trajectory
-    metrics = run_metrics(
-        traj,
-        result.robot,
-        scenario=scenario.name,
-        wall_time_s=wall,
-        extra=result.extra,
-        duration=args.duration,
-    )
-    try:
-        outputs = write_run(
-            out_dir,
-            traj,
-            result.robot,
-            metrics,
-            settings=result.settings,
-            gif=args.gif,
-            description=scenario.description,
-        )
-    except KeyboardInterrupt:
-        err.print("[red]interrupted while writing; the folder keeps its previous files[/red]")
-        return EXIT_INTERRUPTED
+    with _stop_signals() as stop:
+        try:
+            scenario = find_scenario(args.scenario)
+            opts = RunOptions(
+                duration=args.duration,
+                dt=args.dt,
+                method=args.method,
+                inverse=args.inverse,
+                plant=args.plant,
+                seed=args.seed,
+            )
+            scenario.check_options(opts)
+            _check_timing(args)
+            out_dir = Path(args.out) if args.out else DEFAULT_OUT / safe_component(scenario.name)
+            with RunOutput(out_dir, force=args.force) as output:
+                start = time.perf_counter()
+                try:
+                    result = _simulate(
+                        scenario, opts, output, err, err.is_terminal and not args.json
+                    )
+                except SimulationDiverged as e:
+                    _say(err, DIVERGED_NOTHING.format(reason=e), "red")
+                    return EXIT_DIVERGED
+                stop.armed = False
+                wall = time.perf_counter() - start
+                traj = result.trajectory
+                metrics = run_metrics(
+                    traj,
+                    result.robot,
+                    scenario=scenario.name,
+                    wall_time_s=wall,
+                    extra=result.extra,
+                    duration=args.duration,
+                )
+                try:
+                    outputs = write_run(
+                        output,
+                        traj,
+                        result.robot,
+                        metrics,
+                        settings=result.settings,
+                        gif=args.gif,
+                        description=scenario.description,
+                    )
+                except KeyboardInterrupt:
+                    done = output.committed
+                    _say(err, INTERRUPTED_AFTER_WRITING if done else INTERRUPTED_WRITING, "red")
+                    return stop.exit_code(EXIT_INTERRUPTED)
+        except KeyboardInterrupt:
+            _say(err, INTERRUPTED_BEFORE, "red")
+            return stop.exit_code(EXIT_INTERRUPTED)
     if args.json:
         sys.stdout.write(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     else:
         out = _console()
         out.print(summary_table(metrics))
-        out.print(f"wrote {len(outputs.files)} files into {outputs.out_dir}")
-        out.print(f"report: {outputs.report}")
+        _say(out, f"wrote {len(outputs.files)} files into {outputs.out_dir}")
+        _say(out, f"report: {outputs.report}")
     if traj.partial:
-        err.print(
-            f"[yellow]partial run ({traj.stop_reason}) at t = {traj.t[-1]:.3f} s: the "
-            "saved results are marked partial[/yellow]"
+        _say(
+            err,
+            f"partial run ({traj.stop_reason}) at t = {traj.t[-1]:.3f} s: the saved results "
+            "are marked partial"
             if len(traj)
-            else "[yellow]partial run: no tick completed[/yellow]"
+            else "partial run: no tick completed",
+            "yellow",
         )
-        return EXIT_INTERRUPTED if traj.stop_reason == "interrupted" else 0
-    return 0
+        if stop.signum is None and traj.stop_reason == "interrupted":
+            return EXIT_INTERRUPTED  # a KeyboardInterrupt raised by other means
+        return stop.exit_code(EXIT_DIVERGED)
+    if stop.signum is not None:
+        _say(err, INTERRUPTED_AFTER_WRITING, "yellow")
+    return stop.exit_code(EXIT_OK)
 
 
 # ----------------------------------------------------------------------------- demo
@@ -216,63 +360,80 @@ def _comparison_grid(kc: Any, scale: float, progress: Any) -> dict[str, tuple[An
     return grid
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    """The singularity comparison: methods x inverses on the planar 3-R and a 7-DoF arm."""
-    from rich.table import Table
-
+def _demo_write(args: argparse.Namespace, output: Any, status: Any) -> tuple[list[Any], Any]:
+    """Run the comparison grid and write it into ``output``; returns the runs and outputs."""
     from taskprio import models
     from taskprio.report.writer import run_metrics, write_comparison
     from taskprio.scenarios import kinematic_cases as kc
 
+    def progress(label: str) -> None:
+        status.update(f"running {label} ...")
+
+    grid = _comparison_grid(kc, args.scale, progress)
+    robots = {name: models.load(name) for name in ("planar3", "anthropomorphic7")}
+    runs = []
+    for label, (traj, extra) in grid.items():
+        robot_name, method, inverse = label.split("/")
+        traj.meta.update(
+            {
+                "scenario": label,
+                "robot": robot_name,
+                "method": method,
+                "inverse": inverse,
+                "plant": "kinematic",
+                "joint_names": robots[robot_name].joint_names,
+            }
+        )
+        if inverse in ("variable_damping", "low_isotropic"):
+            traj.meta["inverse_params"] = {"eps": kc.EPS, "lambda_max": kc.LAMBDA_MAX}
+        m = run_metrics(traj, robots[robot_name], scenario=label, wall_time_s=None, extra=extra)
+        runs.append((label, traj, robots[robot_name], m))
+    status.update("writing the report ...")
+    planar = [lb for lb in grid if lb.startswith("planar3/")]
+    arm = [lb for lb in grid if lb.startswith("anthropomorphic7/")]
+    outputs = write_comparison(
+        output,
+        runs,
+        title="Singularity comparison: methods × inverses",
+        intro=(
+            "A planar 3-R arm (tip position > tip orientation) crosses an algorithmic "
+            "singularity, and a 7-DoF anthropomorphic arm (joint limits > hand pose > "
+            "elbow > posture) is stretched beyond its reach. Nakamura's recursion with "
+            "the pseudo-inverse commands joint speeds that grow as 1/σ; Chiaverini's "
+            "singularity-robust form and the damped inverses stay bounded, at the cost "
+            "of the lower level's error."
+        ),
+        groups=[("planar 3-R", planar, 1), ("7-DoF arm", arm, 1)],
+        eps=kc.EPS,
+    )
+    return runs, outputs
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The singularity comparison: methods x inverses on the planar 3-R and a 7-DoF arm.
+
+    A signal ends it with nothing written (a comparison is only shown complete).
+    """
+    from rich.table import Table
+    from rich.text import Text
+
+    from taskprio.report.writer import RunOutput
+
+    if not (args.scale > 0):
+        raise TaskprioError(f"--scale must be > 0, got {args.scale}")
     err = _console(stderr=True)
     out = _console()
     start = time.perf_counter()
-    with err.status("running the singularity comparison ...") as status:
-
-        def progress(label: str) -> None:
-            status.update(f"running {label} ...")
-
+    with _stop_signals() as stop:
         try:
-            grid = _comparison_grid(kc, args.scale, progress)
+            with (
+                RunOutput(Path(args.out), force=args.force) as output,
+                err.status("running the singularity comparison ...") as status,
+            ):
+                runs, outputs = _demo_write(args, output, status)
         except KeyboardInterrupt:
-            err.print("[red]interrupted; nothing written[/red]")
-            return EXIT_INTERRUPTED
-        robots = {name: models.load(name) for name in ("planar3", "anthropomorphic7")}
-        runs = []
-        for label, (traj, extra) in grid.items():
-            robot_name, method, inverse = label.split("/")
-            traj.meta.update(
-                {
-                    "scenario": label,
-                    "robot": robot_name,
-                    "method": method,
-                    "inverse": inverse,
-                    "plant": "kinematic",
-                    "joint_names": robots[robot_name].joint_names,
-                }
-            )
-            if inverse in ("variable_damping", "low_isotropic"):
-                traj.meta["inverse_params"] = {"eps": kc.EPS, "lambda_max": kc.LAMBDA_MAX}
-            m = run_metrics(traj, robots[robot_name], scenario=label, wall_time_s=None, extra=extra)
-            runs.append((label, traj, robots[robot_name], m))
-        status.update("writing the report ...")
-        planar = [lb for lb in grid if lb.startswith("planar3/")]
-        arm = [lb for lb in grid if lb.startswith("anthropomorphic7/")]
-        outputs = write_comparison(
-            Path(args.out),
-            runs,
-            title="Singularity comparison: methods × inverses",
-            intro=(
-                "A planar 3-R arm (tip position > tip orientation) crosses an algorithmic "
-                "singularity, and a 7-DoF anthropomorphic arm (joint limits > hand pose > "
-                "elbow > posture) is stretched beyond its reach. Nakamura's recursion with "
-                "the pseudo-inverse commands joint speeds that grow as 1/σ; Chiaverini's "
-                "singularity-robust form and the damped inverses stay bounded, at the cost "
-                "of the lower level's error."
-            ),
-            groups=[("planar 3-R", planar, 1), ("7-DoF arm", arm, 1)],
-            eps=kc.EPS,
-        )
+            _say(err, "interrupted; nothing written", "red")
+            return stop.exit_code(EXIT_INTERRUPTED)
     wall = time.perf_counter() - start
     table = Table(title="Singularity comparison", title_justify="left")
     for col in ("run", "peak ‖q̇‖ [rad/s]", "min σ₂", "peak λ₂", "final e₁", "final e₂", "µs/tick"):
@@ -281,12 +442,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
         lv = m["levels"]
         e1 = lv[1]["final_error"] if label.startswith("anthropomorphic7") else lv[0]["final_error"]
         e2 = lv[2]["final_error"] if label.startswith("anthropomorphic7") else lv[1]["final_error"]
+        cell = Text(label)
         if m["partial"]:
-            label = (
-                f"{label} [red](stopped at {m['simulated_time']:.2f} s: {m['stop_reason']})[/red]"
+            cell.append(
+                f" (stopped at {m['simulated_time']:.2f} s: {m['stop_reason']})", style="red"
             )
         table.add_row(
-            label,
+            cell,
             _fmt(m["peak_joint_speed"]),
             _fmt(lv[1]["min_sigma"]),
             _fmt(lv[1]["peak_damping"]),
@@ -302,8 +464,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     )
     table.caption_justify = "left"
     out.print(table)
-    out.print(f"done in {wall:.1f} s; report: {outputs.report}")
-    return 0
+    _say(out, f"done in {wall:.1f} s; report: {outputs.report}")
+    return stop.exit_code(EXIT_OK)
 
 
 # ----------------------------------------------------------------------------- bench
@@ -314,11 +476,8 @@ def cmd_bench(argv: Sequence[str]) -> int:
     except ImportError as e:
         if e.name not in ("taskprio.bench",):
             raise
-        _console(stderr=True).print(
-            "[red]error:[/red] the benchmarks are not available in this installation "
-            "(module taskprio.bench is missing)"
-        )
-        return EXIT_USAGE
+        _error(BENCH_MISSING)
+        return EXIT_BAD_INPUT
     return int(bench.main(list(argv)) or 0)
 
 
@@ -349,7 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="taskprio",
         description="Task-priority control of redundant robots: run scenarios, compare "
         "methods, write figures and an HTML report with a 3-D replay.",
-        epilog="Start with: taskprio demo",
+        epilog=f"Start with: taskprio demo. {EXIT_CODES}.",
     )
     from taskprio import __version__
 
@@ -381,10 +540,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="run a built-in scenario or a scenario file",
         description="Run a built-in scenario (see `taskprio list`) or a TOML "
         "scenario file; write metrics.json, trajectory.npz, "
-        "figures and report.html into the output folder.",
+        "figures and report.html into the output folder. The folder is taskprio's own: a "
+        "folder holding other files is refused, an earlier run in it is replaced only with "
+        "--force. Ctrl-C or SIGTERM stops the run and saves the ticks so far, marked partial.",
+        epilog=f"{EXIT_CODES}.",
     )
     p.add_argument("scenario", metavar="NAME_OR_FILE", help="built-in name or path to a .toml")
     p.add_argument("--out", metavar="DIR", help="output folder (default ./taskprio-out/<scenario>)")
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.add_argument("--duration", type=float, metavar="S", help="simulated time [s]")
     p.add_argument("--dt", type=float, metavar="S", help="control period [s]")
     p.add_argument(
@@ -414,6 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the singularity comparison on the planar 3-R arm and "
         "the 7-DoF anthropomorphic arm, print the comparison table "
         "and write one report.",
+        epilog=f"{EXIT_CODES}.",
     )
     p.add_argument(
         "--out",
@@ -421,6 +585,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=str(DEFAULT_OUT / "demo"),
         help="output folder (default ./taskprio-out/demo)",
     )
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.add_argument(
         "--scale",
         type=float,
@@ -438,27 +603,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``taskprio`` command; returns the exit status."""
+    """Entry point of the ``taskprio`` command; returns the exit status (:data:`EXIT_CODES`)."""
     args_list = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     if not args_list:
         parser.print_help()
-        return 0
+        return EXIT_OK
     try:
         if args_list[0] == "bench":
             return cmd_bench(args_list[1:])
         args = parser.parse_args(args_list)
         if args.command is None:
             parser.print_help()
-            return 0
-        if args.command == "demo" and not (args.scale > 0):
-            raise TaskprioError(f"--scale must be > 0, got {args.scale}")
+            return EXIT_OK
         return int(args.func(args))
     except TaskprioError as e:
-        _console(stderr=True).print(f"[red]error:[/red] {e}", markup=True, highlight=False)
-        return EXIT_USAGE
+        _error(str(e))
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        _console(stderr=True).print("[red]interrupted[/red]")
+        _say(_console(stderr=True), "interrupted", "red")
         return EXIT_INTERRUPTED
 
 

@@ -27,7 +27,7 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dpotrf
 
-from taskprio._validation import as_vector
+from taskprio._validation import as_vector, positive
 from taskprio.errors import TaskprioError, UnknownNameError
 
 Array = NDArray[np.float64]
@@ -333,10 +333,23 @@ class Robot:
         return q
 
     def integrate(self, q: ArrayLike, v: ArrayLike, dt: float = 1.0) -> Array:
-        r"""Move from q along the tangent vector v for dt seconds: :math:`q \oplus v\,dt`."""
+        r"""Move from q along the tangent vector v for dt seconds: :math:`q \oplus v\,dt`.
+
+        Args:
+            q: configuration (nq).
+            v: tangent vector (nv) [rad/s, m/s].
+            dt: time [s], finite and >= 0 (0 returns q).
+
+        Raises:
+            TaskprioError: a bad q, v or dt, or a step that leaves the finite numbers.
+        """
         qq = self.check_configuration(q)
         vv = as_vector(v, "v", size=self.nv)
-        return np.asarray(pin.integrate(self.model, qq, vv * dt), dtype=float)
+        step = positive(dt, "dt", allow_zero=True)
+        dq = vv * step
+        if not np.all(np.isfinite(dq)):
+            raise TaskprioError(f"v * dt overflows (dt = {step!r} s)")
+        return np.asarray(pin.integrate(self.model, qq, dq), dtype=float)
 
     def difference(self, q0: ArrayLike, q1: ArrayLike) -> Array:
         r"""Tangent vector from q0 to q1: :math:`q_1 \ominus q_0` (shape nv)."""

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from test_report import assert_non_blank_png
 
-from taskprio.cli import main
+from taskprio.cli import BENCH_MISSING, EXIT_BAD_INPUT, main
 from taskprio.report.metrics import LEVEL_KEYS, TOP_LEVEL_KEYS, validate_metrics
 from taskprio.scenarios.loader import builtin_scenarios
 from taskprio.sim.trajectory import Trajectory
@@ -125,7 +125,7 @@ def test_bad_options_fail_clearly_and_write_nothing(
     args: list[str], words: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "out"
-    assert main([*args, "--out", str(out)]) == 2
+    assert main([*args, "--out", str(out)]) == EXIT_BAD_INPUT
     assert words in capsys.readouterr().err
     assert not out.exists()
 
@@ -149,8 +149,8 @@ def test_bench_without_the_module_says_so(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.setitem(sys.modules, "taskprio.bench", None)  # import now raises ImportError
-    assert main(["bench", "--quick"]) == 2
-    assert "taskprio.bench is missing" in capsys.readouterr().err
+    assert main(["bench", "--quick"]) == EXIT_BAD_INPUT
+    assert BENCH_MISSING in capsys.readouterr().err
 
 
 def test_sigint_saves_a_partial_run_marked_as_such(tmp_path: Path) -> None:

@@ -324,7 +324,7 @@ def test_trajectory_round_trip(arm, tmp_path):
     ("kwargs", "match"),
     [
         ({"dt": 0.0}, "dt must be finite and > 0"),
-        ({"duration": -1.0}, "duration must be finite and >= 0"),
+        ({"duration": -1.0}, "duration must be finite and > 0"),
         ({"plant": "ode"}, "plant 'ode' unknown; plants are: kinematic, rigid_body, mujoco"),
         ({"controller": Constant("velocity", np.zeros(7))}, "a velocity command cannot drive"),
         ({"controller": Constant("torque", np.zeros(6))}, r"command must have shape \(7,\)"),

@@ -17,13 +17,35 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from taskprio._validation import positive
 from taskprio.compiled import warm_up
+from taskprio.errors import TaskprioError
 from taskprio.robot import Robot
 from taskprio.sim.base import CommandKind, ControlOutput
 from taskprio.stack import Stack
 
 Array = NDArray[np.float64]
+
+
+#: Messages of a bad ``CLIK(velocity_limit=...)`` (``str.format`` fields in braces).
+VELOCITY_LIMIT_SIZE = "velocity_limit must be one number or {nv} (nv) numbers, got shape {shape}"
+VELOCITY_LIMIT_VALUE = "velocity_limit[{index}] must be > 0 (inf for no limit), got {value!r}"
+
+
+def _velocity_limit(value: ArrayLike, nv: int) -> Array:
+    """Per-joint speed bounds (nv,) from one number or nv numbers; ``inf`` is no bound."""
+    try:
+        raw = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise TaskprioError(f"velocity_limit must be real numbers: {e}") from e
+    if raw.ndim == 0:
+        raw = np.full(nv, float(raw))
+    if raw.shape != (nv,):
+        raise TaskprioError(VELOCITY_LIMIT_SIZE.format(nv=nv, shape=raw.shape))
+    bad = np.flatnonzero(~(raw > 0))  # NaN, zero, negative
+    if bad.size:
+        i = int(bad[0])
+        raise TaskprioError(VELOCITY_LIMIT_VALUE.format(index=i, value=float(raw[i])))
+    return raw.copy()
 
 
 def _diagnostics(result: object) -> tuple[Array, Array]:
@@ -37,9 +59,18 @@ class CLIK:
     Args:
         robot: the controller's model (its cache is updated every tick).
         stack: the priority levels.
-        velocity_limit: optional bound on the joint speed [rad/s]: the command is scaled down
-            uniformly (direction kept, so priorities are kept) when a joint would exceed its
-            bound; the scale is reported in ``extras["velocity_scale"]``.
+        velocity_limit: optional bound on the joint speeds [rad/s, m/s]: one number for
+            every joint or one per joint (nv); ``inf`` means "no limit" (what
+            :attr:`Robot.velocity_limits <taskprio.robot.Robot.velocity_limits>` returns where
+            the model gives none, so ``velocity_limit=robot.velocity_limits`` works on every
+            robot); each bound is > 0 (a zero bound would stop the whole command: it is
+            refused). The command is scaled down uniformly (direction kept, so priorities are
+            kept) when a joint would exceed its bound; the scale is reported in
+            ``extras["velocity_scale"]``.
+
+    Raises:
+        TaskprioError: ``velocity_limit`` of the wrong length, NaN, zero or negative
+            (:data:`VELOCITY_LIMIT_SIZE`, :data:`VELOCITY_LIMIT_VALUE`).
     """
 
     command_kind: CommandKind = "velocity"
@@ -53,10 +84,7 @@ class CLIK:
         if velocity_limit is None:
             self.velocity_limit: Array | None = None
         else:
-            lim = np.broadcast_to(np.asarray(velocity_limit, dtype=float), (robot.nv,)).copy()
-            for x in lim:
-                positive(x, "velocity_limit")
-            self.velocity_limit = lim
+            self.velocity_limit = _velocity_limit(velocity_limit, robot.nv)
 
     def __call__(self, t: float, q: Array, v: Array) -> ControlOutput:
         """Joint velocity for the measured configuration q at time t (v is not used)."""

@@ -3,12 +3,13 @@
 :func:`write_run` writes ``metrics.json``, ``trajectory.npz``, the ``fig_*.png`` figures,
 optionally ``animation.gif``, and ``report.html``; :func:`write_comparison` does the same for
 several runs side by side (the demo). Both stage every file and commit them together through
-:class:`~taskprio.report._io.RunOutput`, so the folder never mixes two runs.
+:class:`~taskprio.report._io.RunOutput`: the folder is taskprio's own (a folder holding anything
+else is refused), an earlier run in it is replaced only with ``force=True``, and the new run
+replaces it in one rename, so the folder never mixes two runs.
 """
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,12 +18,22 @@ from typing import Any
 import numpy as np
 
 from taskprio.report import figures as F
-from taskprio.report._io import RunOutput, write_json_atomic
+from taskprio.report._io import RunOutput, safe_component, write_json_atomic
 from taskprio.report.html import RunSection, render_report
 from taskprio.report.metrics import compute_metrics
 from taskprio.report.replay import build_scene
 from taskprio.robot import Robot
 from taskprio.sim.trajectory import Trajectory
+
+__all__ = [
+    "COMPARISON_SCHEMA",
+    "RunOutput",
+    "RunOutputs",
+    "run_metrics",
+    "safe_component",
+    "write_comparison",
+    "write_run",
+]
 
 #: Schema tag of a comparison's ``metrics.json`` (``runs`` holds per-run metrics).
 COMPARISON_SCHEMA = "taskprio-comparison-1"
@@ -71,8 +82,12 @@ def run_metrics(
     )
 
 
+def _open(out_dir: str | Path | RunOutput, force: bool) -> RunOutput:
+    return out_dir if isinstance(out_dir, RunOutput) else RunOutput(out_dir, force=force)
+
+
 def write_run(
-    out_dir: str | Path,
+    out_dir: str | Path | RunOutput,
     traj: Trajectory,
     robot: Robot,
     metrics: dict[str, Any],
@@ -80,9 +95,26 @@ def write_run(
     settings: Mapping[str, Any] | None = None,
     gif: bool = False,
     description: str = "",
+    force: bool = False,
 ) -> RunOutputs:
-    """Write every output of one run into ``out_dir`` and return where they went."""
-    out = RunOutput(out_dir)
+    """Write every output of one run into ``out_dir`` and return where they went.
+
+    Args:
+        out_dir: the folder, or a :class:`~taskprio.report._io.RunOutput` opened on it
+            before the run (which checked the folder and holds its lock).
+        traj: the run.
+        robot: its robot (figures, 3-D replay).
+        metrics: its metrics (:func:`run_metrics`).
+        settings: the settings the report lists.
+        gif: also write ``animation.gif``.
+        description: the report's introduction.
+        force: replace an earlier taskprio run in ``out_dir`` (a path only).
+
+    Raises:
+        TaskprioError: the folder holds foreign files, an earlier run (without ``force``),
+            cannot be written, or lacks space; nothing is changed then.
+    """
+    out = _open(out_dir, force)
     # A robot that does not match the recorded configurations gets no stick figures or replay.
     matches = len(traj) > 0 and traj.q.shape[1] == robot.nq
     try:
@@ -118,35 +150,36 @@ def write_run(
     return RunOutputs(out.out_dir, out.out_dir / "report.html", files, metrics)
 
 
-def _slug(label: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "-", label).strip("-") or "run"
-
-
 def write_comparison(
-    out_dir: str | Path,
+    out_dir: str | Path | RunOutput,
     runs: Sequence[tuple[str, Trajectory, Robot, dict[str, Any]]],
     *,
     title: str,
     intro: str = "",
     groups: Sequence[tuple[str, Sequence[str], int]] = (),
     eps: float | None = None,
+    force: bool = False,
 ) -> RunOutputs:
     """Write a comparison of several runs: one report, per-run trajectories and metrics.
 
     Args:
-        out_dir: the folder.
+        out_dir: the folder, or a :class:`~taskprio.report._io.RunOutput` opened on it.
         runs: (label, trajectory, robot, metrics) per run.
         title: report heading.
         intro: a paragraph under it.
         groups: (group title, labels, level index) for comparison figures: joint speed,
             task error and smallest singular value of that level, per group of runs.
         eps: singular region drawn on the singular-value figures.
+        force: replace an earlier taskprio run in ``out_dir`` (a path only).
+
+    Raises:
+        TaskprioError: as :func:`write_run`.
     """
-    out = RunOutput(out_dir)
+    out = _open(out_dir, force)
     try:
         table = []
         for label, traj, _robot, m in runs:
-            traj.save(out.path(f"{_slug(label)}/trajectory.npz"))
+            traj.save(out.path(f"{safe_component(label)}/trajectory.npz"))
             table.append((label, m))
         write_json_atomic(
             out.path("metrics.json"),

@@ -19,6 +19,11 @@ plants), raises
 :class:`~taskprio.errors.SimulationDiverged` carrying the time, the reason and the partial
 trajectory (``partial=True``, ``stop_reason="diverged: ..."``). Ctrl-C (``KeyboardInterrupt``)
 returns the partial trajectory with ``partial=True, stop_reason="interrupted"``.
+
+**Limits.** ``dt`` is at least :data:`MIN_DT` and at most the duration; a run takes at most
+:data:`MAX_TICKS` ticks and its record at most :data:`MAX_RECORD_BYTES` (allocated once, at the
+first tick). Both are checked before anything is simulated (the extras' share at the first
+tick), for every caller alike: scenario files, the command line's overrides and the API.
 """
 
 from __future__ import annotations
@@ -39,7 +44,16 @@ from taskprio.sim.base import Controller, ControlOutput, Plant
 from taskprio.sim.plants import make_plant
 from taskprio.sim.trajectory import ARRAY_FIELDS, Trajectory
 
-__all__ = ["DEFAULT_MAX_ENERGY_CHANGE", "DEFAULT_MAX_SPEED", "simulate"]
+__all__ = [
+    "DEFAULT_MAX_ENERGY_CHANGE",
+    "DEFAULT_MAX_SPEED",
+    "MAX_RECORD_BYTES",
+    "MAX_TICKS",
+    "MIN_DT",
+    "check_dt",
+    "check_run_length",
+    "simulate",
+]
 
 Array = NDArray[np.float64]
 
@@ -52,49 +66,127 @@ DEFAULT_MAX_ENERGY_CHANGE = 1e7
 #: energy to watch, and a state past this bound (1000 turns per second) only overflows later.
 DEFAULT_MAX_SPEED = 1e4
 
+#: Smallest control period [s] of a run (1 MHz): below it a run is a typo, not a simulation.
+MIN_DT = 1e-6
+#: Most control ticks one run may take: one hour at 1 kHz.
+MAX_TICKS = 3_600_001
+#: Most memory [bytes] the record of one run may take (its per-tick arrays).
+MAX_RECORD_BYTES = 2 * 2**30
+
+#: Messages of the run-length errors (``str.format`` fields in braces).
+DT_TOO_SMALL = "{name} = {dt!r} s is below the smallest control period, {floor:g} s"
+DT_ABOVE_DURATION = "dt = {dt:g} s is larger than the duration, {duration:g} s"
+RUN_TOO_LONG = (
+    "a run of {ticks} control ticks (duration {duration:g} s / dt {dt:g} s) exceeds the limit "
+    "of {limit} ticks; shorten the duration or raise dt"
+)
+RUN_TOO_LARGE = (
+    "a run of {ticks} control ticks would record about {mb:.0f} MB, above the limit of "
+    "{limit_mb:.0f} MB; shorten the duration or raise dt"
+)
+
+
+def check_dt(dt: float, name: str = "dt") -> float:
+    """Return the control period ``dt`` [s] as a float if finite and >= :data:`MIN_DT`.
+
+    Raises:
+        TaskprioError: ``dt`` is not a real number, not finite, not > 0 or below the floor.
+    """
+    value = positive(dt, name)
+    if value < MIN_DT:
+        raise TaskprioError(DT_TOO_SMALL.format(name=name, dt=value, floor=MIN_DT))
+    return value
+
+
+def check_run_length(dt: float, duration: float) -> int:
+    """The number of control ticks of a run, checked against :data:`MAX_TICKS`.
+
+    Args:
+        dt: control period [s], at least :data:`MIN_DT` and at most ``duration``.
+        duration: simulated time [s] (> 0).
+
+    Returns:
+        ``round(duration / dt) + 1``, the ticks :func:`simulate` records.
+
+    Raises:
+        TaskprioError: a bad ``dt`` or ``duration`` (:data:`DT_TOO_SMALL`,
+            :data:`DT_ABOVE_DURATION`) or too many ticks (:data:`RUN_TOO_LONG`).
+    """
+    dt = check_dt(dt)
+    duration = positive(duration, "duration")
+    if dt > duration:
+        raise TaskprioError(DT_ABOVE_DURATION.format(dt=dt, duration=duration))
+    ticks = round(duration / dt) + 1
+    if ticks > MAX_TICKS:
+        raise TaskprioError(
+            RUN_TOO_LONG.format(ticks=ticks, duration=duration, dt=dt, limit=MAX_TICKS)
+        )
+    return ticks
+
+
+def _check_record_size(ticks: int, floats_per_tick: int) -> None:
+    size = 8 * ticks * floats_per_tick
+    if size > MAX_RECORD_BYTES:
+        raise TaskprioError(
+            RUN_TOO_LARGE.format(ticks=ticks, mb=size / 2**20, limit_mb=MAX_RECORD_BYTES / 2**20)
+        )
+
 
 class _Recorder:
-    """Growing per-tick buffers turned into a :class:`Trajectory`."""
+    """Per-tick rows written into arrays allocated, for the whole run, at the first tick.
 
-    def __init__(self) -> None:
-        self.rows: dict[str, list[Array]] = {k: [] for k in ARRAY_FIELDS}
-        self.extras: dict[str, list[Array]] = {}
+    The record's size is checked against :data:`MAX_RECORD_BYTES` when it is allocated; a tick
+    counts once all its rows are written, so a Ctrl-C in the middle of one drops that tick.
+    """
+
+    def __init__(self, ticks: int, level_count: int) -> None:
+        self.ticks = ticks
+        self.level_count = level_count
+        self.n = 0
+        self.arrays: dict[str, Array] = {}
+        self.extras: dict[str, Array] = {}
 
     def add(self, t: float, q: Array, v: Array, out: ControlOutput, tau: Array, us: float) -> None:
-        r = self.rows
-        r["t"].append(np.asarray(t))
-        r["q"].append(q.copy())
-        r["v"].append(v.copy())
-        r["command"].append(np.array(out.command, dtype=float))
-        r["tau"].append(np.array(tau, dtype=float))
-        r["level_error"].append(np.array(out.level_error, dtype=float))
-        r["sigma_min"].append(np.array(out.sigma_min, dtype=float))
-        r["damping"].append(np.array(out.damping, dtype=float))
-        r["controller_us"].append(np.asarray(us))
-        if not self.extras and len(r["t"]) == 1:
-            self.extras = {k: [] for k in out.extras}
-        if set(out.extras) != set(self.extras):
+        values = (t, q, v, out.command, tau, out.level_error, out.sigma_min, out.damping, us)
+        rows = {k: np.asarray(x, dtype=float) for k, x in zip(ARRAY_FIELDS, values)}
+        extras = {k: np.asarray(x, dtype=float) for k, x in out.extras.items()}
+        if self.n == 0:
+            widths = sum(a.size for a in [*rows.values(), *extras.values()])
+            _check_record_size(self.ticks, widths)
+            self.arrays = {k: np.empty((self.ticks, *a.shape)) for k, a in rows.items()}
+            self.extras = {k: np.empty((self.ticks, *a.shape)) for k, a in extras.items()}
+        if set(extras) != set(self.extras):
             raise TaskprioError(
-                f"controller extras changed keys: {sorted(out.extras)} vs {sorted(self.extras)}"
+                f"controller extras changed keys: {sorted(extras)} vs {sorted(self.extras)}"
             )
-        for k, val in out.extras.items():
-            self.extras[k].append(np.array(val, dtype=float))
+        for store, new in ((self.arrays, rows), (self.extras, extras)):
+            for k, a in new.items():
+                if a.shape != store[k].shape[1:]:
+                    raise TaskprioError(
+                        f"controller output {k!r} changed shape at t = {t:.6g} s: "
+                        f"{a.shape} vs {store[k].shape[1:]}"
+                    )
+        for store, new in ((self.arrays, rows), (self.extras, extras)):
+            for k, a in new.items():
+                store[k][self.n] = a
+        self.n += 1
+
+    def _rows(self, a: Array) -> Array:
+        return a if self.n == len(a) else a[: self.n].copy()
 
     def trajectory(
         self, level_names: list[str], meta: dict[str, Any], partial: bool, stop_reason: str
     ) -> Trajectory:
-        # Complete ticks only: a Ctrl-C can land between two appends of one tick.
-        n = min(len(rows) for rows in [*self.rows.values(), *self.extras.values()])
         L = len(level_names)
         arrays: dict[str, Array] = {}
-        for k, rows in self.rows.items():
-            if n:
-                arrays[k] = np.stack(rows[:n])
+        for k in ARRAY_FIELDS:
+            if k in self.arrays:
+                arrays[k] = self._rows(self.arrays[k])
             elif k in ("level_error", "sigma_min", "damping"):
                 arrays[k] = np.zeros((0, L))
             else:
                 arrays[k] = np.zeros((0,))
-        extras = {k: np.stack(v[:n]) for k, v in self.extras.items() if n > 0}
+        extras = {k: self._rows(a) for k, a in self.extras.items()} if self.n else {}
         return Trajectory(
             **arrays,
             level_names=list(level_names),
@@ -127,8 +219,9 @@ def simulate(
             returns).
         q0: initial configuration (nq,).
         v0: initial velocity (nv,), zero if None.
-        dt: control period [s] (> 0).
-        duration: simulated time [s] (>= 0).
+        dt: control period [s], at least :data:`MIN_DT` and at most ``duration``.
+        duration: simulated time [s] (> 0); the run may take at most :data:`MAX_TICKS`
+            ticks and :data:`MAX_RECORD_BYTES` of record.
         plant: a plant object, or ``"kinematic"``, ``"rigid_body"`` (default) or
             ``"mujoco"`` built with default options.
         progress: called as ``progress(t, duration)`` after every tick (for a progress bar).
@@ -144,10 +237,11 @@ def simulate(
     Raises:
         SimulationDiverged: non-finite command or state, or an energy blow-up; carries the
             time, the reason and the partial trajectory.
-        TaskprioError: bad arguments, or a command kind the plant cannot take.
+        TaskprioError: bad arguments (a run too long or too large among them, checked before
+            the first tick is simulated), or a command kind the plant cannot take.
     """
-    dt = positive(dt, "dt")
-    duration = positive(duration, "duration", allow_zero=True)
+    ticks = check_run_length(dt, duration)
+    dt, duration = float(dt), float(duration)
     max_energy_change = positive(max_energy_change, "max_energy_change")
     max_speed = positive(max_speed, "max_speed")
     q = robot.check_configuration(q0, "q0").copy()
@@ -165,9 +259,12 @@ def simulate(
                 "kinematic, acceleration -> kinematic(input_kind='acceleration') or dynamic, "
                 "torque -> dynamic"
             )
+    names = list(controller.level_names)
+    # The fields known before the first tick; the first tick adds the extras and checks again.
+    _check_record_size(ticks, 2 + robot.nq + 3 * robot.nv + 3 * len(names))
     model = robot.model
     data = model.createData()
-    steps = round(duration / dt)
+    steps = ticks - 1
     info: dict[str, Any] = {
         "robot": robot.name,
         "plant": getattr(the_plant, "name", type(the_plant).__name__),
@@ -176,11 +273,10 @@ def simulate(
         "command_kind": kind,
         **(meta or {}),
     }
-    rec = _Recorder()
+    rec = _Recorder(ticks, len(names))
     the_plant.reset(q, v)
     dynamic = pkind == "torque"
     e0 = the_plant.energy() if dynamic else math.nan
-    names = list(controller.level_names)
 
     def diverged(t: float, reason: str) -> SimulationDiverged:
         traj = rec.trajectory(names, info, True, f"diverged: {reason}")
