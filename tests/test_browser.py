@@ -1,4 +1,5 @@
-"""Headless Chromium opens report.html from disk: no console errors, a non-blank 3-D replay.
+"""Headless Chromium opens report.html from disk: no console errors, a non-blank 3-D replay
+whose time slider moves the robot, for a drawn (primitives) and a meshed robot.
 
 Chromium is Debian's ``chromium`` package (CI installs it). Without it this test fails, on
 purpose: a report that was never opened in a browser is not tested.
@@ -97,3 +98,37 @@ def test_screenshot_of_the_replay_is_not_blank(report: Path, tmp_path: Path) -> 
         (pane[..., 0] > 180) & (pane[..., 1] > 100) & (pane[..., 1] < 200) & (pane[..., 2] < 110)
     )
     assert orange.sum() > 30, "no robot joints visible in the 3-D replay"
+
+
+def pane(report_uri: str, profile: Path, shot: Path) -> np.ndarray:
+    """Screenshot of the replay pane of the page at ``report_uri``."""
+    res = run_chromium(["--window-size=1200,900", f"--screenshot={shot}", report_uri], profile)
+    assert shot.is_file(), res.stderr[-2000:]
+    return np.asarray(Image.open(shot).convert("RGB"), dtype=np.int32)[220:660, 60:1120]
+
+
+def test_time_slider_moves_the_robot(report: Path, tmp_path: Path) -> None:
+    # "#t=S" sets the slider and fires its input event, as a user dragging it does.
+    start = pane(report.as_uri() + "#t=0", tmp_path / "p0", tmp_path / "a.png")
+    end = pane(report.as_uri() + "#t=1.9", tmp_path / "p1", tmp_path / "b.png")
+    changed = np.abs(start - end).sum(axis=2) > 60
+    assert changed.sum() > 500, "the robot did not move with the time slider"
+
+
+@pytest.fixture(scope="module")
+def mesh_report(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    robot = models.load("talos")
+    traj = synthetic(robot, ticks=200, dt=0.01, tool="gripper_left_base_link")
+    out = tmp_path_factory.mktemp("mesh-report")
+    write_run(out, traj, robot, compute_metrics(traj))
+    return out / "report.html"
+
+
+def test_decimated_meshes_render(mesh_report: Path, tmp_path: Path) -> None:
+    res = run_chromium(["--dump-dom", mesh_report.as_uri()], tmp_path / "profile")
+    body = re.search(r"<body[^>]*>", res.stdout)
+    assert body is not None and 'data-replay="ready"' in body.group(0), res.stderr[-2000:]
+    img = pane(mesh_report.as_uri(), tmp_path / "p", tmp_path / "m.png")
+    # The sky gradient is blue; the robot's meshes are grey and black.
+    grey = (np.abs(img[..., 0] - img[..., 2]) < 25) & (img[..., 0] < 235)
+    assert grey.sum() > 3000, "no robot meshes visible in the 3-D replay"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -12,11 +13,11 @@ import pytest
 from PIL import Image
 
 from taskprio import models
-from taskprio.report import figures, metrics
+from taskprio.report import figures, metrics, replay
 from taskprio.report._io import MANIFEST_NAME, RunOutput, write_json_atomic
 from taskprio.report.html import RunSection, render_report
 from taskprio.report.replay import build_scene
-from taskprio.report.writer import run_metrics, write_run
+from taskprio.report.writer import run_metrics, write_comparison, write_run
 from taskprio.robot import Robot
 from taskprio.sim.trajectory import Trajectory
 
@@ -28,15 +29,24 @@ def synthetic(
     dt: float = 0.02,
     dynamic: bool = False,
     nan_level: bool = False,
+    tool: str = "ee",
 ) -> Trajectory:
-    """A smooth made-up motion of ``robot`` with two levels, tool path extras and diagnostics."""
+    """A smooth made-up motion of ``robot`` with two levels, tool path extras and diagnostics.
+
+    Seven joints move (after the free-flyer of a floating base); ``tool`` is the frame whose
+    path goes into the extras.
+    """
     t = np.arange(ticks) * dt
     q = np.tile(robot.neutral(), (ticks, 1))
-    nj = min(robot.nq, 7)
+    first = robot.nq - robot.nv + (6 if robot.nq != robot.nv else 0)
+    nj = min(robot.nq - first, 7)
     for i in range(nj):
-        q[:, i] = 0.3 + 0.6 * np.sin(0.8 * t * (i + 1) / nj + i)
-    v = np.gradient(q[:, : robot.nv], dt, axis=0)
-    fid = robot.model.getFrameId("ee")
+        q[:, first + i] = 0.3 + 0.6 * np.sin(0.8 * t * (i + 1) / nj + i)
+    v = np.zeros((ticks, robot.nv))
+    v[:, robot.nv - robot.nq + first : robot.nv - robot.nq + first + nj] = np.gradient(
+        q[:, first : first + nj], dt, axis=0
+    )
+    fid = robot.model.getFrameId(tool)
     data = robot.model.createData()
     ee = []
     for qi in q:
@@ -245,3 +255,107 @@ def test_aborted_output_keeps_the_previous_files(tmp_path: Path) -> None:
     out.abort()
     assert json.loads((tmp_path / "metrics.json").read_text()) == {"old": 1}
     assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+
+
+# ------------------------------------------------------------- reports that open fast
+#: Size limits of a single run's report and of the demo's [bytes] (issue: reports that open).
+RUN_REPORT_MAX = 3_000_000
+DEMO_REPORT_MAX = 5_000_000
+
+
+def _sphere_mesh(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A UV sphere of radius 0.1 m with about 2 n^2 triangles."""
+    th, ph = np.meshgrid(np.linspace(0, np.pi, n), np.linspace(0, 2 * np.pi, n), indexing="ij")
+    v = 0.1 * np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    faces = np.concatenate([np.stack([a, b, c], -1), np.stack([a, c, d], -1)]).reshape(-1, 3)
+    return v.reshape(-1, 3), faces
+
+
+def test_stl_binary_and_ascii_read_the_same_triangles(tmp_path: Path) -> None:
+    verts, faces = _sphere_mesh(8)
+    tri = verts[faces].astype(np.float32)
+    rec = np.zeros(len(tri), dtype=[("n", "<f4", (3,)), ("v", "<f4", (3, 3)), ("a", "<u2")])
+    rec["v"] = tri
+    (tmp_path / "b.stl").write_bytes(b"\0" * 80 + np.uint32(len(tri)).tobytes() + rec.tobytes())
+    lines = ["solid s"]
+    for t in tri:
+        lines += ["facet normal 0 0 0", "outer loop"]
+        lines += [f"vertex {x!r} {y!r} {z!r}" for x, y, z in t.tolist()]
+        lines += ["endloop", "endfacet"]
+    (tmp_path / "a.stl").write_text("\n".join([*lines, "endsolid s"]))
+    vb, fb = replay.read_stl(tmp_path / "b.stl")
+    va, fa = replay.read_stl(tmp_path / "a.stl")
+    assert fb.shape == fa.shape == (len(faces), 3)
+    np.testing.assert_allclose(vb[fb], tri, atol=1e-7)
+    np.testing.assert_allclose(va[fa], vb[fb], atol=1e-7)
+    (tmp_path / "e.stl").write_text("solid empty\nendsolid empty\n")
+    with pytest.raises(ValueError, match="no triangles"):
+        replay.read_stl(tmp_path / "e.stl")
+
+
+def test_decimation_cuts_triangles_and_keeps_the_surface() -> None:
+    verts, faces = _sphere_mesh(120)
+    v, f = replay.decimate(verts, faces, 0.01)
+    assert len(f) < len(faces) / 4
+    assert f.min() >= 0 and f.max() == len(v) - 1, "unused vertices are dropped"
+    assert np.all((f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2]))
+    radius = np.linalg.norm(v, axis=1)
+    assert np.all(np.abs(radius - 0.1) < 0.01), "vertices stay within a cell of the surface"
+    assert len(np.unique(np.sort(f, axis=1), axis=0)) == len(f), "no triangle twice"
+
+
+def test_scenes_of_one_robot_share_their_geometry(planar3: Robot) -> None:
+    a, b = synthetic(planar3, ticks=50), synthetic(planar3, ticks=80)
+    one = replay.scene_payload([build_scene(planar3, a)])
+    two = json.loads(replay.scene_payload([build_scene(planar3, a), build_scene(planar3, b)]))
+    shared = set(two["scenes"][0]["commands"]) & set(two["scenes"][1]["commands"])
+    assert len(shared) >= len(two["scenes"][0]["commands"]) - 3  # all but pose and animation
+    assert len(json.dumps(two)) < 1.5 * len(one)
+
+
+def _write_and_measure(robot: Robot, traj: Trajectory, out: Path) -> tuple[int, float]:
+    start = time.process_time()
+    write_run(out, traj, robot, run_metrics(traj, robot, scenario="s", wall_time_s=0))
+    return (out / "report.html").stat().st_size, time.process_time() - start
+
+
+def test_humanoid_report_of_one_second_is_small_and_written_in_five_seconds(
+    tmp_path: Path,
+) -> None:
+    robot = models.load("talos")
+    traj = synthetic(robot, ticks=500, dt=0.002, dynamic=True, tool="gripper_left_base_link")
+    size, cpu = _write_and_measure(robot, traj, tmp_path)
+    assert size <= RUN_REPORT_MAX, f"report.html is {size / 1e6:.2f} MB"
+    # CPU time of this process: the limit holds on a machine other jobs share.
+    assert cpu <= 5.0, f"report written in {cpu:.1f} s of CPU time"
+    scene = build_scene(robot, traj)
+    assert scene.geometry == "meshes" and 0 < scene.triangles <= replay.MAX_TRIANGLES
+
+
+def test_report_of_the_largest_meshes_and_a_long_run_stays_under_the_limit(
+    tmp_path: Path,
+) -> None:
+    robot = models.load("g1")  # about 14.5 MB of STL meshes
+    traj = synthetic(robot, ticks=6000, dt=0.01, dynamic=True, tool="pelvis")  # 60 s
+    size, _ = _write_and_measure(robot, traj, tmp_path)
+    assert size <= RUN_REPORT_MAX, f"report.html is {size / 1e6:.2f} MB"
+
+
+def test_demo_sized_comparison_stays_under_the_limit(
+    planar3: Robot, arm7: Robot, tmp_path: Path
+) -> None:
+    # The demo's runs: three planar ones of 20 s and four 7-DoF ones of 10 s, with replays of
+    # full length (the replay's size follows the duration, not the number of ticks).
+    runs = []
+    for k in range(7):
+        robot, duration = (planar3, 20.0) if k < 3 else (arm7, 10.0)
+        traj = synthetic(robot, ticks=int(duration / 0.02), dt=0.02)
+        runs.append((f"run{k}", traj, robot, run_metrics(traj, robot, scenario="s", wall_time_s=0)))
+    labels = [r[0] for r in runs]
+    out = write_comparison(tmp_path, runs, title="t", groups=[("g", labels[:3], 1)], eps=0.04)
+    size = out.report.stat().st_size
+    assert size <= DEMO_REPORT_MAX, f"report.html is {size / 1e6:.2f} MB"
+    page = out.report.read_text()
+    assert page.count("<figure><img") >= 7 * 4 + 3

@@ -283,6 +283,9 @@ _JS = """
       viewer.handle_command({type: "delete", path: "/meshcat/robot"});
       viewer.handle_command({type: "delete", path: "/meshcat/paths"});
       for (const c of scenes[k].commands) { viewer.handle_command_bytearray(blobs[c]); }
+      // Actions that never played are not applied by the mixer: start them, stopped at 0, so
+      // that the time slider poses the robot before the first Play.
+      viewer.animator.play();
       viewer.animator.pause();
       viewer.animator.seek(0);
       const cam = scenes[k].camera;
