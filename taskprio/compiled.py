@@ -4,18 +4,19 @@ For a stack whose tasks are all of the kinds below, :meth:`Stack.velocity` runs 
 function per tick that writes every task's Jacobian rows, errors and velocity targets
 :math:`\dot x^* = w\,\dot x_d + K_p\, w\, e` and resolves the hierarchy with the recursion of
 :mod:`taskprio.hierarchy.fast`, instead of one Python fill per task and a separate solve.
-It computes what the tasks' own ``fill`` methods and the resolver compute, in the same
+It computes what the tasks' own ``fill`` methods and the engine compute, in the same
 order of operations; ``tests/test_compiled.py`` checks it against them (the Python fills
-with the NumPy reference resolver): the rows to 1e-14, the solution to 1e-12 relative on
-well-conditioned stacks (5e-12 on near-singular ones, where both amplify round-off).
+with the reference recursion, the backend asserted): the rows to 1e-14, the solution to 1e-12
+relative on well-conditioned stacks.
 
 Kinds: :class:`~taskprio.tasks.FrameTask`, :class:`~taskprio.tasks.PositionTask`,
 :class:`~taskprio.tasks.OrientationTask` (any ``axes``, any mask),
 :class:`~taskprio.tasks.ComTask` (any mask), :class:`~taskprio.tasks.PostureTask` (robots
-whose joints after the base are 1-DoF vector-space joints) and
-:class:`~taskprio.tasks.JointTask`. A stack holding anything else (set-based joint limits,
-user tasks, a weighted solve, a user inverse policy) takes the Python path, as does every
-call without numba.
+whose joints after the base are 1-DoF vector-space joints), :class:`~taskprio.tasks.JointTask`
+and the set-based :class:`~taskprio.tasks.JointLimitTask` (every guarded joint is a row;
+the kernel marks the ones inside their band as candidates and the engine activates them in
+the same call). A stack holding anything else (user tasks, a weighted solve, a user inverse
+policy) is filled in Python and solved by the engine, as :meth:`Stack.build` does.
 
 Inputs are read where Pinocchio keeps them, without copies:
 
@@ -52,21 +53,26 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from taskprio.hierarchy import fast as _fast
+from taskprio.hierarchy.engine.kernel import solve_ws, workspace_size
+from taskprio.hierarchy.solve import plan
+from taskprio.inverses import InversePolicy
+from taskprio.jit import HAVE_NUMBA, njit
 from taskprio.robot import QUATERNION_NORM_TOL, Robot
 from taskprio.tasks.base import Task
 from taskprio.tasks.frame import FrameTask, OrientationTask, PositionTask
-from taskprio.tasks.joint import ComTask, JointTask, PostureTask
+from taskprio.tasks.joint import ComTask, JointLimitTask, JointTask, PostureTask
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 # Task kinds of the kernel.
-_POSE, _POSITION, _ORIENTATION, _COM, _POSTURE, _JOINT = range(6)
+_POSE, _POSITION, _ORIENTATION, _COM, _POSTURE, _JOINT, _LIMIT = range(7)
+#: Row mode of a guarded joint outside its bands: not a candidate (never active).
+_EXCLUDED = 2
 # Columns of the task table: kind, frame id, axes (-2 world, -1 the frame's own, else a frame
 # id), first row in the stacked buffers, rows, position of the selected rows in ``code``,
 # offset of the parameters in P, position and count of the support columns in ``code``
-# (posture: the offset of the joints in its target), q index, v index.
+# (posture: the offset of the joints in its target; limits: the v indices), q index, v index.
 _KIND, _FRAME, _AXES, _ROW0, _ROWS, _SEL, _PAR, _SUP, _NSUP, _IQ, _IV = range(11)
 _COLUMNS = 11
 _WORLD, _LOCAL = -2, -1
@@ -146,26 +152,31 @@ def _program(
     Jcom: Array,
     q: Array,
     W: Array,
+    Wi: IntArray,
     method: int,
     damped: bool,
     out: Array,
     ws: Array,
 ) -> int:
-    """Write every task's rows (J, b, errors E) and resolve; returns the recursion's status
-    (0, or nonzero when the call must take the Python path).
+    """Write every task's rows (J, b, errors E) and resolve; returns 0, or a negative status
+    when the call must take the Python path.
 
     ``code`` = [T, L, task table (T x 11), selected rows and support columns (indexed from
     the table by their position in ``code``), level offsets (L + 1)]; ``P`` = [task
-    parameters, inverse policy rows (L x 4)]; ``W`` = [J (M x n), b (M)], the buffers the
-    rows are written to. Per task t with weight w = P[par], gains K_p = P[par+1 : par+1+m],
+    parameters, inverse policy rows (L x 4)]; ``W`` = [J, the engine's scratch Jc and Q (each
+    M x n), b, bc and wq (each M)], the buffers the rows are written to (M at least 1 in the
+    sizes); ``Wi`` = [row modes (M), active rows (M), scratch offsets (L + 1)]. Per task t
+    with weight w = P[par], gains K_p = P[par+1 : par+1+m],
     feed-forward P[par+1+m : par+1+2m] and target from P[par+1+2m]: rows w J_t, errors w e_t,
-    targets w xdot_d + K_p w e_t. Then x, diag as :func:`taskprio.hierarchy.fast._kernel_ws`
-    with the workspace ``ws``, and res = J x - b, written into ``out`` = [x (n), diag (3 L),
-    res (M), errors (M)].
+    targets w xdot_d + K_p w e_t (a joint limit: P[par+1+2m:] = lower and upper band edges,
+    the error towards the edge of the band the joint is in, the row a candidate there). Then
+    x, diag as :func:`taskprio.hierarchy.engine.kernel.solve_ws` with the workspace ``ws``,
+    and res = J x - b, written into ``out`` = [x (n), diag (3 L), res (M), errors (M),
+    active (M)].
     """
     for i in range(P.shape[0]):
         if not math.isfinite(P[i]):
-            return 1  # a non-finite target, gain or feed-forward: the Python path names it
+            return -1  # a non-finite target, gain or feed-forward: the Python path names it
     T = code[0]
     L = code[1]
     tab = code[2 : 2 + T * _COLUMNS].reshape(T, _COLUMNS)
@@ -174,13 +185,24 @@ def _program(
     idx = code
     n = Jw.shape[1]
     M = offs[L]
-    J = W[: M * n].reshape(M, n)
-    b = W[M * n :]
+    Mq = max(M, 1)
+    mats = W[: 3 * Mq * n].reshape(3 * Mq, n)
+    J = mats[:M]
+    Jc = mats[Mq : 2 * Mq]
+    Qb = mats[2 * Mq :]
+    b = W[3 * Mq * n : 3 * Mq * n + M]
+    bc = W[3 * Mq * n + Mq : 3 * Mq * n + 2 * Mq]
+    wq = W[3 * Mq * n + 2 * Mq :]
+    modes = Wi[:M]
+    active = Wi[Mq : Mq + M]
+    offc = Wi[2 * Mq :]
     x = out[:n]
     diag = out[n : n + 3 * L].reshape(L, 3)
     res = out[n + 3 * L : n + 3 * L + M]
-    E = out[n + 3 * L + M :]
+    E = out[n + 3 * L + M : n + 3 * L + 2 * M]
+    act = out[n + 3 * L + 2 * M :]
     for i in range(M):
+        modes[i] = 0
         for j in range(n):
             J[i, j] = 0.0
     R = np.empty((3, 3))
@@ -257,6 +279,24 @@ def _program(
                 b[row0 + i] = w * P[ff + i] + P[kp + i] * e
                 for j in range(n):
                     J[row0 + i, j] = w * Jcom[k, j]
+        elif kind == _LIMIT:
+            c0 = tab[t, _SUP]
+            for i in range(m):
+                qi = q[idx[s0 + i]]
+                lo = P[tg + i]
+                hi = P[tg + m + i]
+                if qi >= hi:
+                    e = w * (hi - qi)
+                    modes[row0 + i] = 1
+                elif qi <= lo:
+                    e = w * (lo - qi)
+                    modes[row0 + i] = -1
+                else:
+                    e = 0.0
+                    modes[row0 + i] = _EXCLUDED
+                E[row0 + i] = e
+                b[row0 + i] = P[kp + i] * e
+                J[row0 + i, idx[c0 + i]] = w
         else:  # posture (m joints from iv) or one joint
             iq = tab[t, _IQ]
             iv = tab[t, _IV]
@@ -273,23 +313,24 @@ def _program(
                 E[row0 + i] = e
                 b[row0 + i] = w * P[ff + i] + P[kp + i] * e
                 J[row0 + i, iv + i] = w
-    status: int = _fast._kernel_ws(J, b, offs, pols, method, damped, False, x, diag, ws)
-    if status != 0:
+    norms = np.zeros(L)
+    status: int = solve_ws(
+        J, b, offs, pols, norms, modes, method, damped, x, diag, active, Qb, wq, ws, Jc, bc, offc
+    )
+    if status < 0:
         return status
     for i in range(M):
         acc = 0.0
         for j in range(n):
             acc += J[i, j] * x[j]
         res[i] = acc - b[i]
+        act[i] = active[i]
     return 0
 
 
-if _fast.HAVE_NUMBA:
-    _log3 = _fast._njit(_log3)
-    _rotate_blocks = _fast._njit(_rotate_blocks)
-    _program_numba: Any = _fast._njit(_program)
-else:  # pragma: no cover - exercised where numba is absent
-    _program_numba = None
+_log3 = njit(_log3)
+_rotate_blocks = njit(_rotate_blocks)
+_program_numba: Any = njit(_program) if HAVE_NUMBA else None
 
 
 # --------------------------------------------------------------------------- Pinocchio views
@@ -340,7 +381,7 @@ _FRAME_KINDS: dict[type, int] = {
     OrientationTask: _ORIENTATION,
 }
 _FRAME_TARGET_SIZES: dict[type, int] = {FrameTask: 12, PositionTask: 3, OrientationTask: 9}
-_KINDS = frozenset({*_FRAME_KINDS, ComTask, PostureTask, JointTask})
+_KINDS = frozenset({*_FRAME_KINDS, ComTask, PostureTask, JointTask, JointLimitTask})
 
 
 def _vector_space_joints(robot: Robot) -> bool:
@@ -388,7 +429,12 @@ class _Binding:
         self.copies: tuple[tuple[Array, str], ...]
         # Only a posture target may change size (and with it the program's structure).
         self.sized = type(task) is PostureTask
-        if type(task) is FrameTask:
+        if type(task) is JointLimitTask:
+            self.copies = (
+                (target[:m], "lower_edges"),
+                (target[m:], "upper_edges"),
+            )
+        elif type(task) is FrameTask:
             self.copies = (
                 (target[:3], "target_position"),
                 (target[3:].reshape(3, 3), "target_rotation"),
@@ -438,13 +484,15 @@ class Program:
         self.damped = damped
         self.has_com = has_com
         M = int(offs[-1])
+        Mq = max(M, 1)
         n = robot.nv
-        self.W = np.zeros(M * n + M)
+        self.W = np.zeros(3 * Mq * n + 3 * Mq)
+        self.Wi = np.zeros(2 * Mq + len(offs), dtype=np.int64)
         #: The rows and targets of the last tick (views of the kernel's buffer ``W``).
         self.J = self.W[: M * n].reshape(M, n)
-        self.b = self.W[M * n :]
-        self.ws = np.empty(_fast._workspace_size(M, n))  # the recursion's workspace
-        self.out_size = n + 3 * (len(offs) - 1) + 2 * M
+        self.b = self.W[3 * Mq * n : 3 * Mq * n + M]
+        self.ws = np.empty(workspace_size(M, n))  # the recursion's workspace
+        self.out_size = n + 3 * (len(offs) - 1) + 3 * M
         self.Jw = robot.data.J
         self.com = robot.data.com[0]
         self.Jcom = robot.data.Jcom
@@ -455,11 +503,12 @@ class Program:
         robot: Robot,
         levels: list[list[Task]],
         method: str,
-        inverse: object,
+        policies: tuple[InversePolicy, ...],
         projector: str,
     ) -> Program | None:
-        """The program of ``levels`` on ``robot``, or None when a part is not supported."""
-        if _program_numba is None or _fast._check_options(method, projector, None) != "numba":
+        """The program of ``levels`` on ``robot``, or None when a part is not supported
+        (``method`` and ``projector`` are valid, as the Stack checks them)."""
+        if _program_numba is None:
             return None
         tasks = [t for level in levels for t in level]
         if not tasks or any(type(t) not in _KINDS for t in tasks):
@@ -522,6 +571,11 @@ class Program:
                 elif kind == _POSTURE:
                     tab[i, _IQ], tab[i, _IV] = (7, 6) if robot.floating_base else (0, 0)
                     tab[i, _SUP] = target_size - m  # a full-size target starts with the base
+                elif kind == _LIMIT:
+                    vi = [int(i) for i in t.guarded_v_indices]  # type: ignore[attr-defined]
+                    tab[i, _SUP] = len(idx)
+                    tab[i, _NSUP] = len(vi)
+                    idx.extend(vi)
                 elif kind == _JOINT:
                     tab[i, _IQ] = robot.joint_q_index(t.joint)  # type: ignore[attr-defined]
                     tab[i, _IV] = robot.joint_v_index(t.joint)  # type: ignore[attr-defined]
@@ -530,17 +584,14 @@ class Program:
                 par += 1 + 2 * m + target_size
                 i += 1
             sizes.append(row0 - start)
-        if min(sizes) == 0:
-            return None  # a level without rows (a posture of no joints): the Python path skips it
-        plan = _fast._plan(inverse, tuple(sizes))  # type: ignore[arg-type]
-        if plan is None:
-            return None
-        offs, pols, _ = plan
+        offs, pols = plan(policies, tuple(sizes))
+        if pols is None:
+            return None  # a user policy: only the reference applies it
         P[n_par:] = pols.ravel()
         base = 2 + tab.size  # positions in ``code`` of the selected rows and support columns
         tab[:, _SEL] += base
-        frame_rows = tab[:, _KIND] <= _ORIENTATION
-        tab[frame_rows, _SUP] += base
+        indexed = (tab[:, _KIND] <= _ORIENTATION) | (tab[:, _KIND] == _LIMIT)
+        tab[indexed, _SUP] += base
         code = np.concatenate([[len(tasks), len(levels)], tab.ravel(), idx, offs]).astype(np.int64)
         return cls(
             robot,
@@ -590,9 +641,9 @@ class Program:
         """One tick at the robot's cached state.
 
         Returns [x (n), diag (3 L: sigma_min, damping, rank per level), residuals J x - b
-        (M), errors (M)] in one fresh array; None when the kernel hands the call to the
-        Python path (a level for the reference, a bad target); False when the program no
-        longer matches the robot or the tasks (rebuild it).
+        (M), errors (M), active rows (M)] in one fresh array; None when the kernel hands the
+        call to the Python path (a problem for the reference, a bad target); False when the
+        program no longer matches the robot or the tasks (rebuild it).
         """
         if robot is not self.robot or robot.data is not self.data or not self._gather():
             return False
@@ -608,6 +659,7 @@ class Program:
             self.Jcom,
             robot._q,
             self.W,
+            self.Wi,
             self.method,
             self.damped,
             out,
@@ -629,6 +681,9 @@ def _layout(robot: Robot, t: Task) -> tuple[int, int, int, list[int]]:
         return _COM, len(rows), 3, rows
     if tp is JointTask:
         return _JOINT, 1, 1, [0]
+    if tp is JointLimitTask:
+        qi = [int(i) for i in t.guarded_q_indices]  # type: ignore[attr-defined]
+        return _LIMIT, len(qi), 2 * len(qi), qi
     iq = 7 if robot.floating_base else 0
     size = t.target.size  # type: ignore[attr-defined]
     if size not in (robot.nq, robot.nq - iq):
@@ -641,21 +696,32 @@ _WARM = False
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the resolver kernels and the compiled tick, so
+    """Compile (or load from numba's cache) the engine's kernels and the compiled tick, so
     that the first control tick of a real-time loop pays neither; a no-op without numba."""
     global _WARM
-    _fast.warm_up()
     if _program_numba is None or _WARM:
         return
     _WARM = True
+    from taskprio.hierarchy import resolve_velocity
+    from taskprio.inverses import Pinv
     from taskprio.models import snake
-    from taskprio.stack import Stack
 
+    rng = np.random.default_rng(0)
+    levels = [(rng.normal(size=(m, 9)), rng.normal(size=m)) for m in (6, 3, 9)]
+    for method, projector in (
+        ("nakamura", "exact"),
+        ("chiaverini", "exact"),
+        ("chiaverini", "damped"),
+    ):
+        resolve_velocity(levels, method=method, projector=projector)
     robot = snake(4)
     robot.update(robot.neutral())
     tasks: list[Task] = [
         FrameTask("pose", "ee", pin.SE3.Identity()),
         ComTask("com", np.zeros(3)),
+        JointLimitTask("limits", robot),
         PostureTask("posture", robot.neutral()),
     ]
-    Stack(tasks).velocity(robot)
+    prog = Program.build(robot, [[t] for t in tasks], "nakamura", (Pinv(),) * 4, "exact")
+    if prog is not None:
+        prog.run(robot)

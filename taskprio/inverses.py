@@ -34,6 +34,7 @@ damping applied, numerical rank), so nothing is decomposed twice.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -42,20 +43,25 @@ from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import as_matrix, as_spd, positive
 from taskprio.errors import TaskprioError
+from taskprio.jit import njit
 
 __all__ = [
     "Damped",
     "Inverse",
     "InversePolicy",
+    "InverseSpec",
     "LowIsotropic",
     "Pinv",
     "VariableDamping",
+    "as_policies",
+    "as_policy",
     "dls",
     "dynamically_consistent",
     "low_isotropic",
     "pinv",
     "policy_from_name",
     "variable_damping",
+    "variable_damping_law",
     "variable_damping_sq",
     "weighted_pinv",
 ]
@@ -229,10 +235,19 @@ def variable_damping_sq(sigma_min: float, *, eps: float, lambda_max: float) -> f
     Returns:
         :math:`\lambda^2`.
     """
+    return float(variable_damping_law(sigma_min, eps, lambda_max))
+
+
+def _variable_damping_law(sigma_min: float, eps: float, lambda_max: float) -> float:
     if sigma_min >= eps:
         return 0.0
     r = sigma_min / eps
     return (1.0 - r * r) * lambda_max * lambda_max
+
+
+#: The one implementation of Chiaverini's law (:func:`variable_damping_sq`), compiled: the
+#: engine's kernels call it, and so do the policies here.
+variable_damping_law = njit(_variable_damping_law)
 
 
 @dataclass(frozen=True)
@@ -394,3 +409,40 @@ def policy_from_name(name: str, **params: float) -> _SpectralPolicy:
     except TypeError as e:
         raise TaskprioError(f"inverse {name!r}: bad parameters {sorted(params)}: {e}") from e
     raise TaskprioError(f"inverse {name!r} unknown; inverses are: {', '.join(_POLICY_NAMES)}")
+
+
+#: What ``inverse=`` accepts wherever a resolver takes it: ``"pinv"`` (the exact
+#: :class:`Pinv`) or any object with the :class:`InversePolicy` filter.
+InverseSpec = str | InversePolicy
+
+#: The message of an ``inverse`` argument that is neither "pinv" nor a policy.
+INVERSE_NOT_UNDERSTOOD = (
+    "inverse {spec!r} not understood: use 'pinv' or a policy from taskprio.inverses "
+    "(Pinv(), Damped(damping=...), VariableDamping(eps=..., lambda_max=...), "
+    "LowIsotropic(eps=..., lambda_max=..., beta=...)) or an object with a filter(s) method"
+)
+
+
+def as_policy(spec: object) -> InversePolicy:
+    """One ``inverse`` entry as a policy: ``"pinv"`` means :class:`Pinv` everywhere."""
+    if isinstance(spec, str):
+        if spec == "pinv":
+            return Pinv()
+    elif callable(getattr(spec, "filter", None)):
+        return spec  # type: ignore[return-value]
+    raise TaskprioError(INVERSE_NOT_UNDERSTOOD.format(spec=spec))
+
+
+def as_policies(inverse: InverseSpec | Sequence[InverseSpec], count: int) -> list[InversePolicy]:
+    """The ``inverse`` argument as one policy per level: a single entry (a string or a policy)
+    for every level, or a sequence of exactly ``count`` entries.
+
+    Raises:
+        TaskprioError: an entry that is neither "pinv" nor a policy, or a sequence whose
+            length is not ``count``.
+    """
+    if isinstance(inverse, str) or not isinstance(inverse, Sequence):
+        return [as_policy(inverse)] * count
+    if len(inverse) != count:
+        raise TaskprioError(f"inverse has {len(inverse)} entries for {count} levels")
+    return [as_policy(s) for s in inverse]

@@ -116,12 +116,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import as_matrix, as_vector, positive
 from taskprio.errors import TaskprioError, UnknownNameError
-from taskprio.hierarchy.results import LevelDiagnostics
-from taskprio.hierarchy.velocity import LOST_DIRECTION_TOL, validate_levels
-from taskprio.inverses import InversePolicy, Pinv
+from taskprio.hierarchy import LevelDiagnostics, Problem, Solution, resolve
+from taskprio.hierarchy.problem import check_backend
+from taskprio.inverses import InversePolicy, InverseSpec, as_policies
 from taskprio.robot import Robot
 from taskprio.sim.base import CommandKind, ControlOutput
-from taskprio.stack import Assembly, Stack
+from taskprio.stack import Stack
 
 __all__ = [
     "FOOT_CONTACTS",
@@ -430,6 +430,8 @@ class WholeBodyResult:
         torque_rank: rank of :math:`\Phi` (independent accelerations the torques produce).
         force_slack: with force constraints, the largest violation [N or N m] the QP had to
             accept (0 when the strict levels leave room for forces inside the cone).
+        backend: the path that resolved the levels: ``"reference"`` or ``"compiled"``.
+        handed_over: True when the engine gave the levels to the reference.
     """
 
     tau: Array
@@ -439,6 +441,8 @@ class WholeBodyResult:
     support_rank: int
     torque_rank: int
     force_slack: float = 0.0
+    backend: str = "reference"
+    handed_over: bool = False
 
 
 def _svd(a: Array, full_matrices: bool) -> tuple[Array, Array, Array]:
@@ -560,25 +564,19 @@ def _torque_map(fac: SupportFactorization, weights: Array | None) -> tuple[Array
     return Cp + G @ (F @ Cp), G @ fac.force_offset
 
 
-def _filter(policy: InversePolicy, s: Array) -> tuple[Array, float]:
-    """``policy.filter(s)``; for :class:`Pinv` with every value kept, 1/s directly."""
-    if type(policy) is Pinv and s[-1] > policy.rcond * s[0]:
-        return 1.0 / s, 0.0
-    return policy.filter(s)
-
-
 @dataclass(frozen=True)
 class _Solution:
     """The accelerations of one solve; :meth:`finish` forms the torques, forces and level
-    diagnostics (skipped for solves whose result is not used: joint-limit activation)."""
+    diagnostics."""
 
     z: Array
     qddot: Array
     gamma: Array | None  # set by the force level, else T (z - z0) + c
     slack: float
-    diags: list[tuple[float, float, int]]
-    residual: Array  # J qddot - a, every level's rows
-    sizes: Sequence[int]
+    levels: tuple[LevelDiagnostics, ...]  # of the engine's solve (residuals over active rows)
+    active: NDArray[np.bool_]  # the rows the engine kept
+    backend: str
+    handed_over: bool
 
     def finish(self, fac: SupportFactorization, torque_map: tuple[Array, Array]) -> WholeBodyResult:
         T, c = torque_map
@@ -591,20 +589,50 @@ class _Solution:
             raise TaskprioError(
                 "resolve_wholebody produced non-finite torques: ill-conditioned model"
             )
-        out = []
-        row = 0
-        for m, (sigma, lam, rank) in zip(self.sizes, self.diags):
-            out.append(LevelDiagnostics(sigma, lam, rank, self.residual[row : row + m]))
-            row += m
         return WholeBodyResult(
             tau,
             self.qddot,
             f,
-            tuple(out),
+            self.levels,
             fac.support_rank,
             fac.torque_rank,
             self.slack,
+            self.backend,
+            self.handed_over,
         )
+
+
+def _reduced(
+    B: Array,
+    a: Array,
+    sizes: Sequence[int],
+    policies: Sequence[InversePolicy],
+    modes: NDArray[np.int8] | None,
+    z: Array,
+    Z: Array,
+    backend: str,
+) -> tuple[Solution, Array]:
+    r"""The levels (B, a) solved by the engine in the subspace :math:`z + Z y` (Z orthonormal,
+    the start's null space): levels :math:`B_k Z y = a_k - B_k z`, thresholds relative to
+    :math:`\|B_k\|_F`. Returns the solution in y and :math:`z + Z y`."""
+    if not sizes:
+        empty = Solution(np.zeros(Z.shape[1]), (), np.ones(0, dtype=bool), Z[:0], "compiled", False)
+        return empty, z
+    offs = np.cumsum((0, *sizes))
+    norms = np.array([float(np.linalg.norm(B[offs[k] : offs[k + 1]])) for k in range(len(sizes))])
+    problem = Problem(
+        np.ascontiguousarray(B @ Z),
+        a - B @ z,
+        tuple(sizes),
+        "nakamura",
+        "exact",
+        tuple(policies),
+        None,
+        modes,
+        norms,
+    )
+    sol = resolve(problem, backend)
+    return sol, z + Z @ sol.x
 
 
 def _solve_levels(
@@ -616,77 +644,78 @@ def _solve_levels(
     constraints: ForceConstraints | None,
     relax_levels: int,
     weights: Array | None,
+    modes: NDArray[np.int8] | None = None,
+    backend: str = "auto",
 ) -> _Solution:
     """The recursion of the module docstring on the stacked rows J (m, n), a (m,) of the
-    levels (``sizes`` rows each), then the force level if ``constraints`` (validated inputs;
-    ``weights`` the diagonal of D there, None for ones)."""
+    levels (``sizes`` rows each; ``modes`` marks set-based rows as in
+    :class:`~taskprio.hierarchy.Problem`), on the engine started from :math:`z_0` in the range
+    of C, then the force level if ``constraints`` (validated inputs; ``weights`` the diagonal
+    of D there, None for ones)."""
     B_all = J @ fac.linv.T  # B_k = J_k L^{-T}, stacked
-    z0 = fac.z0
-    z, U = z0, fac.uc
-    n_strict = max(0, len(sizes) - relax_levels) if constraints is not None else len(sizes)
-    z_strict, row_strict, U_strict = z, 0, U
-    diags: list[tuple[float, float, int]] = []
-    row = 0
-    for k, (m, policy) in enumerate(zip(sizes, policies)):
-        if k == n_strict:
-            z_strict, row_strict, U_strict = z, row, U
-        B = B_all[row : row + m]
-        a = target[row : row + m]
-        row += m
-        tol = LOST_DIRECTION_TOL * max(math.sqrt(float(np.vdot(B, B))), np.finfo(float).tiny)
-        sigma, lam2, rank = 0.0, 0.0, 0
-        if U.shape[1]:
-            # B P = (B U) U^T with U^T U = I: the SVD of B U has the nonzero singular values
-            # of B P, and its right singular vectors w give those of B P, U w.
-            u, s, wt = _svd(B @ U, m < U.shape[1])
-            rank = int(np.count_nonzero(s > tol))
-            if rank:
-                f, lam2 = _filter(policy, s[:rank])
-                z = z + U @ (wt[:rank].T @ (f * (u[:, :rank].T @ (a - B @ z))))
-                U = U @ wt[rank:].T
-                if rank == m:
-                    sigma = float(s[-1])
-        diags.append((sigma, math.sqrt(lam2), rank))
-    if n_strict == len(sizes):
-        z_strict, row_strict, U_strict = z, row, U
+    z0, U = fac.z0, fac.uc
+    L = len(sizes)
+    n_strict = max(0, L - relax_levels) if constraints is not None else L
+    row_strict = int(sum(sizes[:n_strict]))
+    rows, relaxed_rows = slice(0, row_strict), slice(row_strict, None)
+    part = None if modes is None else modes[rows]
+    sol, z = _reduced(
+        B_all[rows], target[rows], sizes[:n_strict], policies[:n_strict], part, z0, U, backend
+    )
+    levels = list(sol.levels)
+    active = sol.active
     gamma: Array | None = None
     slack = 0.0
     if constraints is not None:
+        # The free directions after the strict levels: the complement of the removed ones.
+        Y = U
+        if sol.removed.shape[0]:
+            _, _, vt = np.linalg.svd(sol.removed, full_matrices=True)
+            Y = U @ vt[sol.removed.shape[0] :].T
+        part = None if modes is None else modes[relaxed_rows]
+        rel, _ = _reduced(
+            B_all[relaxed_rows],
+            target[relaxed_rows],
+            sizes[n_strict:],
+            policies[n_strict:],
+            part,
+            z,
+            Y,
+            backend,
+        )
         d = np.ones(fac.force_map.shape[0]) if weights is None else weights
         # Free torques: those moving z within the range of P after the strict levels (its
-        # basis U_f), and the internal-force torques N_c that move nothing.
-        Uf = U_strict
+        # basis Y), and the internal-force torques N_c that move nothing.
         F, f0, Cp = fac.force_map, fac.force_offset, fac.c_pinv
-        gamma_s = Cp @ (z_strict - z0)
+        gamma_s = Cp @ (z - z0)
         f_s = F @ gamma_s + f0
-        T = np.hstack([Cp @ Uf, fac.vct[fac.torque_rank :].T])
+        T = np.hstack([Cp @ Y, fac.vct[fac.torque_rank :].T])
         K = F @ T  # df / dw
-        relaxed = B_all[row_strict:]
-        Bu = np.hstack([relaxed @ Uf, np.zeros((relaxed.shape[0], T.shape[1] - Uf.shape[1]))])
+        relaxed = B_all[relaxed_rows]
+        Bu = np.hstack([relaxed @ Y, np.zeros((relaxed.shape[0], T.shape[1] - Y.shape[1]))])
         w, slack = _force_qp(
             Bu,
-            relaxed @ z_strict - target[row_strict:],
+            relaxed @ z - target[relaxed_rows],
             d[:, None] * K,
             d * f_s,
             constraints.matrix @ K,
             constraints.bound - constraints.matrix @ f_s,
         )
         gamma = gamma_s + T @ w
-        z = z_strict + Uf @ w[: Uf.shape[1]]
+        z = z + Y @ w[: Y.shape[1]]
+        # The QP moves z in the strict levels' null space: only the relaxed residuals change.
+        res = relaxed @ z - target[relaxed_rows]
+        row = 0
+        for k, m in enumerate(sizes[n_strict:]):
+            dk = rel.levels[k]
+            rk = res[row : row + m]
+            if part is not None:
+                rk = rk[rel.active[row : row + m]]
+            levels.append(LevelDiagnostics(dk.sigma_min, dk.damping, dk.rank, rk))
+            row += m
+        active = np.concatenate([active, rel.active])
     qddot = fac.linv.T @ z
-    return _Solution(z, qddot, gamma, slack, diags, J @ qddot - target, sizes)
-
-
-def _policies(
-    inverse: InversePolicy | Sequence[InversePolicy] | None, count: int
-) -> list[InversePolicy]:
-    if inverse is None:
-        return [Pinv()] * count
-    if isinstance(inverse, Sequence):
-        if len(inverse) != count:
-            raise TaskprioError(f"inverse has {len(inverse)} entries for {count} levels")
-        return list(inverse)
-    return [inverse] * count
+    return _Solution(z, qddot, gamma, slack, tuple(levels), active, sol.backend, sol.handed_over)
 
 
 def resolve_wholebody(
@@ -697,11 +726,12 @@ def resolve_wholebody(
     support: ArrayLike,
     support_acceleration: ArrayLike,
     n_base: int = BASE_DOF,
-    inverse: InversePolicy | Sequence[InversePolicy] | None = None,
+    inverse: InverseSpec | Sequence[InverseSpec] = "pinv",
     force_weights: ArrayLike | None = None,
     factorization: SupportFactorization | None = None,
     force_constraints: ForceConstraints | None = None,
     relax_levels: int = 1,
+    backend: str = "auto",
 ) -> WholeBodyResult:
     r"""Actuated torques for prioritized task accelerations under contacts (Sentis 2005).
 
@@ -717,9 +747,9 @@ def resolve_wholebody(
         support_acceleration: :math:`c_s` (m_s,), the commanded :math:`J_s \ddot q`
             (:math:`-\dot J_s \dot q` for contacts that hold).
         n_base: unactuated coordinates, first in the tangent (6 for a free flyer).
-        inverse: policy for each level's :math:`(J^*_{k|p}\Phi J^{*T}_{k|p})` (default exact
-            :class:`~taskprio.inverses.Pinv` with the pseudo-inverse fallback); one or one per
-            level.
+        inverse: ``"pinv"`` or a policy for each level's :math:`(J^*_{k|p}\Phi J^{*T}_{k|p})`
+            (default the exact :class:`~taskprio.inverses.Pinv` with the pseudo-inverse
+            fallback); one or one per level.
         force_weights: diagonal of D (m_s,) for the internal-force distribution
             :math:`\min \|D f\|^2` in the null space of :math:`\Phi`; None: no distribution
             (minimum-norm torque).
@@ -733,6 +763,8 @@ def resolve_wholebody(
         relax_levels: how many of the lowest levels the force level may override (>= 0;
             those levels are then met in the least-squares sense together, without priority
             among them).
+        backend: ``"auto"``, ``"reference"`` or ``"compiled"``: which implementation of the
+            recursion runs (started from :math:`z_0` in the range of C).
 
     Returns:
         :class:`WholeBodyResult`.
@@ -762,7 +794,8 @@ def resolve_wholebody(
             raise TaskprioError(f"levels[{k}]: Jacobian has {J.shape[0]} rows, target {a.shape[0]}")
         if J.shape[0] == 0:
             raise TaskprioError(f"levels[{k}] has zero rows: drop inactive levels before resolving")
-    policies = _policies(inverse, len(mats))
+    policies = as_policies(inverse, len(mats))
+    check_backend(backend)
     if relax_levels < 0:
         raise TaskprioError(f"relax_levels must be >= 0, got {relax_levels}")
     d = None if force_weights is None else as_vector(force_weights, "force_weights", size=cs.size)
@@ -771,7 +804,9 @@ def resolve_wholebody(
     J_all = np.vstack([J for J, _ in mats]) if mats else np.zeros((0, n))
     a_all = np.concatenate([a for _, a in mats]) if mats else np.zeros(0)
     sizes = [J.shape[0] for J, _ in mats]
-    sol = _solve_levels(J_all, a_all, sizes, policies, fac, constraints, relax_levels, d)
+    sol = _solve_levels(
+        J_all, a_all, sizes, policies, fac, constraints, relax_levels, d, backend=backend
+    )
     return sol.finish(fac, _torque_map(fac, d if constraints is None else None))
 
 
@@ -1181,7 +1216,7 @@ class WholeBodyController:
             robots; its ``inverse`` setting is not used, see ``inverse``).
         contacts: the contacts that hold (at least one for a standing robot).
         contact_damping: :math:`K_c` [1/s] in :math:`c_s = -\dot J_s v - K_c J_s v`.
-        inverse: inverse policy per level (default exact pseudo-inverse).
+        inverse: inverse policy, one or one per level; None (default): the stack's.
         distribute_forces: minimize the weighted contact forces in the internal-force null
             space (module docstring).
         torque_limits: (nv,) symmetric bounds [N m]; default the robot's (``inf`` where none);
@@ -1212,7 +1247,7 @@ class WholeBodyController:
         contacts: Sequence[Contact],
         *,
         contact_damping: float = CONTACT_DAMPING,
-        inverse: InversePolicy | Sequence[InversePolicy] | None = None,
+        inverse: InverseSpec | Sequence[InverseSpec] | None = None,
         distribute_forces: bool = True,
         torque_limits: ArrayLike | None = None,
         inactive: Sequence[str] = (),
@@ -1293,31 +1328,34 @@ class WholeBodyController:
 
     # ------------------------------------------------------------------ solve
     def _solve(self, active: set[str]) -> tuple[WholeBodyResult, list[int], list[Array]]:
-        """Solve the active tasks on the support, set-based joint limits activated as the
-        Stack does (Moe et al. 2016), on this tick's factorization."""
-        fac, constraints = self._factorization, self._constraints
-        assert fac is not None
+        """Solve the active tasks on the support, set-based joint limits activated by the
+        engine (Moe et al. 2016), on this tick's factorization."""
+        fac = self._factorization
+        if fac is None:
+            raise TaskprioError("the whole-body controller has no factorization: call solve(t)")
         weights = self._force_weights if self.distribute_forces else None
-        nv = self.robot.nv
-
-        def solve(asm: Assembly) -> tuple[Array, _Solution]:
-            if asm.stacked is not None:
-                J, a, sizes = asm.stacked
-            else:
-                J = np.vstack([J for J, _ in asm.mats]) if asm.mats else np.zeros((0, nv))
-                a = np.concatenate([a for _, a in asm.mats]) if asm.mats else np.zeros(0)
-                sizes = tuple(J.shape[0] for J, _ in asm.mats)
-            if not (np.isfinite(J).all() and np.isfinite(a).all()):
-                validate_levels(asm.mats)  # raises, naming the level and its Jacobian or target
-            inv = self.inverse
-            if inv is not None and isinstance(inv, Sequence):
-                inv = [inv[k] for k in asm.index]
-            policies = _policies(inv, len(sizes))
-            sol = _solve_levels(J, a, sizes, policies, fac, constraints, self.relax_levels, weights)
-            return sol.qddot, sol
-
-        sol, asm = self.stack.resolve_with(self.robot, solve, acceleration=True, include=active)
-        return sol.finish(fac, self._torques), asm.index, asm.errors
+        problem = self.stack.build(self.robot, acceleration=True, include=active)
+        policies = (
+            problem.policies
+            if self.inverse is None
+            else tuple(as_policies(self.inverse, len(problem.sizes)))
+        )
+        sol = _solve_levels(
+            problem.J,
+            problem.b,
+            problem.sizes,
+            policies,
+            fac,
+            self._constraints,
+            self.relax_levels,
+            weights,
+            problem.modes,
+            self.stack.backend,
+        )
+        errors = Stack.errors(
+            problem, Solution(sol.qddot, sol.levels, sol.active, np.zeros((0, 0)), "", False)
+        )
+        return sol.finish(fac, self._torques), list(range(len(problem.sizes))), list(errors)
 
     def solve(self, t: float) -> tuple[WholeBodyResult, list[int], list[Array]]:
         """Solve at the robot's current (updated) state for time t, activations blended.
@@ -1362,7 +1400,17 @@ class WholeBodyController:
                 np.zeros_like(r0.contact_forces),
             )
             slack = max([r0.force_slack] + [r.force_slack for r in r_all])
-            res = WholeBodyResult(tau, qdd, f, res.levels, res.support_rank, res.torque_rank, slack)
+            res = WholeBodyResult(
+                tau,
+                qdd,
+                f,
+                res.levels,
+                res.support_rank,
+                res.torque_rank,
+                slack,
+                res.backend,
+                res.handed_over,
+            )
         return res, index, errors
 
     def __call__(self, t: float, q: Array, v: Array) -> ControlOutput:

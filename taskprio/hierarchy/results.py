@@ -17,10 +17,11 @@ class LevelDiagnostics:
     Attributes:
         sigma_min: smallest singular value of the level's projected Jacobian
             :math:`J_k N_{k-1}` (in the weighted metric when a weight is used); 0.0 when the
-            level has lost every direction.
+            level has lost a direction (rank below min(m_k, n)); inf for a level without rows.
         damping: damping factor :math:`\lambda` applied to the level's smallest direction.
-        rank: numerical rank of :math:`J_k N_{k-1}`: singular values above
-            ``LOST_DIRECTION_TOL * ||J_k||_F`` (see :mod:`taskprio.hierarchy.velocity`).
+        rank: numerical rank of :math:`J_k N_{k-1}`: singular values above the level's floor
+            (``LOST_DIRECTION_TOL * ||J_k||_F``, raised by the projector round-off of
+            ill-conditioned higher levels; see :mod:`taskprio.hierarchy.reference`).
         residual: :math:`J_k x - b_k` for the final solution x (velocity, acceleration), shape
             (m_k,): how far the level is from its target.
     """
@@ -43,10 +44,14 @@ class VelocityResult:
     Attributes:
         qdot: joint velocity (n,).
         levels: one :class:`LevelDiagnostics` per level, highest priority first.
+        backend: the path that produced it: ``"reference"`` or ``"compiled"``.
+        handed_over: True when the engine gave the solve to the reference.
     """
 
     qdot: Array
     levels: tuple[LevelDiagnostics, ...]
+    backend: str = "reference"
+    handed_over: bool = False
 
 
 @dataclass(frozen=True)
@@ -56,10 +61,14 @@ class AccelerationResult:
     Attributes:
         qddot: joint acceleration (n,).
         levels: one :class:`LevelDiagnostics` per level (residual J_k qddot - a_k).
+        backend: the path that produced it: ``"reference"`` or ``"compiled"``.
+        handed_over: True when the engine gave the solve to the reference.
     """
 
     qddot: Array
     levels: tuple[LevelDiagnostics, ...]
+    backend: str = "reference"
+    handed_over: bool = False
 
 
 @dataclass(frozen=True)
@@ -71,8 +80,12 @@ class TorqueResult:
         qddot: the joint acceleration these torques produce under the given model,
             M^-1 (tau - h).
         levels: one :class:`LevelDiagnostics` per level (residual J_k qddot - a_k).
+        backend: the path that produced it: ``"reference"`` or ``"compiled"``.
+        handed_over: True when the engine gave the solve to the reference.
     """
 
     tau: Array
     qddot: Array
     levels: tuple[LevelDiagnostics, ...]
+    backend: str = "reference"
+    handed_over: bool = False

@@ -30,9 +30,9 @@ algorithmic singularity) its pseudo-inverse is used (Khatib 2004 Eq. 37):
 :math:`F_k = (J_{k|p} M^{-1} J_{k|p}^T)^{+}(\cdot)`; the level then gets the
 M-weighted least-squares acceleration, and the higher levels are still untouched.
 
-**Computation.** The recursion runs on the compiled fast path of
-:mod:`taskprio.hierarchy.fast` (equal to the reference recursion to ``1e-12``; a user policy
-or an ambiguous LowIsotropic call takes the reference). With the Cholesky factor
+**Computation.** The recursion is the one of :mod:`taskprio.hierarchy.reference`, run by
+:func:`taskprio.hierarchy.resolve` on the compiled engine (or the reference, as ``backend``
+says) with the weight M. With the Cholesky factor
 :math:`M = L L^T` and :math:`z = L^T \ddot q`,
 :math:`\Lambda_{k|p}^{-1} = B_k B_k^T` with :math:`B_k = J_k L^{-T} P_{k-1}`, and
 :math:`P_k = L^T N_k L^{-T}` is an orthogonal projector. So the recursion is the Euclidean
@@ -49,9 +49,9 @@ them: :math:`f(\sigma) = 1/\sigma` (:class:`~taskprio.inverses.Pinv`) gives
 :math:`(\Lambda_{k|p}^{-1} + \lambda^2 I)^{-1}` of singularity-robust control. The null space
 is always the exact (rank-based) one, so a damped level never disturbs the levels above it.
 
-A singular value below :data:`~taskprio.hierarchy.velocity.LOST_DIRECTION_TOL`
+A singular value below :data:`~taskprio.hierarchy.reference.LOST_DIRECTION_TOL`
 :math:`\|J_k L^{-T}\|_F` (raised by the round-off that ill-conditioned higher levels leave in
-the projector, as in :mod:`taskprio.hierarchy.velocity`) counts as zero: a direction already
+the projector, as in :mod:`taskprio.hierarchy.reference`) counts as zero: a direction already
 fixed by the higher levels. The recursion itself is the velocity resolver's, run on
 :math:`J_k L^{-T}`.
 """
@@ -62,24 +62,17 @@ from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.blas import dtrsm, dtrsv
 
-from taskprio._validation import as_spd, as_vector
+from taskprio._validation import as_matrix, as_vector
 from taskprio.errors import TaskprioError
-from taskprio.hierarchy.fast import recursion_stacked
-from taskprio.hierarchy.results import LevelDiagnostics, TorqueResult
-from taskprio.hierarchy.velocity import (
-    InverseSpec,
-    _policies,
-    _recursion,
-    validate_levels,
-)
+from taskprio.hierarchy.problem import Problem, Solution, validate_levels
+from taskprio.hierarchy.results import TorqueResult
+from taskprio.hierarchy.solve import cholesky, resolve
+from taskprio.inverses import InverseSpec
 
-__all__ = ["resolve_torque"]
+__all__ = ["resolve_torque", "torque_result"]
 
 Array = NDArray[np.float64]
-
-_TINY = np.finfo(float).tiny
 
 
 def resolve_torque(
@@ -88,6 +81,7 @@ def resolve_torque(
     mass_matrix: ArrayLike,
     bias: ArrayLike,
     inverse: InverseSpec | Sequence[InverseSpec] = "pinv",
+    backend: str = "auto",
 ) -> TorqueResult:
     r"""Joint torques for strictly prioritized task accelerations (Khatib 2004, Sentis 2005).
 
@@ -108,6 +102,8 @@ def resolve_torque(
             policy of :mod:`taskprio.inverses` applied to the singular values of
             :math:`J_{k|p} L^{-T}` (the inverse of :math:`\Lambda_{k|p}^{-1}` in the
             :math:`M^{-1}` metric); one for all levels or a sequence with one per level.
+        backend: ``"auto"``, ``"reference"`` or ``"compiled"`` (as
+            :func:`~taskprio.hierarchy.resolve_velocity`).
 
     Returns:
         :class:`~taskprio.hierarchy.TorqueResult`: ``tau`` (n,) [N m, N], ``qddot`` (n,) =
@@ -120,89 +116,35 @@ def resolve_torque(
             entries, a mass matrix that is not symmetric positive definite, an unknown inverse.
             Singular or conflicting levels never raise.
     """
-    mats = validate_levels(levels)
-    n = mats[0][0].shape[1]
-    chol = as_spd(mass_matrix, "mass_matrix", size=n)
+    first = validate_levels(levels)
+    n = first[0][0].shape[1]
+    M = as_matrix(mass_matrix, "mass_matrix", cols=n)
+    if M.shape[0] != n:
+        raise TaskprioError(f"mass_matrix must be {n} x {n}, got shape {M.shape}")
+    try:
+        chol = cholesky(M)
+    except TaskprioError as e:
+        raise TaskprioError("mass_matrix must be symmetric positive definite") from e
     h = as_vector(bias, "bias", size=n)
-    _policies(inverse, len(mats))  # unknown inverses raise here, naming the argument
-    if len(mats) == 1:
-        stacked, targets = mats[0]
-    else:
-        stacked = np.vstack([J for J, _ in mats])
-        targets = np.concatenate([a for _, a in mats])
-    sizes = tuple(J.shape[0] for J, _ in mats)
-    return _torque(stacked, targets, sizes, chol, h, inverse, blas=False)
+    problem = Problem.from_levels(first, inverse=inverse, weight=M)
+    return torque_result(resolve(problem, backend, chol=chol), chol, h)
 
 
-def _resolve_torque_stacked(
-    J: Array,
-    a: Array,
-    sizes: tuple[int, ...],
-    mass_matrix: ArrayLike,
-    bias: ArrayLike,
-    inverse: InverseSpec | Sequence[InverseSpec],
-    chol: Array | None = None,
-) -> TorqueResult:
-    """:func:`resolve_torque` on levels stacked in one buffer (the Stack's assembly);
-    ``chol``, if given, is the lower Cholesky factor of ``mass_matrix``."""
-    n = J.shape[1]
-    if chol is None:
-        chol = as_spd(mass_matrix, "mass_matrix", size=n)
-    h = as_vector(bias, "bias", size=n)
-    if not (np.isfinite(J).all() and np.isfinite(a).all()):
-        offs = np.cumsum((0, *sizes))
-        validate_levels(
-            [(J[offs[k] : offs[k + 1]], a[offs[k] : offs[k + 1]]) for k in range(len(sizes))]
-        )
-    _policies(inverse, len(sizes))
-    return _torque(J, a, sizes, chol, h, inverse, blas=True)
+def torque_result(solution: Solution, chol: Array, bias: Array) -> TorqueResult:
+    r"""The torques of an M-weighted solve: :math:`\tau = M \ddot q + h = L L^T \ddot q + h`.
 
+    Args:
+        solution: :func:`~taskprio.hierarchy.resolve` of a problem whose weight is M.
+        chol: the lower Cholesky factor L of M.
+        bias: h (n,) [N m, N].
 
-def _torque(
-    stacked: Array,
-    targets: Array,
-    sizes: tuple[int, ...],
-    chol: Array,
-    h: Array,
-    inverse: InverseSpec | Sequence[InverseSpec],
-    *,
-    blas: bool,
-) -> TorqueResult:
-    """The recursion on J L^-T (one Cholesky factor L of M), fast path first.
-
-    ``blas``: the triangular solves by BLAS (the Stack's per-tick path) instead of LAPACK's
-    general solver (the public function; the same to round-off).
+    Raises:
+        TaskprioError: non-finite torques (a numerically degenerate mass matrix).
     """
-    # A_k = J_k L^{-T} for all levels at once: solve L Y = [J_1; ...; J_L]^T; then the
-    # Euclidean recursion of the velocity resolver on the A_k (exact projectors) gives z.
-    if blas:  # triangular solves A L^T = J and L^T qddot = z
-        a_all = np.ascontiguousarray(dtrsm(1.0, chol, stacked, side=1, lower=1, trans_a=1))
-    else:
-        a_all = np.linalg.solve(chol, stacked.T).T
-    got = recursion_stacked(a_all, targets, sizes, inverse)
-    rows = np.cumsum((0, *sizes))
-    slices = [slice(int(rows[k]), int(rows[k + 1])) for k in range(len(sizes))]
-    if got is None:
-        policies = _policies(inverse, len(sizes))
-        zmats: list[tuple[Array, Array]] = [
-            (np.asarray(a_all[sl], dtype=float), targets[sl]) for sl in slices
-        ]
-        z, diags = _recursion(zmats, "nakamura", policies, "exact")
-    else:
-        z, diags = got
-    if blas:
-        qddot: Array = np.asarray(dtrsv(chol, z, lower=1, trans=1), dtype=float)
-    else:
-        qddot = np.asarray(np.linalg.solve(chol.T, z), dtype=float)
-    # M qddot = L L^T L^{-T} z = L z.
-    tau = chol @ z + h
+    qddot = solution.x
+    tau = chol @ (chol.T @ qddot) + bias
     if not np.all(np.isfinite(tau)):
-        # Only reachable with a numerically degenerate (but SPD-passing) mass matrix.
         raise TaskprioError(
             "resolve_torque produced non-finite torques: ill-conditioned mass_matrix"
         )
-    res = stacked @ qddot - targets
-    out = tuple(
-        LevelDiagnostics(sigma, lam, rank, res[sl]) for sl, (sigma, lam, rank) in zip(slices, diags)
-    )
-    return TorqueResult(tau, qddot, out)
+    return TorqueResult(tau, qddot, solution.levels, solution.backend, solution.handed_over)

@@ -68,7 +68,16 @@ class Task(ABC):
         kd: derivative gain [1/s] (acceleration level); default :math:`2\sqrt{K_p}`
             (critical damping).
         weight: scale of the task's rows within its level (> 0).
+
+    Set-based tasks (``set_based = True``, e.g. :class:`~taskprio.tasks.JointLimitTask`) give
+    candidate rows that the resolver keeps only when needed; they implement
+    ``candidates(robot)`` (a boolean per row: may become active), ``outward(robot)`` (per row,
+    the sign of the direction that leaves the allowed set) and ``set_active(mask)`` (which rows
+    :meth:`fill` writes). The stack writes every candidate row and lets the engine activate them.
     """
+
+    #: Whether the task is set-based (see the class docstring).
+    set_based = False
 
     def __init__(
         self, name: str, *, kp: ArrayLike = 10.0, kd: ArrayLike | None = None, weight: float = 1.0

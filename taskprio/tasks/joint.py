@@ -240,6 +240,8 @@ class JointLimitTask(Task):
         kp: gain driving an active joint back to the band edge [1/s].
     """
 
+    set_based = True
+
     def __init__(self, name: str, robot: Robot, *, band: float = 0.05, **gains: float) -> None:
         super().__init__(name, **gains)
         self.band = positive(band, f"task {name!r} band")
@@ -257,6 +259,8 @@ class JointLimitTask(Task):
         band_i = np.minimum(self.band, 0.25 * (hi_g - lo_g))
         self._lower = lo_g + band_i
         self._upper = hi_g - band_i
+        for a in (self._lower, self._upper, self._q_index, self._v_index):
+            a.flags.writeable = False
         self._nv = robot.nv
         self._active = np.zeros(len(idx), dtype=bool)
 
@@ -284,8 +288,23 @@ class JointLimitTask(Task):
 
     @property
     def guarded_v_indices(self) -> NDArray[np.intp]:
-        """Velocity indices of the guarded joints."""
-        return self._v_index.copy()
+        """Velocity indices of the guarded joints (read-only)."""
+        return self._v_index
+
+    @property
+    def guarded_q_indices(self) -> NDArray[np.intp]:
+        """Configuration indices of the guarded joints (read-only)."""
+        return self._q_index
+
+    @property
+    def lower_edges(self) -> Array:
+        """Per guarded joint, the inner edge of its lower band [rad or m] (read-only)."""
+        return self._lower
+
+    @property
+    def upper_edges(self) -> Array:
+        """Per guarded joint, the inner edge of its upper band [rad or m] (read-only)."""
+        return self._upper
 
     def fill_size(self, robot: Robot) -> int | None:
         return int(np.count_nonzero(self._active)) if type(self) is JointLimitTask else None

@@ -13,9 +13,10 @@ generalized force (base rows :math:`B_0 u`, joint rows as resolved), and saturat
 reported in the tick's extras.
 
 Set-based joint limits (:class:`taskprio.tasks.JointLimitTask`, Moe et al. 2016) may sit
-in any level: the levels form a :class:`taskprio.stack.Stack`, whose activation loop
-(``Stack.resolve_with``) re-solves with a guarded joint's row active whenever the resolved
-acceleration :math:`\ddot q = M^{-1}(\tau - b)` would drive it out of its safety band.
+in any level: the levels form a :class:`taskprio.stack.Stack`; its problem
+(:meth:`~taskprio.stack.Stack.build`, weighted by M) is resolved by the engine, which keeps a
+guarded joint's row whenever the resolved acceleration :math:`\ddot q = M^{-1}(\tau - b)`
+would drive it out of its safety band.
 
 A model "without hydrodynamics" (:meth:`UnderwaterModel.without_hydrodynamics`) gives the
 controller that ignores the fluid, which the case studies compare against.
@@ -38,10 +39,11 @@ from numpy.typing import NDArray
 
 from taskprio._validation import positive
 from taskprio.errors import TaskprioError
-from taskprio.hierarchy.torque import TorqueResult, resolve_torque
+from taskprio.hierarchy.solve import cholesky
+from taskprio.hierarchy.torque import torque_result
 from taskprio.robot import Robot
 from taskprio.sim.base import CommandKind, Controller, ControlOutput
-from taskprio.stack import Assembly, Stack
+from taskprio.stack import Stack
 from taskprio.tasks.base import Task
 from taskprio.underwater.allocation import AllocationResult, ThrustAllocator
 from taskprio.underwater.model import UnderwaterModel
@@ -144,20 +146,17 @@ class UnderwaterTaskController:
         dyn = self.model._terms(robot.q, robot.v, float(t), None)
         mass, bias = dyn.mass_matrix, dyn.bias
 
-        def solve(asm: Assembly) -> tuple[Array, TorqueResult]:
-            if not asm.mats:
-                return np.zeros(robot.nv), TorqueResult(bias.copy(), np.zeros(robot.nv), ())
-            res = resolve_torque(asm.mats, mass_matrix=mass, bias=bias, inverse=asm.inverse)
-            return res.qddot, res
-
-        res, asm = self.stack.resolve_with(robot, solve, acceleration=True)
-        diags = asm.expand(res.levels)
+        chol = cholesky(mass)
+        problem = self.stack.build(robot, acceleration=True, weight=mass)
+        sol = self.stack.solve(problem, chol=chol)
+        res = torque_result(sol, chol, bias)
+        diags = res.levels
         extras: dict[str, Array] = {}
         command = self._allocation(q, res.tau, extras)
         extras["controller_s"] = np.array([time.perf_counter() - start])
         return ControlOutput(
             command=command,
-            level_error=np.array([float(np.linalg.norm(e)) for e in asm.errors]),
+            level_error=np.array([float(np.linalg.norm(e)) for e in Stack.errors(problem, sol)]),
             sigma_min=np.array([d.sigma_min for d in diags]),
             damping=np.array([d.damping for d in diags]),
             extras=extras,
@@ -172,7 +171,7 @@ class VelocityTrackingController:
     effector and joint limits) gives :math:`\zeta_d` (nv,) [m/s, rad/s; base twist in the
     base frame]; the velocity loop commands
 
-    .. math:: 	au = M(q)\,igl(\dot\zeta_d + K_v (\zeta_d - \zeta)igr) + b(q, \zeta, t),
+    .. math:: \tau = M(q)\,\bigl(\dot\zeta_d + K_v (\zeta_d - \zeta)\bigr) + b(q, \zeta, t),
 
     with :math:`\dot\zeta_d` the backward difference of :math:`\zeta_d` over the ticks
     (zero at the first), :math:`M` and :math:`b` those of ``model`` (added mass, damping in
