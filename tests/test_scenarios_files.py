@@ -1,14 +1,30 @@
-"""Scenario files: the built-in ones load; broken and malicious ones are rejected, located."""
+"""Scenario files: the built-in ones load and reproduce the case studies; broken and malicious
+ones are rejected, located."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from taskprio.cli import main
-from taskprio.scenarios.loader import builtin_files, load_scenario, parse_scenario, read_scenario
+from taskprio.report.writer import run_metrics
+from taskprio.robot import Robot
+from taskprio.scenarios.loader import (
+    RunOptions,
+    builtin_files,
+    builtin_scenarios,
+    file_scenario,
+    find_scenario,
+    load_scenario,
+    parse_scenario,
+    read_scenario,
+)
 from taskprio.scenarios.schema import ScenarioError
+from taskprio.scenarios.studies import STUDIES
+from taskprio.sim.trajectory import Trajectory
 
 GOOD = """\
 [scenario]
@@ -52,10 +68,221 @@ def test_builtin_files_are_shipped_and_load() -> None:
     files = builtin_files()
     assert len(files) >= 3
     for f in files:
-        spec, robot = load_scenario(f)
-        assert spec.name == f.stem
-        assert spec.description
-        assert robot.nq > 0
+        entry = file_scenario(f)
+        assert entry.name == f.stem
+        assert entry.description
+        if not entry.study:
+            spec, robot = load_scenario(f)
+            assert spec.name == entry.name and robot.nq > 0
+
+
+def test_every_builtin_scenario_is_a_file_and_every_study_has_one() -> None:
+    scenarios = builtin_scenarios()
+    assert all(Path(s.source).is_file() for s in scenarios.values())
+    assert {s.study for s in scenarios.values()} - {""} == set(STUDIES)
+    kinds = {(s.kind, s.level) for s in scenarios.values()}
+    assert {("whole-body", "torque"), ("underwater", "torque"), ("fixed-base", "torque")} <= kinds
+
+
+def _builtin(name: str) -> Path:
+    return next(f for f in builtin_files() if f.stem == name)
+
+
+def _comparable(traj: Trajectory, robot: Robot, extra: dict[str, Any]) -> dict[str, Any]:
+    """The metrics of a run without the timings (which differ from one run to the next) and
+    the labels the registry adds (robot, method, inverse, plant)."""
+    m = run_metrics(traj, robot, scenario="x", wall_time_s=None, extra=extra)
+    for key in ("controller_us", "robot", "method", "inverse", "plant"):
+        m.pop(key)
+    m["extra"] = {k: v for k, v in m["extra"].items() if "_us" not in k}
+    return m
+
+
+def _direct_planar() -> tuple[Trajectory, dict[str, Any]]:
+    from taskprio.scenarios import kinematic_cases as kc
+
+    return kc.planar_singularity("chiaverini", "variable_damping", duration=0.6, dt=0.005)
+
+
+def _direct_nakamura() -> tuple[Trajectory, dict[str, Any]]:
+    from taskprio.scenarios import torque_cases as tc
+
+    return tc.nakamura_torque(0.3, law="singularity_robust", dt=2e-3)
+
+
+def _direct_mismatch() -> tuple[Trajectory, dict[str, Any]]:
+    from taskprio.underwater import scenarios as us
+    from taskprio.underwater.mismatch import DEFAULT_MODEL_ERROR
+
+    return us.vms_inspection(duration=0.3, model_error=DEFAULT_MODEL_ERROR)
+
+
+def _direct_push() -> tuple[Trajectory, dict[str, Any]]:
+    from taskprio.scenarios import wholebody_cases as wc
+
+    return wc.push_recovery("g1", 0.1, push_time=0.02, push_duration=0.05)
+
+
+#: (built-in file, options of the file run, edit of the file's text, the case called directly)
+EQUAL = [
+    (
+        "planar-singularity",
+        RunOptions(duration=0.6, method="chiaverini", inverse="variable_damping"),
+        None,
+        _direct_planar,
+    ),
+    (
+        "nakamura-torque",
+        RunOptions(duration=0.3, method="singularity_robust"),
+        None,
+        _direct_nakamura,
+    ),
+    ("underwater-vms-mismatch", RunOptions(duration=0.3), None, _direct_mismatch),
+    (
+        "g1-push",
+        RunOptions(duration=0.1),
+        ("time = 2.0 ", "time = 0.02 ", "duration = 0.1 ", "duration = 0.05 "),
+        _direct_push,
+    ),
+]
+
+
+@pytest.mark.parametrize(("name", "opts", "edit", "direct"), EQUAL, ids=[e[0] for e in EQUAL])
+def test_a_case_file_reproduces_the_case_study_exactly(
+    tmp_path: Path,
+    name: str,
+    opts: RunOptions,
+    edit: tuple[str, ...] | None,
+    direct: Callable[[], tuple[Trajectory, dict[str, Any]]],
+) -> None:
+    path = _builtin(name)
+    if edit is not None:
+        text = path.read_text(encoding="utf-8")
+        for old, new in zip(edit[::2], edit[1::2]):
+            assert old in text
+            text = text.replace(old, new, 1)
+        path = write(tmp_path, text)
+    result = find_scenario(str(path)).run(opts)
+    traj, extra = direct()
+    assert len(result.trajectory) == len(traj) > 1
+    assert result.trajectory.meta["scenario"] == name
+    assert _comparable(result.trajectory, result.robot, result.extra) == _comparable(
+        traj, result.robot, extra
+    )
+
+
+def test_a_file_setting_reaches_the_case(tmp_path: Path) -> None:
+    text = _builtin("planar-singularity").read_text(encoding="utf-8")
+    opts = RunOptions(duration=0.6, inverse="variable_damping")
+    runs = []
+    for eps in ("0.05", "0.3"):
+        path = write(tmp_path, text.replace("eps = 0.05 ", f"eps = {eps} ", 1), f"e{eps}.toml")
+        runs.append(find_scenario(str(path)).run(opts).trajectory)
+    assert runs[0].meta["inverse_params"]["eps"] == 0.05
+    assert runs[1].meta["inverse_params"]["eps"] == 0.3
+    assert runs[0].damping.max() < runs[1].damping.max()
+
+
+STUDY_BROKEN = [
+    ("planar-singularity", "eps = 0.05 ", "eps = -1.0 ", "controller.eps", "must be > 0", "eps ="),
+    (
+        "planar-singularity",
+        "dt = 0.005 ",
+        "dtt = 0.005 ",
+        "simulation.dtt",
+        "fields of [simulation]",
+        "dtt =",
+    ),
+    (
+        "planar-singularity",
+        'name = "planar3"',
+        'name = "panda"',
+        "robot.name",
+        "allowed: planar3",
+        'name = "panda"',
+    ),
+    (
+        "planar-singularity",
+        'study = "planar_singularity"',
+        'study = "nope"',
+        "scenario.study",
+        "studies are:",
+        "study =",
+    ),
+    (
+        "nakamura-torque",
+        'level = "torque"',
+        'level = "velocity"',
+        "controller.level",
+        "runs at level 'torque'",
+        "level =",
+    ),
+    (
+        "underwater-vms",
+        "velocity = [0.0, 0.3, 0.0]",
+        "velocity = [0.0, 0.3]",
+        "current.velocity",
+        "3 numbers",
+        "velocity =",
+    ),
+    (
+        "underwater-vms-mismatch",
+        "added_mass = 0.2 ",
+        "added_mass = -1.5 ",
+        "mismatch.added_mass",
+        "fraction > -1",
+        "added_mass =",
+    ),
+    (
+        "underwater-snake",
+        "[simulation]",
+        "[push]\ntime = 1.0\n[simulation]",
+        "push",
+        "its tables are",
+        "[push]",
+    ),
+    (
+        "talos-push",
+        "floating_base = true",
+        "floating_base = false",
+        "robot.floating_base",
+        "floating base",
+        "floating_base =",
+    ),
+    (
+        "talos-push",
+        "direction = [1.0, 0.0, 0.0]",
+        'direction = "x"',
+        "push.direction",
+        "3 numbers",
+        "direction =",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("name", "old", "new", "field", "words", "at"), STUDY_BROKEN, ids=[b[3] for b in STUDY_BROKEN]
+)
+def test_broken_case_files_name_the_field_and_line(
+    tmp_path: Path, name: str, old: str, new: str, field: str, words: str, at: str
+) -> None:
+    text = _builtin(name).read_text(encoding="utf-8")
+    assert old in text
+    text = text.replace(old, new, 1)
+    path = write(tmp_path, text)
+    with pytest.raises(ScenarioError) as info:
+        find_scenario(str(path))
+    e = info.value
+    assert e.field == field
+    assert words in str(e)
+    assert e.line == line_of(text, at)
+    assert str(path) in str(e)
+
+
+def test_a_case_file_is_not_a_task_file() -> None:
+    with pytest.raises(ScenarioError, match="case-study file") as info:
+        read_scenario(_builtin("talos-push"))
+    assert info.value.field == "scenario.study"
 
 
 def test_a_good_file_loads(tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ Each function returns ``(Trajectory, metrics)``; :func:`comparison` runs the who
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -59,13 +59,28 @@ DLS_DAMPING = 0.02
 BETA = 0.002
 
 
-def inverse_by_name(name: str) -> _SpectralPolicy:
-    """The compared inverses: ``pinv``, ``dls``, ``variable_damping``, ``low_isotropic``."""
+def inverse_by_name(
+    name: str,
+    *,
+    eps: float = EPS,
+    lambda_max: float = LAMBDA_MAX,
+    damping: float = DLS_DAMPING,
+    beta: float = BETA,
+) -> _SpectralPolicy:
+    """The compared inverses: ``pinv``, ``dls``, ``variable_damping``, ``low_isotropic``.
+
+    Args:
+        name: the inverse.
+        eps: singular region of the variable and low-isotropic damping [Jacobian units].
+        lambda_max: their largest damping [Jacobian units].
+        damping: the constant damping of ``dls`` [Jacobian units].
+        beta: the isotropic floor of ``low_isotropic`` [Jacobian units].
+    """
     table: dict[str, _SpectralPolicy] = {
         "pinv": Pinv(),
-        "dls": Damped(damping=DLS_DAMPING),
-        "variable_damping": VariableDamping(eps=EPS, lambda_max=LAMBDA_MAX),
-        "low_isotropic": LowIsotropic(eps=EPS, lambda_max=LAMBDA_MAX, beta=BETA),
+        "dls": Damped(damping=damping),
+        "variable_damping": VariableDamping(eps=eps, lambda_max=lambda_max),
+        "low_isotropic": LowIsotropic(eps=eps, lambda_max=lambda_max, beta=beta),
     }
     if name not in table:
         raise TaskprioError(f"inverse {name!r} unknown; inverses are: {', '.join(table)}")
@@ -177,6 +192,7 @@ def planar_singularity(
     second: str = "orientation",
     duration: float = 20.0,
     dt: float = 0.005,
+    inverse_params: Mapping[str, float] | None = None,
     progress: Progress | None = None,
 ) -> tuple[Trajectory, dict[str, Any]]:
     """Case 1: the planar 3-R arm through an algorithmic singularity (velocity level, CLIK).
@@ -187,9 +203,12 @@ def planar_singularity(
         second: second task, ``"orientation"`` (pi/2) or ``"elbow"`` (height of joint 3).
         duration: length of the path [s] (the path is time-scaled to it).
         dt: control period [s].
+        inverse_params: keyword arguments of :func:`inverse_by_name` (eps, lambda_max,
+            damping, beta); the study's values by default.
         progress: called as ``progress(t, duration)`` after every tick.
     """
-    robot, stack, ee = _planar_stack(second, method, inverse_by_name(inverse))
+    policy = inverse_by_name(inverse, **(inverse_params or {}))
+    robot, stack, ee = _planar_stack(second, method, policy)
     ee.follow(_path(duration))
     ctrl = _Recording(CLIK(robot, stack), ee)
     meta = {"case": "planar_singularity", "method": method, "inverse": inverse, "second": second}
@@ -211,10 +230,15 @@ def planar_acceleration(
     *,
     duration: float = 20.0,
     dt: float = 0.002,
+    inverse_params: Mapping[str, float] | None = None,
     progress: Progress | None = None,
 ) -> tuple[Trajectory, dict[str, Any]]:
-    """Case 3: case 1 at acceleration level (Kp = 50/100, Kd = 10/20; kinematic plant)."""
-    robot, stack, ee = _planar_stack("orientation", method, inverse_by_name(inverse))
+    """Case 3: case 1 at acceleration level (Kp = 50/100, Kd = 10/20; kinematic plant).
+
+    ``inverse_params`` are keyword arguments of :func:`inverse_by_name`.
+    """
+    policy = inverse_by_name(inverse, **(inverse_params or {}))
+    robot, stack, ee = _planar_stack("orientation", method, policy)
     ee.kp, ee.kd = np.asarray(50.0), np.asarray(10.0)
     lower = stack.levels[1][0]
     lower.kp, lower.kd = np.asarray(100.0), np.asarray(20.0)
@@ -266,13 +290,15 @@ def arm7_singularity(
     duration: float = 10.0,
     dt: float = 0.005,
     overshoot: float = 0.05,
+    inverse_params: Mapping[str, float] | None = None,
     progress: Progress | None = None,
 ) -> tuple[Trajectory, dict[str, Any]]:
     """Case 2: a 7-DoF arm stretched to and beyond its reach (a kinematic singularity) and back.
 
     The end-effector target moves radially away from the shoulder to ``overshoot`` [m] beyond
     the reach of the stretched arm at T/2 and back, orientation held. Levels: joint limits >
-    end-effector pose > elbow position > posture.
+    end-effector pose > elbow position > posture. ``inverse_params`` are keyword arguments
+    of :func:`inverse_by_name`.
     """
     robot = _arm(robot_name)
     ee_frame, elbow_frame, shoulder_frame, q0, reach = _ARMS[robot_name]
@@ -282,7 +308,7 @@ def arm7_singularity(
     u = start.translation - shoulder
     u /= np.linalg.norm(u)
     far = shoulder + (reach + overshoot) * u
-    policy = inverse_by_name(inverse)
+    policy = inverse_by_name(inverse, **(inverse_params or {}))
     limits = JointLimitTask("joint_limits", robot, band=0.1, kp=10.0)
     pose = FrameTask("ee_pose", ee_frame, start, kp=10.0)
     elbow = PositionTask("elbow", elbow_frame, robot.frame_position(elbow_frame), kp=5.0)

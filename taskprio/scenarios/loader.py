@@ -1,6 +1,6 @@
 r"""Scenario files and the registry of built-in scenarios.
 
-Two kinds of scenario share one registry (:func:`builtin_scenarios`):
+Scenarios share one registry (:func:`builtin_scenarios`):
 
 - **scenario files** (TOML, see :mod:`taskprio.scenarios.schema`): the ``*.toml`` files shipped
   in this package, or any file given by path. :func:`read_scenario` parses (``tomllib`` only:
@@ -8,12 +8,16 @@ Two kinds of scenario share one registry (:func:`builtin_scenarios`):
   loads the robot and checks every frame and joint name, so a bad file fails before anything
   runs or is written; :func:`run_spec` builds the Stack, the controller and the plant and
   simulates.
-- **case studies**: Python functions returning ``(Trajectory, metrics)`` (the papers'
-  experiments in :mod:`taskprio.scenarios.kinematic_cases`, ``torque_cases``, ...), added with
+- **case-study files**: a file whose ``[scenario]`` names a ``study`` runs one of the papers'
+  experiments (:mod:`taskprio.scenarios.studies`) with its settings; every built-in case
+  study is shipped this way.
+- **case studies in code**: Python functions returning a :class:`RunResult`, added with
   :func:`register_case` under a name, a one-line description, a robot and a run function.
 
-Every entry runs through the same :class:`RunOptions` (duration, dt, method, inverse, plant,
-seed overrides and a progress callback) and returns a :class:`RunResult`.
+:func:`scenario_from_document` builds an entry from a parsed (possibly edited) file: what a
+sweep's runs do. Every entry runs through the same :class:`RunOptions` (duration, dt,
+method, inverse, plant, seed overrides and a progress callback) and returns a
+:class:`RunResult`.
 """
 
 from __future__ import annotations
@@ -121,6 +125,7 @@ class Scenario:
         source: the scenario file, for file scenarios.
         kind: the kind of experiment: ``fixed-base``, ``whole-body`` or ``underwater``.
         level: the control level: ``velocity``, ``acceleration`` or ``torque``.
+        study: the case study a case-study file runs (:mod:`taskprio.scenarios.studies`).
     """
 
     name: str
@@ -132,6 +137,7 @@ class Scenario:
     source: str = ""
     kind: str = "fixed-base"
     level: str = "velocity"
+    study: str = ""
 
     def check_options(self, opts: RunOptions) -> None:
         """Raise a :class:`TaskprioError` for an option this scenario does not take."""
@@ -267,6 +273,15 @@ def parse_scenario(
 ) -> ScenarioSpec:
     """Parse and validate scenario TOML text; ``base_dir`` anchors a relative URDF path."""
     doc, locate = parse_document(text, file=file)
+    head = doc.get("scenario")
+    if isinstance(head, Mapping) and "study" in head:
+        raise ScenarioError(
+            "scenario.study",
+            "this is a case-study file, which has no task levels; read it with file_scenario "
+            "(or run it: taskprio run FILE)",
+            file=file,
+            line=locate("scenario.study"),
+        )
     spec = validate(doc, file=file, locate=locate)
     if "urdf" in spec.robot:
         spec.robot["urdf"] = str(_resolve_urdf(spec.robot["urdf"], base_dir, file, locate))
@@ -643,6 +658,9 @@ def scenario_from_document(
     Raises:
         ScenarioError: the first field that does not follow the schema.
     """
+    head = doc.get("scenario")
+    if isinstance(head, Mapping) and "study" in head:
+        return _study_scenario(doc, file=file, locate=locate)
     spec = validate(doc, file=file, locate=locate)
     if "urdf" in spec.robot:
         spec.robot["urdf"] = str(
@@ -668,6 +686,53 @@ def scenario_from_document(
     )
 
 
+def _study_scenario(
+    doc: Mapping[str, Any], *, file: str, locate: Callable[[str], int | None] | None
+) -> Scenario:
+    """The registry entry of a case-study file (:mod:`taskprio.scenarios.studies`)."""
+    from taskprio.scenarios.studies import StudyRun, validate_study
+
+    head = doc["scenario"]
+
+    def error(path: str, problem: str) -> ScenarioError:
+        return ScenarioError(path, problem, file=file, line=locate(path) if locate else None)
+
+    name = head.get("name")
+    if not isinstance(name, str) or not re.fullmatch(r"[a-z0-9][a-z0-9-]*", name):
+        raise error("scenario.name", f"must be lowercase letters, digits and dashes, got {name!r}")
+    description = head.get("description", "")
+    if not isinstance(description, str):
+        raise error("scenario.description", f"must be a string, got {description!r}")
+    checked = validate_study(doc, file=file, locate=locate)
+    study = checked.study
+
+    def run(opts: RunOptions) -> RunResult:
+        values = dict(checked.values)
+        for option, path in study.options.items():
+            if getattr(opts, option) is not None:
+                values[path] = getattr(opts, option)
+        traj, extra = study.run(StudyRun(study, checked.robot, values), opts.progress)
+        robot = study.model(checked.robot, values)
+        traj.meta["scenario"] = name
+        traj.meta.setdefault("joint_names", robot.joint_names)
+        settings = {k: v for k, v in doc.items() if k != "sweep"}
+        settings["effective"] = values
+        return RunResult(traj, robot, extra, settings)
+
+    return Scenario(
+        name,
+        description,
+        checked.robot,
+        run,
+        frozenset(study.options),
+        study.choices(),
+        file,
+        kind=study.kind,
+        level=study.level,
+        study=study.name,
+    )
+
+
 def file_scenario(path: str | Path) -> Scenario:
     """The registry entry of a scenario file (read and validated; robot not loaded yet).
 
@@ -686,10 +751,7 @@ def builtin_files() -> list[Path]:
 
 
 def builtin_scenarios() -> dict[str, Scenario]:
-    """Every built-in scenario: the shipped files and the registered case studies."""
-    from taskprio.scenarios import _cases  # registers the case studies
-
-    _cases.register_all()
+    """Every built-in scenario: the shipped files and the case studies registered in code."""
     out: dict[str, Scenario] = {}
     for f in builtin_files():
         s = file_scenario(f)
@@ -709,8 +771,10 @@ def find_scenario(name_or_file: str) -> Scenario:
     if name_or_file.endswith(".toml") or p.is_file():
         if not p.is_file():
             raise ScenarioError("", "file does not exist", file=name_or_file)
-        load_scenario(p)  # validate fully, robot included, before anything runs
-        return file_scenario(p)
+        entry = file_scenario(p)
+        if not entry.study:
+            load_scenario(p)  # check every name against the robot before anything runs
+        return entry
     scenarios = builtin_scenarios()
     if name_or_file not in scenarios:
         raise UnknownNameError("scenario", name_or_file, scenarios)
