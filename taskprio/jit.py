@@ -2,7 +2,8 @@
 
 Every kernel of the engine (:mod:`taskprio.hierarchy.engine`), the compiled control tick
 (:mod:`taskprio.compiled`) and the damping law of :mod:`taskprio.inverses` is compiled by
-:func:`njit` on first use. numba stores the machine code (``cache=True``) so later processes load it instead of compiling again, in ``taskprio-numba/<digest>`` under
+:func:`njit` on first use. numba stores the machine code (``cache=True``) so that later
+processes load it instead of compiling again, in ``taskprio-numba/<digest>`` under
 ``$NUMBA_CACHE_DIR`` when it is set, else under the user's cache directory (or the temporary
 directory), the digest covering every module that compiles kernels (so that an edited kernel
 is never served from the stale cache of one that calls it). Where no folder can be written

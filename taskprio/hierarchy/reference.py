@@ -205,8 +205,9 @@ def solve_set_based(
     """:func:`recursion` with set-based rows (Moe et al. 2016).
 
     ``modes[k][i]`` is 0 for an equality row of level k, +1 or -1 for a set-based candidate
-    (the sign of its outward direction), any other value for a row never kept: the candidate joins its level only when the solution
-    without it moves its output outward past its target by more than :data:`ACTIVATION_TOL`,
+    (the sign of its outward direction), any other value for a row never kept. A candidate
+    joins its level only when the solution without it moves its output outward past its
+    target by more than :data:`ACTIVATION_TOL`,
     and the stack is solved again after each growth of the active set (at most once per
     candidate). Returns what :func:`recursion` returns for the active rows, and the active
     mask per level.

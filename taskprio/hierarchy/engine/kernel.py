@@ -479,20 +479,72 @@ def solve_ws(
     """:func:`recursion_ws` with the set-based rows activated (module docstring).
 
     ``modes[i]`` is 0 for an equality row, +1 or -1 for a set-based candidate (the sign of its
-    outward direction), any other value for a row that is never kept. ``active[i]`` is set to 1 for
-    the rows the solution x keeps. Jc (M, n), bc (M) and offc (L + 1) are scratch for the active
-    rows. Returns as :func:`recursion_ws`; diag then describes the active rows of each level. """ M,
-    n = J.shape L = offs.shape[0] - 1 if not all_finite(J, b): return NONFINITE candidates = 0
-    equalities = 0 for i in range(M): active[i] = 1 if modes[i] == 0 else 0 equalities += active[i]
-    if modes[i] == 1 or modes[i] == -1: candidates += 1 if equalities == M: for t in range(n): x[t]
-    = 0.0 return recursion_ws( J, b, offs, pols, norms, method, damped_projector, False, x, diag, Q,
-    wq, ws ) status = 0 for _round in range(candidates + 1): row = 0 offc[0] = 0 for k in range(L):
-    for i in range(offs[k], offs[k + 1]): if active[i]: for t in range(n): Jc[row, t] = J[i, t]
-    bc[row] = b[i] row += 1 offc[k + 1] = row for t in range(n): x[t] = 0.0 status = recursion_ws(
-    Jc[:row], bc[:row], offc, pols, norms, method, damped_projector, False, x, diag, Q, wq, ws, ) if
-    status < 0: return status grew = False for i in range(M): if active[i] or (modes[i] != 1 and
-    modes[i] != -1): continue acc = 0.0 for t in range(n): acc += J[i, t] * x[t] if modes[i] * (acc
-    - b[i]) > ACTIVATION_TOL: active[i] = 1 grew = True if not grew: break return status
+    outward direction), any other value for a row that is never kept. ``active[i]`` is set to
+    1 for the rows the solution x keeps. Jc (M, n), bc (M) and offc (L + 1) are scratch for
+    the active rows. Returns as :func:`recursion_ws`; diag then describes the active rows of
+    each level.
+    """
+    M, n = J.shape
+    L = offs.shape[0] - 1
+    if not all_finite(J, b):
+        return NONFINITE
+    candidates = 0
+    equalities = 0
+    for i in range(M):
+        active[i] = 1 if modes[i] == 0 else 0
+        equalities += active[i]
+        if modes[i] == 1 or modes[i] == -1:
+            candidates += 1
+    if equalities == M:
+        for t in range(n):
+            x[t] = 0.0
+        return recursion_ws(
+            J, b, offs, pols, norms, method, damped_projector, False, x, diag, Q, wq, ws
+        )
+    status = 0
+    for _round in range(candidates + 1):
+        row = 0
+        offc[0] = 0
+        for k in range(L):
+            for i in range(offs[k], offs[k + 1]):
+                if active[i]:
+                    for t in range(n):
+                        Jc[row, t] = J[i, t]
+                    bc[row] = b[i]
+                    row += 1
+            offc[k + 1] = row
+        for t in range(n):
+            x[t] = 0.0
+        status = recursion_ws(
+            Jc[:row],
+            bc[:row],
+            offc,
+            pols,
+            norms,
+            method,
+            damped_projector,
+            False,
+            x,
+            diag,
+            Q,
+            wq,
+            ws,
+        )
+        if status < 0:
+            return status
+        grew = False
+        for i in range(M):
+            if active[i] or (modes[i] != 1 and modes[i] != -1):
+                continue
+            acc = 0.0
+            for t in range(n):
+                acc += J[i, t] * x[t]
+            if modes[i] * (acc - b[i]) > ACTIVATION_TOL:
+                active[i] = 1
+                grew = True
+        if not grew:
+            break
+    return status
 
 
 frobenius = njit(frobenius, fastmath=True)
