@@ -107,14 +107,17 @@ def compute_metrics(
 ) -> dict[str, Any]:
     r"""Summarise a trajectory in the stable schema.
 
-    Definitions (over the recorded ticks; NaN samples, e.g. an inactive level, are skipped):
+    Definitions (over the recorded ticks; NaN and infinite samples, e.g. an inactive level,
+    are skipped; a statistic without any finite sample is None, ``null`` in JSON):
 
     - ``levels[k].rms_error`` :math:`\sqrt{\mathrm{mean}_t \|e_k(t)\|^2}`, ``max_error``,
       ``final_error`` (last finite sample) of the norm of level k's task error.
     - ``peak_joint_speed`` :math:`\max_t \|\dot q(t)\|_2` of the generalized velocity.
     - ``peak_abs_joint_velocity`` :math:`\max_{t,i} |\dot q_i(t)|`.
     - ``min_sigma`` / ``peak_damping``: over all levels and ticks.
-    - ``peak_torque`` :math:`\max_{t,i} |\tau_i|` (null when kinematic), ``peak_torque_ratio``
+    - ``simulated_time`` :math:`t_{T-1} - t_0` [s] (0 for one tick or none).
+    - ``peak_torque`` :math:`\max_{t,i} |\tau_i|` (null without torques: a velocity command,
+      or an acceleration command on a kinematic plant), ``peak_torque_ratio``
       :math:`\max_{t,i} |\tau_i| / \tau_{i,max}` (null without finite limits).
 
     Args:
@@ -149,7 +152,9 @@ def compute_metrics(
         )
     speed = np.linalg.norm(traj.v, axis=1) if n and traj.v.size else np.zeros(0)
     command_kind = str(meta.get("command_kind", "velocity"))
-    dynamic = command_kind != "velocity" or bool(np.any(traj.tau != 0.0))
+    # Torques exist for a torque command, or where a plant applied some (an acceleration
+    # command on a kinematic plant applies none: null, as for a velocity command).
+    dynamic = command_kind == "torque" or bool(np.any(traj.tau != 0.0))
     peak_torque = _nan_reduce(np.abs(traj.tau).ravel(), "max") if dynamic else None
     ratio = None
     if dynamic and torque_limits is not None and traj.tau.size:
@@ -164,7 +169,9 @@ def compute_metrics(
         "p99": _num(np.percentile(us, 99)) if us.size else None,
         "max": _num(np.max(us)) if us.size else None,
     }
-    simulated = float(traj.t[-1] - traj.t[0]) + traj.dt if n else 0.0
+    # From the first tick to the last: a complete run covers its duration (T = duration/dt + 1
+    # ticks, the last one's command is not applied); one tick or none covers 0 s.
+    simulated = float(traj.t[-1] - traj.t[0]) if n else 0.0
     out: dict[str, Any] = {
         "schema": SCHEMA,
         "scenario": scenario or str(meta.get("scenario", "")),

@@ -115,6 +115,33 @@ class DynamicsTerms:
         return self.coriolis + self.damping + self.restoring
 
 
+#: Message of a model whose mass matrix (with added mass) is singular at the neutral pose.
+MASSLESS = (
+    "underwater model {name!r} has no mass in some direction: its mass matrix with added mass "
+    "at the neutral configuration is not positive definite (give every moving body a mass)"
+)
+
+
+def _check_types(
+    robot: object, links: object, thrusters: object, current: object, name: object
+) -> None:
+    """Raise a :class:`TaskprioError` naming the first argument of the wrong type."""
+    if not isinstance(robot, Robot):
+        raise TaskprioError(f"robot must be a taskprio.Robot, got {type(robot).__name__}")
+    for label, items, kind in (("links", links, LinkHydro), ("thrusters", thrusters, Thruster)):
+        if isinstance(items, str | bytes) or not isinstance(items, Sequence):
+            raise TaskprioError(f"{label} must be a sequence of {kind.__name__}")
+        for i, item in enumerate(items):
+            if not isinstance(item, kind):
+                raise TaskprioError(
+                    f"{label}[{i}] must be a {kind.__name__}, got {type(item).__name__}"
+                )
+    if current is not None and not isinstance(current, Current):
+        raise TaskprioError(f"current must be a Current or None, got {type(current).__name__}")
+    if name is not None and not isinstance(name, str):
+        raise TaskprioError(f"name must be a string or None, got {type(name).__name__}")
+
+
 class UnderwaterModel:
     r"""A robot of :class:`taskprio.Robot` with per-link hydrodynamics, thrusters and current.
 
@@ -127,7 +154,10 @@ class UnderwaterModel:
 
     Raises:
         UnknownNameError: a link or thruster frame not in the robot.
-        TaskprioError: a gravity that does not point down the world z axis.
+        TaskprioError: an argument of the wrong type, a gravity that does not point down the
+            world z axis, or a model without mass in some direction (:data:`MASSLESS`: the
+            mass matrix with added mass at the neutral configuration is not positive
+            definite, so the dynamics have no solution).
     """
 
     def __init__(
@@ -139,6 +169,7 @@ class UnderwaterModel:
         current: Current | None = None,
         name: str | None = None,
     ) -> None:
+        _check_types(robot, links, thrusters, current, name)
         grav = np.array(robot.model.gravity.linear, dtype=float)
         if abs(grav[0]) > 1e-12 or abs(grav[1]) > 1e-12 or grav[2] < 0.0:
             raise TaskprioError(
@@ -172,6 +203,10 @@ class UnderwaterModel:
             for fid, js in groups.items()
         ]
         self._stack_links()
+        try:
+            np.linalg.cholesky(self.mass_matrix(robot.neutral()))
+        except np.linalg.LinAlgError:
+            raise TaskprioError(MASSLESS.format(name=self.name)) from None
 
     def _stack_links(self) -> None:
         """Stack the per-link parameters for the vectorized :meth:`terms`."""

@@ -62,6 +62,17 @@ CYLINDER_DRAG_COEFFICIENT = 1.2
 SKIN_FRICTION_COEFFICIENT = 0.01
 
 
+def _finite(value: float, name: str) -> float:
+    """``value`` as a float if it is a finite real number, else a TaskprioError naming it."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as e:
+        raise TaskprioError(f"{name} must be a real number, got {value!r}") from e
+    if not math.isfinite(v):
+        raise TaskprioError(f"{name} must be finite, got {value!r}")
+    return v
+
+
 def _square(value: ArrayLike | None, name: str) -> Array:
     if value is None:
         return np.zeros((6, 6))
@@ -95,6 +106,14 @@ class Ellipsoid:
     semi_axes: tuple[float, float, float]
     center: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
+    def __post_init__(self) -> None:
+        axes = as_vector(self.semi_axes, "semi_axes", size=3)
+        if np.any(axes <= 0):
+            raise TaskprioError(f"semi_axes must be > 0, got {axes.tolist()}")
+        center = as_vector(self.center, "center", size=3)
+        object.__setattr__(self, "semi_axes", tuple(float(x) for x in axes))
+        object.__setattr__(self, "center", tuple(float(x) for x in center))
+
 
 @dataclass(frozen=True)
 class StripDrag:
@@ -118,6 +137,18 @@ class StripDrag:
     axis: Array
     normal_coefficient: float
     axial_coefficient: float
+
+    def __post_init__(self) -> None:
+        points = as_matrix(self.points, "points", cols=3).copy()
+        axis = as_vector(self.axis, "axis", size=3).copy()
+        if abs(float(np.linalg.norm(axis)) - 1.0) > 1e-9:
+            raise TaskprioError(f"axis must be a unit vector, got {axis.tolist()}")
+        for a in (points, axis):
+            a.flags.writeable = False
+        object.__setattr__(self, "points", points)
+        object.__setattr__(self, "axis", axis)
+        for key in ("normal_coefficient", "axial_coefficient"):
+            object.__setattr__(self, key, positive(getattr(self, key), key, allow_zero=True))
 
     def wrench(self, twist: Array) -> Array:
         """Drag wrench [F; tau] acting on the link for the relative body twist (6,)."""
@@ -181,6 +212,16 @@ class LinkHydro:
     name: str = ""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.frame, str) or not self.frame:
+            raise TaskprioError(f"frame must be a frame name, got {self.frame!r}")
+        if not isinstance(self.name, str):
+            raise TaskprioError(f"name must be a string, got {self.name!r}")
+        for key, kind in (("strips", StripDrag), ("shape", Ellipsoid)):
+            value = getattr(self, key)
+            if value is not None and not isinstance(value, kind):
+                raise TaskprioError(
+                    f"{key} must be a {kind.__name__} or None, got {type(value).__name__}"
+                )
         ma = _square(self.added_mass, "added_mass")
         dl = _square(self.linear_damping, "linear_damping")
         dq = _square(self.quadratic_damping, "quadratic_damping")
@@ -229,10 +270,15 @@ class LinkHydro:
         ma = -np.diag(as_vector(added_mass, "added_mass", size=6))
         dl = -np.diag(as_vector(linear, "linear", size=6))
         dq = -np.diag(as_vector(quadratic, "quadratic", size=6))
-        return cls(frame, ma, dl, dq, buoyancy, np.asarray(center_of_buoyancy, float), shape=shape)
+        return cls(frame, ma, dl, dq, buoyancy, center_of_buoyancy, shape=shape, name=name)
 
     def scaled(self, factor: float) -> LinkHydro:
-        """A copy with added mass, damping and buoyancy scaled by ``factor`` (0 removes them)."""
+        """A copy with added mass, damping and buoyancy scaled by ``factor`` (0 removes them).
+
+        Raises:
+            TaskprioError: ``factor`` is not finite and >= 0.
+        """
+        factor = positive(factor, "factor", allow_zero=True)
         strips = None
         if self.strips is not None and factor != 0.0:
             s = self.strips
@@ -298,6 +344,8 @@ def spheroid_added_mass(
         roll_factor: :math:`r_{44}`, the roll added inertia as a fraction of :math:`I_x`.
     """
     a, b = 0.5 * positive(length, "length"), 0.5 * positive(diameter, "diameter")
+    rho = positive(rho, "rho")
+    roll_factor = positive(roll_factor, "roll_factor", allow_zero=True)
     k1, k2, kp = lamb_k_factors(a, b)
     m = 4.0 / 3.0 * math.pi * rho * a * b * b
     ix = 0.4 * m * b * b
@@ -322,6 +370,7 @@ def spheroid_hull(
     centre, optional damping matrices (6, 6).
     """
     ma = spheroid_added_mass(length, diameter, rho=rho, roll_factor=roll_factor)
+    gravity = positive(gravity, "gravity")
     volume = math.pi / 6.0 * length * diameter**2
     a, b = 0.5 * length, 0.5 * diameter
     return LinkHydro(
@@ -336,7 +385,20 @@ def spheroid_hull(
 
 
 def cylinder_inertia(mass: float, radius: float, length: float, start: float = 0.0) -> pin.Inertia:
-    """Uniform solid cylinder along the frame's x from ``start`` to ``start + length``."""
+    """Uniform solid cylinder along the frame's x from ``start`` to ``start + length``.
+
+    Args:
+        mass: [kg] (> 0). radius, length: [m] (> 0). start: [m].
+
+    Raises:
+        TaskprioError: a mass, radius or length not finite and > 0, or a start not finite.
+    """
+    mass, radius, length = (
+        positive(mass, "mass"),
+        positive(radius, "radius"),
+        positive(length, "length"),
+    )
+    start = _finite(start, "start")
     axial = 0.5 * mass * radius**2
     normal = mass * (3.0 * radius**2 + length**2) / 12.0
     return pin.Inertia(
@@ -377,9 +439,17 @@ def cylinder_link(
     the middle of the axis.
     """
     r, L = positive(radius, "radius"), positive(length, "length")
-    if int(n_strips) != n_strips or n_strips < 1:
+    rho, gravity = positive(rho, "rho"), positive(gravity, "gravity")
+    for key, value in (
+        ("added_mass_coefficient", added_mass_coefficient),
+        ("drag_coefficient", drag_coefficient),
+        ("skin_friction", skin_friction),
+    ):
+        positive(value, key, allow_zero=True)
+    if isinstance(n_strips, bool) or not isinstance(n_strips, int | np.integer) or n_strips < 1:
         raise TaskprioError(f"n_strips must be a positive integer, got {n_strips!r}")
-    s0, s1 = float(start), float(start) + L
+    s0 = _finite(start, "start")
+    s1 = s0 + L
     ma_line = added_mass_coefficient * rho * math.pi * r * r
     S1 = 0.5 * (s1**2 - s0**2)
     S2 = (s1**3 - s0**3) / 3.0

@@ -147,17 +147,19 @@ def fossen_vehicle(
         an :class:`UnderwaterModel` with a free-flyer robot (frame ``base``, q = [p; quat],
         v = nu).
     """
+    if not isinstance(name, str) or not name:
+        raise TaskprioError(f"name must be a non-empty string, got {name!r}")
     inertia = _inertia_from_mrb(M_RB, r_g)
     w = positive(weight, "weight")
     model = _vehicle_model(name, inertia, w / inertia.mass)
     robot = Robot(model, name=name)
     hull = LinkHydro(
         "base",
-        np.asarray(M_A, float),
-        np.asarray(D_linear, float),
-        np.asarray(D_quadratic, float),
+        as_matrix(M_A, "M_A"),
+        as_matrix(D_linear, "D_linear"),
+        as_matrix(D_quadratic, "D_quadratic"),
         positive(buoyancy, "buoyancy", allow_zero=True),
-        np.asarray(r_b, float),
+        as_vector(r_b, "r_b", size=3),
         shape=shape,
         name="hull",
     )
@@ -306,6 +308,7 @@ def bluerov2_manipulator(
     +-170 deg, torque limits 20 N m. The vehicle is the BlueROV2 of :func:`bluerov2_heavy`
     (its Fossen table on frame ``base``) with its eight thrusters.
     """
+    rho, gravity = positive(rho, "rho"), positive(gravity, "gravity")
     model = _vehicle_model("bluerov2_manipulator", _bluerov2_inertia(), gravity)
     parent = 1
     placement = pin.SE3(np.eye(3), np.asarray(ARM_MOUNT, float))
@@ -381,9 +384,14 @@ def eelume_snake(
     Joint torque limits 500 N m (the links are 19 kg plus as much added mass), joint
     limits +-90 deg.
     """
-    if int(n_links) != n_links or not 2 <= n_links <= 20:
+    if (
+        isinstance(n_links, bool)
+        or not isinstance(n_links, int | np.integer)
+        or not 2 <= n_links <= 20
+    ):
         raise TaskprioError(f"n_links must be an integer in [2, 20], got {n_links!r}")
     n = int(n_links)
+    rho, gravity = positive(rho, "rho"), positive(gravity, "gravity")
     r, L = SNAKE_RADIUS, SNAKE_LENGTH
     hydro0 = cylinder_link("base", radius=r, length=L, rho=rho, gravity=gravity)
     mass = hydro0.buoyancy / gravity
