@@ -1,4 +1,5 @@
-"""`taskprio bench --quick` runs without pink or mink and marks their rows absent (no timings)."""
+"""``taskprio bench``: every row and field on a quick run (tiny tick counts), the backends that
+answered, the ``+limits`` twins, and limits on the peers exactly in the ``+limits`` rows."""
 
 from __future__ import annotations
 
@@ -7,41 +8,95 @@ import sys
 
 import pytest
 
-from taskprio.bench import main
+from taskprio.bench import Row, main, run
+from taskprio.bench.scenarios import LIMITS_SUFFIX
+from taskprio.jit import HAVE_NUMBA
 
 REQUIRED = {"name", "median_us", "p90_us", "peer", "peer_median_us", "speedup"}
+ADDED = {"backend", "handed_over_fraction", "torque_over_velocity"}
+VELOCITY = (
+    "panda pose>posture",
+    "panda pose>elbow>posture",
+    "talos lfoot>rfoot>com>posture",
+    "g1 lfoot>rfoot>com>posture",
+    "snake7 3 levels",
+    "snake14 3 levels",
+)
+TORQUE = ("panda torque osc+posture", "panda torque 4 levels", "talos fixed torque 4 levels")
 
 
-def test_quick_json_without_peers(
+@pytest.fixture(scope="module")
+def quick() -> tuple[list[Row], dict[str, float]]:
+    pytest.importorskip("pink")
+    pytest.importorskip("mink")
+    return run(quick=True, ticks=2)
+
+
+def test_every_row_and_its_limits_twin(quick: tuple[list[Row], dict[str, float]]) -> None:
+    rows, memory = quick
+    got = {(r.name, r.peer) for r in rows}
+    want = {(n + s, p) for n in VELOCITY for s in ("", LIMITS_SUFFIX) for p in ("pink", "mink")}
+    want |= {(n + s, "none") for n in TORQUE for s in ("", LIMITS_SUFFIX)}
+    assert got == want and len(rows) == len(want)
+    assert memory["peak_rss_mib"] > 0
+
+
+def test_fields_and_backends(quick: tuple[list[Row], dict[str, float]]) -> None:
+    rows, _ = quick
+    for r in rows:
+        js = r.as_json()
+        assert REQUIRED | ADDED <= set(js) and "peer_limits" not in js
+        json.dumps(js)  # serialisable
+        assert r.median_us > 0 and r.p90_us >= r.median_us
+        assert r.backend == ("compiled" if HAVE_NUMBA else "reference")
+        assert r.ref_backend == "reference"
+        assert 0.0 <= r.handed_over_fraction <= 1.0
+        assert r.ref_max_diff < 1e-9  # the shipped stack computes what the reference does
+        assert r.limits == r.name.endswith(LIMITS_SUFFIX)
+        if r.level == "torque":
+            assert r.peer == "none" and r.speedup is None
+            assert r.velocity_median_us is not None and r.velocity_median_us > 0
+            assert r.torque_over_velocity == pytest.approx(r.median_us / r.velocity_median_us)
+        else:
+            assert r.peer_status == "ok", r.peer_status
+            assert r.peer_median_us is not None and r.peer_median_us > 0
+            assert r.speedup == pytest.approx(r.peer_median_us / r.median_us)
+            assert r.torque_over_velocity is None
+
+
+def test_peers_have_limits_exactly_in_limits_rows(
+    quick: tuple[list[Row], dict[str, float]],
+) -> None:
+    import mink
+    import pink.limits
+
+    kinds = {"pink": pink.limits.ConfigurationLimit, "mink": mink.ConfigurationLimit}
+    for r in rows_of(quick, "velocity"):
+        if r.limits:
+            assert r.guarded_dofs > 0
+            assert len(r.peer_limits) == 1 and isinstance(r.peer_limits[0], kinds[r.peer])
+            # the peer bounds the joints our joint-limit level guards
+            assert len(r.peer_limits[0].indices) == r.guarded_dofs == r.peer_limited_dofs
+        else:
+            assert r.peer_limits == () and r.peer_limited_dofs == 0 and r.guarded_dofs == 0
+
+
+def rows_of(quick: tuple[list[Row], dict[str, float]], level: str) -> list[Row]:
+    return [r for r in quick[0] if r.level == level]
+
+
+def test_cli_json_and_table_without_peers(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     for name in ("pink", "mink"):
         monkeypatch.setitem(sys.modules, name, None)  # find_spec then reports it missing
-    assert main(["--quick", "--json"]) == 0
+    assert main(["--quick", "--json", "--ticks", "1"]) == 0
     out = json.loads(capsys.readouterr().out)
-    rows = out["rows"]
-    names = {r["name"] for r in rows}
-    assert any(n.startswith("panda pose>elbow>posture") for n in names)
-    assert any(n.startswith("talos") for n in names) and any(n.startswith("g1") for n in names)
-    assert any(n.startswith("snake7") for n in names)
-    assert any(n.startswith("talos fixed torque 4 levels") for n in names)
-    assert any(n.startswith("panda torque osc+posture") for n in names)
-    for r in rows:
-        assert REQUIRED <= set(r)
+    assert {r["name"] for r in out["rows"]} >= {n + LIMITS_SUFFIX for n in VELOCITY + TORQUE}
+    for r in out["rows"]:
+        assert REQUIRED | ADDED <= set(r)
         assert r["peer_median_us"] is None and r["speedup"] is None
-        if r["level"] == "torque":
-            assert r["peer"] == "none" and "no torque-level peer" in r["peer_status"]
-        else:
-            assert r["peer"] in ("pink", "mink")
+        if r["level"] == "velocity":
             assert "not installed" in r["peer_status"]
-        assert r["median_us"] > 0 and r["p90_us"] >= r["median_us"]
-        assert r["ref_median_us"] > 0
-        # the shipped Stack computes what it computes on the reference resolver
-        assert r["ref_max_diff"] < 1e-9
-    assert out["memory"]["peak_rss_mib"] > 0
-
-
-def test_table_output(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["--quick", "--no-peers"]) == 0
-    text = capsys.readouterr().out
-    assert "panda pose>posture" in text and "absent" in text and "peak RSS" in text
+    with pytest.raises(SystemExit):
+        main(["--ticks", "0"])

@@ -3,21 +3,41 @@ r"""``taskprio bench``: the full control tick of taskprio beside pink and mink, 
 A tick is: update the kinematics for the current q, evaluate the tasks, resolve, integrate
 :math:`q \leftarrow q \oplus \dot q\,\Delta t`. Each row times thousands of ticks after a
 warm-up, repeated (the variants interleaved so that they share the machine's noise), and
-reports the median and 90th percentile in microseconds (up to 5000 ticks per run, fewer
-for a variant slower than :data:`RUN_BUDGET_S` allows, never fewer than :data:`MIN_TICKS`).
-Variants of ours:
+reports the median and 90th percentile in microseconds (up to 5000 ticks per run, fewer for
+a variant slower than the run's budget allows; see :data:`taskprio.bench.ticks.FULL`).
 
-* ``stack``: ``Robot.update(q)`` + ``Stack.velocity(robot)`` + integrate, as shipped (for
-  these stacks of built-in tasks: the compiled tick of :mod:`taskprio.compiled`);
-* ``ref``: the same Stack with the Python task fills and the plain NumPy reference resolver
-  of :mod:`taskprio.hierarchy.velocity` (:func:`reference_resolver`), for comparison.
+Rows (:mod:`taskprio.bench.scenarios`): Panda pose > posture and pose > elbow > posture,
+Talos and G1 lfoot > rfoot > CoM > posture (floating base), snakes of 7 to 112 joints, each
+beside its twin ``<row> +limits``; then the torque rows (Panda OSC + posture, Panda 4 levels,
+Talos fixed base 4 levels) and their ``+limits`` twins.
 
-Torque-level rows (``Robot.update(q, v)`` + ``Stack.torque(robot)`` + a semi-implicit Euler
-step with the returned acceleration) have no peer: pink and mink are kinematic.
+Variants of a row, all on the same tasks:
 
-Peers (optional ``bench`` extra): pink and mink on the same robot and tasks as weighted
-costs, with their default limits and the daqp QP solver; marked absent when not installed.
-The speedup of a row is peer median / our median.
+* ours, ``stack``: ``Robot.update(q)`` + ``Stack(levels)`` ``.velocity(robot)`` (backend
+  ``"auto"``, as shipped) + integrate. The row's ``backend`` is the ``.backend`` of its
+  result on the start state; ``handed_over_fraction`` is the fraction of the timed ticks
+  whose result had ``handed_over=True`` (a second, untimed pass over the same ticks);
+* ``ref``: the same tasks in ``Stack(levels, backend="reference")``: the NumPy reference
+  recursion of :mod:`taskprio.hierarchy.reference` on the Python task fills. It is chosen
+  by the ``backend`` argument alone; the bench patches nothing (the former
+  ``reference_resolver`` context manager, which monkeypatched Stack internals, is gone);
+* pink and mink (optional ``bench`` extra; marked absent when not installed): the same
+  tasks as weighted costs (1, 1e-1, 1e-2, 1e-3 by level), the daqp QP solver, and limits
+  chosen so that each row compares like with like (:mod:`taskprio.bench.peers`):
+
+  - a row without limits: our stack has no limit task; pink and mink get ``limits=[]``
+    (no inequality; in particular not pink's default velocity limits);
+  - a ``+limits`` row: our stack has ``JointLimitTask("limits", robot, band=0.1)`` as its
+    first level (set-based: a joint inside 0.1 rad or m of a limit, or a quarter of a
+    short range, becomes an equality row when the solution would drive it outward); pink
+    gets ``[pink.limits.ConfigurationLimit(model)]`` and mink
+    ``[mink.ConfigurationLimit(model)]`` (each at its default gain), which bound every
+    joint with finite position limits: the same joints (``peer_limited_dofs``).
+
+Torque rows (``Robot.update(q, v)`` + ``Stack.torque(robot)`` + a semi-implicit Euler step
+with the returned acceleration) have no peer (pink and mink are kinematic); beside them the
+velocity tick of the same tasks is timed, and ``torque_over_velocity`` is the ratio of the
+two medians. The speedup of a row is peer median / our median.
 """
 
 from __future__ import annotations
@@ -25,37 +45,35 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import math
 import resource
 import sys
-import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field, fields
+from typing import Literal
 
 import numpy as np
-import pinocchio as pin
-from numpy.typing import ArrayLike, NDArray
+from threadpoolctl import threadpool_limits
 
-import taskprio.stack as stack_module
 from taskprio import compiled
 from taskprio.bench import peers
-from taskprio.bench.scenarios import (
-    DT,
-    Scenario,
-    TorqueScenario,
-    all_scenarios,
-    torque_scenarios,
+from taskprio.bench.peers import PEERS, PeerTick
+from taskprio.bench.scenarios import Scenario, TorqueScenario, all_scenarios, torque_scenarios
+from taskprio.bench.ticks import (
+    FULL,
+    QUICK,
+    Counts,
+    OurTick,
+    handed_over_fraction,
+    stats,
+    time_ticks,
 )
-from taskprio.hierarchy import fast
-from taskprio.hierarchy import torque as torque_module
-from taskprio.hierarchy import velocity as reference
-from taskprio.hierarchy.results import LevelDiagnostics, TorqueResult
-from taskprio.stack import Assembly, Stack
+from taskprio.jit import HAVE_NUMBA
+from taskprio.stack import Stack
+from taskprio.tasks import JointLimitTask
 
-__all__ = ["Row", "main", "reference_resolver", "run"]
-
-PEERS = ("pink", "mink")
-Array = NDArray[np.float64]
+__all__ = ["Row", "main", "run"]
 
 
 @dataclass
@@ -63,230 +81,209 @@ class Row:
     """One benchmark row (one scenario against one peer), as printed by ``--json``.
 
     Attributes:
-        name: scenario.
+        name: scenario (``<row> +limits`` with the joint-limit level on top).
         level: ``"velocity"`` or ``"torque"``.
-        median_us, p90_us: our tick (the Stack as shipped) [us].
+        limits: the row has limits on both sides.
+        guarded_dofs: joints our joint-limit level guards (0 without limits).
+        median_us, p90_us: our tick (the Stack as shipped, backend ``"auto"``) [us].
+        backend: ``.backend`` of our result on the start state.
+        handed_over_fraction: fraction of our timed ticks handed over to the reference.
         peer: ``"pink"``, ``"mink"`` or ``"none"`` (torque rows).
         peer_median_us, peer_p90_us: the peer's tick [us], None when absent.
         speedup: peer_median_us / median_us, None when absent.
         peer_status: ``"ok"`` or why the peer did not run.
-        ref_median_us: the same tick with the plain reference resolver [us].
+        peer_limited_dofs: velocity coordinates bounded by the peer's limits (0 without
+            limits), None when absent.
+        ref_median_us: the same tasks on ``backend="reference"`` [us].
         ref_speedup: ref_median_us / median_us.
+        ref_backend: ``.backend`` of the reference stack's result on the start state.
         ref_max_diff: largest |x_stack - x_ref| (qdot, or tau for torque rows) on the
             start state.
+        velocity_median_us: torque rows: the velocity tick of the same tasks [us].
+        torque_over_velocity: torque rows: median_us / velocity_median_us.
+        peer_limits: the limit objects the peer was built with (not in the JSON).
     """
 
     name: str
     level: str
+    limits: bool
+    guarded_dofs: int
     median_us: float
     p90_us: float
+    backend: str
+    handed_over_fraction: float
     peer: str
     peer_median_us: float | None
     peer_p90_us: float | None
     speedup: float | None
     peer_status: str
+    peer_limited_dofs: int | None
     ref_median_us: float
     ref_speedup: float
+    ref_backend: str
     ref_max_diff: float
+    velocity_median_us: float | None = None
+    torque_over_velocity: float | None = None
+    peer_limits: tuple[object, ...] = field(default=(), metadata={"json": False})
+
+    def as_json(self) -> dict[str, object]:
+        """The row's JSON fields (every attribute but ``peer_limits``)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.metadata.get("json", True)}
 
 
-def _reference_solve(
-    self: Stack, asm: Assembly, weight: ArrayLike | None
-) -> tuple[Array, tuple[LevelDiagnostics, ...]]:
-    return reference._resolve(asm.mats, self.method, asm.inverse, self.projector, weight)
+def _guarded(stack: Stack) -> int:
+    """Joints guarded by the stack's joint-limit tasks."""
+    return sum(len(t.guarded_v_indices) for t in stack.tasks if isinstance(t, JointLimitTask))
 
 
-def _reference_torque(
-    J: Array,
-    a: Array,
-    sizes: tuple[int, ...],
-    mass_matrix: ArrayLike,
-    bias: ArrayLike,
-    inverse: reference.InverseSpec | Sequence[reference.InverseSpec],
-    chol: Array | None = None,
-) -> TorqueResult:
-    offs = np.cumsum((0, *sizes))
-    levels = [(J[offs[k] : offs[k + 1]], a[offs[k] : offs[k + 1]]) for k in range(len(sizes))]
-    with _no_fast_torque():
-        return torque_module.resolve_torque(
-            levels, mass_matrix=mass_matrix, bias=bias, inverse=inverse
+def _peer_ticks(sc: Scenario, use_peers: bool) -> tuple[dict[str, PeerTick], dict[str, str]]:
+    """The peers that run on ``sc`` and, for every peer, ``"ok"`` or why it does not."""
+    built: dict[str, PeerTick] = {}
+    status: dict[str, str] = {}
+    for peer in PEERS:
+        why = peers.available(peer) if use_peers else "disabled (--no-peers)"
+        if why is None:
+            try:
+                tick = peers.build(peer, sc)
+                tick.step()
+                built[peer] = tick
+                why = "ok"
+            except Exception as e:  # a peer's failure must not stop our rows
+                why = f"failed: {type(e).__name__}: {e}"[:120]
+        status[peer] = why
+    return built, status
+
+
+def _time_variants(
+    steps: dict[str, Callable[[], object]], counts: Counts
+) -> tuple[dict[str, tuple[float, float]], list[tuple[int, int]], float]:
+    """Time every variant, interleaved, ``counts.repeats`` times.
+
+    Returns:
+        Per variant (median, p90) [us]; the (warm-up, timed) ticks of each run of
+        ``"stack"``; the largest RSS growth over a run of ``"stack"`` [MiB].
+    """
+    samples: dict[str, list[float]] = {k: [] for k in steps}
+    runs: list[tuple[int, int]] = []
+    growth = 0.0
+    for _ in range(counts.repeats):
+        for name, step in steps.items():
+            got, grown, ran = time_ticks(step, counts)
+            samples[name] += got
+            if name == "stack":
+                runs.append(ran)
+                growth = max(growth, grown)
+    return {k: stats(v) for k, v in samples.items()}, runs, growth
+
+
+def _scenario_rows(
+    sc: Scenario | TorqueScenario, counts: Counts, use_peers: bool
+) -> tuple[list[Row], float]:
+    """The rows of one scenario (one per peer; one for a torque row) and the largest RSS
+    growth over a timed run of ours [MiB]."""
+    torque = isinstance(sc, TorqueScenario)
+    level: Literal["velocity", "torque"] = "torque" if torque else "velocity"
+    v0 = sc.v0 if isinstance(sc, TorqueScenario) else None
+    ours = OurTick(sc.robot, sc.stack(), sc.q0, v0, level)
+    ref = OurTick(sc.robot, sc.stack("reference"), sc.q0, v0, level)
+    start, ref_start = ours.start(), ref.start()
+    diff = float(np.max(np.abs(ours.output(start) - ref.output(ref_start))))
+    steps: dict[str, Callable[[], object]] = {"stack": ours.step, "ref": ref.step}
+    built: dict[str, PeerTick] = {}
+    status: dict[str, str] = {"none": "no torque-level peer (pink and mink are kinematic)"}
+    if torque:
+        steps["velocity"] = OurTick(sc.robot, sc.stack(), sc.q0).step
+    else:
+        assert isinstance(sc, Scenario)
+        built, status = _peer_ticks(sc, use_peers)
+        steps.update({peer: tick.step for peer, tick in built.items()})
+    med, runs, growth = _time_variants(steps, counts)
+    fraction = handed_over_fraction(ours, runs)
+    ours_m, ours_90 = med["stack"]
+    ref_m = med["ref"][0]
+    vel_m = med["velocity"][0] if torque else None
+    rows = []
+    for peer in ("none",) if torque else PEERS:
+        tick = built.get(peer)
+        pm, p90 = med.get(peer, (math.nan, math.nan))
+        rows.append(
+            Row(
+                sc.name,
+                level,
+                sc.limits,
+                _guarded(ours.stack),
+                ours_m,
+                ours_90,
+                start.backend,
+                fraction,
+                peer,
+                None if tick is None else pm,
+                None if tick is None else p90,
+                None if tick is None else pm / ours_m,
+                status[peer],
+                None if tick is None else tick.limited_dofs,
+                ref_m,
+                ref_m / ours_m,
+                ref_start.backend,
+                diff,
+                vel_m,
+                None if vel_m is None else ours_m / vel_m,
+                () if tick is None else tick.limits,
+            )
         )
+    return rows, growth
 
 
 @contextlib.contextmanager
-def _no_fast_torque() -> Iterator[None]:
-    saved = torque_module.recursion_stacked
-    torque_module.recursion_stacked = lambda *args, **kwargs: None
+def _quiet_peers() -> Iterator[None]:
+    """Silence log records up to WARNING for the block: pink warns on every tick whose
+    configuration is out of limits (rows without limits, where nothing keeps the joints
+    inside); its check still runs, only the printing goes."""
+    logging.disable(logging.WARNING)
     try:
         yield
     finally:
-        torque_module.recursion_stacked = saved
-
-
-def _no_compiled_tick(self: Stack, robot: object) -> None:
-    return None
-
-
-@contextlib.contextmanager
-def reference_resolver() -> Iterator[None]:
-    """Run every Stack on the Python task fills and the plain NumPy reference resolvers for
-    the block (no compiled tick of :mod:`taskprio.compiled`; bench and tests only)."""
-    saved = Stack._solve, Stack._compiled_velocity, stack_module._resolve_torque_stacked
-    Stack._solve = _reference_solve  # type: ignore[method-assign]
-    Stack._compiled_velocity = _no_compiled_tick  # type: ignore[method-assign]
-    stack_module._resolve_torque_stacked = _reference_torque
-    try:
-        yield
-    finally:
-        Stack._solve = saved[0]  # type: ignore[method-assign]
-        Stack._compiled_velocity = saved[1]  # type: ignore[method-assign]
-        stack_module._resolve_torque_stacked = saved[2]
-
-
-def _stack_tick(sc: Scenario) -> tuple[Callable[[], None], Callable[[], Array]]:
-    robot = sc.robot
-    stack = sc.stack()
-    model = robot.model
-    state = {"q": sc.q0.copy()}
-
-    def tick() -> None:
-        robot.update(state["q"])
-        qdot = stack.velocity(robot).qdot
-        state["q"] = pin.integrate(model, state["q"], qdot * DT)
-
-    def start() -> Array:
-        robot.update(sc.q0)
-        return stack.velocity(robot).qdot
-
-    return tick, start
-
-
-def _torque_tick(sc: TorqueScenario) -> tuple[Callable[[], None], Callable[[], Array]]:
-    robot = sc.robot
-    stack = sc.stack()
-    model = robot.model
-    state = {"q": sc.q0.copy(), "v": sc.v0.copy()}
-
-    def tick() -> None:
-        robot.update(state["q"], state["v"])
-        res = stack.torque(robot)
-        v = state["v"] + res.qddot * DT
-        state["v"] = v
-        state["q"] = pin.integrate(model, state["q"], v * DT)
-
-    def start() -> Array:
-        robot.update(sc.q0, sc.v0)
-        return stack.torque(robot).tau
-
-    return tick, start
-
-
-#: Wall-clock budget of one timed run [s]: a slow variant (a peer on the 112-joint snake at
-#: ~7 ms per tick) runs fewer ticks, never fewer than :data:`MIN_TICKS`.
-RUN_BUDGET_S = 1.5
-MIN_TICKS = 200
-
-
-def _time(tick: Callable[[], None], warm: int, count: int) -> tuple[list[float], float]:
-    """Durations [us] of ``count`` ticks after ``warm`` ones, and the RSS growth [MiB] over
-    the timed ticks (their sample buffer is allocated before: only the ticks count)."""
-    clock = time.perf_counter_ns
-    t0 = clock()
-    for _ in range(warm):
-        tick()
-    per_tick = (clock() - t0) * 1e-9 / max(warm, 1)
-    count = max(min(count, int(RUN_BUDGET_S / max(per_tick, 1e-9))), min(count, MIN_TICKS))
-    out = np.zeros(count, dtype=np.int64)
-    rss0 = _rss_kib()
-    for i in range(count):
-        t0 = clock()
-        tick()
-        out[i] = clock() - t0
-    grown = (_rss_kib() - rss0) / 1024.0
-    return (out * 1e-3).tolist(), grown
-
-
-def _stats(samples: list[float]) -> tuple[float, float]:
-    a = np.asarray(samples)
-    return float(np.median(a)), float(np.percentile(a, 90))
-
-
-def _rss_kib() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * (resource.getpagesize() // 1024)
+        logging.disable(logging.NOTSET)
 
 
 def run(
-    *, quick: bool = False, use_peers: bool = True, log: Callable[[str], None] | None = None
+    *,
+    quick: bool = False,
+    use_peers: bool = True,
+    log: Callable[[str], None] | None = None,
+    ticks: int | None = None,
 ) -> tuple[list[Row], dict[str, float]]:
-    """Run every row; returns the rows and memory figures (peak RSS, RSS growth) [MiB]."""
-    warm, count, repeats = (30, 200, 2) if quick else (300, 5000, 3)
+    """Run every row.
+
+    Args:
+        quick: few ticks and the small rows only (snakes 7 and 14).
+        use_peers: run pink and mink where installed.
+        log: called with each scenario's name before it runs.
+        ticks: at most this many timed (and warm-up) ticks per run.
+
+    Returns:
+        The rows, and memory figures (peak RSS, largest RSS growth over a timed run of
+        ours) [MiB].
+    """
+    counts = QUICK if quick else FULL
+    if ticks is not None:
+        counts = counts.with_ticks(ticks)
     compiled.warm_up()
     rows: list[Row] = []
     growth = 0.0
-    builds: list[Callable[[], Scenario | TorqueScenario]] = [*all_scenarios(quick)]
-    builds += torque_scenarios()
-    for build in builds:
-        sc = build()
-        if log:
-            log(f"{sc.name} ...")
-        torque = isinstance(sc, TorqueScenario)
-        tick, start = _torque_tick(sc) if isinstance(sc, TorqueScenario) else _stack_tick(sc)
-        ours_x = start()
-        with reference_resolver():
-            ref_x = start()
-        diff = float(np.max(np.abs(ours_x - ref_x)))
-        ticks: dict[str, Callable[[], None]] = {"stack": tick}
-        status: dict[str, str] = {}
-        row_peers: tuple[str, ...] = ("none",) if torque else PEERS
-        for peer in row_peers:
-            if torque:
-                status[peer] = "no torque-level peer (pink and mink are kinematic)"
-                continue
-            assert isinstance(sc, Scenario)
-            why = peers.available(peer) if use_peers else "disabled (--no-peers)"
-            if why is None:
-                try:
-                    make = peers.pink_tick if peer == "pink" else peers.mink_tick
-                    ticks[peer] = make(sc)[0]
-                    ticks[peer]()
-                    why = "ok"
-                except Exception as e:  # a peer's failure must not stop our rows
-                    why = f"failed: {type(e).__name__}: {e}"[:120]
-                    ticks.pop(peer, None)
-            status[peer] = why
-        samples: dict[str, list[float]] = {k: [] for k in [*ticks, "ref"]}
-        for _ in range(repeats):
-            got, grown = _time(ticks["stack"], warm, count)
-            samples["stack"] += got
-            growth = max(growth, grown)
-            with reference_resolver():
-                samples["ref"] += _time(ticks["stack"], warm, count)[0]
-            for peer in PEERS:
-                if peer in ticks:
-                    samples[peer] += _time(ticks[peer], warm, count)[0]
-        med = {k: _stats(v) for k, v in samples.items() if v}
-        ours, ours90 = med["stack"]
-        ref_m = med["ref"][0]
-        for peer in row_peers:
-            pm, p90 = med.get(peer, (math.nan, math.nan))
-            present = peer in med
-            rows.append(
-                Row(
-                    sc.name,
-                    "torque" if torque else "velocity",
-                    ours,
-                    ours90,
-                    peer,
-                    pm if present else None,
-                    p90 if present else None,
-                    pm / ours if present else None,
-                    status[peer],
-                    ref_m,
-                    ref_m / ours,
-                    diff,
-                )
-            )
+    builds: list[Callable[[], Scenario | TorqueScenario]] = [
+        *all_scenarios(quick),
+        *torque_scenarios(),
+    ]
+    with threadpool_limits(limits=1, user_api="blas"), _quiet_peers():
+        for build in builds:
+            base = build()
+            for sc in (base, base.with_limits()):
+                if log:
+                    log(f"{sc.name} ...")
+                got, grown = _scenario_rows(sc, counts, use_peers)
+                rows += got
+                growth = max(growth, grown)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return rows, {"peak_rss_mib": peak, "rss_growth_mib": growth}
 
@@ -295,46 +292,68 @@ def _fmt(x: float | None, digits: int = 1) -> str:
     return "absent" if x is None else f"{x:.{digits}f}"
 
 
+def _peer_cells(r: Row | None) -> str:
+    """A peer's median and speedup in the table ("absent" when it did not run)."""
+    if r is None:
+        return f"{'absent':>7} {'absent':>6}"
+    return f"{_fmt(r.peer_median_us):>7} {_fmt(r.speedup, 2):>6}"
+
+
 def _table(rows: list[Row], memory: dict[str, float]) -> str:
+    """One line per scenario: ours, the reference, both peers, the torque/velocity ratio."""
     head = (
-        f"{'row':<30} {'stack':>7} {'p90':>7} {'ref':>7} {'x ref':>6} "
-        f"{'peer':>5} {'peer':>8} {'x peer':>7}"
+        f"{'row':<36} {'ours':>7} {'p90':>7} {'backend':>8} {'h/o':>5} {'ref':>8} {'x ref':>6} "
+        f"{'pink':>7} {'x pink':>6} {'mink':>7} {'x mink':>6} {'tq/vel':>6}"
     )
     lines = [head, "-" * len(head)]
+    by_name: dict[str, dict[str, Row]] = {}
     for r in rows:
+        by_name.setdefault(r.name, {})[r.peer] = r
+    for name, got in by_name.items():
+        r = next(iter(got.values()))
+        pink, mink = (got.get(p) for p in PEERS)
+        tq = "" if r.torque_over_velocity is None else f"{r.torque_over_velocity:6.2f}"
         lines.append(
-            f"{r.name:<30} {r.median_us:7.1f} {r.p90_us:7.1f} {r.ref_median_us:7.1f} "
-            f"{r.ref_speedup:6.2f} {r.peer:>5} {_fmt(r.peer_median_us):>8} "
-            f"{_fmt(r.speedup, 2):>7}"
+            f"{name:<36} {r.median_us:7.1f} {r.p90_us:7.1f} {r.backend:>8} "
+            f"{r.handed_over_fraction:5.2f} {r.ref_median_us:8.1f} {r.ref_speedup:6.1f} "
+            f"{_peer_cells(pink)} {_peer_cells(mink)} {tq:>6}"
         )
     lines.append("")
     lines.append(
-        "medians in us per full tick (update, tasks, resolve, integrate); stack = as shipped, "
-        "ref = the same Stack on the Python task fills and the NumPy reference resolver; "
-        "x = other/stack"
+        "medians in us per full tick (update, tasks, resolve, integrate); ours = Stack as "
+        "shipped (backend auto), h/o = fraction of its ticks handed over to the reference, "
+        "ref = the same tasks on backend='reference'; x = other/ours; tq/vel = torque tick / "
+        "velocity tick of the same tasks; +limits: JointLimitTask(band=0.1) on top, pink and "
+        "mink with ConfigurationLimit (other rows: no limits on any side)"
     )
     absent = sorted({f"{r.peer}: {r.peer_status}" for r in rows if r.peer_status != "ok"})
-    lines += [f"absent {a}" for a in absent]
+    lines += [f"absent {a}" for a in absent if not a.startswith("none:")]
     worst = max(r.ref_max_diff for r in rows)
-    lines.append(f"stack vs reference resolver on the start states: max |diff| {worst:.1e}")
+    lines.append(f"ours vs reference on the start states: max |diff| {worst:.1e}")
     lines.append(
         f"peak RSS {memory['peak_rss_mib']:.0f} MiB; largest RSS growth over a timed run of ours "
-        f"{memory['rss_growth_mib']:.2f} MiB; numba: {fast.HAVE_NUMBA}"
+        f"{memory['rss_growth_mib']:.2f} MiB; numba: {HAVE_NUMBA}"
     )
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``taskprio bench [--json] [--quick] [--no-peers]``; returns the exit code."""
+    """Entry point of ``taskprio bench [--json] [--quick] [--no-peers] [--ticks N]``; returns
+    the exit code."""
     parser = argparse.ArgumentParser(prog="taskprio bench", description=__doc__.split("\n")[0])
     parser.add_argument("--json", action="store_true", help="machine-readable rows on stdout")
     parser.add_argument("--quick", action="store_true", help="few ticks, small rows (CI)")
     parser.add_argument("--no-peers", action="store_true", help="do not run pink or mink")
+    parser.add_argument(
+        "--ticks", type=int, default=None, metavar="N", help="at most N timed ticks per run"
+    )
     args = parser.parse_args(argv)
+    if args.ticks is not None and args.ticks < 1:
+        parser.error("--ticks must be at least 1")
     log = None if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
-    rows, memory = run(quick=args.quick, use_peers=not args.no_peers, log=log)
+    rows, memory = run(quick=args.quick, use_peers=not args.no_peers, log=log, ticks=args.ticks)
     if args.json:
-        print(json.dumps({"rows": [asdict(r) for r in rows], "memory": memory}, indent=1))
+        print(json.dumps({"rows": [r.as_json() for r in rows], "memory": memory}, indent=1))
     else:
         print(_table(rows, memory))
     return 0

@@ -1,27 +1,58 @@
 """Peer ticks: pink (Pinocchio) and mink (MuJoCo) on the same robot and tasks, when installed.
 
-Both peers solve one weighted QP per tick (daqp), with their default configuration limits; a
-strict level of ours becomes a cost ``PEER_COSTS[level]``. Position tasks are frame tasks with
-a zero orientation cost.
+Both peers solve one weighted QP per tick (daqp); a strict level of ours becomes a cost
+``PEER_COSTS[level]``, and position tasks are frame tasks with a zero orientation cost. Their
+limits are set explicitly on every row, never left to the library's default (pink's default
+adds velocity limits, which our stacks do not have):
+
+* a row without limits: ``limits=[]`` for both (no inequality at all);
+* a ``+limits`` row: pink ``[pink.limits.ConfigurationLimit(model)]`` (its default gain 0.5)
+  and mink ``[mink.ConfigurationLimit(model)]`` (its default gain 0.95), which guard every
+  joint with finite position limits: the joints our ``JointLimitTask`` guards (the MuJoCo
+  twins carry the same ranges).
 """
 
 from __future__ import annotations
 
 import importlib.util
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from taskprio.bench.scenarios import DT, PEER_COSTS, Scenario
-from taskprio.robot import example_robot_data_share, example_robot_path
 
 Array = NDArray[np.float64]
-Tick = Callable[[], None]
 
 #: QP solver given to both peers.
 QP_SOLVER = "daqp"
+
+#: The peers, in the order of the rows.
+PEERS = ("pink", "mink")
+
+
+@dataclass(frozen=True)
+class PeerTick:
+    """A peer's control tick on one scenario.
+
+    Attributes:
+        peer: ``"pink"`` or ``"mink"``.
+        step: one tick (update the configuration, solve, integrate).
+        limits: the limit objects given to the peer's ``solve_ik`` (empty: none).
+        tasks: the peer's task objects.
+    """
+
+    peer: str
+    step: Callable[[], None]
+    limits: tuple[Any, ...]
+    tasks: tuple[Any, ...]
+
+    @property
+    def limited_dofs(self) -> int:
+        """Number of velocity coordinates the limits bound (0 without limits)."""
+        return sum(len(lim.indices) for lim in self.limits)
 
 
 def available(peer: str) -> str | None:
@@ -33,40 +64,9 @@ def available(peer: str) -> str | None:
     return None
 
 
-def mjcf_from_example_robot(name: str, *, floating: bool) -> object:
-    """MuJoCo model of an example-robot-data URDF (visual meshes dropped, static bodies kept)."""
-    import mujoco
-
-    path, _ = example_robot_path(name)
-    share = example_robot_data_share()
-    urdf = path.read_text()
-    urdf = urdf.replace("package://", f"{share}/")
-    head = '<mujoco><compiler discardvisual="true" fusestatic="false"/></mujoco>'
-    i = urdf.index("<robot")
-    j = urdf.index(">", i) + 1
-    urdf = urdf[:j] + head + urdf[j:]
-    spec = mujoco.MjSpec.from_string(urdf)
-    if floating:
-        spec.worldbody.first_body().add_freejoint()
-    return spec.compile()
-
-
-def mjcf_snake(n: int, link_length: float = 0.2, radius: float = 0.05) -> object:
-    """MuJoCo twin of :func:`taskprio.models.snake`: yaw/pitch hinges, links along x."""
-    import mujoco
-
-    inner = f'<site name="ee" pos="{link_length} 0 0"/>'
-    for k in range(n, 0, -1):
-        axis = "0 0 1" if (k - 1) % 2 == 0 else "0 1 0"
-        pos = "0 0 0" if k == 1 else f"{link_length} 0 0"
-        inner = (
-            f'<body name="link{k}" pos="{pos}">'
-            f'<joint name="joint{k}" type="hinge" axis="{axis}" range="-90 90"/>'
-            f'<geom type="capsule" fromto="0 0 0 {link_length} 0 0" size="{radius}" mass="1"/>'
-            f"{inner}</body>"
-        )
-    xml = f'<mujoco><compiler angle="degree"/><worldbody>{inner}</worldbody></mujoco>'
-    return mujoco.MjModel.from_xml_string(xml)
+def build(peer: str, sc: Scenario) -> PeerTick:
+    """The tick of ``peer`` (one of :data:`PEERS`) on ``sc``."""
+    return pink_tick(sc) if peer == "pink" else mink_tick(sc)
 
 
 def _mujoco_q(sc: Scenario, mj: Any) -> Array:
@@ -90,10 +90,11 @@ def _mujoco_q(sc: Scenario, mj: Any) -> Array:
     return qpos
 
 
-def pink_tick(sc: Scenario) -> tuple[Tick, Callable[[], Array]]:
+def pink_tick(sc: Scenario) -> PeerTick:
     """A pink control tick on the scenario (update configuration, solve, integrate)."""
     import pink
     import pinocchio as pin
+    from pink.limits import ConfigurationLimit
     from pink.tasks import ComTask, FrameTask, PostureTask
 
     model = sc.robot.model
@@ -114,26 +115,30 @@ def pink_tick(sc: Scenario) -> tuple[Tick, Callable[[], Array]]:
             t = PostureTask(cost=cost)
             t.set_target(sc.q0)
         tasks.append(t)
+    limits = [ConfigurationLimit(model)] if sc.limits else []
     conf = pink.Configuration(model, data, sc.q0.copy())
     state = {"q": sc.q0.copy()}
 
-    def tick() -> None:
+    def step() -> None:
         conf.update(state["q"])
-        v = pink.solve_ik(conf, tasks, DT, solver=QP_SOLVER, safety_break=False)
+        v = pink.solve_ik(conf, tasks, DT, solver=QP_SOLVER, limits=limits, safety_break=False)
         state["q"] = conf.integrate(v, DT)
 
-    return tick, lambda: state["q"]
+    return PeerTick("pink", step, tuple(limits), tuple(tasks))
 
 
-def mink_tick(sc: Scenario) -> tuple[Tick, Callable[[], Array]]:
-    """A mink control tick on the scenario's MuJoCo twin."""
+def mink_tick(sc: Scenario) -> PeerTick:
+    """A mink control tick on the scenario's MuJoCo twin.
+
+    Raises:
+        RuntimeError: the scenario has no MuJoCo twin.
+    """
     import mink
     import mujoco
 
-    if sc.mjcf is None:
+    if sc.twin is None:
         raise RuntimeError("no MuJoCo model for this row")
-    mj = sc.mjcf()
-    assert isinstance(mj, mujoco.MjModel)
+    mj = sc.twin()
     conf = mink.Configuration(mj, _mujoco_q(sc, mj))
     tasks: list[Any] = []
     for s in sc.tasks:
@@ -161,13 +166,13 @@ def mink_tick(sc: Scenario) -> tuple[Tick, Callable[[], Array]]:
             t = mink.PostureTask(mj, cost=cost)
             t.set_target(conf.q.copy())
         tasks.append(t)
-    limits = [mink.ConfigurationLimit(mj)]
+    limits = [mink.ConfigurationLimit(mj)] if sc.limits else []
     state = {"q": conf.q.copy()}
 
-    def tick() -> None:
+    def step() -> None:
         conf.update(state["q"])
-        v = mink.solve_ik(conf, tasks, DT, solver=QP_SOLVER, limits=limits)
+        v = mink.solve_ik(conf, tasks, DT, solver=QP_SOLVER, limits=limits, safety_break=False)
         conf.integrate_inplace(v, DT)
         state["q"] = conf.q
 
-    return tick, lambda: state["q"]
+    return PeerTick("mink", step, tuple(limits), tuple(tasks))

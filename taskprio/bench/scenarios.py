@@ -1,22 +1,39 @@
-r"""Benchmark scenarios: one robot, one stack of tasks, one start configuration each.
+r"""Benchmark scenarios: one robot, one stack of tasks, one start state each.
 
-The same tasks are given to the peers (pink, mink) as weighted costs: a strict level of ours
-is a cost of weight :data:`PEER_COSTS` there, decreasing with the priority.
+A velocity row is a :class:`Scenario`: its tasks are described by :class:`TaskSpec`, so that
+the same tasks can be given to the peers (pink, mink) as weighted costs (a strict level of
+ours is a cost of weight :data:`PEER_COSTS` there, decreasing with the priority). A torque
+row is a :class:`TorqueScenario` (no peer). Every row has a twin named ``<row> +limits``
+(:meth:`Scenario.with_limits`, :meth:`TorqueScenario.with_limits`) whose stack has
+``JointLimitTask("limits", robot, band=0.1)`` as its first level (:func:`limit_task`).
+
+This module builds no peer: the MuJoCo twin a scenario names for mink is built by
+:mod:`taskprio.bench.twins`, and :mod:`taskprio.bench.peers` reads the scenarios.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Any, Self
 
 import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from taskprio.bench.twins import mjcf_from_example_robot, mjcf_snake
 from taskprio.models import snake
 from taskprio.robot import Robot
 from taskprio.stack import Stack
-from taskprio.tasks import ComTask, FrameTask, PositionTask, PostureTask, Task
+from taskprio.tasks import (
+    ComTask,
+    FrameTask,
+    JointLimitTask,
+    OrientationTask,
+    PositionTask,
+    PostureTask,
+    Task,
+)
 
 Array = NDArray[np.float64]
 
@@ -26,6 +43,20 @@ DT = 1e-3
 #: Snake sizes of the scaling rows.
 SNAKE_SIZES = (7, 14, 28, 56, 112)
 
+#: Width of the joint-limit safety band of the ``+limits`` rows [rad or m].
+LIMIT_BAND = 0.1
+
+#: Suffix of the name of a row with the joint-limit level on top.
+LIMITS_SUFFIX = " +limits"
+
+#: Peer cost of a level: strict priorities approximated by weights 1, 1e-1, 1e-2, 1e-3.
+PEER_COSTS = (1.0, 1e-1, 1e-2, 1e-3)
+
+
+def limit_task(robot: Robot) -> JointLimitTask:
+    """The set-based joint-limit task of the ``+limits`` rows (every finite limit guarded)."""
+    return JointLimitTask("limits", robot, band=LIMIT_BAND)
+
 
 @dataclass(frozen=True)
 class TaskSpec:
@@ -34,7 +65,7 @@ class TaskSpec:
     Attributes:
         kind: ``"pose"`` (6-D frame), ``"position"`` (3-D frame origin), ``"com"`` or
             ``"posture"``.
-        frame: frame name (pose, position); the MuJoCo body has the same name.
+        frame: frame name (pose, position); the MuJoCo body or site has the same name.
         level: priority level (0 highest); the peers weight it by ``PEER_COSTS[level]``.
         target_position: world position [m] (pose, position, com).
         target_rotation: world rotation (pose).
@@ -47,34 +78,64 @@ class TaskSpec:
     target_rotation: Array = field(default_factory=lambda: np.eye(3))
 
 
-#: Peer cost of a level: strict priorities approximated by weights 1, 1e-1, 1e-2, 1e-3.
-PEER_COSTS = (1.0, 1e-1, 1e-2, 1e-3)
+class _Twinned:
+    """What a row and its ``+limits`` twin share: the name, the twin, the stack."""
+
+    base_name: str
+    robot: Robot
+    limits: bool
+
+    @property
+    def name(self) -> str:
+        """Row name (``<base_name> +limits`` for a row with limits)."""
+        return self.base_name + (LIMITS_SUFFIX if self.limits else "")
+
+    def with_limits(self) -> Self:
+        """The same row with the joint-limit level on top (the robot is shared)."""
+        return replace(self, limits=True)  # type: ignore[type-var]
+
+    def task_levels(self) -> list[list[Task]]:
+        """Fresh task objects of the row without limits, one list per level."""
+        raise NotImplementedError
+
+    def levels(self) -> list[list[Task]]:
+        """Fresh task objects, one list per level, highest priority first (the joint-limit
+        level first in a ``+limits`` row)."""
+        out = self.task_levels()
+        return [[limit_task(self.robot)], *out] if self.limits else out
+
+    def stack(self, backend: str = "auto") -> Stack:
+        """The row's stack on ``backend`` (fresh tasks each call)."""
+        return Stack(self.levels(), backend=backend)
 
 
-@dataclass
-class Scenario:
-    """A benchmark row: robot, start configuration and tasks.
+@dataclass(frozen=True)
+class Scenario(_Twinned):
+    """A velocity-level row: robot, start configuration and tasks.
 
     Attributes:
-        name: row name.
+        base_name: row name without the limits suffix.
         robot: our robot model.
         q0: start configuration (Pinocchio order).
         tasks: the task specifications, highest priority first.
-        mjcf: a MuJoCo model builder for mink (None: mink is not run on this row).
+        twin: builder of the MuJoCo model for mink (None: mink is not run on this row).
+        limits: the stack has the joint-limit level on top, the peers their configuration
+            limits.
     """
 
-    name: str
+    base_name: str
     robot: Robot
     q0: Array
-    tasks: list[TaskSpec]
-    mjcf: Callable[[], object] | None = None
+    tasks: tuple[TaskSpec, ...]
+    twin: Callable[[], Any] | None = None
+    limits: bool = False
 
-    def stack(self) -> Stack:
-        """Our strict stack, one level per ``level`` value."""
-        levels: dict[int, list[Task]] = {}
+    def task_levels(self) -> list[list[Task]]:
+        """Our tasks of the specifications, one list per ``level`` value (fresh objects)."""
+        by_level: dict[int, list[Task]] = {}
         for i, spec in enumerate(self.tasks):
-            levels.setdefault(spec.level, []).append(_our_task(spec, i, self.q0))
-        return Stack([levels[k] for k in sorted(levels)])
+            by_level.setdefault(spec.level, []).append(_our_task(spec, i, self.q0))
+        return [by_level[k] for k in sorted(by_level)]
 
 
 def _our_task(spec: TaskSpec, i: int, q0: Array) -> Task:
@@ -89,7 +150,7 @@ def _our_task(spec: TaskSpec, i: int, q0: Array) -> Task:
     return PostureTask(name, q0, kp=0.1)
 
 
-def _offset_targets(robot: Robot, q0: Array, specs: list[TaskSpec]) -> list[TaskSpec]:
+def _offset_targets(robot: Robot, q0: Array, specs: list[TaskSpec]) -> tuple[TaskSpec, ...]:
     """Targets a few cm from the start so that every level has work to do."""
     robot.update(q0)
     out = []
@@ -102,21 +163,24 @@ def _offset_targets(robot: Robot, q0: Array, specs: list[TaskSpec]) -> list[Task
             out.append(TaskSpec("com", "", s.level, robot.com + np.array([0.01, 0.0, -0.01])))
         else:
             out.append(s)
-    return out
+    return tuple(out)
+
+
+def _panda_q0(robot: Robot) -> Array:
+    q0 = robot.neutral()
+    q0[:7] = [0.0, -0.4, 0.0, -2.0, 0.0, 1.6, 0.8]
+    return q0
 
 
 def panda(three_levels: bool) -> Scenario:
     """Panda (fixed base): hand pose > [elbow position >] posture."""
     robot = Robot.from_example_robot_data("panda")
-    q0 = robot.neutral()
-    q0[:7] = [0.0, -0.4, 0.0, -2.0, 0.0, 1.6, 0.8]
+    q0 = _panda_q0(robot)
     specs = [TaskSpec("pose", "panda_hand", 0)]
     if three_levels:
         specs.append(TaskSpec("position", "panda_link4", 1))
     specs.append(TaskSpec("posture", level=len(specs)))
     name = "panda pose>elbow>posture" if three_levels else "panda pose>posture"
-    from taskprio.bench.peers import mjcf_from_example_robot
-
     return Scenario(
         name,
         robot,
@@ -144,8 +208,6 @@ def humanoid(name: str) -> Scenario:
         TaskSpec("com", level=2),
         TaskSpec("posture", level=3),
     ]
-    from taskprio.bench.peers import mjcf_from_example_robot
-
     return Scenario(
         f"{name} lfoot>rfoot>com>posture",
         robot,
@@ -165,8 +227,6 @@ def snake_row(n: int) -> Scenario:
         TaskSpec("position", f"link{max(1, n // 2)}", 1),
         TaskSpec("posture", level=2),
     ]
-    from taskprio.bench.peers import mjcf_snake
-
     return Scenario(
         f"snake{n} 3 levels",
         robot,
@@ -181,7 +241,8 @@ def _snake_builder(n: int) -> Callable[[], Scenario]:
 
 
 def all_scenarios(quick: bool) -> list[Callable[[], Scenario]]:
-    """Builders of every row (``quick``: the smallest snake and no 56/112)."""
+    """Builders of every velocity row without limits (``quick``: the snakes 7 and 14 only);
+    each row's ``+limits`` twin is :meth:`Scenario.with_limits`."""
     rows: list[Callable[[], Scenario]] = [
         lambda: panda(False),
         lambda: panda(True),
@@ -193,26 +254,29 @@ def all_scenarios(quick: bool) -> list[Callable[[], Scenario]]:
     return rows
 
 
-@dataclass
-class TorqueScenario:
+@dataclass(frozen=True)
+class TorqueScenario(_Twinned):
     """A torque-level row: ``Robot.update(q, v)`` + ``Stack.torque(robot)`` per tick.
 
     Attributes:
-        name: row name.
+        base_name: row name without the limits suffix.
         robot: our robot model (with masses).
         q0, v0: start state.
-        build: the stack (Nakamura, exact projectors: what ``Stack.torque`` resolves).
+        tasks: builder of fresh task objects, one per level, highest priority first.
+        limits: the stack has the joint-limit level on top.
     """
 
-    name: str
+    base_name: str
     robot: Robot
     q0: Array
     v0: Array
-    build: Callable[[], Stack]
+    tasks: Callable[[], list[Task]]
+    limits: bool = False
 
-    def stack(self) -> Stack:
-        """A fresh stack of the row's tasks."""
-        return self.build()
+    def task_levels(self) -> list[list[Task]]:
+        """One level per task of ``tasks`` (fresh objects; Nakamura with exact projectors,
+        what ``Stack.torque`` resolves)."""
+        return [[t] for t in self.tasks()]
 
 
 def _pose_near(robot: Robot, frame: str, name: str, kp: float = 100.0) -> FrameTask:
@@ -230,30 +294,26 @@ def _position_near(robot: Robot, frame: str, name: str, kp: float = 100.0) -> Po
 def panda_torque(levels: int) -> TorqueScenario:
     """Panda at torque level: OSC of the hand + posture (2 levels), or hand position > hand
     orientation > elbow position > posture (4 levels)."""
-    from taskprio.tasks import OrientationTask
-
     robot = Robot.from_example_robot_data("panda")
-    q0 = robot.neutral()
-    q0[:7] = [0.0, -0.4, 0.0, -2.0, 0.0, 1.6, 0.8]
+    q0 = _panda_q0(robot)
     v0 = 0.1 * np.sin(np.arange(robot.nv))
     robot.update(q0)
 
-    def build() -> Stack:
+    def tasks() -> list[Task]:
+        robot.update(q0)
         posture = PostureTask("posture", q0, kp=10.0)
         if levels == 2:
-            return Stack([_pose_near(robot, "panda_hand", "osc"), posture])
+            return [_pose_near(robot, "panda_hand", "osc"), posture]
         R = robot.frame_rotation("panda_hand")
-        return Stack(
-            [
-                _position_near(robot, "panda_hand", "hand"),
-                OrientationTask("hand_R", "panda_hand", R, kp=100.0),
-                _position_near(robot, "panda_link4", "elbow"),
-                posture,
-            ]
-        )
+        return [
+            _position_near(robot, "panda_hand", "hand"),
+            OrientationTask("hand_R", "panda_hand", R, kp=100.0),
+            _position_near(robot, "panda_link4", "elbow"),
+            posture,
+        ]
 
     name = "panda torque osc+posture" if levels == 2 else "panda torque 4 levels"
-    return TorqueScenario(name, robot, q0, v0, build)
+    return TorqueScenario(name, robot, q0, v0, tasks)
 
 
 def talos_torque() -> TorqueScenario:
@@ -261,21 +321,19 @@ def talos_torque() -> TorqueScenario:
     robot = Robot.from_example_robot_data("talos", floating_base=False)
     q0 = robot.neutral()
     v0 = 0.1 * np.sin(np.arange(robot.nv))
-    robot.update(q0)
 
-    def build() -> Stack:
-        return Stack(
-            [
-                _pose_near(robot, "left_sole_link", "lfoot"),
-                _pose_near(robot, "right_sole_link", "rfoot"),
-                _position_near(robot, "gripper_left_base_link", "lhand"),
-                PostureTask("posture", q0, kp=10.0),
-            ]
-        )
+    def tasks() -> list[Task]:
+        robot.update(q0)
+        return [
+            _pose_near(robot, "left_sole_link", "lfoot"),
+            _pose_near(robot, "right_sole_link", "rfoot"),
+            _position_near(robot, "gripper_left_base_link", "lhand"),
+            PostureTask("posture", q0, kp=10.0),
+        ]
 
-    return TorqueScenario("talos fixed torque 4 levels", robot, q0, v0, build)
+    return TorqueScenario("talos fixed torque 4 levels", robot, q0, v0, tasks)
 
 
 def torque_scenarios() -> list[Callable[[], TorqueScenario]]:
-    """Builders of the torque-level rows (issue 6 item 6)."""
+    """Builders of the torque-level rows without limits (each has a ``+limits`` twin)."""
     return [lambda: panda_torque(2), lambda: panda_torque(4), talos_torque]
