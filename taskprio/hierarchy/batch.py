@@ -49,6 +49,23 @@ BoolArray = NDArray[np.bool_]
 CHUNKS_PER_THREAD = 4
 
 
+class BatchEntryError(TaskprioError):
+    """An entry of a batch that is NaN, infinite or above
+    :data:`~taskprio.hierarchy.problem.MAX_ENTRY`; the message names the first one.
+
+    Attributes:
+        argument: ``"J"`` or ``"b"``.
+        index: the problem (the first axis of J and b).
+        row: the row of that problem.
+    """
+
+    def __init__(self, message: str, argument: str, index: int, row: int) -> None:
+        super().__init__(message)
+        self.argument = argument
+        self.index = index
+        self.row = row
+
+
 @dataclass(frozen=True)
 class BatchSolution:
     """The answers to B problems of one structure (:func:`solve_batch`).
@@ -281,7 +298,7 @@ def check_batch(
     return Ja, ba, tuple(out)
 
 
-def _entry_error(J: Array, b: Array, i: int) -> TaskprioError:
+def _entry_error(J: Array, b: Array, i: int) -> BatchEntryError:
     """The error naming the first entry of problem i that is not finite or above MAX_ENTRY."""
     for name, a in (("J", J[i]), ("b", b[i])):
         bad = np.flatnonzero(~(np.abs(a) <= MAX_ENTRY))
@@ -290,11 +307,13 @@ def _entry_error(J: Array, b: Array, i: int) -> TaskprioError:
             at = f"row {where[0]}" + (f", column {where[1]}" if a.ndim == 2 else "")
             v = float(a[where])
             if not np.isfinite(v):
-                return TaskprioError(f"{name}[{i}] has a NaN or infinite entry at {at}")
-            return TaskprioError(
-                f"{name}[{i}] has an entry of magnitude {abs(v):.3g} at {at}, above "
-                f"{MAX_ENTRY:g}: its singular values would overflow; rescale the level's units"
-            )
+                text = f"{name}[{i}] has a NaN or infinite entry at {at}"
+            else:
+                text = (
+                    f"{name}[{i}] has an entry of magnitude {abs(v):.3g} at {at}, above "
+                    f"{MAX_ENTRY:g}: its singular values would overflow; rescale the level's units"
+                )
+            return BatchEntryError(text, name, i, int(where[0]))
     raise AssertionError(f"problem {i} has no bad entry")  # pragma: no cover
 
 
@@ -359,10 +378,12 @@ def solve_batch(
         :class:`BatchSolution`.
 
     Raises:
-        TaskprioError: a bad shape (naming the argument), a non-finite entry or one above
+        BatchEntryError: a non-finite entry or one above
             :data:`~taskprio.hierarchy.problem.MAX_ENTRY` (naming the first bad problem, row
-            and column), an unknown method, projector or backend, a policy count that is not
-            the number of levels, ``"compiled"`` without numba.
+            and column).
+        TaskprioError: a bad shape (naming the argument), an unknown method, projector or
+            backend, a policy count that is not the number of levels, ``"compiled"`` without
+            numba.
     """
     check_backend(backend)
     check_method(method, projector)
