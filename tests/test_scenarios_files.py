@@ -450,3 +450,92 @@ def test_cli_writes_nothing_for_an_invalid_file(
     assert not out.exists()
     err = capsys.readouterr().err
     assert "levels[0].tasks[0].frame" in err and "line" in err
+
+
+MJCF_ARM = """
+<mujoco model="arm2">
+  <worldbody>
+    <body name="upper">
+      <joint name="shoulder" type="hinge" axis="0 0 1"/>
+      <geom type="capsule" fromto="0 0 0 0.5 0 0" size="0.02" mass="1"/>
+      <body name="fore" pos="0.5 0 0">
+        <joint name="elbow" type="hinge" axis="0 0 1"/>
+        <geom type="capsule" fromto="0 0 0 0.4 0 0" size="0.02" mass="1"/>
+        <site name="tip" pos="0.4 0 0"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_an_mjcf_robot_beside_the_scenario_runs(tmp_path: Path) -> None:
+    (tmp_path / "arm2.xml").write_text(MJCF_ARM)
+    text = (
+        GOOD.replace('name = "planar3"', 'mjcf = "arm2.xml"')
+        .replace("q0 = [0.5977, 2.2644, -1.2913]", "q0 = [0.3, 0.9]")
+        .replace('frame = "ee"', 'frame = "tip"')
+    )
+    result = find_scenario(str(write(tmp_path, text))).run(RunOptions())
+    assert result.robot.nq == 2 and len(result.trajectory) > 1
+    assert result.trajectory.level_error[-1, 0] < result.trajectory.level_error[0, 0] + 1e-9
+
+
+@pytest.mark.parametrize("given", ["../arm2.xml", "/etc/passwd.xml"])
+def test_an_mjcf_path_is_confined_to_the_scenario_folder(tmp_path: Path, given: str) -> None:
+    (tmp_path / "arm2.xml").write_text(MJCF_ARM)
+    sub = tmp_path / "sc"
+    sub.mkdir()
+    text = GOOD.replace('name = "planar3"', f'mjcf = "{given}"')
+    with pytest.raises(ScenarioError, match="leaves the scenario's folder") as info:
+        read_scenario(write(sub, text))
+    assert info.value.field == "robot.mjcf" and info.value.line == line_of(text, "mjcf =")
+
+
+TORQUE = GOOD.replace("[simulation]", '[controller]\nlevel = "torque"\n\n[simulation]').replace(
+    "dt = 0.01", 'dt = 0.002\nplant = "rigid_body"'
+)
+
+
+def test_a_torque_level_file_runs_on_the_rigid_body_plant(tmp_path: Path) -> None:
+    result = find_scenario(str(write(tmp_path, TORQUE))).run(RunOptions())
+    m = run_metrics(result.trajectory, result.robot, scenario="t", wall_time_s=None)
+    assert m["command_kind"] == "torque" and m["plant"] == "rigid_body"
+    assert m["peak_torque"] is not None and m["peak_torque"] > 0
+    assert not m["partial"]
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "field", "words", "at"),
+    [
+        (
+            'plant = "rigid_body"',
+            'plant = "kinematic"',
+            "simulation.plant",
+            "dynamic plant",
+            "plant =",
+        ),
+        (
+            'level = "torque"',
+            'level = "torque"\ncompensation = "none"',
+            "controller.compensation",
+            "full, gravity",
+            "compensation =",
+        ),
+        (
+            'level = "torque"',
+            'level = "acceleration"\ntorque_limits = "model"',
+            "controller.torque_limits",
+            "torque' only",
+            "torque_limits =",
+        ),
+    ],
+)
+def test_broken_torque_files_are_located(
+    tmp_path: Path, old: str, new: str, field: str, words: str, at: str
+) -> None:
+    text = TORQUE.replace(old, new, 1)
+    with pytest.raises(ScenarioError) as info:
+        read_scenario(write(tmp_path, text))
+    assert info.value.field == field and words in str(info.value)
+    assert info.value.line == line_of(text, at)

@@ -68,7 +68,8 @@ def _rich_table(table: list[dict[str, str]], stream: TextIO) -> None:
 
     view = Table(title="Built-in scenarios and sweeps", title_justify="left")
     for c in COLUMNS:
-        view.add_column(c, style="bold" if c == "name" else None, overflow="fold")
+        name = c == "name"
+        view.add_column(c, style="bold" if name else None, overflow="fold", no_wrap=name)
     for r in table:
         view.add_row(*(r[c] for c in COLUMNS))
     view.caption = "taskprio run NAME_OR_FILE · taskprio sweep FILE · copy a file to edit it"

@@ -283,35 +283,52 @@ def parse_scenario(
             line=locate("scenario.study"),
         )
     spec = validate(doc, file=file, locate=locate)
-    if "urdf" in spec.robot:
-        spec.robot["urdf"] = str(_resolve_urdf(spec.robot["urdf"], base_dir, file, locate))
+    _resolve_robot(spec, base_dir, file, locate)
     return replace(spec, raw={**spec.raw, "_locate": locate})
 
 
-def _resolve_urdf(
-    given: str, base_dir: Path | None, file: str, locate: Callable[[str], int | None]
+#: Suffixes of the robot files a scenario may name, by [robot] key.
+ROBOT_FILE_SUFFIXES = {"urdf": (".urdf",), "mjcf": (".xml", ".mjcf")}
+
+
+def _resolve_robot_file(
+    key: str, given: str, base_dir: Path | None, file: str, locate: Callable[[str], int | None]
 ) -> Path:
-    """A URDF path: absolute as given, or relative to the scenario file, never escaping it."""
-    line = locate("robot.urdf")
-    raw = Path(given)
-    if raw.is_absolute():
-        target = raw.resolve()
-    else:
-        base = (base_dir or Path.cwd()).resolve()
-        target = (base / raw).resolve()
-        if not target.is_relative_to(base):
-            raise ScenarioError(
-                "robot.urdf",
-                f"{given!r} leaves the scenario's folder; give a "
-                "path inside it or an absolute path",
-                file=file,
-                line=line,
-            )
-    if target.suffix.lower() != ".urdf":
-        raise ScenarioError("robot.urdf", f"{given!r} is not a .urdf file", file=file, line=line)
+    """A robot file's path, relative to the scenario's folder and confined to it."""
+    path = f"robot.{key}"
+    line = locate(path)
+    base = (base_dir or Path.cwd()).resolve()
+    target = (base / given).resolve()
+    if not target.is_relative_to(base):
+        raise ScenarioError(
+            path,
+            f"{given!r} leaves the scenario's folder; put the robot file in the scenario's "
+            "folder (or below it) and give its path relative to the scenario",
+            file=file,
+            line=line,
+        )
+    if target.suffix.lower() not in ROBOT_FILE_SUFFIXES[key]:
+        suffixes = " or ".join(ROBOT_FILE_SUFFIXES[key])
+        raise ScenarioError(path, f"{given!r} is not a {suffixes} file", file=file, line=line)
     if not target.is_file():
-        raise ScenarioError("robot.urdf", f"{given!r} does not exist", file=file, line=line)
+        raise ScenarioError(path, f"{given!r} does not exist", file=file, line=line)
     return target
+
+
+def _resolve_robot(
+    spec: ScenarioSpec,
+    base_dir: Path | None,
+    file: str,
+    locate: Callable[[str], int | None] | None,
+) -> None:
+    """Replace a URDF or MJCF path of ``spec.robot`` by the resolved file."""
+    for key in ROBOT_FILE_SUFFIXES:
+        if key in spec.robot:
+            spec.robot[key] = str(
+                _resolve_robot_file(
+                    key, spec.robot[key], base_dir, file, locate or (lambda _: None)
+                )
+            )
 
 
 def _error(spec: ScenarioSpec, path: str, problem: str) -> ScenarioError:
@@ -337,14 +354,17 @@ def load_robot(spec: ScenarioSpec) -> Robot:
         if "floating_base" in spec.robot and spec.robot["floating_base"] != robot.floating_base:
             raise _error(spec, "robot.floating_base", "can only be set for a URDF robot")
         return robot
+    key = "urdf" if "urdf" in spec.robot else "mjcf"
     try:
+        if key == "mjcf":
+            return Robot.from_mjcf(spec.robot["mjcf"])
         return Robot.from_urdf(
             spec.robot["urdf"],
             floating_base=bool(spec.robot.get("floating_base", False)),
             package_dirs=[str(Path(spec.robot["urdf"]).parent)],
         )
     except TaskprioError as e:
-        raise _error(spec, "robot.urdf", str(e)) from e
+        raise _error(spec, f"robot.{key}", str(e)) from e
 
 
 def load_scenario(source: str | Path) -> tuple[ScenarioSpec, Robot]:
@@ -536,6 +556,7 @@ class _Named:
 def run_spec(spec: ScenarioSpec, robot: Robot, opts: RunOptions | None = None) -> RunResult:
     """Build the Stack, controller and plant of a validated scenario and simulate it."""
     from taskprio.control.clik import CLIK, AccelerationController
+    from taskprio.control.osc import TorqueStackController
     from taskprio.sim import simulate
     from taskprio.sim.plants import KinematicPlant, make_plant
     from taskprio.stack import Stack
@@ -567,6 +588,16 @@ def run_spec(spec: ScenarioSpec, robot: Robot, opts: RunOptions | None = None) -
     if ctrl["level"] == "velocity":
         inner = CLIK(robot, stack, velocity_limit=ctrl.get("velocity_limit"))
         plant: Any = KinematicPlant(robot)
+    elif ctrl["level"] == "torque":
+        if sim["plant"] == "kinematic":
+            raise _error(spec, "simulation.plant", "a torque command needs a dynamic plant")
+        inner = TorqueStackController(
+            robot,
+            stack,
+            torque_limits=None if ctrl.get("torque_limits") == "none" else "model",
+            compensation=ctrl.get("compensation", "full"),
+        )
+        plant = make_plant(robot.copy(), sim["plant"])
     else:
         inner = AccelerationController(robot, stack)
         plant = (
@@ -662,10 +693,7 @@ def scenario_from_document(
     if isinstance(head, Mapping) and "study" in head:
         return _study_scenario(doc, file=file, locate=locate)
     spec = validate(doc, file=file, locate=locate)
-    if "urdf" in spec.robot:
-        spec.robot["urdf"] = str(
-            _resolve_urdf(spec.robot["urdf"], base_dir, file, locate or (lambda _: None))
-        )
+    _resolve_robot(spec, base_dir, file, locate)
     spec = replace(spec, raw={**spec.raw, "_locate": locate})
 
     def run(opts: RunOptions) -> RunResult:
@@ -673,7 +701,7 @@ def scenario_from_document(
         check_against_robot(spec, robot)
         return run_spec(spec, robot, opts)
 
-    robot = spec.robot.get("name") or Path(spec.robot["urdf"]).stem
+    robot = spec.robot.get("name") or Path(spec.robot.get("urdf") or spec.robot["mjcf"]).stem
     return Scenario(
         spec.name,
         spec.description,

@@ -10,9 +10,11 @@ the file and the line.
 Layout (every table and key; ``?`` marks optional keys)::
 
     [scenario]    name, description?
-    [robot]       name | urdf (exactly one), floating_base?, q0?
-    [controller]  level? ("velocity" | "acceleration"), method?, inverse?, projector?,
-                  eps?, lambda_max?, damping?, beta?, velocity_limit?
+    [robot]       name | urdf | mjcf (exactly one), floating_base? (URDF), q0?
+    [controller]  level? ("velocity" | "acceleration" | "torque"), method?, inverse?,
+                  projector?, eps?, lambda_max?, damping?, beta?, velocity_limit?,
+                  torque_limits? ("model" | "none"; torque level), compensation?
+                  ("full" | "gravity"; torque level)
     [simulation]  duration, dt?, plant?, seed?
     [[levels]]    name?, tasks (one [[levels.tasks]] table per task)
     [[levels.tasks]]      type, name?, frame?, joint?, target?, target_rpy?, mask?, axes?,
@@ -40,7 +42,9 @@ from taskprio.errors import TaskprioError
 METHODS = ("nakamura", "chiaverini")
 INVERSES = ("pinv", "dls", "variable_damping", "low_isotropic")
 PROJECTORS = ("exact", "damped")
-LEVELS = ("velocity", "acceleration")
+LEVELS = ("velocity", "acceleration", "torque")
+TORQUE_LIMITS = ("model", "none")
+COMPENSATIONS = ("full", "gravity")
 PLANTS = ("kinematic", "rigid_body", "mujoco")
 TASK_TYPES = (
     "position",
@@ -55,6 +59,8 @@ TASK_TYPES = (
 TRAJECTORY_TYPES = ("constant", "linear", "circle", "figure_eight", "waypoints")
 AXES = ("world", "local")
 CRITERIA = ("manipulability", "joint_limits")
+#: The keys of [robot] that name the robot: a built-in name, a URDF file, an MJCF file.
+ROBOT_SOURCES = ("name", "urdf", "mjcf")
 
 #: Defaults of the controller and simulation tables.
 DEFAULT_DT = 0.005
@@ -128,7 +134,8 @@ class ScenarioSpec:
     Attributes:
         name: scenario name.
         description: one line.
-        robot: ``{"name": ...}`` or ``{"urdf": absolute path, "floating_base": bool}``.
+        robot: ``{"name": ...}``, ``{"urdf": path, "floating_base": bool}`` or
+            ``{"mjcf": path}`` (the paths resolved by the loader, inside the file's folder).
         q0: initial configuration, or None for the neutral one.
         controller: level, method, inverse, projector and the inverse parameters.
         simulation: duration [s], dt [s], plant, seed.
@@ -403,18 +410,17 @@ def validate(doc: Mapping[str, Any], *, file: str = "", locate: Any = None) -> S
         _string(ctx, sc["description"], "scenario.description") if "description" in sc else ""
     )
 
-    rb = _table(ctx, top["robot"], "robot", ("name", "urdf", "floating_base", "q0"))
-    if ("name" in rb) == ("urdf" in rb):
+    rb = _table(ctx, top["robot"], "robot", ("name", "urdf", "mjcf", "floating_base", "q0"))
+    given = [k for k in ROBOT_SOURCES if k in rb]
+    if len(given) != 1:
         raise ctx.error(
             "robot",
-            "give exactly one of 'name' (a built-in or example-robot-data "
-            "robot) and 'urdf' (a path relative to this file)",
+            "give exactly one of 'name' (a built-in or example-robot-data robot), 'urdf' or "
+            "'mjcf' (a robot file in this file's folder, the path relative to it)",
         )
-    robot: dict[str, Any] = {}
-    if "name" in rb:
-        robot["name"] = _string(ctx, rb["name"], "robot.name")
-    else:
-        robot["urdf"] = _string(ctx, rb["urdf"], "robot.urdf")
+    robot: dict[str, Any] = {given[0]: _string(ctx, rb[given[0]], f"robot.{given[0]}")}
+    if "mjcf" in rb and "floating_base" in rb:
+        raise ctx.error("robot.floating_base", "an MJCF robot's base is set in the MJCF file")
     if "floating_base" in rb:
         robot["floating_base"] = _bool(ctx, rb["floating_base"], "robot.floating_base")
     q0 = _vector(ctx, rb["q0"], "robot.q0") if "q0" in rb else None
@@ -433,6 +439,8 @@ def validate(doc: Mapping[str, Any], *, file: str = "", locate: Any = None) -> S
             "damping",
             "beta",
             "velocity_limit",
+            "torque_limits",
+            "compensation",
         ),
     )
     controller: dict[str, Any] = {
@@ -449,6 +457,11 @@ def validate(doc: Mapping[str, Any], *, file: str = "", locate: Any = None) -> S
         ),
         "beta": _number(ctx, ct.get("beta", DEFAULT_BETA), "controller.beta", non_negative=True),
     }
+    for key, allowed in (("torque_limits", TORQUE_LIMITS), ("compensation", COMPENSATIONS)):
+        if key in ct:
+            if controller["level"] != "torque":
+                raise ctx.error(f"controller.{key}", "applies to controller.level = 'torque' only")
+            controller[key] = _string(ctx, ct[key], f"controller.{key}", allowed)
     if "velocity_limit" in ct:
         controller["velocity_limit"] = _number(
             ctx, ct["velocity_limit"], "controller.velocity_limit", positive=True
@@ -472,6 +485,11 @@ def validate(doc: Mapping[str, Any], *, file: str = "", locate: Any = None) -> S
         simulation["seed"] = s
     if simulation["dt"] > simulation["duration"]:
         raise ctx.error("simulation.dt", "must not exceed simulation.duration")
+    if controller["level"] == "torque" and simulation["plant"] == "kinematic":
+        raise ctx.error(
+            "simulation.plant",
+            "a torque command needs a dynamic plant: 'rigid_body' or 'mujoco'",
+        )
     if controller["level"] == "velocity" and simulation["plant"] != "kinematic":
         raise ctx.error(
             "simulation.plant",

@@ -263,10 +263,25 @@ def _kinematic_fields(duration: float, dt: float) -> tuple[Field, ...]:
             "controller.method", "choice", "nakamura", ("nakamura", "chiaverini"), "priority method"
         ),
         Field("controller.inverse", "choice", "pinv", kc.INVERSES, "inverse of every level"),
-        Field("controller.eps", "positive", kc.EPS, help="singular region of the damped inverses"),
-        Field("controller.lambda_max", "positive", kc.LAMBDA_MAX, help="largest damping"),
-        Field("controller.damping", "positive", kc.DLS_DAMPING, help="damping of dls"),
-        Field("controller.beta", "positive", kc.BETA, help="isotropic floor of low_isotropic"),
+        Field(
+            "controller.eps",
+            "positive",
+            kc.EPS,
+            help="singular region of the damped inverses [m | rad]",
+        ),
+        Field("controller.lambda_max", "positive", kc.LAMBDA_MAX, help="largest damping [m | rad]"),
+        Field(
+            "controller.damping",
+            "positive",
+            kc.DLS_DAMPING,
+            help="constant damping of dls [m | rad]",
+        ),
+        Field(
+            "controller.beta",
+            "positive",
+            kc.BETA,
+            help="isotropic floor of low_isotropic [m | rad]",
+        ),
         Field("simulation.duration", "positive", duration, help="simulated time [s]"),
         Field("simulation.dt", "positive", dt, help="control period [s]"),
     )

@@ -81,7 +81,8 @@ def scalar_metrics(metrics: Mapping[str, Any]) -> dict[str, float | None]:
 
     Top-level numbers keep their names (``peak_joint_speed``, ``min_sigma``, ...); the
     levels give ``level1_rms_error``, ``level1_final_error``, ...; the controller timing
-    ``controller_us_median``; the scenario's own numbers ``extra_<name>``.
+    ``controller_us_median``; the scenario's own numbers and flags (1.0 / 0.0)
+    ``extra_<name>``. Every run has the metric columns of the schema, None where missing.
     """
     out: dict[str, float | None] = {}
 
@@ -102,7 +103,7 @@ def scalar_metrics(metrics: Mapping[str, Any]) -> dict[str, float | None]:
             put(f"level{k + 1}_{field}", level.get(field))
     put("controller_us_median", (metrics.get("controller_us") or {}).get("median"))
     for key, value in sorted((metrics.get("extra") or {}).items()):
-        if isinstance(value, int | float) and not isinstance(value, bool):
+        if isinstance(value, bool | int | float):
             put(f"extra_{key}", value)
     return out
 
