@@ -1,6 +1,6 @@
 """Run the taskprio benchmark (same code as `taskprio bench`); arguments are passed through.
 
-python benchmarks/run.py [--json] [--quick] [--no-peers]
+python benchmarks/run.py [--json] [--quick] [--no-peers] [--ticks N]
 """
 
 import sys

@@ -112,7 +112,7 @@ class Report:
 def _capture_clik() -> Loop:
     from taskprio.scenarios import kinematic_cases as kc
 
-    def fake(robot, controller, q0, v0=None, *, dt, duration, plant, **_):  # type: ignore[no-untyped-def]
+    def fake(robot, controller, q0, v0=None, *, dt, duration, plant, **_):
         raise _Captured(
             {"controller": controller, "plant": plant, "q0": q0, "v0": v0, "duration": duration}
         )
@@ -124,7 +124,7 @@ def _capture_clik() -> Loop:
     except _Captured as c:
         p = c.parts
     finally:
-        kc.simulate = original  # type: ignore[assignment]
+        kc.simulate = original
     nv = p["controller"].inner.robot.nv
     v0 = np.zeros(nv) if p["v0"] is None else np.asarray(p["v0"], float)
     return Loop(
@@ -143,7 +143,7 @@ def _capture_clik() -> Loop:
 def _capture_osc() -> Loop:
     from taskprio.scenarios import torque_cases as tc
 
-    def fake(robot, controller, q0, v0=None, *, dt, duration, plant, **_):  # type: ignore[no-untyped-def]
+    def fake(robot, controller, q0, v0=None, *, dt, duration, plant, **_):
         raise _Captured({"controller": controller, "plant": plant, "q0": q0, "v0": v0})
 
     original = tc.simulate
@@ -153,7 +153,7 @@ def _capture_osc() -> Loop:
     except _Captured as c:
         p = c.parts
     finally:
-        tc.simulate = original  # type: ignore[assignment]
+        tc.simulate = original
     nv = p["controller"].robot.nv
     v0 = np.zeros(nv) if p["v0"] is None else np.asarray(p["v0"], float)
     return Loop(
@@ -177,17 +177,17 @@ def _capture_underwater() -> Loop | None:
     if not hasattr(us, "vms_inspection"):
         return None
 
-    def fake(controller, plant, q0, v0, **_):  # type: ignore[no-untyped-def]
+    def fake(controller, plant, q0, v0, **_):
         raise _Captured({"controller": controller, "plant": plant, "q0": q0, "v0": v0})
 
     original = us.run
-    us.run = fake  # type: ignore[assignment]
+    us.run = fake
     try:
         us.vms_inspection()
     except _Captured as c:
         p = c.parts
     finally:
-        us.run = original  # type: ignore[assignment]
+        us.run = original
     return Loop(
         "underwater",
         p["controller"],

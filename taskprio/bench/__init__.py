@@ -38,6 +38,12 @@ Torque rows (``Robot.update(q, v)`` + ``Stack.torque(robot)`` + a semi-implicit 
 with the returned acceleration) have no peer (pink and mink are kinematic); beside them the
 velocity tick of the same tasks is timed, and ``torque_over_velocity`` is the ratio of the
 two medians. The speedup of a row is peer median / our median.
+
+The whole run uses one BLAS thread (``threadpoolctl``), for every variant alike: a control
+tick is single-threaded, and OpenBLAS's threads on small matrices only add contention (on a
+loaded 2-core machine a 47 x 32 triangular solve was about 100 times slower with two threads
+than with one). Log records up to WARNING are silenced during the run (pink warns on every tick whose
+configuration is out of limits; its check still runs).
 """
 
 from __future__ import annotations

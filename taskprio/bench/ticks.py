@@ -104,7 +104,8 @@ class Counts:
     """How many ticks a row times.
 
     Attributes:
-        warm: untimed ticks before each timed run.
+        warm: untimed ticks before each timed run (fewer when they take more than
+            :data:`WARM_SHARE` of ``budget_s``; at least one).
         ticks: timed ticks per run (fewer for a variant slower than ``budget_s`` allows).
         repeats: timed runs per variant (the variants interleaved).
         min_ticks: never fewer timed ticks per run than this (nor than ``ticks``).
@@ -131,6 +132,10 @@ FULL = Counts(warm=300, ticks=5000, repeats=3, min_ticks=200, budget_s=1.5)
 QUICK = Counts(warm=10, ticks=100, repeats=2, min_ticks=20, budget_s=0.2)
 
 
+#: Share of a run's budget the warm-up may take (a slow variant warms up on fewer ticks).
+WARM_SHARE = 0.25
+
+
 def time_ticks(
     step: Callable[[], object], counts: Counts
 ) -> tuple[list[float], float, tuple[int, int]]:
@@ -142,10 +147,12 @@ def time_ticks(
         ticks) as run.
     """
     clock = time.perf_counter_ns
-    warm = counts.warm
     t0 = clock()
-    for _ in range(warm):
+    stop = t0 + int(WARM_SHARE * counts.budget_s * 1e9)
+    warm = 0
+    while warm < counts.warm and (warm == 0 or clock() < stop):
         step()
+        warm += 1
     per_tick = (clock() - t0) * 1e-9 / max(warm, 1)
     budget = int(counts.budget_s / max(per_tick, 1e-9))
     count = max(min(counts.ticks, budget), min(counts.ticks, counts.min_ticks))
