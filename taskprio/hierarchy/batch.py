@@ -247,7 +247,8 @@ def _real(value: ArrayLike, name: str, ndim: int, shape: str) -> Array:
         raise TaskprioError(f"{name} must be a real array of shape {shape}: {e}") from e
     if a.ndim != ndim:
         raise TaskprioError(f"{name} must have shape {shape}, got shape {a.shape}")
-    return a
+    # A read-only array would make numba compile (and cache) a second kernel for its type.
+    return a if a.flags.writeable else a.copy()
 
 
 def check_batch(
