@@ -17,7 +17,7 @@ import argparse
 from taskprio.underwater.scenarios import vehicle_dive
 
 
-def main(duration: float = 30.0, current: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+def main(duration: float = 20.0, current: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
     traj, m = vehicle_dive(duration=duration, current=current)
     print(f"bluerov2_heavy: {len(traj)} ticks, current {current} m/s")
     print(f"depth error {m['depth_error_m']:.3f} m, heading error {m['heading_error_rad']:.3f} rad")
@@ -27,7 +27,7 @@ def main(duration: float = 30.0, current: tuple[float, float, float] = (0.0, 0.0
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=30.0, help="simulated time [s]")
+    parser.add_argument("--duration", type=float, default=20.0, help="simulated time [s]")
     parser.add_argument("--current", type=float, nargs=3, default=(0.0, 0.0, 0.0))
     args = parser.parse_args()
     main(args.duration, tuple(args.current))

@@ -16,7 +16,7 @@ import argparse
 from taskprio.underwater.scenarios import snake_head_hold
 
 
-def main(duration: float = 15.0, links: int = 10) -> None:
+def main(duration: float = 10.0, links: int = 10) -> None:
     traj, m = snake_head_hold(duration=duration, n_links=links)
     print(f"eelume_snake ({links} links): {len(traj)} ticks")
     print(
@@ -28,7 +28,7 @@ def main(duration: float = 15.0, links: int = 10) -> None:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=15.0, help="simulated time [s]")
+    parser.add_argument("--duration", type=float, default=10.0, help="simulated time [s]")
     parser.add_argument("--links", type=int, default=10, help="number of links")
     args = parser.parse_args()
     main(args.duration, args.links)

@@ -16,7 +16,7 @@ import argparse
 from taskprio.underwater.scenarios import vms_inspection
 
 
-def main(duration: float = 15.0) -> None:
+def main(duration: float = 10.0) -> None:
     for hydro in (True, False):
         traj, m = vms_inspection(duration=duration, controller_hydrodynamics=hydro)
         label = "with" if hydro else "without"
@@ -29,5 +29,5 @@ def main(duration: float = 15.0) -> None:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=15.0, help="simulated time [s]")
+    parser.add_argument("--duration", type=float, default=10.0, help="simulated time [s]")
     main(parser.parse_args().duration)
