@@ -214,7 +214,7 @@ def cluster() -> Iterator[Any]:
         n_workers=1,
         threads_per_worker=1,
         processes=True,
-        dashboard_address=None,
+        dashboard_address=":0",
         silence_logs=logging.ERROR,
     ) as c:
         yield c
@@ -223,7 +223,8 @@ def cluster() -> Iterator[Any]:
 def test_interrupted_then_resumed_on_a_scheduler_address(tmp_path: Path, cluster: Any) -> None:
     path = scenario(tmp_path)
     out = tmp_path / "sweep"
-    plan = read_plan(path, [parse_set("simulation.duration=0.1,0.12,0.14")])
+    plan = read_plan(path, [parse_set("simulation.duration=0.05,0.08")])
+    assert len(plan.points()) == 2
 
     def interrupt(done: int, total: int, row: Mapping[str, Any] | None) -> None:
         if row is not None:
@@ -237,10 +238,10 @@ def test_interrupted_then_resumed_on_a_scheduler_address(tmp_path: Path, cluster
 
     parser = argparse.ArgumentParser()
     command.add_arguments(parser)
-    argv = [str(path), "--set", "simulation.duration=0.1,0.12,0.14", "--out", str(out)]
+    argv = [str(path), "--set", "simulation.duration=0.05,0.08", "--out", str(out)]
     args = parser.parse_args([*argv, "--scheduler", cluster.scheduler_address, "--resume"])
     assert command.run(args) == 0
-    _check_tables(out, {f"run-000{i}": "ok" for i in (1, 2, 3)})
+    _check_tables(out, {"run-0001": "ok", "run-0002": "ok"})
     assert (out / "runs" / done / "metrics.json").stat().st_mtime_ns == kept
     prefixes = {str(k) for k in cluster.scheduler.task_prefixes}
     assert any(p.startswith("taskprio") for p in prefixes)

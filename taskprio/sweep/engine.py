@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+import uuid
 from collections.abc import Callable, Mapping
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -99,11 +100,43 @@ def _client(stack: ExitStack, scheduler: str | None, workers: int | None) -> Any
             n_workers=n,
             threads_per_worker=1,
             processes=True,
-            dashboard_address=None,
+            dashboard_address=":0",  # a free port: never clashes with another cluster
             silence_logs=logging.ERROR,
         )
     )
     return stack.enter_context(Client(cluster))
+
+
+def _collect(
+    futures: Mapping[Any, int],
+    points: list[dict[str, Any]],
+    out: Path,
+    rows: dict[int, dict[str, Any]],
+    progress: Progress | None,
+) -> bool:
+    """Put each run's row into ``rows`` as it finishes; True if Ctrl-C stopped the wait."""
+    from distributed import as_completed
+
+    try:
+        for future in as_completed(futures):
+            i = futures[future]
+            try:
+                row = future.result()
+            except Exception as e:  # Dask gave up on this run: its row says why
+                row = {
+                    "run": run_id(i),
+                    "index": i,
+                    **points[i],
+                    "status": "failed",
+                    "reason": f"{type(e).__name__}: {e}",
+                    "folder": str(out / "runs" / run_id(i)),
+                }
+            rows[i] = row
+            if progress is not None:
+                progress(len(rows), len(points), row)
+    except KeyboardInterrupt:
+        return True
+    return False
 
 
 def run_sweep(
@@ -134,8 +167,6 @@ def run_sweep(
     Raises:
         TaskprioError: a folder that cannot take the sweep, or an unreachable scheduler.
     """
-    from distributed import as_completed
-
     from taskprio.sweep.report import write_results
 
     out = Path(out_dir)
@@ -158,43 +189,30 @@ def run_sweep(
         progress(skipped, len(points), None)
     source = str(plan.source.resolve())
     start = time.perf_counter()
-    with ExitStack() as stack:
-        if todo:
-            client = _client(stack, scheduler, workers)
-            futures = {
-                client.submit(
-                    run_point,
-                    text,
-                    source,
-                    points[i],
-                    str((out / "runs" / run_id(i)).resolve()),
-                    i,
-                    key=f"taskprio-{plan.name}-{run_id(i)}-{fingerprint(text, points[i])}",
-                    pure=False,
-                ): i
-                for i in todo
-            }
-            try:
-                for future in as_completed(futures):
-                    i = futures[future]
-                    try:
-                        row = future.result()
-                    except Exception as e:  # Dask gave up on this run: its row says why
-                        row = {
-                            "run": run_id(i),
-                            "index": i,
-                            **points[i],
-                            "status": "failed",
-                            "reason": f"{type(e).__name__}: {e}",
-                            "folder": str(out / "runs" / run_id(i)),
-                        }
-                    rows[i] = row
-                    if progress is not None:
-                        progress(len(rows), len(points), row)
-            except KeyboardInterrupt:
-                outcome.interrupted = True
-                client.cancel(list(futures))
-    outcome.rows = [rows[i] for i in sorted(rows)]
-    wall = time.perf_counter() - start
-    outcome.files = write_results(out, plan, outcome.rows, total=len(points), wall_time_s=wall)
+    try:
+        with ExitStack() as stack:
+            if todo:
+                client = _client(stack, scheduler, workers)
+                futures = {
+                    client.submit(
+                        run_point,
+                        text,
+                        source,
+                        points[i],
+                        str((out / "runs" / run_id(i)).resolve()),
+                        i,
+                        # A new key per submission: a resumed sweep never meets a cancelled task.
+                        key=f"taskprio-{plan.name}-{run_id(i)}-{uuid.uuid4().hex[:12]}",
+                        pure=False,
+                    ): i
+                    for i in todo
+                }
+                outcome.interrupted = _collect(futures, points, out, rows, progress)
+                if outcome.interrupted:
+                    client.cancel(list(futures))
+    finally:
+        # Whatever stopped the sweep, the runs that finished are tabulated.
+        outcome.rows = [rows[i] for i in sorted(rows)]
+        wall = time.perf_counter() - start
+        outcome.files = write_results(out, plan, outcome.rows, total=len(points), wall_time_s=wall)
     return outcome

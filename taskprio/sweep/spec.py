@@ -34,7 +34,7 @@ import math
 import re
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from taskprio.errors import TaskprioError
-from taskprio.scenarios.loader import parse_document, read_text
+from taskprio.scenarios.loader import file_scenario, parse_document, read_text
 from taskprio.scenarios.schema import ScenarioError
 
 __all__ = [
@@ -151,7 +151,6 @@ class BuiltinSweep:
     robot: str
     level: str
     source: Path
-    runs: int = field(default=0)
 
 
 # ----------------------------------------------------------------------------- values
@@ -373,9 +372,7 @@ def builtin_sweep_files() -> list[Path]:
 
 
 def builtin_sweeps() -> list[BuiltinSweep]:
-    """The shipped sweeps, with their scenario's robot and control level and their size."""
-    from taskprio.scenarios.loader import file_scenario
-
+    """The shipped sweeps, with their scenario's robot and control level."""
     out = []
     for f in builtin_sweep_files():
         plan = read_plan(f)
@@ -388,7 +385,6 @@ def builtin_sweeps() -> list[BuiltinSweep]:
                 info.robot,
                 info.level,
                 f,
-                len(plan.points()),
             )
         )
     return out
