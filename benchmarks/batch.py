@@ -9,13 +9,15 @@ For each batch size B one row per thread count (1 and 2, through ``numba.set_num
   single ticks ``robot.update(q); stack.velocity(robot)`` (the compiled tick) in the same run.
 
 Times are the best of ``--repeat`` runs after a warm-up (the batched kernel is compiled on
-first use and cached). Run: ``python benchmarks/batch.py [--sizes 64 1024 4096 16384]
+first use and cached), as wall time and as the process's CPU time (all threads): on a shared
+machine the wall time counts the other processes' turns too, the CPU time does not. Run: ``python benchmarks/batch.py [--sizes 64 1024 4096 16384]
 [--threads 1 2] [--repeat 3]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable
 
@@ -28,14 +30,16 @@ from taskprio.hierarchy import resolve_velocity
 from taskprio.hierarchy.batch import resolve_velocity_batch
 
 
-def best(fn: Callable[[], object], repeat: int) -> float:
-    """The shortest wall time of ``repeat`` calls of fn [s]."""
-    out = np.inf
+def best(fn: Callable[[], object], repeat: int) -> tuple[float, float]:
+    """The shortest wall time and the shortest CPU time of the process (all its threads)
+    over ``repeat`` calls of fn [s]."""
+    wall = cpu = np.inf
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        out = min(out, time.perf_counter() - t)
-    return float(out)
+        wall = min(wall, time.perf_counter() - t)
+        cpu = min(cpu, time.process_time() - c)
+    return float(wall), float(cpu)
 
 
 def rows(B: int, threads: list[int], repeat: int, rng: np.random.Generator) -> None:
@@ -67,30 +71,35 @@ def rows(B: int, threads: list[int], repeat: int, rng: np.random.Generator) -> N
         resolve_velocity_batch(J, b, sizes, inverse=policies)
 
     ticks()  # warm-up: the compiled tick of this stack
-    t_single = best(singles, repeat)
-    t_ticks = best(ticks, repeat)
+    t_single, c_single = best(singles, repeat)
+    t_ticks, c_ticks = best(ticks, repeat)
     for th in threads:
         numba.set_num_threads(th)
         res = resolve_velocity_batch(J, b, sizes, inverse=policies)
         assert res.backend == "compiled" and not res.handed_over.any()
-        t_solve = best(batch, repeat)
+        t_solve, c_solve = best(batch, repeat)
         full = [stack_velocity_batch(stack, robot, Q) for _ in range(repeat)]
         fastest = min(full, key=lambda r: r.fill_seconds + r.solve_seconds)
         t_full = fastest.fill_seconds + fastest.solve_seconds
         print(
             f"batch B={B} panda {levels} levels  threads={th}  "
-            f"solve {t_solve * 1e3:8.2f} ms = {levels * B / t_solve:9.3g} level-solves/s, "
-            f"x{t_single / t_solve:5.1f} over B resolve_velocity ({t_single * 1e3:.1f} ms) | "
-            f"stack {t_full * 1e3:8.1f} ms (fill {fastest.fill_seconds * 1e3:.1f}, "
-            f"solve {fastest.solve_seconds * 1e3:.1f}), "
-            f"x{t_ticks / t_full:4.2f} over B Stack.velocity ticks ({t_ticks * 1e3:.1f} ms)"
+            f"solve {t_solve * 1e3:.2f} ms = {levels * B / t_solve:.3g} level-solves/s "
+            f"(CPU {c_solve * 1e3:.2f} ms = {levels * B / c_solve:.3g} per CPU s), "
+            f"x{t_single / t_solve:.1f} over B resolve_velocity ({t_single * 1e3:.1f} ms, "
+            f"CPU {c_single * 1e3:.1f}) | stack {t_full * 1e3:.1f} ms "
+            f"(fill {fastest.fill_seconds * 1e3:.1f}, solve {fastest.solve_seconds * 1e3:.1f}), "
+            f"x{t_ticks / t_full:.2f} over B Stack.velocity ticks ({t_ticks * 1e3:.1f} ms, "
+            f"CPU {c_ticks * 1e3:.1f})"
         )
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
 
 
 def main(sizes: list[int], threads: list[int], repeat: int) -> None:
     """Print the rows of every batch size."""
-    print(f"numba {numba.__version__}, {numba.config.NUMBA_NUM_THREADS} threads available")
+    print(
+        f"numba {numba.__version__}, {numba.config.NUMBA_NUM_THREADS} threads available, "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
     rng = np.random.default_rng(0)
     for B in sizes:
         rows(B, threads, repeat, rng)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -23,7 +24,9 @@ from taskprio.errors import TaskprioError
 from taskprio.hierarchy.batch import BatchEntryError, solve_batch
 from taskprio.hierarchy.problem import Problem
 from taskprio.robot import Robot
-from taskprio.stack import Stack
+
+if TYPE_CHECKING:  # taskprio.stack imports this module for Stack.velocity_batch
+    from taskprio.stack import Stack
 
 Array = NDArray[np.float64]
 
