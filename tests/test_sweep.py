@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from taskprio.errors import TaskprioError
+from taskprio.errors import TaskprioError, UnknownNameError
 from taskprio.scenarios.loader import builtin_files
 from taskprio.scenarios.schema import ScenarioError
 from taskprio.sweep import command
@@ -122,6 +122,20 @@ def test_a_sweep_with_nothing_to_vary_is_refused(tmp_path: Path) -> None:
 def test_the_builtin_sweeps_have_their_sizes() -> None:
     sizes = {f.stem: len(read_plan(f).points()) for f in builtin_sweep_files()}
     assert sizes == {"planar-damping-grid": 25, "vms-model-errors": 100, "talos-push-sizes": 6}
+
+
+def test_a_builtin_sweep_is_found_by_name_and_a_wrong_name_lists_them(tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    with pytest.raises(UnknownNameError) as info:
+        command.run(parser.parse_args(["no-such-sweep"]))
+    assert {"planar-damping-grid", "vms-model-errors", "talos-push-sizes"} <= set(info.value.valid)
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "mine.txt").write_text("a user's file")
+    args = parser.parse_args(["talos-push-sizes", "--out", str(tmp_path / "taken")])
+    with pytest.raises(TaskprioError, match="not empty and holds no sweep"):
+        command.run(args)
+    assert (tmp_path / "taken" / "mine.txt").read_text() == "a user's file"
 
 
 # ----------------------------------------------------------------------------- one run

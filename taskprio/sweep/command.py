@@ -1,5 +1,7 @@
 """``taskprio sweep FILE``: run a parameter sweep of a scenario file on Dask.
 
+``FILE`` is a scenario file or the name of a built-in sweep (``taskprio list``).
+
 ``--set KEY=V1,V2,...`` (repeatable; ``KEY=START:STOP:COUNT`` for a linear range) puts a key
 of the scenario file on the grid; ``--samples N --seed S`` draws N random points from the
 file's ``[[sweep.random]]`` distributions; ``--scheduler tcp://host:port`` runs on an existing
@@ -16,7 +18,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from taskprio.errors import TaskprioError
+from taskprio.errors import TaskprioError, UnknownNameError
 
 __all__ = ["DEFAULT_OUT", "EXIT_INTERRUPTED", "add_arguments", "run"]
 
@@ -28,7 +30,11 @@ EXIT_INTERRUPTED = 130
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the arguments of ``taskprio sweep`` to ``parser``."""
-    parser.add_argument("file", metavar="FILE", help="the scenario file (.toml) to sweep")
+    parser.add_argument(
+        "file",
+        metavar="FILE",
+        help="the scenario file (.toml) to sweep, or the name of a built-in sweep (taskprio list)",
+    )
     parser.add_argument(
         "--set",
         dest="sets",
@@ -114,6 +120,19 @@ class _Bar:
             )
 
 
+def _source(given: str) -> Path:
+    """The file to sweep: a path, or the file of the built-in sweep of that name."""
+    from taskprio.sweep.spec import builtin_sweeps
+
+    path = Path(given)
+    if path.is_file() or given.endswith(".toml"):
+        return path
+    shipped = {s.name: s.source for s in builtin_sweeps()}
+    if given not in shipped:
+        raise UnknownNameError("sweep", given, shipped)
+    return shipped[given]
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the sweep; returns the exit status."""
     from rich.console import Console
@@ -126,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     if args.scheduler is not None and args.workers is not None:
         raise TaskprioError("--workers sets the local cluster; it cannot go with --scheduler")
     plan = read_plan(
-        Path(args.file), [parse_set(s) for s in args.sets], samples=args.samples, seed=args.seed
+        _source(args.file), [parse_set(s) for s in args.sets], samples=args.samples, seed=args.seed
     )
     out_dir = Path(args.out) if args.out else DEFAULT_OUT / f"sweep-{plan.name}"
     with _Bar(plan.name) as bar:
