@@ -13,6 +13,7 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 #: Shortening arguments and a line each script must print (what it shows).
 RUNS: dict[str, tuple[list[str], str]] = {
+    "batch_dataset.py": (["--samples", "200"], "samples (q, target) -> qdot"),
     "panda_pose_ik.py": (["--steps", "30"], "hand: error"),
     "figure_eight_osc.py": (["--duration", "0.3"], "peak torque"),
     "planar_singularity.py": (["--duration", "1.0"], "chiaverini variable_damping"),
