@@ -42,8 +42,8 @@ two medians. The speedup of a row is peer median / our median.
 The whole run uses one BLAS thread (``threadpoolctl``), for every variant alike: a control
 tick is single-threaded, and OpenBLAS's threads on small matrices only add contention (on a
 loaded 2-core machine a 47 x 32 triangular solve was about 100 times slower with two threads
-than with one). Log records up to WARNING are silenced during the run (pink warns on every tick whose
-configuration is out of limits; its check still runs).
+than with one). Log records up to WARNING are silenced during the run (pink warns on every
+tick whose configuration is out of limits; its check still runs).
 """
 
 from __future__ import annotations
@@ -53,6 +53,7 @@ import contextlib
 import json
 import logging
 import math
+import os
 import resource
 import sys
 from collections.abc import Callable, Iterator
@@ -345,7 +346,8 @@ def _table(rows: list[Row], memory: dict[str, float]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``taskprio bench [--json] [--quick] [--no-peers] [--ticks N]``; returns
-    the exit code."""
+    the exit code. The JSON holds the rows, the memory figures and the machine's CPU count
+    and 1-minute load average before and after the run (a shared machine's noise)."""
     parser = argparse.ArgumentParser(prog="taskprio bench", description=__doc__.split("\n")[0])
     parser.add_argument("--json", action="store_true", help="machine-readable rows on stdout")
     parser.add_argument("--quick", action="store_true", help="few ticks, small rows (CI)")
@@ -357,9 +359,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.ticks is not None and args.ticks < 1:
         parser.error("--ticks must be at least 1")
     log = None if args.json else (lambda s: print(s, file=sys.stderr, flush=True))
+    load0 = os.getloadavg()[0]
     rows, memory = run(quick=args.quick, use_peers=not args.no_peers, log=log, ticks=args.ticks)
+    load1 = os.getloadavg()[0]
     if args.json:
-        print(json.dumps({"rows": [r.as_json() for r in rows], "memory": memory}, indent=1))
+        machine = {"cpus": os.cpu_count(), "load_average_1min": [load0, load1]}
+        doc = {"rows": [r.as_json() for r in rows], "memory": memory, "machine": machine}
+        print(json.dumps(doc, indent=1))
     else:
         print(_table(rows, memory))
+        print(f"{os.cpu_count()} CPUs; 1-min load average {load0:.1f} before, {load1:.1f} after")
     return 0
