@@ -29,8 +29,6 @@ from taskprio.errors import TaskprioError
 
 #: Where runs are written without ``--out``: ``./taskprio-out/<scenario>/``.
 DEFAULT_OUT = Path("taskprio-out")
-#: Runs with more ticks than this show a progress bar (when stderr is a terminal).
-PROGRESS_MIN_TICKS = 2000
 #: Estimated output size per recorded tick [bytes] (trajectory and replay; an upper bound),
 #: checked against the free disk space once the run's tick count is known (its first tick).
 OUTPUT_BYTES_PER_TICK = 2048
@@ -57,6 +55,9 @@ DURATION_TOO_LONG = "--duration {value:g} s exceeds the longest run, {limit:g} s
 INTERRUPTED_BEFORE = "interrupted before any tick was recorded; nothing written"
 INTERRUPTED_WRITING = "interrupted while writing; the output folder keeps what it had"
 INTERRUPTED_AFTER_WRITING = "interrupted while writing, after the run was written in full"
+SIMULATING = (
+    "simulating {name}: {ticks} ticks (SIGINT or SIGTERM stops it, keeping the ticks so far)"
+)
 DIVERGED_NOTHING = "{reason}; no tick was recorded, nothing written"
 FORCE_HELP = "replace an earlier taskprio run in the output folder (never other files)"
 BENCH_MISSING = (
@@ -140,28 +141,6 @@ def _fmt(x: Any) -> str:
     return str(x)
 
 
-# ----------------------------------------------------------------------------- list
-def cmd_list(args: argparse.Namespace) -> int:
-    """Print the built-in scenarios: name, robot, one-line description."""
-    from rich.table import Table
-
-    from taskprio.scenarios.loader import builtin_scenarios
-
-    scenarios = builtin_scenarios()
-    table = Table(title="Built-in scenarios (taskprio run NAME)", title_justify="left")
-    table.add_column("name", style="bold")
-    table.add_column("robot")
-    table.add_column("kind")
-    table.add_column("description")
-    for s in scenarios.values():
-        table.add_row(s.name, s.robot, "file" if s.source else "case study", s.description)
-    _console().print(table)
-    files = [s.source for s in scenarios.values() if s.source]
-    if files:
-        _console().print(f"Scenario files to copy and edit are in {Path(files[0]).parent}")
-    return 0
-
-
 # ----------------------------------------------------------------------------- run
 def summary_table(metrics: dict[str, Any]) -> Any:
     """The per-level summary of a run as a rich table."""
@@ -209,14 +188,22 @@ def _check_timing(args: argparse.Namespace) -> None:
             check_run_length(args.dt, args.duration)
 
 
-def _progress(output: Any, bar: Callable[[float, float], None] | None) -> Any:
+def _progress(
+    output: Any,
+    bar: Callable[[float, float], None] | None,
+    announce: Callable[[int], None] | None = None,
+) -> Any:
     """The run's progress callback: at the first tick (the tick count is then known) the
-    output's disk space is checked for the whole run, then ``bar`` is updated."""
+    output's disk space is checked for the whole run and ``announce(ticks)`` called; then
+    ``bar(t, total)`` is updated at every tick."""
     state = {"ticks": 0}
 
     def progress(t: float, total: float) -> None:
         if state["ticks"] == 0 and t > 0:
-            output.check_space(round(total / t + 1) * OUTPUT_BYTES_PER_TICK)
+            ticks = round(total / t + 1)
+            output.check_space(ticks * OUTPUT_BYTES_PER_TICK)
+            if announce is not None:
+                announce(ticks)
         state["ticks"] += 1
         if bar is not None:
             bar(t, total)
@@ -229,7 +216,11 @@ def _simulate(scenario: Any, opts: Any, output: Any, err: Any, show_bar: bool) -
     from dataclasses import replace
 
     if not show_bar:
-        return scenario.run(replace(opts, progress=_progress(output, None)))
+
+        def announce(ticks: int) -> None:
+            _say(err, SIMULATING.format(name=scenario.name, ticks=ticks))
+
+        return scenario.run(replace(opts, progress=_progress(output, None, announce)))
     from rich.markup import escape
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -482,22 +473,15 @@ def cmd_bench(argv: Sequence[str]) -> int:
 
 
 # ----------------------------------------------------------------------------- parser
-def _add_delegated(sub: Any, name: str, module: str, *, help: str, description: str) -> bool:
+def _add_delegated(sub: Any, name: str, module: str, *, help: str, description: str) -> None:
     """Add subcommand ``name`` whose arguments and action belong to ``module``.
 
-    The module provides ``add_arguments(parser)`` and ``run(args) -> int``. Returns False,
-    adding nothing, when the module is not installed.
+    The module provides ``add_arguments(parser)`` and ``run(args) -> int``.
     """
-    try:
-        mod = importlib.import_module(module)
-    except ImportError as e:
-        if e.name is None or not module.startswith(e.name):
-            raise
-        return False
+    mod = importlib.import_module(module)
     p = sub.add_parser(name, help=help, description=description)
     mod.add_arguments(p)
     p.set_defaults(func=mod.run)
-    return True
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -515,18 +499,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"taskprio {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    if not _add_delegated(
+    _add_delegated(
         sub,
         "list",
         "taskprio.scenarios.listing",
         help="list the built-in scenarios",
         description="List the built-in scenarios with their robot and a one-line description.",
-    ):
-        sub.add_parser(
-            "list",
-            help="list the built-in scenarios",
-            description="List the built-in scenarios with their robot and a one-line description.",
-        ).set_defaults(func=cmd_list)
+    )
     _add_delegated(
         sub,
         "sweep",

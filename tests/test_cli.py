@@ -7,13 +7,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from test_reliability import signal_after_ticks
 from test_report import assert_non_blank_png
 
-from taskprio.cli import BENCH_MISSING, EXIT_BAD_INPUT, main
+from taskprio.cli import BENCH_MISSING, EXIT_BAD_INPUT, build_parser, main
 from taskprio.report.metrics import LEVEL_KEYS, TOP_LEVEL_KEYS, validate_metrics
 from taskprio.scenarios.loader import builtin_scenarios
 from taskprio.sim.trajectory import Trajectory
@@ -45,6 +45,15 @@ def test_every_subcommand_has_help(command: str, capsys: pytest.CaptureFixture[s
         main([command, "--help"])
     assert info.value.code == 0
     assert "usage: taskprio " + command in capsys.readouterr().out
+
+
+def test_list_and_sweep_belong_to_their_modules() -> None:
+    from taskprio.scenarios import listing
+    from taskprio.sweep import command
+
+    parser = build_parser()
+    assert parser.parse_args(["list", "--json"]).func is listing.run
+    assert parser.parse_args(["sweep", "file.toml"]).func is command.run
 
 
 def test_list_shows_every_scenario_with_its_robot(capsys: pytest.CaptureFixture[str]) -> None:
@@ -155,7 +164,6 @@ def test_bench_without_the_module_says_so(
 
 def test_sigint_saves_a_partial_run_marked_as_such(tmp_path: Path) -> None:
     out = tmp_path / "out"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -172,21 +180,14 @@ def test_sigint_saves_a_partial_run_marked_as_such(tmp_path: Path) -> None:
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
-        env=env,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
         text=True,
     )
-    try:
-        # Let it get into the simulation (imports and set-up take a few seconds).
-        time.sleep(8.0)
-        proc.send_signal(signal.SIGINT)
-        _, stderr = proc.communicate(timeout=90)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    stderr = signal_after_ticks(proc, signal.SIGINT)
     assert proc.returncode == 130, stderr
     m = json.loads((out / "metrics.json").read_text())
     assert m["partial"] is True and m["stop_reason"] == "interrupted"
     traj = Trajectory.load(out / "trajectory.npz")
     assert traj.partial and 1 < len(traj) < 300_000
     assert "partial" in stderr
-    assert not [p for p in out.iterdir() if p.name.startswith(".taskprio-staging")]
+    assert not [p for p in tmp_path.iterdir() if ".taskprio-" in p.name]

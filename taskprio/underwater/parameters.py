@@ -270,7 +270,8 @@ class LinkHydro:
         ma = -np.diag(as_vector(added_mass, "added_mass", size=6))
         dl = -np.diag(as_vector(linear, "linear", size=6))
         dq = -np.diag(as_vector(quadratic, "quadratic", size=6))
-        return cls(frame, ma, dl, dq, buoyancy, center_of_buoyancy, shape=shape, name=name)
+        rb = as_vector(center_of_buoyancy, "center_of_buoyancy", size=3)
+        return cls(frame, ma, dl, dq, buoyancy, rb, shape=shape, name=name)
 
     def scaled(self, factor: float) -> LinkHydro:
         """A copy with added mass, damping and buoyancy scaled by ``factor`` (0 removes them).
