@@ -1,0 +1,600 @@
+r"""Strict priorities on linear inequalities: the hierarchical QP (HQP).
+
+A level k is a set of bounds :math:`l_k \le J_k x \le u_k`, :math:`J_k \in \mathbb{R}^{m_k
+\times n}` (rows with :math:`l_{k,i} = u_{k,i}` are equalities, infinite bounds are allowed),
+highest priority first. The semantics are the lexicographic ones of Escande, Mansard and Wieber
+(2014, Eq. 9-10): with :math:`S_0 = \mathbb{R}^n`, level k solves
+
+.. math:: w_k^* = \arg\min_{x \in S_{k-1},\, w} \|w\|^2
+          \quad \text{s.t.} \quad l_k \le J_k x - w \le u_k,
+
+and keeps :math:`S_k = \{x \in S_{k-1} : l_k + w_k^* \le J_k x \le u_k + w_k^*\}`: a lower
+level may never trade a higher level's optimal slack for its own. :math:`w_k^*` is unique (the
+least-norm point of a convex set); x is not, and the answer is the least-norm one,
+:math:`x = \arg\min_{x \in S_L} x^T W x` (W = I without a weight).
+
+**Solver: a cascade of small QPs on a shrinking null space** (the structure of Kanoun et al.
+2011 and Escande et al. 2014, each level's QP solved by daqp). Every feasible set is kept as
+:math:`x = x_0 + Z z` with Z an orthonormal basis of the null space of the *pinned* rows (the
+equality rows of the levels above and the rows they could not satisfy; a row with
+:math:`w^*_{k,i} \neq 0` takes the value :math:`J_{k,i} x = u_{k,i} + w^*_{k,i}` (or the lower
+one) at every point of :math:`S_k`, else a smaller slack would exist), plus the *hard*
+inequality rows (satisfied rows with a finite bound), which stay inequalities. Level k solves,
+in :math:`(z, w_I)` with E its equality rows and I its inequality rows,
+
+.. math:: \min \|J_E (x_0 + Z z) - b_E\|^2 + \|w_I\|^2 + \rho \|z\|^2
+          \quad\text{s.t.}\quad l_I \le J_I (x_0 + Z z) - w_I \le u_I,\;
+          l_H \le J_H (x_0 + Z z) \le u_H,
+
+(:math:`\rho` = ``regularization``), by plain least squares (an SVD) when there is no
+inequality row to respect, by daqp otherwise (its proximal mode handles the semidefinite
+Hessian of a level without full rank). A last strictly convex QP, :math:`\min \|x_0 + Z z\|^2`
+under the hard rows, picks the least-norm point. With a weight :math:`W = L L^T` the cascade
+runs in :math:`y = L^T x` on :math:`J_k L^{-T}`. A stack of equalities only never needs a QP:
+it goes to :func:`taskprio.hierarchy.resolve_velocity` (``method="nakamura"``, exact
+projector; with :math:`\rho > 0` the damped inverse ``Damped(damping=sqrt(rho))``), which is
+the same lexicographic answer.
+
+Tolerances: a row's slack counts as zero below :data:`SLACK_TOL` times the row's scale
+:math:`\|J_{k,i}\|\|y\| + |\text{bound}| + 1`; a direction of a pinned block
+:math:`J_P Z` is fixed when its singular value exceeds ``PINNED_DIRECTION_TOL`` times the
+block's Frobenius norm , as in the recursion.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import daqp
+import numpy as np
+import proxsuite
+from numpy.typing import ArrayLike, NDArray
+
+from taskprio._validation import as_matrix, as_spd
+from taskprio.errors import TaskprioError
+from taskprio.hierarchy.velocity import resolve_velocity
+from taskprio.inverses import Damped
+
+Array = NDArray[np.float64]
+IndexArray = NDArray[np.intp]
+
+#: Relative size below which a row's slack (its violation) counts as zero: well above the
+#: ~1e-13 accuracy of daqp's active-set solution on these small problems, far below any
+#: violation a robot would notice.
+SLACK_TOL = 1e-9
+
+#: daqp's primal feasibility tolerance. Its default (1e-6) would let a hard row be violated
+#: by a visible amount; the active-set solution is exact up to round-off, so ask for that.
+DAQP_PRIMAL_TOL = 1e-12
+
+#: daqp's dual tolerance: a multiplier smaller than this counts as zero when deciding to drop
+#: a constraint from the active set.
+DAQP_DUAL_TOL = 1e-12
+
+#: daqp's proximal setting: negative asks it to add a proximal term only when the Hessian is
+#: singular (a level with fewer independent equality rows than free directions), and to
+#: iterate that term away, so the optimum is the one of the unregularized level.
+DAQP_AUTO_PROXIMAL = -1.0
+
+#: Relative increase of a level's objective the active-set polish may cause and still be
+#: taken: round-off of the objective itself (the polish is exact on the right active set and
+#: only refuses a wrong one, whose objective is visibly larger).
+POLISH_NO_WORSE = 1e-12
+
+#: daqp's proximal weight when its automatic choice fails (it can cycle to the iteration
+#: limit on a singular Hessian with a nearly active row): a fixed proximal term, iterated
+#: away by the outer loop, which then converges in a few steps.
+DAQP_FORCED_PROXIMAL = 1e-6
+
+#: Tolerance of daqp's outer proximal iterations (its default, 1e-6, would leave the equality
+#: rows of a level with a singular Hessian off their optimum by about that much).
+DAQP_PROXIMAL_TOL = 1e-10
+
+#: daqp's iteration cap per level QP (active-set changes); far above the few dozen that a
+#: robot's level needs, so reaching it means a degenerate problem, reported as an error.
+DAQP_ITER_LIMIT = 10_000
+
+#: proxsuite's absolute accuracy when it takes over a level QP that daqp's active set could
+#: not finish (degenerate, linearly dependent active rows): its augmented Lagrangian does not
+#: mind dependent rows, and at this accuracy the slack is exact to the test's 1e-9.
+PROXSUITE_EPS_ABS = 1e-11
+
+#: proxsuite's iteration cap in that role (a few dozen suffice when it converges at all).
+PROXSUITE_MAX_ITER = 5_000
+
+#: Widening of the kept inequality rows, relative to the row's scale: the solution of one
+#: level meets them to daqp's primal tolerance only, and the next level starts there.
+HARD_MARGIN = 1e-12
+
+#: Two rows whose unit directions have a dot product above this are the same constraint
+#: (position and velocity limits of one joint, a row repeated by two tasks): their bounds
+#: are intersected into one row, since daqp's active set cannot hold parallel rows.
+PARALLEL_ROWS = 1.0 - 1e-12
+
+#: daqp exit flags meaning "optimal" (1) and "optimal, with a soft constraint relaxed" (2).
+_DAQP_OK = (1, 2)
+
+#: Relative size (to a block's Frobenius norm) below which a singular value of the pinned
+#: rows restricted to the free space, :math:`J_P Z`, counts as zero: the same floor as the
+#: recursion's ``LOST_DIRECTION_TOL`` (well above the projection's ~1e-16 round-off, far below
+#: any physical direction), so that equality stacks lose the same directions in both.
+PINNED_DIRECTION_TOL = 1e-10
+
+#: Relative size (to the level's Frobenius norm) a singular value of a level's rows on the
+#: free space, :math:`J_k Z`, must exceed to be inverted by the least-squares steps. Z is
+#: orthogonal to the pinned rows only to ~1e-10 relative, so a level repeating pinned rows
+#: shows spurious singular values of that size; inverting one would move the pinned rows by
+#: the level's request times 1e10. Two orders above that round-off.
+INVERTED_DIRECTION_TOL = 1e-8
+
+#: daqp's constraint type code of an inequality row.
+_INEQUALITY = 0
+
+
+@dataclass(frozen=True, init=False)
+class Level:
+    r"""One priority level :math:`l \le J x \le u`.
+
+    ``Level(J, b)`` is the equality :math:`J x = b`; ``Level(J, lower, upper)`` the bounds
+    (``-inf``/``inf`` entries for one-sided rows). Inputs are checked by :func:`resolve_hqp`,
+    which names the level and the row of any bad entry.
+
+    Attributes:
+        J: the level's matrix, shape (m, n).
+        lower: lower bounds, shape (m,).
+        upper: upper bounds, shape (m,).
+    """
+
+    J: ArrayLike
+    lower: ArrayLike
+    upper: ArrayLike
+
+    def __init__(self, J: ArrayLike, lower: ArrayLike, upper: ArrayLike | None = None) -> None:
+        object.__setattr__(self, "J", J)
+        object.__setattr__(self, "lower", lower)
+        object.__setattr__(self, "upper", lower if upper is None else upper)
+
+
+@dataclass(frozen=True)
+class HQPLevel:
+    r"""What one level got.
+
+    Attributes:
+        slack: violation of each row, :math:`J x - \mathrm{clip}(J x, l, u)`, shape (m,):
+            positive above the upper bound, negative below the lower one, exactly zero where
+            the row is satisfied (to :data:`SLACK_TOL`); for an equality row :math:`J x - b`.
+        active: indices of the rows at or beyond a bound (equality rows always), ascending.
+    """
+
+    slack: Array
+    active: IndexArray
+
+    @property
+    def slack_norm(self) -> float:
+        """Euclidean norm of :attr:`slack`."""
+        return float(np.linalg.norm(self.slack))
+
+
+@dataclass(frozen=True)
+class HQPResult:
+    """Solution of a hierarchical QP.
+
+    Attributes:
+        x: the least-norm (least W-norm) lexicographic optimum, shape (n,).
+        levels: per level, its slack and active rows.
+        backend: the path that solved it: ``"recursion"`` (equalities only, through
+            :func:`taskprio.hierarchy.resolve_velocity`), ``"least-squares"`` (bounds none of
+            which could bind: SVD least squares per level), ``"daqp"`` (a cascade of daqp
+            QPs) or ``"daqp+proxsuite"`` (proxsuite took over a QP daqp's active set could not
+            finish, see :data:`PROXSUITE_EPS_ABS`).
+    """
+
+    x: Array
+    levels: tuple[HQPLevel, ...]
+    backend: str
+
+
+@dataclass
+class HQPWarmStart:
+    """Active sets of the previous solve, reused when the next one has the same structure.
+
+    Pass the same object to successive :func:`resolve_hqp` calls of a control loop: a level
+    QP whose size (variables, constraints) matches the previous tick's starts daqp from that
+    tick's multipliers, so an unchanged active set costs one factorisation and no iteration.
+    """
+
+    duals: dict[int, Array] = field(default_factory=dict)
+
+
+def _validate(levels: Sequence[Level]) -> list[tuple[Array, Array, Array]]:
+    """Arrays of each level, or a TaskprioError naming the level and row."""
+    if isinstance(levels, np.ndarray) or len(levels) == 0:
+        raise TaskprioError("levels must be a non-empty sequence of Level(J, lower, upper)")
+    out: list[tuple[Array, Array, Array]] = []
+    n: int | None = None
+    for k, level in enumerate(levels):
+        if not isinstance(level, Level):
+            raise TaskprioError(f"levels[{k}] must be a Level(J, lower, upper)")
+        J = as_matrix(level.J, f"levels[{k}] J", cols=n)
+        m, n = J.shape
+        if n == 0 or m == 0:
+            raise TaskprioError(f"levels[{k}] J has shape {J.shape}: it needs rows and columns")
+        bounds = []
+        for what, raw in (("lower", level.lower), ("upper", level.upper)):
+            try:
+                v = np.asarray(raw, dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError) as e:
+                raise TaskprioError(f"levels[{k}] {what} must be a real vector: {e}") from e
+            if v.shape != (m,):
+                raise TaskprioError(f"levels[{k}] {what} has {v.size} entries, J has {m} rows")
+            nan = np.flatnonzero(np.isnan(v))
+            if nan.size:
+                raise TaskprioError(f"levels[{k}] {what}[{nan[0]}] is NaN")
+            bounds.append(v)
+        lo, hi = bounds
+        for bad, text in (
+            (lo > hi, "lower > upper"),
+            (lo == np.inf, "lower is +inf"),
+            (hi == -np.inf, "upper is -inf"),
+        ):
+            rows = np.flatnonzero(bad)
+            if rows.size:
+                i = rows[0]
+                raise TaskprioError(
+                    f"levels[{k}] row {i}: {text} (lower = {lo[i]}, upper = {hi[i]})"
+                )
+        out.append((J, lo, hi))
+    return out
+
+
+def _slack(values: Array, lo: Array, hi: Array) -> Array:
+    """Violation of each bound: positive above ``hi``, negative below ``lo``, else zero."""
+    return values - np.clip(values, lo, hi)
+
+
+def _row_scale(A: Array, y: Array, lo: Array, hi: Array) -> Array:
+    r"""Per-row scale :math:`\|A_i\| \|y\| + |\text{finite bound}| + 1` for the slack test."""
+    bound = np.maximum(np.where(np.isfinite(lo), np.abs(lo), 0.0), 0.0)
+    bound = np.maximum(bound, np.where(np.isfinite(hi), np.abs(hi), 0.0))
+    return np.linalg.norm(A, axis=1) * float(np.linalg.norm(y)) + bound + 1.0
+
+
+def _least_squares(A: Array, r: Array, rho: float, floor: float) -> Array:
+    r"""Least-norm minimiser of :math:`\|A z - r\|^2 + \rho\|z\|^2`; singular values at or below
+    ``floor`` count as zero (directions the level does not have)."""
+    u, s, vt = np.linalg.svd(A, full_matrices=False)
+    keep = s > floor
+    s, u, vt = s[keep], u[:, keep], vt[keep]
+    return np.asarray(vt.T @ ((s / (s * s + rho)) * (u.T @ r)), dtype=np.float64)
+
+
+def _daqp(
+    H: Array,
+    f: Array,
+    C: Array,
+    lo: Array,
+    hi: Array,
+    sense: NDArray[np.int32],
+    key: int,
+    warm: HQPWarmStart | None,
+    what: str,
+) -> tuple[Array, bool]:
+    """One daqp solve (warm-started when ``warm`` holds a dual vector of the right size);
+    whether daqp solved it (else proxsuite did)."""
+    kwargs: dict[str, object] = {}
+    if warm is not None:
+        lam = warm.duals.get(key)
+        if lam is not None and lam.shape == (C.shape[0],):
+            # A multiplier may only claim a finite bound (positive: upper, negative: lower).
+            kwargs["dual_start"] = np.where(
+                ((lam > 0.0) & np.isfinite(hi)) | ((lam < 0.0) & np.isfinite(lo)), lam, 0.0
+            )
+    for eps_prox in (DAQP_AUTO_PROXIMAL, DAQP_FORCED_PROXIMAL):
+        x, _, flag, info = daqp.solve(
+            H,
+            f,
+            C,
+            hi,
+            lo,
+            sense,
+            primal_tol=DAQP_PRIMAL_TOL,
+            dual_tol=DAQP_DUAL_TOL,
+            eps_prox=eps_prox,
+            eta_prox=DAQP_PROXIMAL_TOL,
+            iter_limit=DAQP_ITER_LIMIT,
+            **kwargs,
+        )
+        if flag in _DAQP_OK and np.all(np.isfinite(x)):
+            break
+    if flag not in _DAQP_OK or not np.all(np.isfinite(x)):
+        if warm is not None:
+            warm.duals.pop(key, None)
+        return _proxsuite(H, f, C, lo, hi, what), False
+    if warm is not None:
+        warm.duals[key] = np.array(info["lam"], dtype=np.float64)
+    return np.asarray(x, dtype=np.float64), True
+
+
+def _proxsuite(H: Array, f: Array, C: Array, lo: Array, hi: Array, what: str) -> Array:
+    """The same QP by proxsuite's dense solver (the fallback of :func:`_daqp`)."""
+    qp = proxsuite.proxqp.dense.QP(H.shape[0], 0, C.shape[0])
+    qp.settings.eps_abs = PROXSUITE_EPS_ABS
+    qp.settings.eps_rel = 0.0
+    qp.settings.max_iter = PROXSUITE_MAX_ITER
+    qp.settings.verbose = False
+    qp.init(H, f, None, None, C, lo, hi)
+    qp.solve()
+    if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+        raise TaskprioError(f"{what}: neither daqp nor proxsuite solved the level QP")
+    return np.asarray(qp.results.x, dtype=np.float64)
+
+
+class _Hard:
+    """The satisfied inequality rows of the levels solved so far (in y coordinates)."""
+
+    def __init__(self, n: int) -> None:
+        self.A = np.zeros((0, n))
+        self.lo = np.zeros(0)
+        self.hi = np.zeros(0)
+
+    def add(self, A: Array, lo: Array, hi: Array) -> None:
+        """Append rows l <= A y <= u, merging each into an existing parallel row."""
+        for a, low, high in zip(A, lo, hi):
+            size = float(np.linalg.norm(a))
+            if size == 0.0:
+                continue  # 0 <= 0 within the widened bounds: no constraint
+            unit, low, high = a / size, low / size, high / size
+            if self.A.shape[0]:
+                cos = self.A @ unit
+                same = np.flatnonzero(np.abs(cos) > PARALLEL_ROWS)
+                if same.size:
+                    i = int(same[0])
+                    if cos[i] < 0.0:
+                        low, high = -high, -low
+                    self.lo[i] = max(self.lo[i], low)
+                    self.hi[i] = min(self.hi[i], high)
+                    if self.lo[i] > self.hi[i]:  # equal up to the margin: a fixed value
+                        self.lo[i] = self.hi[i] = 0.5 * (self.lo[i] + self.hi[i])
+                    continue
+            self.A = np.vstack([self.A, unit])
+            self.lo = np.append(self.lo, low)
+            self.hi = np.append(self.hi, high)
+
+
+def _level_step(
+    k: int,
+    A: Array,
+    lo: Array,
+    hi: Array,
+    y0: Array,
+    Z: Array,
+    hard: _Hard,
+    rho: float,
+    warm: HQPWarmStart | None,
+) -> tuple[Array, str | None]:
+    """Optimal step z of level k in the null space Z; the QP solver used, if any."""
+    r = Z.shape[1]
+    eq = lo == hi
+    ineq = ~eq & (np.isfinite(lo) | np.isfinite(hi))
+    floor = INVERTED_DIRECTION_TOL * max(float(np.linalg.norm(A)), np.finfo(float).tiny)
+    AZ = A @ Z
+    c = A @ y0
+    AE, rE = AZ[eq], lo[eq] - c[eq]
+    if not ineq.any():
+        # Equality rows only: the unconstrained least-squares step is the optimum whenever it
+        # keeps the hard rows (convex problem), which is the common case.
+        z = _least_squares(AE, rE, rho, floor)
+        hz = hard.A @ (y0 + Z @ z)
+        if np.all(hz >= hard.lo) and np.all(hz <= hard.hi):
+            return z, None
+    p = int(np.count_nonzero(ineq))
+    H = np.zeros((r + p, r + p))
+    H[:r, :r] = 2.0 * (AE.T @ AE + rho * np.eye(r))
+    H[r:, r:] = 2.0 * np.eye(p)
+    f = np.zeros(r + p)
+    f[:r] = -2.0 * AE.T @ rE
+    nh = hard.A.shape[0]
+    C = np.zeros((p + nh, r + p))
+    C[:p, :r] = AZ[ineq]
+    C[:p, r:] = -np.eye(p)
+    C[p:, :r] = hard.A @ Z
+    hc = hard.A @ y0
+    clo = np.concatenate([lo[ineq] - c[ineq], hard.lo - hc])
+    chi = np.concatenate([hi[ineq] - c[ineq], hard.hi - hc])
+    sense = np.full(p + nh, _INEQUALITY, dtype=np.int32)
+    sol, by_daqp = _daqp(H, f, C, clo, chi, sense, k, warm, f"levels[{k}]")
+    z = _polish(sol[:r], AZ, c, lo, hi, eq, ineq, Z, y0, hard, rho, floor)
+    return z, "daqp" if by_daqp else "proxsuite"
+
+
+def _polish(
+    z: Array,
+    AZ: Array,
+    c: Array,
+    lo: Array,
+    hi: Array,
+    eq: NDArray[np.bool_],
+    ineq: NDArray[np.bool_],
+    Z: Array,
+    y0: Array,
+    hard: _Hard,
+    rho: float,
+    floor: float,
+) -> Array:
+    r"""Refine a level's QP solution on its active set, to round-off.
+
+    With a singular Hessian daqp's proximal iterations stop near, not at, the optimum. On the
+    active set of the QP solution the level is an equality-constrained least-squares problem:
+    the target rows are the equality rows and the violated inequality rows (at the bound they
+    violate), the constraints the hard rows at a bound. It is solved exactly in the null space
+    of the active hard rows; the result replaces z when it keeps every row of the QP feasible
+    and does not raise the objective, else z is kept.
+    """
+    y = y0 + Z @ z
+    values = c + AZ @ z
+    s = _slack(values, lo, hi)
+    scale = _row_scale(AZ, z, lo, hi)
+    violated = ineq & (np.abs(s) > SLACK_TOL * scale)
+    target_rows = eq | violated
+    target = np.where(eq, lo, np.where(s > 0.0, hi, lo))[target_rows] - c[target_rows]
+    T = AZ[target_rows]
+    hv = hard.A @ y
+    at_bound = (np.abs(hv - hard.lo) <= SLACK_TOL * (1.0 + np.abs(hard.lo))) | (
+        np.abs(hv - hard.hi) <= SLACK_TOL * (1.0 + np.abs(hard.hi))
+    )
+    Ca = hard.A[at_bound] @ Z
+    ca = np.where(np.abs(hv - hard.lo) <= np.abs(hv - hard.hi), hard.lo, hard.hi)[at_bound]
+    ca = ca - hard.A[at_bound] @ y0
+    # z = z_c + N t: z_c the least-norm point on the active rows, N their null space.
+    if Ca.shape[0]:
+        u, sv, vt = np.linalg.svd(Ca, full_matrices=True)
+        rank = int(np.count_nonzero(sv > PINNED_DIRECTION_TOL * max(sv[0], 1e-300)))
+        z_c = vt[:rank].T @ ((u[:, :rank].T @ ca) / sv[:rank])
+        N = vt[rank:].T
+    else:
+        z_c, N = np.zeros(Z.shape[1]), np.eye(Z.shape[1])
+    t = _least_squares(T @ N, target - T @ z_c, rho, floor) if N.shape[1] else np.zeros(0)
+    cand = z_c + N @ t
+    cv = c + AZ @ cand
+    ch = hard.A @ (y0 + Z @ cand)
+    tol_rows = SLACK_TOL * _row_scale(AZ, cand, lo, hi)
+    # The hard rows already carry their margin: the candidate must meet them exactly, or the
+    # levels below could find no feasible point once this level's rows are pinned.
+    feasible = (
+        np.all(ch >= hard.lo)
+        and np.all(ch <= hard.hi)
+        and np.all(np.abs(_slack(cv, lo, hi)[ineq & ~violated]) <= tol_rows[ineq & ~violated])
+    )
+    before = float(np.sum(_slack(values, lo, hi) ** 2) + rho * z @ z)
+    after = float(np.sum(_slack(cv, lo, hi) ** 2) + rho * cand @ cand)
+    if feasible and after <= before * (1.0 + POLISH_NO_WORSE):
+        return np.asarray(cand, dtype=np.float64)
+    return z
+
+
+def _shrink(Z: Array, P: Array) -> Array:
+    """Orthonormal basis of the part of span(Z) that the pinned rows P leave free."""
+    if P.shape[0] == 0 or Z.shape[1] == 0:
+        return Z
+    _, s, vt = np.linalg.svd(P @ Z, full_matrices=True)
+    floor = PINNED_DIRECTION_TOL * max(float(np.linalg.norm(P)), np.finfo(float).tiny)
+    rank = int(np.count_nonzero(s > floor))
+    return np.asarray(Z @ vt[rank:].T, dtype=np.float64)
+
+
+def _report(A: Array, lo: Array, hi: Array, y: Array) -> HQPLevel:
+    """Slack (snapped to zero below the tolerance) and active rows of one level."""
+    values = A @ y
+    tol = SLACK_TOL * _row_scale(A, y, lo, hi)
+    slack = _slack(values, lo, hi)
+    slack[np.abs(slack) <= tol] = 0.0
+    at_bound = (np.abs(values - lo) <= tol) | (np.abs(values - hi) <= tol) | (slack != 0.0)
+    return HQPLevel(slack, np.flatnonzero(at_bound | (lo == hi)))
+
+
+def _cascade(
+    mats: list[tuple[Array, Array, Array]], rho: float, warm: HQPWarmStart | None
+) -> tuple[Array, set[str]]:
+    """The cascade in y coordinates (unit metric); returns y and the QP solvers it used."""
+    n = mats[0][0].shape[1]
+    y = np.zeros(n)
+    Z = np.eye(n)
+    hard = _Hard(n)
+    solvers: set[str] = set()
+    for k, (A, lo, hi) in enumerate(mats):
+        if Z.shape[1]:
+            z, solver = _level_step(k, A, lo, hi, y, Z, hard, rho, warm)
+            if solver is not None:
+                solvers.add(solver)
+            y = y + Z @ z
+        values = A @ y
+        s = _slack(values, lo, hi)
+        violated = np.abs(s) > SLACK_TOL * _row_scale(A, y, lo, hi)
+        pinned = (lo == hi) | violated
+        Z = _shrink(Z, A[pinned])
+        keep = ~pinned & (np.isfinite(lo) | np.isfinite(hi))
+        # Satisfied rows stay inequalities, widened by their (round-off sized) slack and a
+        # margin so that the current point stays feasible for the levels below.
+        margin = HARD_MARGIN * _row_scale(A[keep], y, lo[keep], hi[keep])
+        hard.add(
+            A[keep],
+            lo[keep] + np.minimum(s[keep], 0.0) - margin,
+            hi[keep] + np.maximum(s[keep], 0.0) + margin,
+        )
+    r = Z.shape[1]
+    if r == 0:
+        return y, solvers
+    if hard.A.shape[0] == 0:
+        return y - Z @ (Z.T @ y), solvers
+    hc = hard.A @ y
+    sense = np.full(hard.A.shape[0], _INEQUALITY, dtype=np.int32)
+    z, by_daqp = _daqp(
+        2.0 * np.eye(r),
+        2.0 * (Z.T @ y),
+        hard.A @ Z,
+        hard.lo - hc,
+        hard.hi - hc,
+        sense,
+        len(mats),
+        warm,
+        "least-norm step",
+    )
+    solvers.add("daqp" if by_daqp else "proxsuite")
+    return y + Z @ z, solvers
+
+
+def resolve_hqp(
+    levels: Sequence[Level],
+    *,
+    weight: ArrayLike | None = None,
+    regularization: float = 0.0,
+    warm_start: HQPWarmStart | None = None,
+) -> HQPResult:
+    r"""Lexicographic solution of prioritized bounds :math:`l_k \le J_k x \le u_k`.
+
+    Args:
+        levels: sequence of :class:`Level`, highest priority first, all with n columns.
+        weight: optional SPD metric W (n, n): the answer is the least :math:`x^T W x` among
+            the lexicographic optima (W = M gives the dynamically consistent choice).
+        regularization: :math:`\rho \ge 0` [units of :math:`\|J\|^2`], adds
+            :math:`\rho\|\Delta y\|^2` to every level's objective (a damped hierarchy, smooth
+            through singularities, no longer strictly lexicographic); 0 is exact.
+        warm_start: an :class:`HQPWarmStart` kept between calls of a control loop.
+
+    Returns:
+        :class:`HQPResult`: ``x``, per level ``slack`` and ``active``, ``backend``.
+
+    Raises:
+        TaskprioError: empty stack, a level with no rows, mismatched shapes, NaN, a row with
+            lower > upper (the message names the level and the row), a bad weight or
+            regularization, or a level QP that daqp cannot solve. Infeasible levels never
+            raise: their slack says how far they are.
+    """
+    mats = _validate(levels)
+    n = mats[0][0].shape[1]
+    rho = float(regularization)
+    if not np.isfinite(rho) or rho < 0.0:
+        raise TaskprioError(f"regularization must be finite and >= 0, got {regularization!r}")
+    L = None if weight is None else as_spd(weight, "weight", size=n)
+    if all(np.array_equal(lo, hi) for _, lo, hi in mats):
+        inverse = Damped(damping=float(np.sqrt(rho))) if rho > 0.0 else "pinv"
+        x = resolve_velocity(
+            [(J, lo) for J, lo, _ in mats], method="nakamura", inverse=inverse, weight=weight
+        ).qdot
+        backend = "recursion"
+    else:
+        scaled = mats if L is None else [(_right_solve(J, L), lo, hi) for J, lo, hi in mats]
+        y, solvers = _cascade(scaled, rho, warm_start)
+        x = y if L is None else np.linalg.solve(L.T, y)
+        backend = "+".join(sorted(solvers)) or "least-squares"
+    x = np.asarray(x, dtype=np.float64)
+    # Slack and active rows in y coordinates carry the same rows as in x coordinates
+    # (J x = (J L^-T)(L^T x)); report them on the original matrices.
+    return HQPResult(x, tuple(_report(J, lo, hi, x) for J, lo, hi in mats), backend)
+
+
+def _right_solve(J: Array, L: Array) -> Array:
+    r""":math:`J L^{-T}` as :math:`(L^{-1} J^T)^T` (a dense solve: on these sizes NumPy's LU
+    costs less than SciPy's triangular solver's call overhead)."""
+    return np.asarray(np.linalg.solve(L, J.T).T, dtype=np.float64)

@@ -1,0 +1,320 @@
+r"""Collision avoidance as velocity inequalities: the velocity damper of Faverjon and Tournassoud.
+
+For a pair of bodies at distance d (coal's distance between their convex collision shapes,
+placed by Pinocchio's ``GeometryModel``; meshes are replaced by their convex hulls), with
+witness points :math:`p_1` on body 1 and :math:`p_2` on body 2 and the unit normal
+:math:`n = (p_1 - p_2)/\|p_1 - p_2\|` (from body 2 to body 1), the distance changes at
+
+.. math:: \dot d = n^T (J_{p_1} - J_{p_2})\, v
+
+(:math:`J_p` the linear Jacobian of the body's material point at p, world axes), the
+first-order rate of the distance between convex bodies. The velocity damper (Faverjon and
+Tournassoud 1987; Kanoun, Lamiraux and Wieber 2011, Eq. 15) bounds it once the pair is closer
+than the influence distance :math:`d_i`:
+
+.. math:: \dot d \ge -\xi \frac{d - d_s}{d_i - d_s} \quad (d < d_i),
+
+so the bodies approach at most at speed :math:`\xi` [m/s] at :math:`d_i`, ever slower, and
+in continuous time never come closer than :math:`d_s`. Beyond :math:`d_i` the row stays with
+``lower = -inf`` (always satisfied), so the number of rows never changes. For penetrating
+shapes (d < 0) coal's normal gives n and the bound asks them to separate.
+
+Pairs name robot bodies (a frame name: every collision geometry attached to it), collision
+geometry objects by name, or static obstacles (:class:`Obstacle`: a sphere, box or capsule at
+a pose in the world). Each pair of geometry objects gives one row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import coal
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from taskprio._validation import as_vector, positive
+from taskprio.errors import TaskprioError, UnknownNameError
+from taskprio.robot import Robot
+
+Array = NDArray[np.float64]
+
+#: Below this distance [m] the witness points are too close to give a direction: the normal
+#: then comes from coal (contact or penetration).
+NORMAL_FROM_POINTS_MIN = 1e-9
+
+#: coal's GJK/EPA tolerance [m], an absolute duality-gap criterion (its default is 1e-6,
+#: relative, started from the previous call's guess, which makes d depend on the call history
+#: by ~1e-5 m): the distance, and so the bound, is exact to about this and the same for the
+#: same configuration.
+GJK_TOLERANCE = 1e-10
+
+#: GJK iteration cap (coal's default, 128, can stop short at the tolerance above).
+GJK_MAX_ITERATIONS = 1000
+
+SHAPES = ("sphere", "box", "capsule")
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    r"""A static obstacle of primitive shape.
+
+    Attributes:
+        name: name used in collision pairs.
+        shape: ``"sphere"`` (size = (radius,)), ``"box"`` (size = full side lengths
+            (lx, ly, lz)) or ``"capsule"`` (size = (radius, length of the axis segment),
+            axis along the obstacle's z).
+        size: dimensions [m], all > 0.
+        pose: world_T_obstacle, a ``pin.SE3`` or a (3,) position (identity rotation).
+    """
+
+    name: str
+    shape: str
+    size: tuple[float, ...]
+    pose: pin.SE3 | ArrayLike
+
+    def geometry(self) -> coal.ShapeBase:
+        """The coal shape, checked."""
+        expected = {"sphere": 1, "box": 3, "capsule": 2}
+        if self.shape not in expected:
+            raise UnknownNameError("obstacle shape", self.shape, SHAPES)
+        size = [positive(s, f"obstacle {self.name!r} size") for s in self.size]
+        if len(size) != expected[self.shape]:
+            raise TaskprioError(
+                f"obstacle {self.name!r}: a {self.shape} has {expected[self.shape]} sizes, "
+                f"got {len(size)}"
+            )
+        if self.shape == "sphere":
+            return coal.Sphere(size[0])
+        if self.shape == "box":
+            return coal.Box(*size)
+        return coal.Capsule(size[0], size[1])
+
+    def placement(self) -> pin.SE3:
+        """world_T_obstacle as a ``pin.SE3``."""
+        if isinstance(self.pose, pin.SE3):
+            return pin.SE3(self.pose)
+        p = as_vector(self.pose, f"obstacle {self.name!r} pose", size=3)
+        return pin.SE3(np.eye(3), p)
+
+
+@dataclass(frozen=True)
+class PairState:
+    """Distance data of one row at the last :meth:`CollisionAvoidance.bounds` call.
+
+    Attributes:
+        names: the two geometry objects.
+        distance: signed distance [m] (negative when penetrating).
+        point1: witness point on the first object, world frame [m].
+        point2: witness point on the second object, world frame [m].
+        normal: unit vector from the second object to the first, world frame.
+    """
+
+    names: tuple[str, str]
+    distance: float
+    point1: Array
+    point2: Array
+    normal: Array
+
+
+class CollisionAvoidance:
+    r"""Velocity-damper rows :math:`\dot d \ge -\xi (d - d_s)/(d_i - d_s)` for body pairs.
+
+    Args:
+        pairs: (a, b) name pairs; a name is an obstacle, a collision geometry object, or a
+            robot frame (all collision geometry attached to that frame).
+        d_safe: :math:`d_s` [m], the distance never to go below (>= 0).
+        d_influence: :math:`d_i` [m] > d_safe, below which the row binds.
+        gain: :math:`\xi` [m/s] > 0, the approach speed allowed at :math:`d_i`.
+        obstacles: static :class:`Obstacle` objects the pairs may name.
+        geometry_model: the robot's collision geometry; by default it is read from the
+            robot's URDF (collision elements) at the first :meth:`bounds` call.
+
+    Attributes:
+        states: per row, the :class:`PairState` of the last :meth:`bounds` call.
+    """
+
+    def __init__(
+        self,
+        pairs: Sequence[tuple[str, str]],
+        d_safe: float,
+        d_influence: float,
+        gain: float,
+        *,
+        obstacles: Sequence[Obstacle] = (),
+        geometry_model: pin.GeometryModel | None = None,
+    ) -> None:
+        self.pairs = [(str(a), str(b)) for a, b in pairs]
+        if not self.pairs:
+            raise TaskprioError("CollisionAvoidance needs at least one pair")
+        self.d_safe = positive(d_safe, "d_safe", allow_zero=True)
+        self.d_influence = positive(d_influence, "d_influence")
+        if self.d_influence <= self.d_safe:
+            raise TaskprioError(
+                f"d_influence ({d_influence}) must be larger than d_safe ({d_safe})"
+            )
+        self.gain = positive(gain, "gain")
+        self.obstacles = list(obstacles)
+        names = [o.name for o in self.obstacles]
+        if len(set(names)) != len(names):
+            raise TaskprioError(f"obstacle names must be unique, got {names}")
+        for o in self.obstacles:
+            o.geometry()  # checks shape and size now, not at the first tick
+            o.placement()
+        self._given_model = geometry_model
+        self._built: tuple[pin.Model, pin.GeometryModel, pin.GeometryData] | None = None
+        request = coal.DistanceRequest()
+        request.gjk_initial_guess = coal.GJKInitialGuess.DefaultGuess
+        request.gjk_convergence_criterion = coal.GJKConvergenceCriterion.DualityGap
+        request.gjk_convergence_criterion_type = coal.GJKConvergenceCriterionType.Absolute
+        request.gjk_tolerance = GJK_TOLERANCE
+        request.gjk_max_iterations = GJK_MAX_ITERATIONS
+        request.epa_tolerance = GJK_TOLERANCE
+        self._request = request
+        self.states: list[PairState] = []
+
+    # ------------------------------------------------------------------ geometry
+    def geometry(self, robot: Robot) -> tuple[pin.GeometryModel, pin.GeometryData]:
+        """The collision model with the obstacles and pairs (built once per robot model)."""
+        built = self._built
+        if built is not None and built[0] is robot.model:
+            return built[1], built[2]
+        gmodel = self._robot_geometry(robot)
+        for o in self.obstacles:
+            if gmodel.existGeometryName(o.name):
+                raise TaskprioError(f"obstacle {o.name!r}: the robot has a geometry of that name")
+            gmodel.addGeometryObject(pin.GeometryObject(o.name, 0, 0, o.placement(), o.geometry()))
+        for a, b in self.pairs:
+            for i in self._objects(robot, gmodel, a):
+                for j in self._objects(robot, gmodel, b):
+                    self._add_pair(gmodel, a, b, i, j)
+        gdata = gmodel.createData()
+        self._built = (robot.model, gmodel, gdata)
+        return gmodel, gdata
+
+    def _robot_geometry(self, robot: Robot) -> pin.GeometryModel:
+        """The robot's collision geometry, meshes replaced by their convex hulls."""
+        if self._given_model is not None:
+            gmodel = self._given_model.copy()
+        elif robot.urdf_path is None:
+            raise TaskprioError(
+                f"robot {robot.name!r} has no URDF: pass geometry_model= to CollisionAvoidance"
+            )
+        else:
+            try:
+                gmodel = pin.buildGeomFromUrdf(
+                    robot.model,
+                    str(robot.urdf_path),
+                    pin.COLLISION,
+                    package_dirs=robot.package_dirs,
+                )
+            except (RuntimeError, ValueError) as e:
+                raise TaskprioError(
+                    f"cannot read the collision geometry of {robot.name!r}: {e}"
+                ) from e
+        # The damper's rate is exact for convex shapes (and GJK on a hull is faster than a
+        # mesh's bounding-volume tree): keep the hull of every mesh.
+        for obj in gmodel.geometryObjects:
+            shape = obj.geometry
+            if isinstance(shape, coal.BVHModelBase):
+                shape.buildConvexRepresentation(False)
+                obj.geometry = shape.convex
+        return gmodel
+
+    @staticmethod
+    def _objects(robot: Robot, gmodel: pin.GeometryModel, name: str) -> list[int]:
+        if gmodel.existGeometryName(name):
+            return [int(gmodel.getGeometryId(name))]
+        if name in robot.frame_names:
+            fid = robot.frame_id(name)
+            found = [i for i, g in enumerate(gmodel.geometryObjects) if g.parentFrame == fid]
+            if found:
+                return found
+            raise TaskprioError(f"collision pair: frame {name!r} carries no collision geometry")
+        valid = [g.name for g in gmodel.geometryObjects] + robot.frame_names
+        raise UnknownNameError("collision body", name, valid)
+
+    @staticmethod
+    def _add_pair(gmodel: pin.GeometryModel, a: str, b: str, i: int, j: int) -> None:
+        gi, gj = gmodel.geometryObjects[i], gmodel.geometryObjects[j]
+        if gi.parentJoint == gj.parentJoint:
+            raise TaskprioError(
+                f"collision pair ({a!r}, {b!r}): {gi.name!r} and {gj.name!r} move together "
+                "(same joint), their distance never changes"
+            )
+        pair = pin.CollisionPair(i, j)
+        if not gmodel.existCollisionPair(pair):
+            gmodel.addCollisionPair(pair)
+
+    # ------------------------------------------------------------------ rows
+    def _distance(
+        self, gmodel: pin.GeometryModel, gdata: pin.GeometryData, i: int, j: int
+    ) -> coal.DistanceResult:
+        """coal's distance between two placed geometry objects (the module's request)."""
+        placements = []
+        for idx in (i, j):
+            M = gdata.oMg[idx]
+            placements.append(coal.Transform3s(M.rotation, M.translation))
+        result = coal.DistanceResult()
+        coal.distance(
+            gmodel.geometryObjects[i].geometry,
+            placements[0],
+            gmodel.geometryObjects[j].geometry,
+            placements[1],
+            self._request,
+            result,
+        )
+        return result
+
+    @staticmethod
+    def _point_jacobian(robot: Robot, joint: int, point: Array) -> Array:
+        r"""Linear Jacobian (3, nv) of the material point at ``point`` (world) of a joint's body:
+        :math:`J_p = J_v - [p - o_j]_\times J_\omega` (world axes)."""
+        if joint == 0:
+            return np.zeros((3, robot.nv))
+        Jj = pin.getJointJacobian(robot.model, robot.data, joint, pin.LOCAL_WORLD_ALIGNED)
+        Jj = np.asarray(Jj).reshape(6, robot.nv)
+        r = point - robot.data.oMi[joint].translation
+        return np.asarray(Jj[:3] - pin.skew(r) @ Jj[3:], dtype=np.float64)
+
+    def bounds(self, robot: Robot, *, dt: float) -> tuple[Array, Array, Array]:
+        r"""Rows :math:`-\xi (d - d_s)/(d_i - d_s) \le n^T (J_{p_1} - J_{p_2}) v \le \infty`.
+
+        Args:
+            robot: the robot at its cached configuration (placements from its last update).
+            dt: the control period [s] (> 0), checked only: the damper is a continuous-time
+                bound on :math:`\dot d` [m/s].
+
+        Returns:
+            (J, lower, upper), J of shape (pairs of geometry objects, nv); ``lower = -inf``
+            on the rows farther apart than ``d_influence``.
+        """
+        positive(dt, "dt")
+        gmodel, gdata = self.geometry(robot)
+        pin.updateGeometryPlacements(robot.model, robot.data, gmodel, gdata)
+        m = len(gmodel.collisionPairs)
+        J = np.zeros((m, robot.nv))
+        lower = np.full(m, -np.inf)
+        states = []
+        span = self.d_influence - self.d_safe
+        for k, pair in enumerate(gmodel.collisionPairs):
+            res = self._distance(gmodel, gdata, pair.first, pair.second)
+            g1 = gmodel.geometryObjects[pair.first]
+            g2 = gmodel.geometryObjects[pair.second]
+            d = float(res.min_distance)
+            p1 = np.array(res.getNearestPoint1(), dtype=np.float64)
+            p2 = np.array(res.getNearestPoint2(), dtype=np.float64)
+            if d > NORMAL_FROM_POINTS_MIN:
+                n = (p1 - p2) / np.linalg.norm(p1 - p2)
+            else:  # coal's normal points from the first object to the second
+                n = -np.array(res.normal, dtype=np.float64)
+            J[k] = n @ (
+                self._point_jacobian(robot, int(g1.parentJoint), p1)
+                - self._point_jacobian(robot, int(g2.parentJoint), p2)
+            )
+            if d < self.d_influence:
+                lower[k] = -self.gain * (d - self.d_safe) / span
+            states.append(PairState((g1.name, g2.name), d, p1, p2, n))
+        self.states = states
+        return J, lower, np.full(m, np.inf)

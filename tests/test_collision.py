@@ -1,0 +1,219 @@
+r"""Collision avoidance rows (taskprio.tasks.collision) against independent computations.
+
+- Spheres on the arm's links and a sphere obstacle: distance, witness points and the rate
+  :math:`\dot d` in closed form (centres' Jacobians from the robot, never from the module).
+- Panda's collision meshes (convex hulls) and box/capsule obstacles: each row against central
+  finite differences of coal's distance along :math:`q \oplus h e_i`.
+- The damper's bound in closed form, rows beyond the influence distance free, and a closed
+  loop on the Panda reaching through an obstacle: the distance never goes below d_safe.
+"""
+
+from __future__ import annotations
+
+import coal
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from taskprio.errors import TaskprioError, UnknownNameError
+from taskprio.hierarchy.hqp import Level, resolve_hqp
+from taskprio.robot import Robot
+from taskprio.tasks.collision import CollisionAvoidance, Obstacle
+from taskprio.tasks.limits import JointVelocityLimits
+
+D_SAFE, D_INFLUENCE, GAIN = 0.02, 0.3, 0.4
+
+
+def _ball_model(robot: Robot, frames: dict[str, float]) -> pin.GeometryModel:
+    """Spheres of the given radii centred on the origins of the given frames."""
+    gmodel = pin.GeometryModel()
+    for name, radius in frames.items():
+        fid = robot.frame_id(name)
+        frame = robot.model.frames[fid]
+        obj = pin.GeometryObject(
+            f"{name}_ball",
+            int(frame.parentJoint),
+            fid,
+            pin.SE3(frame.placement),
+            coal.Sphere(radius),
+        )
+        gmodel.addGeometryObject(obj)
+    return gmodel
+
+
+def test_spheres_closed_form(arm: Robot) -> None:
+    rng = np.random.default_rng(0)
+    links = {f: 0.03 for f in arm.frame_names[-1:]}
+    ee = next(iter(links))
+    centre = np.array([0.3, 0.2, 0.4])
+    ca = CollisionAvoidance(
+        [(ee, "ball")],
+        D_SAFE,
+        D_INFLUENCE,
+        GAIN,
+        obstacles=[Obstacle("ball", "sphere", (0.1,), centre)],
+        geometry_model=_ball_model(arm, links),
+    )
+    checked = 0
+    for _ in range(30):
+        q = arm.random_configuration(rng)
+        arm.update(q)
+        J, lower, upper = ca.bounds(arm, dt=0.01)
+        c = arm.frame_position(ee)
+        gap = float(np.linalg.norm(c - centre))
+        d = gap - 0.03 - 0.1
+        if d <= 1e-3:
+            continue  # penetration: witness points are not the closed-form ones
+        n = (c - centre) / gap
+        np.testing.assert_allclose(ca.states[0].distance, d, atol=1e-9)
+        np.testing.assert_allclose(ca.states[0].point1, c - 0.03 * n, atol=1e-8)
+        np.testing.assert_allclose(ca.states[0].point2, centre + 0.1 * n, atol=1e-8)
+        # d_dot = n^T v_c: the ball's centre moves with the frame origin, the obstacle is still.
+        np.testing.assert_allclose(J[0], n @ arm.frame_jacobian(ee)[:3], atol=1e-9)
+        want = -GAIN * (d - D_SAFE) / (D_INFLUENCE - D_SAFE) if d < D_INFLUENCE else -np.inf
+        assert lower[0] == pytest.approx(want, abs=1e-12)
+        assert upper[0] == np.inf
+        checked += 1
+    assert checked >= 10
+
+
+def _fd_rows(robot: Robot, ca: CollisionAvoidance, q: np.ndarray, h: float = 1e-5) -> np.ndarray:
+    """Central differences of coal's distances (the states of the rows) along q (+) h e_i."""
+    out = np.zeros((len(ca.states), robot.nv))
+    for i in range(robot.nv):
+        e = np.zeros(robot.nv)
+        e[i] = h
+        robot.update(pin.integrate(robot.model, q, e))
+        ca.bounds(robot, dt=0.01)
+        plus = np.array([s.distance for s in ca.states])
+        robot.update(pin.integrate(robot.model, q, -e))
+        ca.bounds(robot, dt=0.01)
+        minus = np.array([s.distance for s in ca.states])
+        out[:, i] = (plus - minus) / (2 * h)
+    robot.update(q)
+    return out
+
+
+def _primitive_panda(robot: Robot) -> pin.GeometryModel:
+    """Capsules, a box and a sphere on the Panda's links (coal's analytic support functions)."""
+    gmodel = pin.GeometryModel()
+    shapes = {
+        "panda_link1": coal.Capsule(0.06, 0.2),
+        "panda_link3": coal.Capsule(0.05, 0.15),
+        "panda_link5": coal.Box(0.08, 0.1, 0.2),
+        "panda_hand": coal.Sphere(0.05),
+    }
+    for name, shape in shapes.items():
+        fid = robot.frame_id(name)
+        frame = robot.model.frames[fid]
+        offset = pin.SE3(pin.utils.rpyToMatrix(0.2, -0.1, 0.3), np.array([0.01, -0.02, 0.03]))
+        placement = pin.SE3(frame.placement) * offset
+        gmodel.addGeometryObject(
+            pin.GeometryObject(f"{name}_shape", int(frame.parentJoint), fid, placement, shape)
+        )
+    return gmodel
+
+
+def test_panda_rows_are_the_distance_rate(panda: Robot) -> None:
+    """Self-collision and robot-obstacle rows (capsule, box, sphere) vs finite differences."""
+    rng = np.random.default_rng(1)
+    tilted = pin.SE3(pin.utils.rpyToMatrix(0.3, 0.2, 0.0), np.array([0.45, 0.35, 0.5]))
+    ca = CollisionAvoidance(
+        [
+            ("panda_hand", "table"),
+            ("panda_link5", "pole"),
+            ("panda_hand", "panda_link1"),
+            ("panda_link5", "panda_link1"),
+            ("panda_link3", "ball"),
+        ],
+        D_SAFE,
+        D_INFLUENCE,
+        GAIN,
+        obstacles=[
+            Obstacle("table", "box", (1.0, 1.0, 0.05), [0.5, 0.0, -0.05]),
+            Obstacle("pole", "capsule", (0.04, 1.0), tilted),
+            Obstacle("ball", "sphere", (0.1,), [0.3, -0.3, 0.6]),
+        ],
+        geometry_model=_primitive_panda(panda),
+    )
+    checked = 0
+    for _ in range(12):
+        q = panda.random_configuration(rng)
+        panda.update(q)
+        J, _, _ = ca.bounds(panda, dt=0.01)
+        dist = np.array([s.distance for s in ca.states])
+        fd = _fd_rows(panda, ca, q)
+        for k in np.flatnonzero(dist > 1e-3):  # separated pairs: d is differentiable
+            np.testing.assert_allclose(J[k], fd[k], atol=1e-6, err_msg=str(ca.states[k].names))
+            checked += 1
+    assert checked >= 30
+
+
+def test_panda_meshes_give_rows(panda: Robot) -> None:
+    """The URDF's collision meshes (as convex hulls): one row per geometry pair, rates of
+    separated pairs equal to finite differences at a fixed configuration."""
+    ca = CollisionAvoidance(
+        [("panda_hand", "panda_link1"), ("panda_link7", "table")],
+        D_SAFE,
+        D_INFLUENCE,
+        GAIN,
+        obstacles=[Obstacle("table", "box", (1.0, 1.0, 0.05), [0.5, 0.0, -0.05])],
+    )
+    q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8, 0.02, 0.02])
+    panda.update(q)
+    J, _, upper = ca.bounds(panda, dt=0.01)
+    assert J.shape == (2, panda.nv) and np.all(upper == np.inf)
+    np.testing.assert_allclose(J, _fd_rows(panda, ca, q), atol=1e-6)
+
+
+def test_closed_loop_never_below_d_safe(panda: Robot) -> None:
+    """The hand driven straight through a ball: the damper on top stops it at d_safe.
+
+    A ball, not a box: between two polytopes with parallel faces d is only directionally
+    differentiable (a rotation brings a corner forward at first order), which a first-order
+    damper cannot see; a point-to-convex distance is smooth.
+    """
+    q = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8, 0.02, 0.02])
+    panda.update(q)
+    ahead = panda.frame_position("panda_hand") + np.array([0.4, 0.0, 0.0])
+    box = Obstacle("block", "sphere", (0.1,), ahead)
+    ca = CollisionAvoidance([("panda_hand", "block")], D_SAFE, 0.15, 0.5, obstacles=[box])
+    limits = JointVelocityLimits(panda)  # the model's joint speeds, hard, on top
+    ca.bounds(panda, dt=0.005)
+    assert ca.states[0].distance > 0.15  # starts outside the influence distance
+    dt, closest = 0.005, np.inf
+    for _ in range(400):
+        panda.update(q)
+        J, lower, upper = ca.bounds(panda, dt=dt)
+        closest = min(closest, min(s.distance for s in ca.states))
+        Jh = panda.frame_jacobian("panda_hand")[:3]
+        speed = Level(*limits.bounds(panda, dt=dt))
+        res = resolve_hqp([speed, Level(J, lower, upper), Level(Jh, [0.5, 0.0, 0.0])])
+        assert res.levels[0].slack_norm == 0.0 and res.levels[1].slack_norm == 0.0
+        q = pin.integrate(panda.model, q, res.x * dt)
+    assert closest >= D_SAFE - 1e-3  # first-order damper in discrete time: within a mm
+    assert closest <= D_SAFE + 0.01  # and it did get there
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"pairs": []}, TaskprioError, "at least one pair"),
+        ({"d_influence": 0.01}, TaskprioError, "larger than d_safe"),
+        ({"gain": 0.0}, TaskprioError, "gain"),
+        ({"obstacles": [Obstacle("o", "cone", (1.0,), [0, 0, 0])]}, UnknownNameError, "cone"),
+        ({"obstacles": [Obstacle("o", "box", (1.0,), [0, 0, 0])]}, TaskprioError, "3 sizes"),
+    ],
+)
+def test_bad_arguments(kwargs: dict, error: type, message: str) -> None:
+    args = {"pairs": [("panda_hand", "o")], "d_safe": 0.02, "d_influence": 0.2, "gain": 0.5}
+    args.update(kwargs)
+    with pytest.raises(error, match=message):
+        CollisionAvoidance(**args)
+
+
+def test_bad_pairs(panda: Robot) -> None:
+    with pytest.raises(UnknownNameError, match="nowhere"):
+        CollisionAvoidance([("panda_hand", "nowhere")], 0.0, 0.1, 0.1).bounds(panda, dt=0.01)
+    with pytest.raises(TaskprioError, match="same joint"):
+        CollisionAvoidance([("panda_hand", "panda_link7")], 0.0, 0.1, 0.1).bounds(panda, dt=0.01)
