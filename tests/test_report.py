@@ -235,7 +235,8 @@ def test_rerun_into_the_same_folder_never_mixes_files(
     assert (tmp_path / "fig_torques.png").is_file()
     manifest1 = json.loads((tmp_path / MANIFEST_NAME).read_text())
     kin = synthetic(planar3)
-    write_run(tmp_path, kin, planar3, run_metrics(kin, planar3, scenario="b", wall_time_s=0))
+    m = run_metrics(kin, planar3, scenario="b", wall_time_s=0)
+    write_run(tmp_path, kin, planar3, m, force=True)  # replacing an earlier run needs force
     manifest2 = json.loads((tmp_path / MANIFEST_NAME).read_text())
     assert manifest1["run_id"] != manifest2["run_id"]
     assert not (tmp_path / "fig_torques.png").exists(), "a file of the first run survived"
@@ -248,13 +249,15 @@ def test_rerun_into_the_same_folder_never_mixes_files(
     assert first.report.name == "report.html"
 
 
-def test_aborted_output_keeps_the_previous_files(tmp_path: Path) -> None:
-    write_json_atomic(tmp_path / "metrics.json", {"old": 1})
-    out = RunOutput(tmp_path)
+def test_aborted_output_keeps_the_previous_files(planar3: Robot, tmp_path: Path) -> None:
+    traj = synthetic(planar3, ticks=20)
+    write_run(tmp_path, traj, planar3, run_metrics(traj, planar3, scenario="old", wall_time_s=0))
+    before = sorted(p.name for p in tmp_path.iterdir())
+    out = RunOutput(tmp_path, force=True)
     write_json_atomic(out.path("metrics.json"), {"new": 1})
     out.abort()
-    assert json.loads((tmp_path / "metrics.json").read_text()) == {"old": 1}
-    assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+    assert json.loads((tmp_path / "metrics.json").read_text())["scenario"] == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
 # ------------------------------------------------------------- reports that open fast
