@@ -411,14 +411,16 @@ class _Binding:
         "kp_value",
         "m",
         "par",
+        "row0",
         "sized",
         "task",
         "weight",
     )
 
-    def __init__(self, task: Task, m: int, par: int, P: Array, target_size: int) -> None:
+    def __init__(self, task: Task, m: int, par: int, P: Array, target_size: int, row0: int) -> None:
         self.task = task
         self.m = m
+        self.row0 = row0
         self.par = par
         self.kp = P[par + 1 : par + 1 + m]
         self.weight = math.nan  # the weight in P (NaN: none yet)
@@ -493,6 +495,11 @@ class Program:
         self.b = self.W[3 * Mq * n : 3 * Mq * n + M]
         self.ws = np.empty(workspace_size(M, n))  # the recursion's workspace
         self.out_size = n + 3 * (len(offs) - 1) + 3 * M
+        #: The set-based tasks and where their active flags are in the output of :meth:`run`.
+        o = n + 3 * (len(offs) - 1) + 2 * M
+        self.set_based: list[tuple[Task, slice]] = [
+            (b.task, slice(o + b.row0, o + b.row0 + b.m)) for b in bindings if b.task.set_based
+        ]
         self.Jw = robot.data.J
         self.com = robot.data.com[0]
         self.Jcom = robot.data.Jcom
@@ -579,7 +586,7 @@ class Program:
                 elif kind == _JOINT:
                     tab[i, _IQ] = robot.joint_q_index(t.joint)  # type: ignore[attr-defined]
                     tab[i, _IV] = robot.joint_v_index(t.joint)  # type: ignore[attr-defined]
-                bindings.append(_Binding(t, m, par, P, target_size))
+                bindings.append(_Binding(t, m, par, P, target_size, row0))
                 row0 += m
                 par += 1 + 2 * m + target_size
                 i += 1

@@ -516,14 +516,19 @@ class Stack:
         """Resolve a problem of this stack on its backend; the set-based tasks then hold the
         rows the solution kept (their ``active``)."""
         sol = resolve(problem, self._backend, chol=chol)
-        if problem.modes is not None:
-            for t in self.tasks:
-                if t.set_based and t.name in problem.rows:
-                    rows = problem.rows[t.name]
-                    mask = t.active  # type: ignore[attr-defined]
-                    mask[mask] = sol.active[rows]
-                    t.set_active(mask)  # type: ignore[attr-defined]
+        self.record_active(problem, sol.active)
         return sol
+
+    def record_active(self, problem: Problem, active: NDArray[np.bool_]) -> None:
+        """Set each set-based task's active rows to those a solution of ``problem`` kept
+        (``active``: one flag per row of the problem)."""
+        if problem.modes is None:
+            return
+        for t in self.tasks:
+            if t.set_based and t.name in problem.rows:
+                mask = t.active  # type: ignore[attr-defined]
+                mask[mask] = active[problem.rows[t.name]]
+                t.set_active(mask)  # type: ignore[attr-defined]
 
     @staticmethod
     def errors(problem: Problem, solution: Solution) -> tuple[Array, ...]:
@@ -554,6 +559,8 @@ class Stack:
             out = prog.run(robot)
         if prog is None or not isinstance(out, np.ndarray):
             return None
+        for task, flags in prog.set_based:
+            task.set_active(out[flags] != 0.0)  # type: ignore[attr-defined]
         return CompiledVelocityResult(out[: robot.nv], raw=(out, robot.nv, prog.offs))
 
     def velocity(self, robot: Robot, *, weight: ArrayLike | None = None) -> StackVelocityResult:

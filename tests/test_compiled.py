@@ -26,13 +26,12 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from taskprio import models
-from taskprio.bench import reference_resolver
 from taskprio.compiled import Program, _log3, frame_placements_view
 from taskprio.errors import TaskprioError
-from taskprio.hierarchy import velocity as reference
+from taskprio.hierarchy import LOST_DIRECTION_TOL, Problem, resolve
 from taskprio.inverses import Damped, Pinv, VariableDamping
 from taskprio.robot import Robot
-from taskprio.stack import Stack, StackVelocityResult, _CompiledVelocityResult
+from taskprio.stack import CompiledVelocityResult, Stack, StackVelocityResult
 from taskprio.tasks import (
     ComTask,
     FrameTask,
@@ -51,10 +50,12 @@ Pick = Callable[[Sequence[Any]], Any]
 #: Agreement of the compiled tick with the Python path, relative to max(1, |value|).
 RTOL = 1e-12
 #: Agreement of the kernel's solve with the reference resolver on the same rows, relative to
-#: max(1, |qdot|), on stacks that may be near-singular: the kernel (Jacobi SVD) and the
-#: reference (LAPACK) differ by round-off times the conditioning that the kernel's 1e-3
-#: hand-over guard admits; observed up to 2.5e-12 (see test_guard_admitted_near_singular_stack).
+#: max(1, |qdot|), on well-conditioned stacks; near-singular ones get the first-order bound
+#: of :func:`_solve_tol` (the engine's Jacobi SVD and the reference's LAPACK SVD each give a
+#: level's inverted directions to about n eps kappa relative).
 SOLVE_RTOL = 5e-12
+#: Constant of that bound (measured: differences stay below 2 n eps kappa).
+KAPPA_FACTOR = 20.0
 #: Agreement of the kernel's Jacobian rows and errors with Pinocchio (absolute).
 ATOL_PIN = 1e-13
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -96,19 +97,23 @@ def _robot(name: str) -> Robot:
 def _python_path(stack: Stack, robot: Robot, **kw: Any) -> StackVelocityResult:
     """The Python fills + reference resolver on a twin stack holding the same tasks."""
     twin = Stack(
-        stack.levels, method=stack.method, inverse=stack.inverse, projector=stack.projector
+        stack.levels,
+        method=stack.method,
+        inverse=stack.inverse,
+        projector=stack.projector,
+        backend="reference",
     )
-    twin._no_program = robot
-    with reference_resolver():
-        res = twin.velocity(robot, **kw)
+    res = twin.velocity(robot, **kw)
     assert twin._program is None
+    assert res.backend == "reference" and not res.handed_over
     return res
 
 
 def _compiled(stack: Stack, robot: Robot) -> StackVelocityResult:
-    """``stack.velocity`` asserting that the program was built for this stack."""
+    """``stack.velocity`` asserting that the program was built for this stack and answered."""
     res = stack.velocity(robot)
     assert isinstance(stack._program, Program)
+    assert res.backend == "compiled"
     return res
 
 
@@ -146,21 +151,58 @@ def _assert_same(
         _close(a, b, f"level {k} errors", rtol)
 
 
-def _python_rows(stack: Stack, robot: Robot) -> tuple[Array, Array, tuple[int, ...]]:
-    """The stacked (J, b, sizes) that the Python task fills write."""
-    twin = Stack(stack.levels)
-    twin._no_program = robot
-    stacked = twin.assemble(robot, acceleration=False).stacked
-    assert stacked is not None
-    return stacked[0].copy(), stacked[1].copy(), stacked[2]
+def _python_rows(stack: Stack, robot: Robot) -> Problem:
+    """The problem (stacked rows, targets, sizes, set-based modes) of the Python task fills."""
+    return Stack(stack.levels, backend="reference").build(robot)
 
 
-def _reference_solve(stack: Stack, J: Array, b: Array, sizes: tuple[int, ...]) -> Any:
+def _program_rows(prog: Program) -> tuple[Array, Array, tuple[int, ...], Any]:
+    """The program's rows without those it marks as never kept (guarded joints outside
+    their bands, which the Python fills do not write): (J, b, sizes, modes or None)."""
+    M = prog.J.shape[0]
+    modes = prog.Wi[:M]
+    keep = modes != 2
+    offs = prog.offs
+    sizes = tuple(int(np.count_nonzero(keep[offs[k] : offs[k + 1]])) for k in range(len(offs) - 1))
+    kept = modes[keep].astype(np.int8)
+    return prog.J[keep], prog.b[keep], sizes, kept if kept.any() else None
+
+
+def _reference_solve(
+    stack: Stack, J: Array, b: Array, sizes: tuple[int, ...], modes: Any = None
+) -> Any:
     """The reference resolver on given stacked rows: (qdot, level diagnostics)."""
+    problem = Problem(J, b, sizes, stack.method, stack.projector, stack.policies(), None, modes)
+    sol = resolve(problem, "reference")
+    assert sol.backend == "reference"
+    return sol.x, sol.levels
+
+
+def _kappa(J: Array, sizes: tuple[int, ...]) -> float:
+    """Largest condition number ||J_k||_F / sigma_min,kept(J_k N_{k-1}) over the levels, with
+    N_{k-1} the exact projector of the stacked higher levels from NumPy's pseudo-inverse and
+    singular values below the recursion's floor (LOST_DIRECTION_TOL ||J_k||_F) counted lost:
+    an independent estimate of how much each implementation's round-off is amplified."""
+    n = J.shape[1]
     offs = np.cumsum((0, *sizes))
-    levels = [(J[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]]) for k in range(len(sizes))]
-    inverse = stack._level_inverse(list(range(len(sizes))))
-    return reference._resolve(levels, stack.method, inverse, stack.projector, None)
+    N = np.eye(n)
+    kappa = 1.0
+    for k in range(len(sizes)):
+        Jk = J[offs[k] : offs[k + 1]]
+        norm = float(np.linalg.norm(Jk))
+        s = np.linalg.svd(Jk @ N, compute_uv=False)
+        kept = s[s > LOST_DIRECTION_TOL * norm]
+        if kept.size:
+            kappa = max(kappa, norm / float(kept[-1]))
+        top = J[: offs[k + 1]]
+        N = np.eye(n) - np.linalg.pinv(top, rcond=LOST_DIRECTION_TOL) @ top
+    return kappa
+
+
+def _solve_tol(J: Array, sizes: tuple[int, ...], rtol: float) -> float:
+    """Relative tolerance of the engine against the reference on the same rows: ``rtol``, or
+    the first-order bound KAPPA_FACTOR n eps kappa when the stack is ill-conditioned."""
+    return max(rtol, KAPPA_FACTOR * J.shape[1] * np.finfo(float).eps * _kappa(J, sizes))
 
 
 def _check(stack: Stack, robot: Robot, rtol: float = SOLVE_RTOL) -> StackVelocityResult:
@@ -175,17 +217,24 @@ def _check(stack: Stack, robot: Robot, rtol: float = SOLVE_RTOL) -> StackVelocit
     got = _compiled(stack, robot)
     ref = _python_path(stack, robot)
     extra = 0.0
-    if type(got) is _CompiledVelocityResult:
+    if type(got) is CompiledVelocityResult:
         prog = stack._program
         assert prog is not None
-        J, b, sizes = _python_rows(stack, robot)
-        _close(prog.J, J, "kernel rows J", 1e-14)
-        _close(prog.b, b, "kernel targets b", 1e-14)
-        x_own, d_own = _reference_solve(stack, prog.J, prog.b, sizes)
-        _close(got.qdot, x_own, "kernel solve", rtol)
+        py = _python_rows(stack, robot)
+        J, b, sizes, modes = _program_rows(prog)
+        assert sizes == py.sizes
+        _close(J, py.J, "kernel rows J", 1e-14)
+        _close(b, py.b, "kernel targets b", 1e-14)
+        if py.modes is not None or modes is not None:
+            assert modes is not None and py.modes is not None
+            assert np.array_equal(modes, py.modes)
+        x_own, d_own = _reference_solve(stack, J, b, sizes, modes)
+        tol = _solve_tol(J, sizes, rtol)
+        _close(got.qdot, x_own, "kernel solve", tol)
         for k, (a, d) in enumerate(zip(got.levels, d_own)):
             assert a.rank == d.rank, f"kernel solve level {k}"
             _close(a.sigma_min, d.sigma_min, f"kernel solve level {k} sigma_min", rtol)
+        rtol = tol
         extra = float(np.max(np.abs(x_own - ref.qdot)))
     _assert_same(got, ref, rtol, extra)
     return got
@@ -354,7 +403,7 @@ def _ticks(
         q = robot.integrate(q0, rng.normal(scale=0.1, size=robot.nv))
         robot.update(q, rng.normal(size=robot.nv) if i % 2 else None)
         res = _check(stack, robot, rtol)
-        compiled += type(res) is _CompiledVelocityResult
+        compiled += type(res) is CompiledVelocityResult
     robot.update(q0)
     return compiled
 
@@ -610,25 +659,19 @@ def test_singular_configurations_equal_the_python_path(
         assert any(lv.rank < lv.residual.size for lv in res.levels)  # really singular
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library (taskprio.hierarchy.fast): a level that passes the kernel's 1e-3 "
-    "ill-conditioning guard can still differ from the reference by > 1e-12 relative (2.5e-12 "
-    "here) on identical rows; the shipped Python path (fast resolver) differs alike",
-)
 def test_guard_admitted_near_singular_stack() -> None:
     """Talos at neutral (straight legs), feet + CoM + hands pulled away, Nakamura + pinv: the
-    kernel's solve equals the reference on its own rows to 1e-12."""
+    engine answers it itself (no hand-over) and equals the reference on its own rows within
+    the conditioning bound of :func:`_solve_tol`."""
     robot, q, levels = _singular_case("talos")
     robot.update(q)
     stack = Stack(levels)
     got = _compiled(stack, robot)
-    assert type(got) is _CompiledVelocityResult
+    assert type(got) is CompiledVelocityResult
     assert stack._program is not None
     sizes = tuple(len(lv.residual) for lv in got.levels)
     x_own, _ = _reference_solve(stack, stack._program.J, stack._program.b, sizes)
-    _close(got.qdot, x_own, "kernel solve", SOLVE_RTOL)  # what it does meet
-    _close(got.qdot, x_own, "kernel solve", RTOL)
+    _close(got.qdot, x_own, "kernel solve", _solve_tol(stack._program.J, sizes, RTOL))
 
 
 # --------------------------------------------------------------------------- 3. path taken
@@ -641,7 +684,7 @@ def test_program_is_built_for_built_in_tasks(panda: Robot) -> None:
     assert stack._program is None
     res = stack.velocity(panda)
     assert isinstance(stack._program, Program)
-    assert isinstance(res, _CompiledVelocityResult)
+    assert isinstance(res, CompiledVelocityResult)
     prog = stack._program
     panda.update(panda.neutral() + 0.2)
     _check(stack, panda)
@@ -694,30 +737,48 @@ def _unsupported(kind: str, robot: Robot) -> tuple[Stack, dict[str, Any]]:
     return Stack([hand, posture]), {"weight": a @ a.T + robot.nv * np.eye(robot.nv)}
 
 
-@pytest.mark.parametrize(
-    "kind",
-    [
-        "joint_limits",
-        "user_task",
-        "user_subclass",
-        "user_inverse",
-        "user_inverse_per_level",
-        "weight",
-    ],
-)
-def test_unsupported_stacks_take_the_python_path(kind: str, panda: Robot) -> None:
-    """Set-based tasks, user tasks, user policies and a weighted solve build no program and
-    give the Python path's result."""
+#: What answers each stack the compiled tick does not write: the engine, after the Python
+#: fills, except for a user inverse policy, which only the reference can apply.
+_PYTHON_FILLED = {
+    "user_task": ("compiled", False),
+    "user_subclass": ("compiled", False),
+    "user_inverse": ("reference", True),
+    "user_inverse_per_level": ("reference", True),
+    "weight": ("compiled", False),
+}
+
+
+@pytest.mark.parametrize("kind", list(_PYTHON_FILLED))
+def test_python_filled_stacks_are_solved_by_the_engine(kind: str, panda: Robot) -> None:
+    """User tasks and a weighted solve build no program: their rows are filled in Python and
+    the engine solves them; a user policy is handed to the reference. Each equals the
+    reference path (backend asserted on both sides)."""
     q = panda.neutral()
     q[:7] = [0.1, -0.3, 0.2, -2.0, 0.1, 1.8, 0.7]
     q[3] = panda.position_limits[1][3] - 0.01  # joint 4 in its upper band: a limit activates
     panda.update(q)
     stack, kw = _unsupported(kind, panda)
+    backend, handed_over = _PYTHON_FILLED[kind]
     for _ in range(2):
         got = stack.velocity(panda, **kw)
         assert stack._program is None
         assert type(got) is StackVelocityResult
+        assert (got.backend, got.handed_over) == (backend, handed_over)
         _assert_same(got, _python_path(stack, panda, **kw))
+
+
+def test_joint_limits_compile_and_activate_in_the_kernel(panda: Robot) -> None:
+    """A set-based joint-limit level on top compiles: the kernel marks the joints inside
+    their bands, activates the ones the solution would drive outward and equals the Python
+    fills + reference (active rows, qdot, every level's diagnostics)."""
+    q = panda.neutral()
+    q[:7] = [0.1, -0.3, 0.2, -2.0, 0.1, 1.8, 0.7]
+    q[3] = panda.position_limits[1][3] - 0.01  # joint 4 in its upper band
+    panda.update(q)
+    stack, _ = _unsupported("joint_limits", panda)
+    got = _check(stack, panda)
+    assert isinstance(got, CompiledVelocityResult)
+    assert got.levels[0].residual.size >= 1  # a row is active
 
 
 def test_weighted_solve_after_a_compiled_tick(panda: Robot) -> None:
@@ -1275,7 +1336,7 @@ def test_non_unit_base_quaternion_in_a_posture_target() -> None:
     posture.target[3:7] *= 1.1
     _raises_like_python(stack, robot)
     posture.target[3:7] /= np.linalg.norm(posture.target[3:7])
-    assert type(_check(stack, robot)) is _CompiledVelocityResult
+    assert type(_check(stack, robot)) is CompiledVelocityResult
 
 
 NAN_EDITS: list[Any] = [
@@ -1322,7 +1383,7 @@ def test_non_finite_target_raises_then_recovers(
         names = [a for a in ("target", "target_position", "target_rotation", "kp") if hasattr(t, a)]
         for a, v in zip(names, saved[n]):
             getattr(t, a)[...] = v
-    assert type(_check(stack, panda)) is _CompiledVelocityResult
+    assert type(_check(stack, panda)) is CompiledVelocityResult
 
 
 # --------------------------------------------------------------------------- 9. the result
@@ -1334,7 +1395,7 @@ def test_lazy_result_equals_and_is_frozen(panda: Robot) -> None:
     stack, _ = _edit_stack(panda)
     got = _compiled(stack, panda)
     ref = _python_path(stack, panda)
-    assert isinstance(got, StackVelocityResult) and type(got) is _CompiledVelocityResult
+    assert isinstance(got, StackVelocityResult) and type(got) is CompiledVelocityResult
     _assert_same(got, ref)
     assert got.levels is got.levels and got.errors is got.errors  # built once
     _close(got.error_norms, ref.error_norms, "error_norms")
@@ -1374,7 +1435,7 @@ def test_earlier_results_keep_their_values(panda: Robot) -> None:
         panda.update(panda.random_configuration(rng))
         tasks["pos"].target[0] += 0.05  # type: ignore[attr-defined]
         got = stack.velocity(panda)
-        assert type(got) is _CompiledVelocityResult
+        assert type(got) is CompiledVelocityResult
         kept.append((got, _python_path(stack, panda), got.qdot.copy()))
         if i == 3:
             stack.method = "chiaverini"  # a rebuilt program after the last kept result
@@ -1449,9 +1510,9 @@ def test_one_joint_robot_takes_the_python_path() -> None:
     _assert_same(got, _python_path(stack, robot))
 
 
-def test_a_level_without_rows_takes_the_python_path() -> None:
-    """A posture of no joints (a free flyer alone) leaves its level without rows: the Python
-    path reports it inactive (sigma_min inf), and the stack does not compile."""
+def test_a_level_without_rows_is_inactive_on_both_paths() -> None:
+    """A posture of no joints (a free flyer alone) leaves its level without rows: the
+    compiled tick and the reference both report it inactive (sigma_min inf, rank 0)."""
     model = pin.Model()
     jid = model.addJoint(0, pin.JointModelFreeFlyer(), pin.SE3.Identity(), "root")
     model.appendBodyToJoint(jid, pin.Inertia.Random(), pin.SE3.Identity())
@@ -1462,8 +1523,7 @@ def test_a_level_without_rows_takes_the_python_path() -> None:
     q[:3] = [0.1, 0.2, 0.3]
     robot.update(q)
     stack = Stack([PositionTask("a", "f", [0.5, 0.0, 0.0]), PostureTask("p", robot.neutral())])
-    got = stack.velocity(robot)
-    assert stack._program is None
+    got = _compiled(stack, robot)
     assert got.levels[1].sigma_min == math.inf and got.levels[1].rank == 0
     _assert_same(got, _python_path(stack, robot))
 

@@ -223,8 +223,8 @@ def test_rejects_bad_levels(rng: np.random.Generator) -> None:
 
 @pytest.mark.parametrize("name", ["g1", "talos"])
 def test_controller_tick_equals_public_resolver(name: str, rng: np.random.Generator) -> None:
-    """The controller's internal path (no re-validation, results finished only for the last
-    joint-limit activation) equals resolve_wholebody on the final assembly of the tick."""
+    """The controller's tick (joint limits activated inside the engine) equals
+    resolve_wholebody on the rows it kept."""
     robot, _, contacts, q0 = humanoid(name)
     stack = Stack(
         [
@@ -241,10 +241,16 @@ def test_controller_tick_equals_public_resolver(name: str, rng: np.random.Genera
         out = ctrl(0.0, q, v)
         res = ctrl.last_result
         assert res is not None
-        asm = stack.assemble(robot, acceleration=True)
+        limits = stack.task("joint_limits")
+        kept = limits.active  # type: ignore[attr-defined]  # the rows the engine activated
+        problem = stack.build(robot, acceleration=True)  # every candidate row
+        candidates = limits.active  # type: ignore[attr-defined]
+        levels = [problem.level(k) for k in range(len(problem.sizes))]
+        J0, b0 = levels[0]
+        levels[0] = (J0[kept[candidates]], b0[kept[candidates]])
         Js, drift = support_jacobian(robot, contacts)
         ref = resolve_wholebody(
-            asm.mats,
+            [lv for lv in levels if lv[0].shape[0]],
             mass_matrix=robot.mass_matrix,
             bias=robot.nonlinear_effects,
             support=Js,
@@ -256,7 +262,7 @@ def test_controller_tick_equals_public_resolver(name: str, rng: np.random.Genera
         np.testing.assert_allclose(
             res.qddot, ref.qddot, rtol=0, atol=1e-9 * np.abs(ref.qddot).max()
         )
-        assert [d.rank for d in res.levels] == [d.rank for d in ref.levels]
+        assert [d.rank for d in res.levels if d.residual.size] == [d.rank for d in ref.levels]
         clipped = np.clip(ref.tau, -ctrl.torque_limits, ctrl.torque_limits)
         np.testing.assert_allclose(out.command, clipped, rtol=0, atol=REL * scale)
 

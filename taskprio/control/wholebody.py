@@ -107,7 +107,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -632,7 +632,14 @@ def _reduced(
         norms,
     )
     sol = resolve(problem, backend)
-    return sol, z + Z @ sol.x
+    # sigma_min reads 0 once a level has lost a direction of the full space (rank below
+    # min(m_k, n)), as in the unreduced recursion, also where the subspace is the limit.
+    n = B.shape[1]
+    levels = tuple(
+        d if d.rank >= min(m, n) or m == 0 else replace(d, sigma_min=0.0)
+        for d, m in zip(sol.levels, sizes)
+    )
+    return replace(sol, levels=levels), z + Z @ sol.x
 
 
 def _solve_levels(
@@ -726,7 +733,7 @@ def resolve_wholebody(
     support: ArrayLike,
     support_acceleration: ArrayLike,
     n_base: int = BASE_DOF,
-    inverse: InverseSpec | Sequence[InverseSpec] = "pinv",
+    inverse: InverseSpec | Sequence[InverseSpec] | None = "pinv",
     force_weights: ArrayLike | None = None,
     factorization: SupportFactorization | None = None,
     force_constraints: ForceConstraints | None = None,
@@ -749,7 +756,7 @@ def resolve_wholebody(
         n_base: unactuated coordinates, first in the tangent (6 for a free flyer).
         inverse: ``"pinv"`` or a policy for each level's :math:`(J^*_{k|p}\Phi J^{*T}_{k|p})`
             (default the exact :class:`~taskprio.inverses.Pinv` with the pseudo-inverse
-            fallback); one or one per level.
+            fallback; None means the same); one or one per level.
         force_weights: diagonal of D (m_s,) for the internal-force distribution
             :math:`\min \|D f\|^2` in the null space of :math:`\Phi`; None: no distribution
             (minimum-norm torque).
@@ -794,7 +801,7 @@ def resolve_wholebody(
             raise TaskprioError(f"levels[{k}]: Jacobian has {J.shape[0]} rows, target {a.shape[0]}")
         if J.shape[0] == 0:
             raise TaskprioError(f"levels[{k}] has zero rows: drop inactive levels before resolving")
-    policies = as_policies(inverse, len(mats))
+    policies = as_policies("pinv" if inverse is None else inverse, len(mats))
     check_backend(backend)
     if relax_levels < 0:
         raise TaskprioError(f"relax_levels must be >= 0, got {relax_levels}")
@@ -1352,6 +1359,7 @@ class WholeBodyController:
             problem.modes,
             self.stack.backend,
         )
+        self.stack.record_active(problem, sol.active)
         errors = Stack.errors(
             problem, Solution(sol.qddot, sol.levels, sol.active, np.zeros((0, 0)), "", False)
         )

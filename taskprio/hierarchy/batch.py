@@ -416,9 +416,9 @@ def solve_batch(
             _reference_into(Ja, ba, sz, pols_t, method, projector, md, i, x, diag, active)
     elif B and rows is not None:
         status = _run_kernel(Ja, ba, offs, rows, md, method, projector, x, diag, active)
-        bad_rows = np.flatnonzero(status == NONFINITE)
-        if bad_rows.size:
-            raise _entry_error(Ja, ba, int(bad_rows[0]))
+        bad_problems = np.flatnonzero(status == NONFINITE)
+        if bad_problems.size:
+            raise _entry_error(Ja, ba, int(bad_problems[0]))
         handed = status == HAND_OVER
         for i in np.flatnonzero(handed).tolist():
             _reference_into(Ja, ba, sz, pols_t, method, projector, md, i, x, diag, active)

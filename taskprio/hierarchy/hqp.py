@@ -449,7 +449,9 @@ def _polish(
     # z = z_c + N t: z_c the least-norm point on the active rows, N their null space.
     if Ca.shape[0]:
         u, sv, vt = np.linalg.svd(Ca, full_matrices=True)
-        rank = int(np.count_nonzero(sv > PINNED_DIRECTION_TOL * max(sv[0], 1e-300)))
+        # Relative to the rows themselves (unit rows): rows that vanish on the free space
+        # (J_H Z ~ round-off) constrain nothing and must not be inverted.
+        rank = int(np.count_nonzero(sv > INVERTED_DIRECTION_TOL * np.sqrt(Ca.shape[0])))
         z_c = vt[:rank].T @ ((u[:, :rank].T @ ca) / sv[:rank])
         N = vt[rank:].T
     else:

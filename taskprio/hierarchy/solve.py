@@ -71,15 +71,16 @@ def cholesky(weight: Array) -> Array:
 
 
 def _first_nonfinite(problem: Problem) -> TaskprioError:
+    """The error naming the first non-finite row: its level (index and name) and row."""
     offs = problem.offsets
     bad_J = np.asarray(~np.isfinite(problem.J).all(axis=1), dtype=bool)
     bad = np.flatnonzero(bad_J | ~np.isfinite(problem.b))
     row = int(bad[0]) if bad.size else 0
     k = int(np.searchsorted(offs, row, side="right") - 1)
-    name = problem.names[k] if k < len(problem.names) else f"levels[{k}]"
-    what = "Jacobian" if bad_J[row] else "target"
+    what = "J" if bad_J[row] else "target"
+    named = f" ({problem.names[k]!r})" if k < len(problem.names) else ""
     return TaskprioError(
-        f"level {name}: row {row - int(offs[k])} of its {what} has NaN or infinite entries"
+        f"levels[{k}]{named} {what} contains NaN or infinite entries (row {row - int(offs[k])})"
     )
 
 
@@ -111,9 +112,10 @@ def resolve(problem: Problem, backend: str = "auto", *, chol: Array | None = Non
         # A = J L^{-T}: the triangular solve A L^T = J.
         A = np.ascontiguousarray(dtrsm(1.0, chol, J, side=1, lower=1, trans_a=1))
     else:
-        A = J if J.flags.c_contiguous else np.ascontiguousarray(J)
-    if b.flags.c_contiguous is False:
-        b = np.ascontiguousarray(b)
+        # The kernels take writable C-ordered float64 arrays (one compiled specialisation).
+        A = J if J.flags.c_contiguous and J.flags.writeable else np.array(J, order="C")
+    if not (b.flags.c_contiguous and b.flags.writeable):
+        b = np.array(b)
     offs, pols = plan(problem.policies, problem.sizes)
     handed_over = False
     if backend != "reference":
@@ -145,8 +147,8 @@ def _engine(
     Q = np.empty((Mq, n))
     wq = np.empty(Mq)
     ws = np.empty(workspace_size(M, n))
-    if problem.modes is None:
-        Jc, bc, offc = A[:1], b[:1], offs
+    if problem.modes is None:  # the set-based scratch is not used
+        Jc, bc, offc = np.empty((1, n)), np.empty(1), np.empty(L + 1, dtype=np.int64)
     else:
         Jc, bc, offc = np.empty((Mq, n)), np.empty(Mq), np.empty(L + 1, dtype=np.int64)
     r = solve_ws(
