@@ -200,6 +200,18 @@ def test_replay_scene_of_a_urdf_robot_uses_its_meshes() -> None:
     assert scene.geometry == "meshes"
 
 
+def test_unreadable_visual_geometry_falls_back_to_primitives_with_a_note(
+    planar3: Robot, tmp_path: Path
+) -> None:
+    robot = planar3.copy()
+    robot.urdf_path = tmp_path / "missing.urdf"
+    scene = build_scene(robot, synthetic(robot, ticks=10))
+    assert scene.geometry == "primitives"
+    assert scene.notes and "could not be read" in scene.notes[0]
+    page = render_report(title="t", subtitle="s", runs=[], scenes=[scene])
+    assert "could not be read" in page
+
+
 def test_report_is_self_contained(planar3: Robot) -> None:
     traj = synthetic(planar3)
     m = metrics.compute_metrics(traj)

@@ -384,7 +384,9 @@ def render_report(
         parts.append(
             "<section><h2>3-D replay</h2>"
             f"<p class='sub'>Drag to orbit, scroll to zoom. Robot drawn with {geometry}; "
-            "red line: actual tool path, black dashes: desired path.</p>"
+            "red line: actual tool path, black dashes: desired path."
+            + "".join(f" Note: {html.escape(n)}." for n in scenes[0].notes)
+            + "</p>"
             "<div id='replay-pane'></div><div class='controls'>"
             "<button id='replay-play' type='button'>Play</button>"
             "<input id='replay-time' type='range' min='0' max='1' step='0.001' value='0'>"

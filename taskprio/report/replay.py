@@ -634,6 +634,7 @@ def build_scene(robot: Any, traj: Trajectory, *, label: str = "") -> ReplayScene
     extent = max(float(np.max(hi - lo)), 0.3)
 
     visuals = _visuals(robot)
+    notes: list[str] = []
     triangles = 0
     if visuals is not None:
         triangles = _decimate_all(visuals, extent)
@@ -642,6 +643,8 @@ def build_scene(robot: Any, traj: Trajectory, *, label: str = "") -> ReplayScene
     else:
         bodies = _add_primitives(vis, model)
         geometry = "primitives"
+        if getattr(robot, "urdf_path", None) is not None:
+            notes.append("the URDF's visual geometry could not be read: drawn with primitives")
     moving = [(path, j) for path, j in bodies if j > 0]
 
     for key_set, name, color, dashed in (
@@ -683,7 +686,7 @@ def build_scene(robot: Any, traj: Trajectory, *, label: str = "") -> ReplayScene
         "target": [float(centre[0]), float(centre[2]), float(-centre[1])],
         "position": [float(position[0]), float(position[2]), float(-position[1])],
     }
-    return ReplayScene(window.commands(), duration, geometry, label, [], camera, triangles)
+    return ReplayScene(window.commands(), duration, geometry, label, notes, camera, triangles)
 
 
 def scene_payload(scenes: list[ReplayScene]) -> str:
