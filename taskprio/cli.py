@@ -58,6 +58,7 @@ INTERRUPTED_AFTER_WRITING = "interrupted while writing, after the run was writte
 SIMULATING = (
     "simulating {name}: {ticks} ticks (SIGINT or SIGTERM stops it, keeping the ticks so far)"
 )
+WRITE_FAILED = "could not write the run into {path}: {reason}; the folder keeps what it had"
 DIVERGED_NOTHING = "{reason}; no tick was recorded, nothing written"
 FORCE_HELP = "replace an earlier taskprio run in the output folder (never other files)"
 BENCH_MISSING = (
@@ -294,6 +295,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                         gif=args.gif,
                         description=scenario.description,
                     )
+                except OSError as e:  # disk full or removed under us: nothing was swapped in
+                    raise TaskprioError(
+                        WRITE_FAILED.format(path=output.out_dir, reason=e.strerror or e)
+                    ) from e
                 except KeyboardInterrupt:
                     done = output.committed
                     _say(err, INTERRUPTED_AFTER_WRITING if done else INTERRUPTED_WRITING, "red")

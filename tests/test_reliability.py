@@ -299,6 +299,33 @@ def test_the_whole_run_size_is_checked_at_its_first_tick(
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_a_read_only_folder_is_found_before_simulating(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    _no_simulation(monkeypatch)
+    (tmp_path / "ro").mkdir(mode=0o555)
+    assert run("planar3-circle", *SHORT, out=tmp_path / "ro" / "x") == cli.EXIT_BAD_INPUT
+    assert "cannot write the output folder" in capsys.readouterr().err
+
+
+def test_a_disk_full_while_writing_keeps_the_earlier_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    first = earlier_run(out)
+
+    def full(self: Trajectory, path: Any) -> Path:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Trajectory, "save", full)
+    assert run("planar3-circle", *SHORT, "--force", out=out) == cli.EXIT_BAD_INPUT
+    err = " ".join(capsys.readouterr().err.split())
+    assert cli.WRITE_FAILED.format(path=out, reason="No space left on device") in err
+    assert json.loads((out / _io.MANIFEST_NAME).read_text())["run_id"] == first
+    assert leftovers(tmp_path) == []
+
+
 # ----------------------------------------------------------------------------- item 5
 @pytest.mark.parametrize(
     ("args", "message"),
