@@ -122,9 +122,14 @@ class _Stop:
 
 @contextmanager
 def _stop_signals() -> Iterator[_Stop]:
-    """Handle SIGINT and SIGTERM with one :class:`_Stop` inside the block."""
+    """Handle SIGINT and SIGTERM with one :class:`_Stop` inside the block (main thread only:
+    elsewhere signals cannot be handled, and the block runs with the handlers in place)."""
     stop = _Stop()
-    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    except ValueError:  # not the main thread
+        yield stop
+        return
     try:
         yield stop
     finally:

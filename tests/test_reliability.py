@@ -452,6 +452,16 @@ def test_a_signal_while_writing_is_held_until_the_files_are_written(
     assert json.loads((out / "metrics.json").read_text())["partial"] is False
 
 
+def test_the_command_runs_outside_the_main_thread(tmp_path: Path) -> None:
+    codes: list[int] = []
+    worker = threading.Thread(
+        target=lambda: codes.append(run("planar3-circle", "--dt", "1e-320", out=tmp_path))
+    )
+    worker.start()
+    worker.join(timeout=60)
+    assert codes == [cli.EXIT_BAD_INPUT]
+
+
 # ----------------------------------------------------------------------------- item 4
 class _InterruptAt:
     """A velocity controller commanding zero that raises KeyboardInterrupt at ``tick``."""
