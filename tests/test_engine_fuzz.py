@@ -11,10 +11,12 @@ matrix. Every comparison asserts the backend of both sides: the reference answer
 ``"reference"``, the engine ``"compiled"`` (only LowIsotropic may hand a stack over, and then
 the answer is the reference's, bit for bit).
 
-**Tolerance.** With :math:`\kappa_k = \|\hat J_k Z_{k-1}\|_F / \sigma^+_k` the condition number
-of level k projected onto the null space :math:`Z_{k-1}` of the levels above (computed here
-with SciPy; :math:`\sigma^+_k` its smallest singular value above LOST_DIRECTION_TOL
-:math:`\|\hat J_k\|_F`), :math:`K = \max_k \kappa_k` and :math:`r_k` the level's residual,
+**Tolerance.** With :math:`\kappa_k = \|\hat J_k\|_F / \sigma^+_k` the condition number
+of level k projected onto the null space :math:`Z_{k-1}` of the levels above, relative to
+the level's own norm (the projected matrix is formed with round-off of the size of
+:math:`\hat J_k`; computed here with NumPy's LAPACK SVD; :math:`\sigma^+_k` the smallest
+singular value of :math:`\hat J_k Z_{k-1}` above LOST_DIRECTION_TOL :math:`\|\hat J_k\|_F`),
+:math:`K = \max_k \kappa_k` and :math:`r_k` the level's residual,
 
 .. math:: |x - x_{ref}|_\infty \le C\,n\,\epsilon\,\bigl(K\,\mathrm{cond}(W)^{1/2}
           \max(1, |x_{ref}|_\infty) + \sum_k \kappa_k^2 \|r_k\| / \|\hat J_k\|_F\bigr)
@@ -28,7 +30,12 @@ than x that the projector mostly cancels keeps its round-off). The diagnostics a
 rank exactly, sigma_min to the bound times the level's norm (Weyl), the damping to what that
 error of sigma_min changes in the variable damping law. Set-based rows: the same active rows
 and x within the bound, except for a candidate within the bound of its activation threshold
-(a discrete decision either side may take).
+(a discrete decision either side may take). With ``projector="damped"`` the recursion
+:math:`N_k = N_{k-1} - V_k \mathrm{diag}(\sigma f(\sigma)) V_k^T` is followed instead (a
+direction it only damps leaves small singular values to the levels below), and a level's
+direction, computed off by :math:`\epsilon\|\hat J_k\|/\sigma`, enters N with the weight
+:math:`\sigma f(\sigma)`: there :math:`\kappa_k = \max(1, \|\hat J_k\|_F \max f(\sigma))`
+(an extended-precision evaluation of such a stack puts both backends' errors at this size).
 
 The default run draws a fixed, derandomized :data:`CI_EXAMPLES` examples per test (>= 10^3
 in all); ``pytest -m fuzz`` draws :data:`FUZZ_EXAMPLES` random ones per test (>= 10^4;
@@ -172,16 +179,20 @@ def _problem(case: dict[str, object], levels: list[tuple[np.ndarray, np.ndarray]
 
 
 def _kappas(
-    levels: list[tuple[np.ndarray, np.ndarray]], W: np.ndarray | None
+    levels: list[tuple[np.ndarray, np.ndarray]],
+    W: np.ndarray | None,
+    policies: tuple[object, ...] | None = None,
 ) -> tuple[list[float], list[float], float]:
     """Per level, the condition number of its projected Jacobian and of its own (module
     docstring), and sum_k |y_k|, y_k = J_k^+ b_k (the Chiaverini terms), all in the metric
-    of W, by SciPy / LAPACK."""
+    of W, by NumPy's LAPACK SVD. With ``policies`` (the damped projector) the projection is
+    the damped one, N_k = N_{k-1} - V diag(sigma f(sigma)) V^T, which is no projector: the
+    directions it only damps leave small singular values to the levels below."""
     n = levels[0][0].shape[1]
     Lt = np.eye(n) if W is None else sla.inv(sla.cholesky(W, lower=True)).T
     Z = np.eye(n)
     projected, own, ysum = [], [], 0.0
-    for J, b in levels:
+    for k, (J, b) in enumerate(levels):
         A = J @ Lt
         nrm = float(np.linalg.norm(A))
         if nrm == 0.0:
@@ -198,8 +209,18 @@ def _kappas(
             continue
         _, s, vt = np.linalg.svd(A @ Z)
         kept = s[s > LOST_DIRECTION_TOL * nrm]
-        projected.append(float(np.linalg.norm(kept)) / float(kept[-1]) if kept.size else 1.0)
-        Z = Z @ vt[kept.size :].T
+        # ||J_k|| / sigma: J_k N is formed with round-off of the size of J_k, not of J_k N.
+        if policies is None:
+            projected.append(nrm / float(kept[-1]) if kept.size else 1.0)
+            Z = Z @ vt[kept.size :].T
+        elif kept.size:
+            # The damped projector removes sigma f(sigma) of a direction whose computed
+            # vector is off by eps ||J_k|| / sigma: the error is eps ||J_k|| f(sigma).
+            f = np.asarray(policies[k].filter(kept)[0])  # type: ignore[attr-defined]
+            projected.append(max(1.0, nrm * float(np.max(f))))
+            Z = Z - (vt[: kept.size].T * (kept * f)) @ vt[: kept.size]
+        else:
+            projected.append(1.0)
     return projected, own, ysum
 
 
@@ -209,10 +230,12 @@ def _tolerance(
     ref: object,
     x: np.ndarray,
     method: str,
+    damped: tuple[object, ...] | None = None,
 ) -> tuple[float, float]:
-    """(absolute bound on x, relative bound on the diagnostics) of the module docstring."""
+    """(absolute bound on x, relative bound on the diagnostics) of the module docstring;
+    ``damped``: the policies of a damped projector."""
     n = levels[0][0].shape[1]
-    kap, own, ysum = _kappas(levels, W)
+    kap, own, ysum = _kappas(levels, W, damped)
     scale = max(1.0, float(np.max(np.abs(x))))
     if method == "chiaverini":
         # x = sum_k N_{k-1} y_k: each term has the error of J_k's own inverse, at its size.
@@ -240,7 +263,8 @@ def _compare(case: dict[str, object], got: object, ref: object, x: str) -> None:
     assert got.backend == "compiled"  # type: ignore[attr-defined]
     xg, xr = getattr(got, x), getattr(ref, x)
     method = str(case["method"])
-    atol, rtol = _tolerance(levels, case["weight"], ref, xr, method)  # type: ignore[arg-type]
+    damped = case["policies"] if case["projector"] == "damped" else None
+    atol, rtol = _tolerance(levels, case["weight"], ref, xr, method, damped)  # type: ignore[arg-type]
     assert np.all(np.isfinite(xg))
     np.testing.assert_allclose(xg, xr, rtol=0.0, atol=atol)
     W = case["weight"]
@@ -292,7 +316,8 @@ def check_set_based(case: dict[str, object]) -> None:
     # may go either way; otherwise both keep the same rows and agree on x.
     offs = p.offsets[1:-1]
     kept = [(J[a], b[a]) for (J, b), a in zip(case["levels"], np.split(ref.active, offs))]  # type: ignore[call-overload]
-    atol = _tolerance(kept, case["weight"], ref, ref.x, str(case["method"]))[0]  # type: ignore[arg-type]
+    damped = case["policies"] if case["projector"] == "damped" else None
+    atol = _tolerance(kept, case["weight"], ref, ref.x, str(case["method"]), damped)[0]  # type: ignore[arg-type]
     out = modes * (p.J @ ref.x - p.b)
     near = np.abs(out - ACTIVATION_TOL) <= 10 * atol * max(1.0, float(np.abs(p.J).max()))
     assert got.backend == "compiled" and ref.backend == "reference"
