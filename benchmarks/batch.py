@@ -10,8 +10,9 @@ For each batch size B one row per thread count (1 and 2, through ``numba.set_num
 
 Times are the best of ``--repeat`` runs after a warm-up (the batched kernel is compiled on
 first use and cached), as wall time and as the process's CPU time (all threads): on a shared
-machine the wall time counts the other processes' turns too, the CPU time does not. Run: ``python benchmarks/batch.py [--sizes 64 1024 4096 16384]
-[--threads 1 2] [--repeat 3]``.
+machine the wall time counts the other processes' turns too, the CPU time does not.
+
+Run: ``python benchmarks/batch.py [--sizes 64 1024 4096 16384] [--threads 1 2] [--repeat 3]``.
 """
 
 from __future__ import annotations

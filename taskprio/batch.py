@@ -67,8 +67,8 @@ def stack_velocity_batch(stack: Stack, robot: Robot, Q: ArrayLike) -> StackVeloc
 
     Configuration i gets what ``robot.update(Q[i]); stack.velocity(robot)`` returns (velocity
     targets :math:`\dot x_d + K_p e` at zero joint velocity, the stack's method, projector,
-    inverses and backend). The robot is left in the state it had before the call; the
-    set-based tasks keep the candidate rows of the last configuration.
+    inverses and backend). The robot and the set-based tasks' active rows are left as they
+    were before the call.
 
     Args:
         stack: the stack (its tasks' targets apply to every configuration).
@@ -96,6 +96,7 @@ def stack_velocity_batch(stack: Stack, robot: Robot, Q: ArrayLike) -> StackVeloc
         )
     B = Qa.shape[0]
     q0, v0 = robot.q.copy(), robot.v.copy()
+    kept = [(t, t.active) for t in stack.tasks if t.set_based]  # type: ignore[attr-defined]
     start = time.perf_counter()
     groups: dict[tuple[int, ...], list[tuple[int, Problem]]] = {}
     try:
@@ -105,6 +106,8 @@ def stack_velocity_batch(stack: Stack, robot: Robot, Q: ArrayLike) -> StackVeloc
             groups.setdefault(p.sizes, []).append((i, p))
     finally:
         robot.update(q0, v0 if v0.any() else None)
+        for t, active in kept:
+            t.set_active(active)  # type: ignore[attr-defined]
     batches = []
     for sizes, members in groups.items():
         J = np.stack([p.J for _, p in members])

@@ -268,8 +268,11 @@ def test_stack_velocity_batch_equals_stack_velocity(panda: Robot, limits: bool) 
     stack = _panda_stack(panda, q0, limits)
     Q = np.array([panda.random_configuration(rng) for _ in range(16)])
     panda.update(q0)
+    before = stack["limits"].active if limits else None
     res = stack_velocity_batch(stack, panda, Q)
-    assert np.array_equal(panda.q, q0)  # the robot's state is restored
+    assert np.array_equal(panda.q, q0)  # the robot's state is restored, and the tasks'
+    if limits:
+        assert np.array_equal(stack["limits"].active, before)
     assert res.backend == "compiled" and not res.handed_over.any()
     assert res.qdot.shape == (16, panda.nv) and res.sigma_min.shape == (16, len(stack))
     assert res.fill_seconds > 0.0 and res.solve_seconds > 0.0
