@@ -7,6 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from taskprio.cli import main
@@ -169,6 +170,19 @@ def test_a_case_file_reproduces_the_case_study_exactly(
     assert _comparable(result.trajectory, result.robot, result.extra) == _comparable(
         traj, result.robot, extra
     )
+    # The figures are drawn from these arrays: equal arrays, equal figures.
+    for name in ("t", "q", "v", "command", "level_error", "sigma_min", "damping"):
+        assert np.array_equal(getattr(result.trajectory, name), getattr(traj, name), equal_nan=True)
+
+
+def test_the_docs_list_every_field_of_every_study() -> None:
+    text = (Path(__file__).parents[1] / "docs" / "scenarios.md").read_text(encoding="utf-8")
+    for study in STUDIES.values():
+        head = f"### `{study.name}` ({study.kind}, {study.level})"
+        assert head in text
+        section = text.split(head, 1)[1].split("\n#", 1)[0]
+        for f in study.fields:
+            assert f"| `{f.path}` |" in section, (study.name, f.path)
 
 
 def test_a_file_setting_reaches_the_case(tmp_path: Path) -> None:
