@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import as_matrix
+from taskprio.batch import StackVelocityBatchResult, stack_velocity_batch
 from taskprio.compiled import Program
 from taskprio.errors import TaskprioError, UnknownNameError
 from taskprio.hierarchy import (
@@ -575,6 +576,12 @@ class Stack:
         return StackVelocityResult(
             sol.x, sol.levels, sol.backend, sol.handed_over, self.errors(problem, sol)
         )
+
+    def velocity_batch(self, robot: Robot, Q: ArrayLike) -> StackVelocityBatchResult:
+        """Joint velocities at B configurations ``Q`` (B, nq): the rows filled per
+        configuration and resolved in batched engine calls
+        (:func:`taskprio.batch.stack_velocity_batch`); the robot is left as it was."""
+        return stack_velocity_batch(self, robot, Q)
 
     def acceleration(
         self, robot: Robot, *, weight: ArrayLike | None = None
