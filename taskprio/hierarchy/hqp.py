@@ -16,10 +16,11 @@ least-norm point of a convex set); x is not, and the answer is the least-norm on
 **Solver: a cascade of small QPs on a shrinking null space** (the structure of Kanoun et al.
 2011 and Escande et al. 2014, each level's QP solved by daqp). Every feasible set is kept as
 :math:`x = x_0 + Z z` with Z an orthonormal basis of the null space of the *pinned* rows (the
-equality rows of the levels above and the rows they could not satisfy; a row with
-:math:`w^*_{k,i} \neq 0` takes the value :math:`J_{k,i} x = u_{k,i} + w^*_{k,i}` (or the lower
-one) at every point of :math:`S_k`, else a smaller slack would exist), plus the *hard*
-inequality rows (satisfied rows with a finite bound), which stay inequalities. Level k solves,
+equality rows of the levels above and the rows they violate by more than :data:`PIN_TOL`; a
+row with :math:`w^*_{k,i} \neq 0` takes the value :math:`J_{k,i} x = u_{k,i} + w^*_{k,i}` (or
+the lower one) at every point of :math:`S_k`, else a smaller slack would exist), plus the
+*hard* rows (the other rows with a finite bound, widened by their slack; parallel rows merged),
+which stay inequalities. Level k solves,
 in :math:`(z, w_I)` with E its equality rows and I its inequality rows,
 
 .. math:: \min \|J_E (x_0 + Z z) - b_E\|^2 + \|w_I\|^2 + \rho \|z\|^2
@@ -28,17 +29,20 @@ in :math:`(z, w_I)` with E its equality rows and I its inequality rows,
 
 (:math:`\rho` = ``regularization``), by plain least squares (an SVD) when there is no
 inequality row to respect, by daqp otherwise (its proximal mode handles the semidefinite
-Hessian of a level without full rank). A last strictly convex QP, :math:`\min \|x_0 + Z z\|^2`
-under the hard rows, picks the least-norm point. With a weight :math:`W = L L^T` the cascade
-runs in :math:`y = L^T x` on :math:`J_k L^{-T}`. A stack of equalities only never needs a QP:
-it goes to :func:`taskprio.hierarchy.resolve_velocity` (``method="nakamura"``, exact
-projector; with :math:`\rho > 0` the damped inverse ``Damped(damping=sqrt(rho))``), which is
-the same lexicographic answer.
+Hessian of a level without full rank; the result is then polished on its active set, see
+:func:`_polish`; proxsuite takes over a QP daqp cannot finish). A last strictly convex QP,
+:math:`\min \|x_0 + Z z\|^2` under the hard rows, picks the least-norm point. With a weight
+:math:`W = L L^T` the cascade runs in :math:`y = L^T x` on :math:`J_k L^{-T}`. A stack of
+equalities only never needs a QP: it goes to :func:`taskprio.hierarchy.resolve_velocity`
+(``method="nakamura"``, exact projector; with :math:`\rho > 0` the damped inverse
+``Damped(damping=sqrt(rho))``), which is the same lexicographic answer.
 
 Tolerances: a row's slack counts as zero below :data:`SLACK_TOL` times the row's scale
 :math:`\|J_{k,i}\|\|y\| + |\text{bound}| + 1`; a direction of a pinned block
-:math:`J_P Z` is fixed when its singular value exceeds ``PINNED_DIRECTION_TOL`` times the
-block's Frobenius norm , as in the recursion.
+:math:`J_P Z` is fixed when its singular value exceeds :data:`PINNED_DIRECTION_TOL` times the
+block's Frobenius norm, as in the recursion; a least-squares step inverts only singular values
+above :data:`INVERTED_DIRECTION_TOL`. The measured solver choice and the checks against an
+independent quadprog cascade are in ``docs/hqp.md``.
 """
 
 from __future__ import annotations
@@ -64,6 +68,12 @@ IndexArray = NDArray[np.intp]
 #: violation a robot would notice.
 SLACK_TOL = 1e-9
 
+#: Relative violation above which an inequality row is pinned (eliminated from the free
+#: space) rather than kept as an inequality widened by its slack: far above the QP's
+#: accuracy on ill-conditioned levels (~1e-8 relative), so round-off never turns a half-space
+#: into a hyperplane and robs the lower levels of the interior.
+PIN_TOL = 1e-6
+
 #: daqp's primal feasibility tolerance. Its default (1e-6) would let a hard row be violated
 #: by a visible amount; the active-set solution is exact up to round-off, so ask for that.
 DAQP_PRIMAL_TOL = 1e-12
@@ -81,6 +91,11 @@ DAQP_AUTO_PROXIMAL = -1.0
 #: taken: round-off of the objective itself (the polish is exact on the right active set and
 #: only refuses a wrong one, whose objective is visibly larger).
 POLISH_NO_WORSE = 1e-12
+
+#: Largest move (relative to the step) the polish may make: it corrects the inexactness of
+#: daqp's proximal iterations, a move of that order; a larger one means the active set read
+#: off the QP solution was not the optimal one, and the QP solution is kept.
+POLISH_MAX_MOVE = 1e-5
 
 #: daqp's proximal weight when its automatic choice fails (it can cycle to the iteration
 #: limit on a singular Hessian with a nearly active row): a fixed proximal term, iterated
@@ -428,8 +443,9 @@ def _polish(
     active set of the QP solution the level is an equality-constrained least-squares problem:
     the target rows are the equality rows and the violated inequality rows (at the bound they
     violate), the constraints the hard rows at a bound. It is solved exactly in the null space
-    of the active hard rows; the result replaces z when it keeps every row of the QP feasible
-    and does not raise the objective, else z is kept.
+    of the active hard rows; the result replaces z when it keeps every row of the QP feasible,
+    does not raise the objective and moves z by little (:data:`POLISH_MAX_MOVE`), else z is
+    kept.
     """
     y = y0 + Z @ z
     values = c + AZ @ z
@@ -470,7 +486,8 @@ def _polish(
     )
     before = float(np.sum(_slack(values, lo, hi) ** 2) + rho * z @ z)
     after = float(np.sum(_slack(cv, lo, hi) ** 2) + rho * cand @ cand)
-    if feasible and after <= before * (1.0 + POLISH_NO_WORSE):
+    close = float(np.linalg.norm(cand - z)) <= POLISH_MAX_MOVE * (1.0 + float(np.linalg.norm(z)))
+    if feasible and close and after <= before * (1.0 + POLISH_NO_WORSE):
         return np.asarray(cand, dtype=np.float64)
     return z
 
@@ -512,7 +529,10 @@ def _cascade(
             y = y + Z @ z
         values = A @ y
         s = _slack(values, lo, hi)
-        violated = np.abs(s) > SLACK_TOL * _row_scale(A, y, lo, hi)
+        # Rows violated by clearly more than the QP's accuracy take one value on all of S_k
+        # and are eliminated; a small violation stays a (widened) inequality, which is the
+        # same set if it is real and does not shrink S_k if it is the solver's round-off.
+        violated = np.abs(s) > PIN_TOL * _row_scale(A, y, lo, hi)
         pinned = (lo == hi) | violated
         Z = _shrink(Z, A[pinned])
         keep = ~pinned & (np.isfinite(lo) | np.isfinite(hi))
@@ -588,11 +608,9 @@ def resolve_hqp(
     else:
         scaled = mats if L is None else [(_right_solve(J, L), lo, hi) for J, lo, hi in mats]
         y, solvers = _cascade(scaled, rho, warm_start)
-        x = y if L is None else np.linalg.solve(L.T, y)
+        x = y if L is None else np.asarray(np.linalg.solve(L.T, y), dtype=np.float64)
         backend = "+".join(sorted(solvers)) or "least-squares"
-    x = np.asarray(x, dtype=np.float64)
-    # Slack and active rows in y coordinates carry the same rows as in x coordinates
-    # (J x = (J L^-T)(L^T x)); report them on the original matrices.
+    # Slack and active rows are reported on the original matrices, at x.
     return HQPResult(x, tuple(_report(J, lo, hi, x) for J, lo, hi in mats), backend)
 
 
