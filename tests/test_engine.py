@@ -22,6 +22,7 @@ Well-conditioned stacks agree to :data:`RTOL` = 1e-12 relative to the solution's
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -805,9 +806,13 @@ def test_nonfinite_entry_names_level_and_row_in_resolve(
     else:
         b[5] = bad
     p = Problem(J, b, (3, 4), policies=(Pinv(), Pinv()), names=("top", "hand"))
-    what = "Jacobian" if where == "J" else "target"
-    with pytest.raises(TaskprioError, match=f"level hand: row 2 of its {what}"):
+    with pytest.raises(TaskprioError) as info:
         resolve(p, backend)
+    msg = str(info.value)
+    assert "hand" in msg or "levels[1]" in msg, msg  # the level
+    assert re.search(r"\brow 2\b", msg), msg  # its row
+    assert re.search(r"\bJ\b|Jacobian" if where == "J" else "target", msg), msg
+    assert "NaN or infinite" in msg
 
 
 @pytest.mark.parametrize("where", ["J", "b"])
@@ -1019,6 +1024,8 @@ def test_stack_compiled_tick_equals_reference_over_a_trajectory(
         # The same active limit rows: the reference's mask (the task's active rows after a
         # reference solve) selects exactly the errors the compiled tick reports.
         mask = limits_slow.active
+        # The compiled tick writes its active rows back to its task.
+        np.testing.assert_array_equal(limits_fast.active, mask)
         qg = panda.q[limits_slow.guarded_q_indices]
         edge = np.where(
             qg >= limits_slow.upper_edges, limits_slow.upper_edges, limits_slow.lower_edges
