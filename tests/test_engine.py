@@ -283,6 +283,30 @@ def test_many_random_stacks_engine_equals_reference() -> None:
             _assert_engine_equals_reference(got, ref, "qdot", RTOL * _scale(ref.qdot))  # type: ignore[attr-defined]
 
 
+@pytest.mark.parametrize(("method", "projector"), COMBINATIONS)
+def test_empty_level_and_given_norms_engine_equals_reference(method: str, projector: str) -> None:
+    """A level without rows (what a set-based task with no active row leaves) reads
+    (inf, 0, 0) and changes nothing; per-level norms (Problem.norms) set the thresholds."""
+    rng = np.random.default_rng(47)
+    J, b = rng.normal(size=(7, 6)), rng.normal(size=7)
+    for pol in (Pinv(), POLICIES["damped"], POLICIES["variable"]):
+        p = Problem(J, b, (3, 0, 4), method, projector, (pol,) * 3)
+        got, ref = resolve(p, "compiled"), resolve(p, "reference")
+        assert got.backend == "compiled" and ref.backend == "reference"
+        assert not got.handed_over and not ref.handed_over
+        np.testing.assert_allclose(got.x, ref.x, atol=RTOL * _scale(ref.x))
+        lv = got.levels[1]
+        assert (lv.sigma_min, lv.damping, lv.rank, lv.residual.size) == (np.inf, 0.0, 0, 0)
+        without = resolve(Problem(J, b, (3, 4), method, projector, (pol,) * 2), "reference")
+        np.testing.assert_allclose(got.x, without.x, atol=RTOL * _scale(ref.x))
+        # A norm of 1e12 for level 2 puts its singular values under its floor (1e-10 * 1e12).
+        p = Problem(J, b, (3, 4), method, projector, (pol,) * 2, norms=np.array([0.0, 1e12]))
+        got, ref = resolve(p, "compiled"), resolve(p, "reference")
+        assert got.backend == "compiled" and ref.backend == "reference"
+        assert got.levels[1].rank == ref.levels[1].rank == 0
+        np.testing.assert_allclose(got.x, ref.x, atol=RTOL * _scale(ref.x))
+
+
 # --------------------------------------------------------------------------- ill-conditioned
 #: Safety factor C of the ill-conditioned tolerance (see the test's docstring).
 ILL_SAFETY = 20.0
