@@ -353,6 +353,14 @@ class _Hard:
         self.lo = np.zeros(0)
         self.hi = np.zeros(0)
 
+    def contain(self, y: Array) -> None:
+        """Widen the rows to hold y: a QP solution meets them to daqp's primal tolerance only,
+        and the levels below (with this level's rows pinned) must start feasible."""
+        if self.A.shape[0]:
+            v = self.A @ y
+            np.minimum(self.lo, v, out=self.lo)
+            np.maximum(self.hi, v, out=self.hi)
+
     def add(self, A: Array, lo: Array, hi: Array) -> None:
         """Append rows l <= A y <= u, merging each into an existing parallel row."""
         for a, low, high in zip(A, lo, hi):
@@ -527,6 +535,7 @@ def _cascade(
             if solver is not None:
                 solvers.add(solver)
             y = y + Z @ z
+            hard.contain(y)
         values = A @ y
         s = _slack(values, lo, hi)
         # Rows violated by clearly more than the QP's accuracy take one value on all of S_k
