@@ -70,6 +70,29 @@ def _drop_broken_docstrings(
         lines.clear()
 
 
+def _napoleon_except_data(
+    app: object, what: str, name: str, obj: object, options: object, lines: list[str]
+) -> None:
+    """Napoleon for everything but constants and attributes.
+
+    Napoleon reads the first line of a data or attribute docstring as ``type: description``
+    and splits it at the first colon: ``#: Default bound [J] beyond which ...: far above ...``
+    would render "Default bound [J] beyond which ..." as the type (each word a cross-reference).
+    The constants' ``#:`` comments are prose, so they are left to autodoc as written.
+    """
+    from sphinx.ext import napoleon
+
+    if what not in ("data", "attribute"):
+        napoleon._process_docstring(app, what, name, obj, options, lines)  # type: ignore[arg-type]
+
+
 def setup(app: object) -> None:
-    """Connect the docstring workarounds."""
+    """Connect the docstring workarounds; napoleon skips constants and attributes."""
+    from sphinx.ext import napoleon
+
+    listeners = app.events.listeners["autodoc-process-docstring"]  # type: ignore[attr-defined]
+    for listener in list(listeners):
+        if listener.handler is napoleon._process_docstring:
+            app.disconnect(listener.id)  # type: ignore[attr-defined]
+    app.connect("autodoc-process-docstring", _napoleon_except_data)  # type: ignore[attr-defined]
     app.connect("autodoc-process-docstring", _drop_broken_docstrings)  # type: ignore[attr-defined]
