@@ -102,6 +102,12 @@ POLISH_MAX_MOVE = 1e-5
 #: away by the outer loop, which then converges in a few steps.
 DAQP_FORCED_PROXIMAL = 1e-6
 
+#: Last daqp attempt on a QP both proximal modes failed on: a definite Hessian, H + t I with t
+#: this fraction of H's largest diagonal entry (no proximal loop). It moves the level's slack
+#: by about that fraction of the row scale, below the tests' 1e-5; the polish then removes
+#: most of it when the active set is right.
+DAQP_LAST_TIKHONOV = 1e-8
+
 #: Tolerance of daqp's outer proximal iterations (its default, 1e-6, would leave the equality
 #: rows of a level with a singular Hessian off their optimum by about that much).
 DAQP_PROXIMAL_TOL = 1e-10
@@ -305,9 +311,15 @@ def _daqp(
             kwargs["dual_start"] = np.where(
                 ((lam > 0.0) & np.isfinite(hi)) | ((lam < 0.0) & np.isfinite(lo)), lam, 0.0
             )
-    for eps_prox in (DAQP_AUTO_PROXIMAL, DAQP_FORCED_PROXIMAL):
+    tikhonov = DAQP_LAST_TIKHONOV * max(float(np.max(np.abs(np.diag(H)))), 1.0)
+    attempts = (
+        (H, DAQP_AUTO_PROXIMAL),
+        (H, DAQP_FORCED_PROXIMAL),
+        (H + tikhonov * np.eye(H.shape[0]), 0.0),
+    )
+    for hessian, eps_prox in attempts:
         x, _, flag, info = daqp.solve(
-            H,
+            hessian,
             f,
             C,
             hi,
