@@ -386,7 +386,7 @@ def test_warm_start_gives_the_same_answer() -> None:
         ([Level(np.eye(2), [0.0, 0.0]), Level(np.eye(3), np.zeros(3))], r"levels\[1\] J"),
         ([Level(np.eye(2), [0.0, 0.0, 0.0])], r"levels\[0\] lower has 3 entries"),
         ([Level(np.eye(2), [0.0, 0.0], [1.0])], r"levels\[0\] upper has 1 entries"),
-        ([Level([[1.0, np.nan]], [0.0])], r"levels\[0\] J contains NaN"),
+        ([Level([[1.0, 0.0], [1.0, np.nan]], [0.0, 0.0])], r"levels\[0\] J row 1 contains NaN"),
         ([Level(np.eye(2), [np.inf, 0.0], [np.inf, 1.0])], r"levels\[0\] row 0: lower is \+inf"),
         ([(np.eye(2), np.zeros(2))], r"levels\[0\] must be a Level"),
         ([Level(np.zeros((0, 2)), np.zeros(0))], r"levels\[0\] J has shape"),

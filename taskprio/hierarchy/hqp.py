@@ -228,6 +228,19 @@ class HQPWarmStart:
     duals: dict[int, Array] = field(default_factory=dict)
 
 
+def _check_rows_finite(J: ArrayLike, k: int) -> None:
+    """Name the first row of a 2-D real J with a NaN or infinite entry (other defects are left
+    to the shape checks)."""
+    try:
+        a = np.asarray(J, dtype=np.float64)
+    except (TypeError, ValueError):
+        return
+    if a.ndim == 2:
+        bad = np.flatnonzero(~np.all(np.isfinite(a), axis=1))
+        if bad.size:
+            raise TaskprioError(f"levels[{k}] J row {bad[0]} contains NaN or infinite entries")
+
+
 def _validate(levels: Sequence[Level]) -> list[tuple[Array, Array, Array]]:
     """Arrays of each level, or a TaskprioError naming the level and row."""
     if isinstance(levels, np.ndarray) or len(levels) == 0:
@@ -237,6 +250,7 @@ def _validate(levels: Sequence[Level]) -> list[tuple[Array, Array, Array]]:
     for k, level in enumerate(levels):
         if not isinstance(level, Level):
             raise TaskprioError(f"levels[{k}] must be a Level(J, lower, upper)")
+        _check_rows_finite(level.J, k)
         J = as_matrix(level.J, f"levels[{k}] J", cols=n)
         m, n = J.shape
         if n == 0 or m == 0:
