@@ -7,6 +7,7 @@ schema probed from the validator and the case figures generated from short runs.
 
 from __future__ import annotations
 
+import html
 import re
 import subprocess
 import sys
@@ -33,6 +34,11 @@ PAGES = (
     "guide/reports",
     "guide/benchmarks",
 )
+
+
+def text_of(page: str) -> str:
+    """The text of an HTML page: tags removed, entities decoded."""
+    return html.unescape(re.sub(r"<[^>]+>", "", page))
 
 
 @pytest.fixture(scope="module")
@@ -77,13 +83,14 @@ def test_every_public_module_has_an_api_page(site: Path) -> None:
 def test_schema_table_matches_the_validator(site: Path) -> None:
     from taskprio.scenarios import schema
 
-    html = (site / "guide" / "scenario-files.html").read_text()
+    page = (site / "guide" / "scenario-files.html").read_text()
+    text = text_of(page)
     for kind in (*schema.TASK_TYPES, *schema.TRAJECTORY_TYPES):
-        assert f"type = &quot;{kind}&quot;" in html, kind
+        assert f'type = "{kind}"' in text, kind
     for field in ("lambda_max", "velocity_limit", "floating_base", "target_rpy"):
-        assert f">{field}<" in html, field
+        assert f">{field}<" in page, field
     for value in schema.INVERSES:
-        assert value in html
+        assert value in text
 
 
 def test_paper_pages_show_their_generated_figures(site: Path) -> None:
@@ -101,10 +108,10 @@ def test_paper_pages_show_their_generated_figures(site: Path) -> None:
 
 
 def test_examples_page_includes_every_example(site: Path) -> None:
-    html = (site / "start" / "examples.html").read_text()
+    text = text_of((site / "start" / "examples.html").read_text())
     for script in sorted((ROOT / "examples").glob("*.py")):
-        first = script.read_text().splitlines()[0].strip('"').split(":")[0][:30]
-        assert first.replace("&", "&amp;") in html, script.name
+        first = script.read_text().splitlines()[0].strip('"')
+        assert first in text, script.name
 
 
 def test_docs_cite_no_document_outside_the_repository() -> None:
