@@ -520,7 +520,7 @@ class Program:
         tasks = [t for level in levels for t in level]
         if not tasks or any(type(t) not in _KINDS for t in tasks):
             return None
-        if any(type(t) is ComTask for t in tasks) and not robot._has_mass:
+        if any(type(t) is ComTask for t in tasks) and not robot.has_mass:
             return None
         if any(type(t) is PostureTask for t in tasks) and not _vector_space_joints(robot):
             return None
@@ -624,18 +624,18 @@ class Program:
             if w != bnd.weight:
                 P[bnd.par] = w
                 bnd.weight = w
-            kp = t._kp
+            kp = t.kp
             if kp.ndim == 0:
                 k = float(kp)
                 if k != bnd.kp_value:
                     bnd.kp[...] = k
                     bnd.kp_value = k
             else:
-                bnd.kp[...] = t._gain(kp, bnd.m)
+                bnd.kp[...] = t.row_gain(kp, bnd.m)
                 bnd.kp_value = math.nan
-            ffv = t._ff_velocity
+            ffv = t.velocity_feedforward
             if ffv is not bnd.ff_src:
-                bnd.ff[...] = 0.0 if ffv is None else t._feedforward(ffv, bnd.m)
+                bnd.ff[...] = 0.0 if ffv is None else t.feedforward_rows(ffv, bnd.m)
                 bnd.ff_src = ffv
             for dst, name in bnd.copies:
                 src = getattr(t, name)
@@ -664,7 +664,7 @@ class Program:
             self.frames,
             self.com,
             self.Jcom,
-            robot._q,
+            robot.q,
             self.W,
             self.Wi,
             self.method,
@@ -680,11 +680,11 @@ def _layout(robot: Robot, t: Task) -> tuple[int, int, int, list[int]]:
     -1: a posture target of the wrong size, which the task's compute reports)."""
     tp = type(t)
     if tp in _FRAME_KINDS:
-        rows = [int(r) for r in t._rows]  # type: ignore[attr-defined]
+        rows = [int(r) for r in t.selected_rows]  # type: ignore[attr-defined]
         size = _FRAME_TARGET_SIZES[tp]
         return _FRAME_KINDS[tp], len(rows), size, rows
     if tp is ComTask:
-        rows = [int(r) for r in t._rows]  # type: ignore[attr-defined]
+        rows = [int(r) for r in t.selected_rows]  # type: ignore[attr-defined]
         return _COM, len(rows), 3, rows
     if tp is JointTask:
         return _JOINT, 1, 1, [0]

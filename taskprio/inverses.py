@@ -70,6 +70,18 @@ Array = NDArray[np.float64]
 
 #: Default relative threshold below which a singular value counts as zero.
 DEFAULT_RCOND = 1e-12
+#: Largest damping factor a policy takes [units of J's singular values]: its square must stay
+#: finite (1e154 squared overflows).
+MAX_DAMPING = 1e150
+
+
+def _damping(value: float, name: str, *, allow_zero: bool = False) -> float:
+    v = positive(value, name, allow_zero=allow_zero)
+    if v > MAX_DAMPING:
+        raise TaskprioError(
+            f"{name} must be <= {MAX_DAMPING:g} (its square must be finite), got {value!r}"
+        )
+    return v
 
 
 @dataclass(frozen=True)
@@ -206,7 +218,7 @@ class Damped(_SpectralPolicy):
     damping: float
 
     def __post_init__(self) -> None:
-        positive(self.damping, "damping", allow_zero=True)
+        _damping(self.damping, "damping", allow_zero=True)
 
     def filter(self, s: Array) -> tuple[Array, float]:
         lam2 = float(self.damping) ** 2
@@ -277,7 +289,7 @@ class VariableDamping(_SpectralPolicy):
 
     def __post_init__(self) -> None:
         positive(self.eps, "eps")
-        positive(self.lambda_max, "lambda_max")
+        _damping(self.lambda_max, "lambda_max")
 
     def filter(self, s: Array) -> tuple[Array, float]:
         if s.size == 0:
@@ -307,8 +319,8 @@ class LowIsotropic(_SpectralPolicy):
 
     def __post_init__(self) -> None:
         positive(self.eps, "eps")
-        positive(self.lambda_max, "lambda_max")
-        positive(self.beta, "beta", allow_zero=True)
+        _damping(self.lambda_max, "lambda_max")
+        _damping(self.beta, "beta", allow_zero=True)
 
     def filter(self, s: Array) -> tuple[Array, float]:
         b2 = float(self.beta) ** 2

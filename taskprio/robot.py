@@ -468,6 +468,11 @@ class Robot:
         return out
 
     @property
+    def has_mass(self) -> bool:
+        """Whether the model has inertial parameters (dynamics and the CoM need them)."""
+        return self._has_mass
+
+    @property
     def v(self) -> Array:
         """Velocity of the last update (read-only view)."""
         out = self._v.view()

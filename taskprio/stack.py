@@ -24,7 +24,7 @@ from dataclasses import FrozenInstanceError, dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from taskprio._validation import as_matrix
+from taskprio._validation import as_matrix, as_spd
 from taskprio.batch import StackVelocityBatchResult, stack_velocity_batch
 from taskprio.compiled import Program
 from taskprio.errors import TaskprioError, UnknownNameError
@@ -572,7 +572,7 @@ class Stack:
             if fast is not None:
                 return fast
         problem = self._problem(robot, False, weight, None)
-        sol = self.solve(problem)
+        sol = self.solve(problem, chol=_cholesky(problem))
         return StackVelocityResult(
             sol.x, sol.levels, sol.backend, sol.handed_over, self.errors(problem, sol)
         )
@@ -589,7 +589,7 @@ class Stack:
         r"""Joint acceleration for the stack (targets :math:`\ddot x^* - \dot J v`);
         ``weight`` (e.g. ``robot.mass_matrix``) makes every inverse the weighted one."""
         problem = self._problem(robot, True, weight, None)
-        sol = self.solve(problem)
+        sol = self.solve(problem, chol=_cholesky(problem))
         return StackAccelerationResult(
             sol.x, sol.levels, sol.backend, sol.handed_over, self.errors(problem, sol)
         )
@@ -621,3 +621,11 @@ class Stack:
         return StackTorqueResult(
             res.tau, res.qddot, res.levels, res.backend, res.handed_over, self.errors(problem, sol)
         )
+
+
+def _cholesky(problem: Problem) -> Array | None:
+    """The lower Cholesky factor of the problem's weight (None without one), or a
+    TaskprioError saying whether it is not symmetric or not positive definite."""
+    if problem.weight is None:
+        return None
+    return as_spd(problem.weight, "weight", size=problem.n)

@@ -546,12 +546,6 @@ def test_removed_rows_are_an_orthonormal_basis_of_the_higher_rows(
     assert Q.shape[0] >= rank
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="Solution.removed depends on the backend: the reference includes the last "
-    "level's directions, the engine stops before the last level (kernel.recursion_ws: "
-    "'if k == L - 1 ...: continue')",
-)
 def test_removed_rows_agree_between_backends() -> None:
     levels = _random(np.random.default_rng(0), 6, [3, 2, 2])
     problem = Problem.from_levels(levels)
@@ -850,12 +844,6 @@ def test_nonfinite_entry_names_the_level_in_resolve_velocity(where: str) -> None
         resolve_torque(levels, mass_matrix=np.eye(6), bias=np.zeros(6))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="resolve_velocity's validation (validate_levels/as_matrix) names the level but "
-    "not the row of a NaN/inf entry ('levels[1] J contains NaN or infinite entries'); "
-    "resolve() on a Problem names both",
-)
 def test_nonfinite_entry_names_the_row_in_resolve_velocity() -> None:
     levels = _random(np.random.default_rng(0), 6, [3, 4])
     levels[1] = (_with(levels[1][0], 2, 1, np.nan), levels[1][1])
@@ -882,11 +870,6 @@ def test_entry_above_max_entry_names_the_level(where: str) -> None:
     assert got.levels[1].rank == ref.levels[1].rank >= 1  # type: ignore[attr-defined]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="resolve() does not check MAX_ENTRY: a Problem built directly (as Stack.build "
-    "does) with an entry of 1e200 silently loses that level (rank 0) on both backends",
-)
 @pytest.mark.parametrize("backend", ["compiled", "reference"])
 def test_resolve_refuses_entries_above_max_entry(backend: str) -> None:
     rng = np.random.default_rng(0)
@@ -922,9 +905,11 @@ def test_non_spd_weight(backend: str) -> None:
     q, _ = np.linalg.qr(rng.normal(size=(5, 5)))
     indefinite = (q * np.array([3.0, 2.0, 1.0, 0.5, -0.1])) @ q.T
     for W in (-np.eye(5), np.eye(5)[::-1], indefinite, np.zeros((5, 5))):
-        with pytest.raises(TaskprioError, match="symmetric positive definite"):
+        with pytest.raises(TaskprioError, match=r"weight must be (symmetric|positive definite)"):
             resolve_velocity(levels, weight=W, backend=backend)
-        with pytest.raises(TaskprioError, match="symmetric positive definite"):
+        with pytest.raises(
+            TaskprioError, match=r"mass_matrix must be (symmetric|positive definite)"
+        ):
             resolve_torque(levels, mass_matrix=W, bias=np.zeros(5), backend=backend)
     with pytest.raises(TaskprioError, match="weight"):
         resolve_acceleration(levels, weight=np.eye(4), backend=backend)
@@ -943,49 +928,30 @@ def test_rejected_combination_on_every_backend() -> None:
             resolve_velocity(levels, projector="x", backend=backend)
 
 
-def test_huge_damping_does_not_overflow_in_the_engine() -> None:
-    """Damped(damping=1e200): lambda^2 overflows a float. The engine answers (x = 0, the
-    limit of an infinitely damped inverse); what it reports as damping is checked too."""
-    levels = _random(np.random.default_rng(0), 6, [3, 6])
-    d = Damped(damping=1e200)
-    res = resolve_velocity(levels, inverse=d, backend="compiled")
-    assert res.backend == "compiled"
-    np.testing.assert_array_equal(res.qdot, np.zeros(6))
-
-
-@pytest.mark.xfail(
-    strict=True,
-    raises=OverflowError,
-    reason="Damped(damping=1e200) is accepted at construction, and the reference "
-    "(Damped.filter: float(damping) ** 2) raises a bare OverflowError instead of a "
-    "TaskprioError or an answer; from damping > ~1.34e154",
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: Damped(damping=1e200),
+        lambda: VariableDamping(eps=0.1, lambda_max=1e200),
+        lambda: LowIsotropic(eps=0.1, lambda_max=0.1, beta=1e200),
+    ],
 )
-@pytest.mark.parametrize("backend", ["reference", "auto_handed_over"])
-def test_huge_damping_is_solved_or_refused(backend: str) -> None:
-    levels = _random(np.random.default_rng(0), 6, [3, 6])
-    try:
-        d = Damped(damping=1e200)
-    except TaskprioError:
-        return  # refusing it at construction is sensible too
-    inv: object = d if backend == "reference" else [d, _Halved()]
-    try:
-        res = resolve_velocity(levels, inverse=inv, backend="reference" if inv is d else "auto")
-    except TaskprioError:
-        return
-    assert np.all(np.isfinite(res.qdot))
-    assert abs(res.levels[0].damping - 1e200) <= 1e186
+def test_damping_whose_square_overflows_is_refused(make: Callable[[], object]) -> None:
+    """A damping factor whose square overflows a float (1e200) is refused when the policy is
+    built, naming the parameter, instead of a bare OverflowError in a later solve."""
+    with pytest.raises(TaskprioError, match=r"(damping|lambda_max|beta) must be <="):
+        make()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="for Damped(damping=1e200) the engine reports damping = inf (sqrt of the "
-    "overflowed lambda^2), not the policy's 1e200",
-)
-def test_huge_damping_reported_as_given() -> None:
+@pytest.mark.parametrize("backend", ["compiled", "reference"])
+def test_largest_damping_is_solved_finitely(backend: str) -> None:
+    """Damped(damping=1e150), the largest accepted: a finite answer (x ~ 0) and the damping
+    reported as given, on both backends."""
     levels = _random(np.random.default_rng(0), 6, [3, 6])
-    res = resolve_velocity(levels, inverse=Damped(damping=1e200), backend="compiled")
-    assert res.backend == "compiled"
-    assert np.isfinite(res.levels[0].damping)
+    res = resolve_velocity(levels, inverse=Damped(damping=1e150), backend=backend)
+    assert res.backend == backend
+    assert np.all(np.isfinite(res.qdot)) and np.max(np.abs(res.qdot)) < 1e-100
+    assert res.levels[0].damping == pytest.approx(1e150, rel=1e-12)
 
 
 # --------------------------------------------------------------------------- Stack (Panda)

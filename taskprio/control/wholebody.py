@@ -118,7 +118,7 @@ from taskprio._validation import as_matrix, as_vector, positive
 from taskprio.errors import TaskprioError, UnknownNameError
 from taskprio.hierarchy import LevelDiagnostics, Problem, Solution, resolve
 from taskprio.hierarchy.problem import check_backend
-from taskprio.inverses import InversePolicy, InverseSpec, as_policies
+from taskprio.inverses import InversePolicy, InverseSpec, Pinv, as_policies
 from taskprio.robot import Robot
 from taskprio.sim.base import CommandKind, ControlOutput
 from taskprio.stack import Stack
@@ -611,25 +611,29 @@ def _reduced(
     z: Array,
     Z: Array,
     backend: str,
+    every_removed: bool = False,
 ) -> tuple[Solution, Array]:
     r"""The levels (B, a) solved by the engine in the subspace :math:`z + Z y` (Z orthonormal,
     the start's null space): levels :math:`B_k Z y = a_k - B_k z`, thresholds relative to
-    :math:`\|B_k\|_F`. Returns the solution in y and :math:`z + Z y`."""
+    :math:`\|B_k\|_F`. Returns the solution in y and :math:`z + Z y`. With ``every_removed``
+    the solution's ``removed`` rows include the last level's (a level without rows is
+    appended: the recursion forms no projector after its last level)."""
     if not sizes:
         empty = Solution(np.zeros(Z.shape[1]), (), np.ones(0, dtype=bool), Z[:0], "compiled", False)
         return empty, z
     offs = np.cumsum((0, *sizes))
     norms = np.array([float(np.linalg.norm(B[offs[k] : offs[k + 1]])) for k in range(len(sizes))])
+    extra = (0,) if every_removed else ()
     problem = Problem(
         np.ascontiguousarray(B @ Z),
         a - B @ z,
-        tuple(sizes),
+        (*sizes, *extra),
         "nakamura",
         "exact",
-        tuple(policies),
+        (*policies, *(Pinv(),) * len(extra)),
         None,
         modes,
-        norms,
+        np.concatenate([norms, np.zeros(len(extra))]),
     )
     sol = resolve(problem, backend)
     # sigma_min reads 0 once a level has lost a direction of the full space (rank below
@@ -637,7 +641,7 @@ def _reduced(
     n = B.shape[1]
     levels = tuple(
         d if d.rank >= min(m, n) or m == 0 else replace(d, sigma_min=0.0)
-        for d, m in zip(sol.levels, sizes)
+        for d, m in zip(sol.levels[: len(sizes)], sizes)
     )
     return replace(sol, levels=levels), z + Z @ sol.x
 
@@ -667,7 +671,15 @@ def _solve_levels(
     rows, relaxed_rows = slice(0, row_strict), slice(row_strict, None)
     part = None if modes is None else modes[rows]
     sol, z = _reduced(
-        B_all[rows], target[rows], sizes[:n_strict], policies[:n_strict], part, z0, U, backend
+        B_all[rows],
+        target[rows],
+        sizes[:n_strict],
+        policies[:n_strict],
+        part,
+        z0,
+        U,
+        backend,
+        every_removed=constraints is not None,
     )
     levels = list(sol.levels)
     active = sol.active

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from taskprio._validation import as_matrix, as_vector
+from taskprio._validation import as_matrix, as_spd, as_vector
 from taskprio.errors import TaskprioError
 from taskprio.hierarchy.reference import METHODS, PROJECTORS
 from taskprio.hierarchy.results import LevelDiagnostics
@@ -36,9 +36,11 @@ Array = NDArray[np.float64]
 #: The values of every ``backend`` argument.
 BACKENDS = ("auto", "reference", "compiled")
 
-#: Largest magnitude of a row entry or target: beyond it the squares inside a singular value
-#: decomposition overflow (1e154 squared is inf), and a level would be silently lost.
-MAX_ENTRY = 1e150
+#: Largest magnitude of a row entry or target, the largest float below 2^499 (about 1.6e150):
+#: beyond it the squares inside a singular value decomposition overflow (1e154 squared is
+#: inf) and a level would be silently lost. Just below a power of two, so that the engine
+#: tests it exactly on the exponent bits.
+MAX_ENTRY = float(np.nextafter(2.0**499, 0.0))
 
 
 def check_backend(backend: str) -> str:
@@ -120,9 +122,10 @@ class Problem:
         check_method(method, projector)
         mats = validate_levels(levels, name)
         n = mats[0][0].shape[1]
-        W = None if weight is None else as_matrix(weight, "weight", cols=n)
-        if W is not None and W.shape[0] != n:
-            raise TaskprioError(f"weight must be {n} x {n}, got shape {W.shape}")
+        W = None
+        if weight is not None:
+            as_spd(weight, "weight", size=n)  # symmetric positive definite, or it names why
+            W = as_matrix(weight, "weight", cols=n)
         J = mats[0][0] if len(mats) == 1 else np.vstack([J for J, _ in mats])
         b = mats[0][1] if len(mats) == 1 else np.concatenate([b for _, b in mats])
         return cls(
@@ -167,19 +170,33 @@ def validate_levels(
             J_raw, b_raw = level
         except (TypeError, ValueError) as e:
             raise TaskprioError(f"{name}[{k}] must be a pair (J, b)") from e
-        J = as_matrix(J_raw, f"{name}[{k}] J", cols=n)
+        try:
+            J = as_matrix(J_raw, f"{name}[{k}] J", cols=n)
+        except TaskprioError as e:
+            raw = np.asarray(J_raw, dtype=float) if "NaN" in str(e) else None
+            if raw is None or raw.ndim != 2:
+                raise
+            row = int(np.flatnonzero(~np.isfinite(raw).all(axis=1))[0])
+            raise TaskprioError(f"{e} (row {row})") from e
         if J.shape[1] == 0:
             raise TaskprioError(f"{name}[{k}] J has zero columns")
         if J.shape[0] == 0:
             raise TaskprioError(f"{name}[{k}] has zero rows: drop inactive levels before resolving")
         n = J.shape[1]
-        b = as_vector(b_raw, f"{name}[{k}] target", size=J.shape[0])
+        try:
+            b = as_vector(b_raw, f"{name}[{k}] target", size=J.shape[0])
+        except TaskprioError as e:
+            raw_b = np.asarray(b_raw, dtype=float) if "NaN" in str(e) else None
+            if raw_b is None or raw_b.ndim != 1:
+                raise
+            raise TaskprioError(f"{e} (row {int(np.flatnonzero(~np.isfinite(raw_b))[0])})") from e
         for what, a in (("J", J), ("target", b)):
             big = float(np.max(np.abs(a)))
             if big > MAX_ENTRY:
                 raise TaskprioError(
-                    f"{name}[{k}] {what} has an entry of magnitude {big:.3g}, above {MAX_ENTRY:g}: "
-                    "its singular values would overflow; rescale the level's units"
+                    f"{name}[{k}] {what} has an entry of magnitude {big:.3g}, above "
+                    f"{MAX_ENTRY:.3g}: its singular values would overflow; rescale the level's "
+                    "units"
                 )
         out.append((J, b))
     return out

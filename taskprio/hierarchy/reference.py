@@ -119,9 +119,11 @@ def recursion(
             the coordinates of a subspace; None or a value <= 0: the level's Frobenius norm.
 
     Returns:
-        x (n,), (sigma_min, lambda, rank) per level, and the directions removed from the
-        null space as orthonormal rows Q (r, n) (exact projector; with the damped one the
-        directions the level inverted, not orthonormal in general).
+        x (n,), (sigma_min, lambda, rank) per level, and the directions the levels above the
+        last removed from the null space, as orthonormal rows Q (r, n) (exact projector; with
+        the damped one the directions each level inverted, not orthonormal in general). The
+        last level's are left out, as the engine does not form them: append a level without
+        rows to get them.
 
     The null space left by the levels above is kept as an orthonormal basis Z
     (:math:`N_{k-1} = Z Z^T`, so it stays a projector whatever the round-off); per level the
@@ -181,13 +183,15 @@ def recursion(
             noise += n * eps * float(np.linalg.norm(s)) / float(s[removed - 1])
         if rank:
             if N is None:
-                removed_rows.append(rows[:rank])
+                if k < len(mats) - 1:
+                    removed_rows.append(rows[:rank])
                 Z = Z @ wt[rank:].T
             else:
                 # N - (J N)^# J N with the level's inverse: directions it does not invert are
                 # not removed (the damped projector leaks by construction; see above).
                 N = N - (V.T * (S * f)) @ V
-                removed_rows.append(V)
+                if k < len(mats) - 1:
+                    removed_rows.append(V[(S * f) != 0.0])
         sigma = float(s[-1]) if rank == min(m, n) else 0.0
         diags.append((sigma, float(np.sqrt(lam2)), rank))
     Q = np.vstack(removed_rows) if removed_rows else np.zeros((0, n))

@@ -22,7 +22,7 @@ from taskprio.errors import TaskprioError
 from taskprio.hierarchy import reference
 from taskprio.hierarchy.engine.kernel import HAND_OVER, NONFINITE, solve_ws, workspace_size
 from taskprio.hierarchy.engine.policies import policy_row
-from taskprio.hierarchy.problem import Problem, Solution, check_backend, check_method
+from taskprio.hierarchy.problem import MAX_ENTRY, Problem, Solution, check_backend, check_method
 from taskprio.hierarchy.results import LevelDiagnostics
 from taskprio.inverses import InversePolicy
 from taskprio.jit import HAVE_NUMBA
@@ -73,14 +73,22 @@ def cholesky(weight: Array) -> Array:
 def _first_nonfinite(problem: Problem) -> TaskprioError:
     """The error naming the first non-finite row: its level (index and name) and row."""
     offs = problem.offsets
-    bad_J = np.asarray(~np.isfinite(problem.J).all(axis=1), dtype=bool)
-    bad = np.flatnonzero(bad_J | ~np.isfinite(problem.b))
+    with np.errstate(invalid="ignore"):
+        nan_J = np.asarray(~np.isfinite(problem.J).all(axis=1), dtype=bool)
+        nan_b = ~np.isfinite(problem.b)
+        big_J = np.asarray((np.abs(problem.J) > MAX_ENTRY).any(axis=1), dtype=bool)
+        big_b = np.abs(problem.b) > MAX_ENTRY
+    bad = np.flatnonzero(nan_J | nan_b | big_J | big_b)
     row = int(bad[0]) if bad.size else 0
     k = int(np.searchsorted(offs, row, side="right") - 1)
-    what = "J" if bad_J[row] else "target"
+    what = "J" if nan_J[row] or big_J[row] else "target"
     named = f" ({problem.names[k]!r})" if k < len(problem.names) else ""
+    where = f"(row {row - int(offs[k])})"
+    if nan_J[row] or nan_b[row]:
+        return TaskprioError(f"levels[{k}]{named} {what} contains NaN or infinite entries {where}")
     return TaskprioError(
-        f"levels[{k}]{named} {what} contains NaN or infinite entries (row {row - int(offs[k])})"
+        f"levels[{k}]{named} {what} has an entry above {MAX_ENTRY:.3g} in magnitude {where}: "
+        "its singular values would overflow; rescale the level's units"
     )
 
 
@@ -181,7 +189,11 @@ def _reference(
     problem: Problem, A: Array, b: Array, offs: NDArray[np.int64]
 ) -> tuple[Array, Array, NDArray[np.bool_], Array]:
     """(z, diag (L, 3), active, removed rows) from the reference recursion."""
-    if not (np.isfinite(A).all() and np.isfinite(b).all()):
+    if not (np.isfinite(A).all() and np.isfinite(b).all()) or (
+        A.size and float(np.max(np.abs(A))) > MAX_ENTRY
+    ):
+        raise _first_nonfinite(problem)
+    if b.size and float(np.max(np.abs(b))) > MAX_ENTRY:
         raise _first_nonfinite(problem)
     L = len(problem.sizes)
     mats = [(A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]]) for k in range(L)]

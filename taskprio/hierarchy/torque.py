@@ -63,11 +63,11 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from taskprio._validation import as_matrix, as_vector
+from taskprio._validation import as_matrix, as_spd, as_vector
 from taskprio.errors import TaskprioError
 from taskprio.hierarchy.problem import Problem, Solution, validate_levels
 from taskprio.hierarchy.results import TorqueResult
-from taskprio.hierarchy.solve import cholesky, resolve
+from taskprio.hierarchy.solve import resolve
 from taskprio.inverses import InverseSpec
 
 __all__ = ["resolve_torque", "torque_result"]
@@ -118,13 +118,8 @@ def resolve_torque(
     """
     first = validate_levels(levels)
     n = first[0][0].shape[1]
+    chol = as_spd(mass_matrix, "mass_matrix", size=n)  # names an asymmetric or indefinite M
     M = as_matrix(mass_matrix, "mass_matrix", cols=n)
-    if M.shape[0] != n:
-        raise TaskprioError(f"mass_matrix must be {n} x {n}, got shape {M.shape}")
-    try:
-        chol = cholesky(M)
-    except TaskprioError as e:
-        raise TaskprioError("mass_matrix must be symmetric positive definite") from e
     h = as_vector(bias, "bias", size=n)
     problem = Problem.from_levels(first, inverse=inverse, weight=M)
     return torque_result(resolve(problem, backend, chol=chol), chol, h)

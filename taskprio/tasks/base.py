@@ -155,8 +155,14 @@ class Task(ABC):
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
         """Return (error, Jacobian, drift) at the robot's cached state, in task coordinates."""
 
-    def _feedforward(self, full: Array | None, m: int) -> Array:
-        """Feed-forward mapped to the task's rows (subclasses with masks override)."""
+    @property
+    def velocity_feedforward(self) -> Array | None:
+        """The reference velocity :math:`\\dot x_d` set with the target (None: zero), in the
+        task's full coordinates (before a mask)."""
+        return self._ff_velocity
+
+    def feedforward_rows(self, full: Array | None, m: int) -> Array:
+        """Feed-forward ``full`` mapped to the task's m rows (subclasses with masks override)."""
         if full is None:
             return np.zeros(m)
         if full.shape[0] != m:
@@ -169,8 +175,8 @@ class Task(ABC):
         """Error, Jacobian, drift and feed-forward at the cached state, scaled by ``weight``."""
         e, J, drift = self.compute(robot)
         m = e.shape[0]
-        vref = self._feedforward(self._ff_velocity, m)
-        aref = self._feedforward(self._ff_acceleration, m)
+        vref = self.feedforward_rows(self._ff_velocity, m)
+        aref = self.feedforward_rows(self._ff_acceleration, m)
         w = self.weight
         if w != 1.0:
             return TaskTerms(w * e, w * J, w * drift, w * vref, w * aref)
@@ -218,7 +224,7 @@ class Task(ABC):
         the same arithmetic as :meth:`evaluate` and the targets, with no zero arrays."""
         m = e.shape[0]
         ffv, ffa = self._ff_velocity, self._ff_acceleration
-        vref = None if ffv is None else self._feedforward(ffv, m)
+        vref = None if ffv is None else self.feedforward_rows(ffv, m)
         w = self.weight
         if w != 1.0:
             e = w * e
@@ -237,26 +243,27 @@ class Task(ABC):
                 else:
                     np.add(vref, k * e, out=b)
             else:
-                g = self._gain(kp, m)
+                g = self.row_gain(kp, m)
                 b[...] = g * e if vref is None else vref + g * e
             return e
         if drift is None:  # pragma: no cover - built-in tasks pass their drift here
             raise TaskprioError(f"task {self.name!r}: no drift for an acceleration target")
-        aref = None if ffa is None else self._feedforward(ffa, m)
+        aref = None if ffa is None else self.feedforward_rows(ffa, m)
         if w != 1.0:
             drift = w * drift
             if aref is not None:
                 aref = w * aref
         xdot = J @ v
-        kd = self._gain(self.kd, m)
+        kd = self.row_gain(self.kd, m)
         dv = -xdot if vref is None else vref - xdot
         out = kd * dv
         if aref is not None:
             out = aref + out
-        b[...] = out + self._gain(kp, m) * e - drift
+        b[...] = out + self.row_gain(kp, m) * e - drift
         return e
 
-    def _gain(self, gain: Array, m: int) -> Array | float:
+    def row_gain(self, gain: Array, m: int) -> Array | float:
+        """A gain (scalar, or one per row) for the task's m rows; raises for a wrong length."""
         if gain.ndim == 0:
             return float(gain)
         if gain.shape != (m,):
@@ -265,7 +272,7 @@ class Task(ABC):
 
     def velocity_target(self, terms: TaskTerms) -> Array:
         r""":math:`\dot x^* = \dot x_d + K_p e`."""
-        return terms.velocity_ref + self._gain(self.kp, terms.dim) * terms.error
+        return terms.velocity_ref + self.row_gain(self.kp, terms.dim) * terms.error
 
     def acceleration_target(self, terms: TaskTerms, v: Array) -> Array:
         r""":math:`a = \ddot x_d + K_d(\dot x_d - J v) + K_p e - \dot J v`."""
@@ -273,8 +280,8 @@ class Task(ABC):
         xdot = terms.jacobian @ v
         return (
             terms.acceleration_ref
-            + self._gain(self.kd, m) * (terms.velocity_ref - xdot)
-            + self._gain(self.kp, m) * terms.error
+            + self.row_gain(self.kd, m) * (terms.velocity_ref - xdot)
+            + self.row_gain(self.kp, m) * terms.error
             - terms.drift
         )
 

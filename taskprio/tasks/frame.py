@@ -64,6 +64,11 @@ class _FrameTask(Task):
         self._full = self._rows.size == self._size
         self._id_cache: tuple[Robot, str, str, int, int] | None = None
 
+    @property
+    def selected_rows(self) -> NDArray[np.intp]:
+        """The indices of the task's output kept by its mask (a copy)."""
+        return self._rows.copy()
+
     def _ids(self, robot: Robot) -> tuple[int, int]:
         """(frame id, axes frame id or -1), resolved once per robot and names."""
         c = self._id_cache
@@ -116,7 +121,7 @@ class _FrameTask(Task):
         r = self._rows
         return e[r], J[r], None if drift is None else drift[r]
 
-    def _feedforward(self, full: Array | None, m: int) -> Array:
+    def feedforward_rows(self, full: Array | None, m: int) -> Array:
         if full is None:
             return np.zeros(m)
         if full.shape[0] == m:

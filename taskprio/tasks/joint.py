@@ -48,7 +48,12 @@ class ComTask(Task):
     def _set_value(self, target: ArrayLike) -> None:
         self.target = as_vector(target, f"task {self.name!r} target", size=3).copy()
 
-    def _feedforward(self, full: Array | None, m: int) -> Array:
+    @property
+    def selected_rows(self) -> NDArray[np.intp]:
+        """The indices of the CoM coordinates kept by the mask (a copy)."""
+        return self._rows.copy()
+
+    def feedforward_rows(self, full: Array | None, m: int) -> Array:
         if full is None:
             return np.zeros(m)
         return full if full.shape[0] == m else full[self._rows]

@@ -60,7 +60,7 @@ from taskprio.jit import njit
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-#: Status of a call whose levels hold a NaN or an infinite entry.
+#: Status of a call whose levels hold a NaN, an infinite entry or one above MAX_ENTRY.
 NONFINITE = -1
 #: Status of a call that the reference must answer (see the module docstring).
 HAND_OVER = -2
@@ -73,6 +73,9 @@ TINY = float(np.finfo(float).tiny)
 EPS = float(np.finfo(float).eps)
 #: The exponent bits of a float64: all ones for inf and NaN.
 EXPONENT = 0x7FF0000000000000
+#: The exponent bits of 2^499, just above MAX_ENTRY (taskprio.hierarchy.problem): an entry
+#: whose exponent field reaches them is too large (or not finite) for the decompositions.
+TOO_LARGE = (1023 + 499) << 52
 
 
 def frobenius(a: Array) -> float:
@@ -167,13 +170,14 @@ def selection_scale(J: Array, cols: IntArray, mark: IntArray) -> float:
 
 
 def all_finite(J: Array, b: Array) -> bool:
-    """Whether every entry of J and b is finite: its exponent bits are not all ones (an
-    integer reduction over the bit patterns, which vectorizes)."""
+    """Whether every entry of J and b is finite and at most MAX_ENTRY (below 2^499) in
+    magnitude: its exponent field is below that of 2^499 (an integer reduction over the bit
+    patterns, which vectorizes)."""
     bad = 0
     for u in J.view(np.int64).flat:
-        bad += (u & EXPONENT) == EXPONENT
+        bad += int((u & EXPONENT) >= TOO_LARGE)
     for u in b.view(np.int64):
-        bad += (u & EXPONENT) == EXPONENT
+        bad += int((u & EXPONENT) >= TOO_LARGE)
     return bad == 0
 
 
@@ -220,7 +224,8 @@ def recursion_ws(
     :func:`workspace_size` (M, n) entries; overwritten): nothing is allocated per call or per
     level, except by the LAPACK SVD of a level above :data:`JACOBI_MAX_ROWS`.
 
-    Returns r >= 0; :data:`NONFINITE` if J or b holds a non-finite entry; :data:`HAND_OVER` if
+    Returns r >= 0; :data:`NONFINITE` if J or b holds a non-finite entry or one of magnitude
+    2^499 or more; :data:`HAND_OVER` if
     the call must go to the reference (:func:`ambiguous`). Nothing is meaningful unless r >= 0.
     """
     M, n = J.shape
