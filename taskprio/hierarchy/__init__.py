@@ -8,6 +8,7 @@ functions ``resolve_velocity``, ``resolve_acceleration`` and ``resolve_torque`` 
 ``(J_k, b_k)`` pairs.
 """
 
+from taskprio.hierarchy.hqp import HQPLevel, HQPResult, HQPWarmStart, Level, resolve_hqp
 from taskprio.hierarchy.problem import BACKENDS, Problem, Solution, validate_levels
 from taskprio.hierarchy.reference import LOST_DIRECTION_TOL, NOISE_MARGIN
 from taskprio.hierarchy.results import (
@@ -28,6 +29,10 @@ __all__ = [
     "AccelerationResult",
     "BatchEntryError",
     "BatchSolution",
+    "HQPLevel",
+    "HQPResult",
+    "HQPWarmStart",
+    "Level",
     "LevelDiagnostics",
     "Problem",
     "Solution",
@@ -37,6 +42,7 @@ __all__ = [
     "resolve",
     "resolve_acceleration",
     "resolve_acceleration_batch",
+    "resolve_hqp",
     "resolve_torque",
     "resolve_velocity",
     "resolve_velocity_batch",

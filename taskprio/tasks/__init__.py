@@ -4,24 +4,37 @@ See :mod:`taskprio.tasks.base` for the interface and the targets it builds.
 """
 
 from taskprio.tasks.base import Task, TaskTerms
+from taskprio.tasks.collision import CollisionAvoidance, Obstacle
 from taskprio.tasks.criterion import CriterionTask
 from taskprio.tasks.frame import FrameTask, OrientationTask, PositionTask, RelativeFrameTask
 from taskprio.tasks.gaze import GazeTask
 from taskprio.tasks.joint import ComTask, JointLimitTask, JointTask, PostureTask
+from taskprio.tasks.limits import (
+    JointAccelerationLimits,
+    JointPositionLimits,
+    JointVelocityLimits,
+    TorqueLimits,
+)
 from taskprio.tasks.momentum import AngularMomentumTask
 
 __all__ = [
     "AngularMomentumTask",
+    "CollisionAvoidance",
     "ComTask",
     "CriterionTask",
     "FrameTask",
     "GazeTask",
+    "JointAccelerationLimits",
     "JointLimitTask",
+    "JointPositionLimits",
     "JointTask",
+    "JointVelocityLimits",
+    "Obstacle",
     "OrientationTask",
     "PositionTask",
     "PostureTask",
     "RelativeFrameTask",
     "Task",
     "TaskTerms",
+    "TorqueLimits",
 ]
