@@ -481,10 +481,6 @@ class _InterruptAt:
         return ControlOutput(v * 0.0, [0.0], [1.0], [0.0])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="taskprio/underwater/scenarios.py run() drops its ticks on KeyboardInterrupt",
-)
 def test_ctrl_c_in_the_underwater_loop_keeps_its_ticks() -> None:
     from taskprio import models
     from taskprio.sim.plants import KinematicPlant

@@ -128,6 +128,43 @@ def run(
     lev: dict[str, list[Array]] = {"e": [], "s": [], "d": []}
     extras: dict[str, list[Array]] = {}
     stop_reason = ""
+    try:
+        stop_reason = _loop(
+            controller, plant, q, v, n, dt, record, rows, lev, extras, applied, thrust
+        )
+    except KeyboardInterrupt:
+        # Ctrl-C between two appends of one tick: keep the complete ticks only.
+        stop_reason = "interrupted"
+        done = min(len(rows["tau"]), len(rows["t"]))
+        for group in (rows, lev):
+            for key in group:
+                del group[key][done:]
+        for key in extras:
+            del extras[key][done:]
+        if len(extras.get("plant_thrust", [])) < done:
+            extras.setdefault("plant_thrust", []).append(thrust())
+    if not stop_reason:
+        extras.setdefault("plant_thrust", []).append(thrust())
+    return _trajectory(controller, rows, lev, extras, stop_reason, meta)
+
+
+def _loop(
+    controller: Any,
+    plant: Any,
+    q: Array,
+    v: Array,
+    n: int,
+    dt: float,
+    record: dict[str, Any] | None,
+    rows: dict[str, list[Array]],
+    lev: dict[str, list[Array]],
+    extras: dict[str, list[Array]],
+    applied: Any,
+    thrust: Any,
+) -> str:
+    """The ticks of :func:`run`, appended to ``rows``, ``lev`` and ``extras``; returns the
+    stop reason ("" for a complete run)."""
+    stop_reason = ""
     for k in range(n + 1):
         t = k * dt
         start = time.perf_counter()
@@ -161,8 +198,18 @@ def run(
             break
         rows["tau"].append(applied())
         extras.setdefault("plant_thrust", []).append(thrust())
-    if not stop_reason:
-        extras.setdefault("plant_thrust", []).append(thrust())
+    return stop_reason
+
+
+def _trajectory(
+    controller: Any,
+    rows: dict[str, list[Array]],
+    lev: dict[str, list[Array]],
+    extras: dict[str, list[Array]],
+    stop_reason: str,
+    meta: dict[str, Any] | None,
+) -> Trajectory:
+    """The recorded ticks of :func:`run` as a trajectory (partial when ``stop_reason``)."""
     return Trajectory(
         t=np.array(rows["t"]),
         q=np.array(rows["q"]),
