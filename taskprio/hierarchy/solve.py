@@ -22,6 +22,7 @@ from taskprio.errors import TaskprioError
 from taskprio.hierarchy import reference
 from taskprio.hierarchy.engine.kernel import HAND_OVER, NONFINITE, solve_ws, workspace_size
 from taskprio.hierarchy.engine.policies import policy_row
+from taskprio.hierarchy.engine.triangular import rows_times_inverse_transpose, solve_transpose
 from taskprio.hierarchy.problem import MAX_ENTRY, Problem, Solution, check_backend, check_method
 from taskprio.hierarchy.results import LevelDiagnostics
 from taskprio.inverses import InversePolicy
@@ -118,7 +119,15 @@ def resolve(problem: Problem, backend: str = "auto", *, chol: Array | None = Non
         if not np.isfinite(J).all():
             raise _first_nonfinite(problem)
         # A = J L^{-T}: the triangular solve A L^T = J.
-        A = np.ascontiguousarray(dtrsm(1.0, chol, J, side=1, lower=1, trans_a=1))
+        A = np.empty(J.shape)
+        if HAVE_NUMBA:
+            rows_times_inverse_transpose(
+                J if J.flags.c_contiguous else np.ascontiguousarray(J),
+                np.ascontiguousarray(chol),
+                A,
+            )
+        else:
+            A = np.ascontiguousarray(dtrsm(1.0, chol, J, side=1, lower=1, trans_a=1))
     else:
         # The kernels take writable C-ordered float64 arrays (one compiled specialisation).
         A = J if J.flags.c_contiguous and J.flags.writeable else np.array(J, order="C")
@@ -225,6 +234,9 @@ def _finish(
     """The solution in x coordinates with its per-level diagnostics."""
     if chol is None:
         x = z
+    elif HAVE_NUMBA:
+        x = np.empty(z.shape[0])
+        solve_transpose(np.ascontiguousarray(chol), np.ascontiguousarray(z), x)
     else:
         x, _ = dtrtrs(chol, z, lower=1, trans=1)  # L^T x = z
         x = np.asarray(x)
