@@ -460,7 +460,7 @@ def test_cli_writes_nothing_for_an_invalid_file(
 ) -> None:
     path = write(tmp_path, GOOD.replace('frame = "ee"', 'frame = "hand"'))
     out = tmp_path / "out"
-    assert main(["run", str(path), "--out", str(out)]) == 2
+    assert main(["run", str(path), "--out", str(out)]) == 1  # bad input
     assert not out.exists()
     err = capsys.readouterr().err
     assert "levels[0].tasks[0].frame" in err and "line" in err
