@@ -3,7 +3,7 @@ r"""Compiled velocity tick of a :class:`~taskprio.stack.Stack` of built-in tasks
 For a stack whose tasks are all of the kinds below, :meth:`Stack.velocity` runs one numba
 function per tick that writes every task's Jacobian rows, errors and velocity targets
 :math:`\dot x^* = w\,\dot x_d + K_p\, w\, e` and resolves the hierarchy with the recursion of
-:mod:`taskprio.hierarchy.fast`, instead of one Python fill per task and a separate solve.
+:mod:`taskprio.hierarchy.engine`, instead of one Python fill per task and a separate solve.
 It computes what the tasks' own ``fill`` methods and the engine compute, in the same
 order of operations; ``tests/test_compiled.py`` checks it against them (the Python fills
 with the reference recursion, the backend asserted): the rows to 1e-14, the solution to 1e-12

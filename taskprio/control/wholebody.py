@@ -777,7 +777,7 @@ def resolve_wholebody(
             ``support_acceleration`` are not decomposed again).
         force_constraints: :math:`G f \le h_f` (:func:`force_constraints`): the force level of
             the module docstring, solved as a QP over the internal forces and the freedom of
-            the lowest ``relax_levels`` levels (needs ``taskprio[hqp]``). None: forces only
+            the lowest ``relax_levels`` levels (a QP through qpsolvers). None: forces only
             reported.
         relax_levels: how many of the lowest levels the force level may override (>= 0;
             those levels are then met in the least-squares sense together, without priority
@@ -832,8 +832,7 @@ def resolve_wholebody(
 # ---------------------------------------------------------------------------------- force level
 #: Message when the optional QP dependency is missing.
 HQP_MISSING = (
-    "keep_forces_inside needs a QP solver: install it with `pip install taskprio[hqp]` "
-    "(qpsolvers with daqp)"
+    "keep_forces_inside needs a QP solver: install it with `pip install 'qpsolvers[daqp]'`"
 )
 
 #: Weight of :math:`\|D f\|^2` [1/N^2 relative to the relaxed levels' squared residuals]
@@ -1244,7 +1243,7 @@ class WholeBodyController:
         keep_forces_inside: add the force level (:func:`force_constraints`): the contact
             forces are kept unilateral, inside the linearized friction cones and with the CoP
             inside the soles, by the internal forces and the freedom of the lowest
-            ``relax_levels`` levels (a QP; needs ``taskprio[hqp]``).
+            ``relax_levels`` levels (a QP through qpsolvers and daqp).
         relax_levels: levels the force level may override, counted from the lowest.
         min_normal_force: smallest normal force [N] the force level keeps per contact.
 
