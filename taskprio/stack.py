@@ -18,8 +18,10 @@ and an empty residual.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Collection, Iterable, Sequence
 from dataclasses import FrozenInstanceError, dataclass
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -30,12 +32,15 @@ from taskprio.compiled import Program
 from taskprio.errors import TaskprioError, UnknownNameError
 from taskprio.hierarchy import (
     AccelerationResult,
+    HQPWarmStart,
+    Level,
     LevelDiagnostics,
     Problem,
     Solution,
     TorqueResult,
     VelocityResult,
     resolve,
+    resolve_hqp,
 )
 from taskprio.hierarchy.problem import check_backend, check_method
 from taskprio.hierarchy.solve import cholesky
@@ -45,6 +50,23 @@ from taskprio.robot import Robot
 from taskprio.tasks.base import Task, TaskTerms
 
 Array = NDArray[np.float64]
+
+
+@runtime_checkable
+class BoundTask(Protocol):
+    """A task given as bounds ``lower <= J x <= upper`` on x rather than as a target.
+
+    At velocity level x is qdot; the limit and collision tasks of :mod:`taskprio.tasks.limits`
+    and :mod:`taskprio.tasks.collision` are such tasks.
+    """
+
+    def bounds(self, robot: Robot, *, dt: float) -> tuple[Array, Array, Array]:
+        """(J (m, nv), lower (m,), upper (m,)) at the robot's cached state, for period dt [s]."""
+        ...
+
+
+def _is_bound(item: object) -> bool:
+    return not isinstance(item, Task) and isinstance(item, BoundTask)
 
 
 class _LevelErrors:
@@ -84,11 +106,13 @@ class StackTorqueResult(_LevelErrors, TorqueResult):
 
 
 class CompiledVelocityResult(StackVelocityResult):
-    """A :class:`StackVelocityResult` of the compiled tick (:mod:`taskprio.compiled`), read
-    from the kernel's output ``raw`` = (out, n, offs), out = [qdot (n), diag (3 L), residuals
-    (M), errors (M), active (M)]: its per-level diagnostics and errors (over the active rows)
-    are built on first read. Given ``levels`` and ``errors`` (as :func:`dataclasses.replace`
-    passes them) it holds those."""
+    """A :class:`StackVelocityResult` of the compiled tick (:mod:`taskprio.compiled`).
+
+    It is read from the kernel's output ``raw`` = (out, n, offs), out = [qdot (n), diag (3 L),
+    residuals (M), errors (M), active (M)]: its per-level diagnostics and errors (over the
+    active rows) are built on first read. Given ``levels`` and ``errors`` (as
+    :func:`dataclasses.replace` passes them) it holds those.
+    """
 
     def __init__(
         self,
@@ -125,6 +149,7 @@ class CompiledVelocityResult(StackVelocityResult):
 
     @property
     def levels(self) -> tuple[LevelDiagnostics, ...]:
+        """Per level, its diagnostics (decoded from the kernel's output on first read)."""
         got = self.__dict__.get("_levels")
         if got is None:
             diag, res, _, act, offs = self._parts()
@@ -137,6 +162,7 @@ class CompiledVelocityResult(StackVelocityResult):
 
     @property
     def errors(self) -> tuple[Array, ...]:  # type: ignore[override]
+        """Per level, the task errors of its active rows (decoded on first read)."""
         got = self.__dict__.get("_errors")
         if got is None:
             _, _, errs, act, offs = self._parts()
@@ -202,7 +228,7 @@ class Stack:
 
     def __init__(
         self,
-        levels: Iterable[Task | Sequence[Task]] = (),
+        levels: Iterable[Task | BoundTask | Sequence[Task | BoundTask]] = (),
         *,
         method: str = "nakamura",
         inverse: InverseSpec | Sequence[InverseSpec] = "pinv",
@@ -210,11 +236,13 @@ class Stack:
         backend: str = "auto",
     ) -> None:
         self._levels: list[list[Task]] = []
+        #: Per level, its bound tasks (solved with resolve_hqp, see :meth:`velocity`).
+        self._bounds: list[list[BoundTask]] = []
+        self._warm = HQPWarmStart()
         self._policies: tuple[InversePolicy, ...] | None = None
         self._changed()
         for level in levels:
-            tasks = [level] if isinstance(level, Task) else list(level)
-            self.add_level(tasks)
+            self.add_level(level)
         self.method = method
         self.inverse = inverse
         self.projector = projector
@@ -255,8 +283,10 @@ class Stack:
 
     @property
     def inverse(self) -> InverseSpec | Sequence[InverseSpec]:
-        """Inverse policy, one for all levels or one per level (a tuple: assign a new
-        sequence to change it)."""
+        """Inverse policy, one for all levels or one per level.
+
+        A per-level sequence is kept as a tuple: assign a new sequence to change it.
+        """
         return self._inverse
 
     @inverse.setter
@@ -282,8 +312,11 @@ class Stack:
         return got
 
     def __getstate__(self) -> dict[str, object]:
-        """Copies and pickles leave the compiled tick behind: it reads the memory of one
-        robot's Pinocchio data, which a copy does not share (it is rebuilt on first use)."""
+        """Copies and pickles leave the compiled tick behind.
+
+        It reads the memory of one robot's Pinocchio data, which a copy does not share; it is
+        rebuilt on first use.
+        """
         state = self.__dict__.copy()
         state["_program"] = None
         state["_no_program"] = None
@@ -320,19 +353,37 @@ class Stack:
     def __len__(self) -> int:
         return len(self._levels)
 
-    def add_level(self, tasks: Task | Sequence[Task], index: int | None = None) -> None:
-        """Insert a level at ``index`` (default: lowest priority)."""
-        new = [tasks] if isinstance(tasks, Task) else list(tasks)
+    def add_level(
+        self, tasks: Task | BoundTask | Sequence[Task | BoundTask], index: int | None = None
+    ) -> None:
+        """Insert a level at ``index`` (default: lowest priority).
+
+        A level holds tasks and bound tasks (objects with ``bounds(robot, *, dt)``, e.g.
+        :class:`~taskprio.tasks.JointPositionLimits`).
+        """
+        single = isinstance(tasks, Task) or _is_bound(tasks) or not isinstance(tasks, Sequence)
+        new: list[Task | BoundTask] = [tasks] if single else list(tasks)  # type: ignore[list-item,arg-type]
         if not new:
             raise TaskprioError("a level needs at least one task")
         names = {t.name for t in self.tasks}
+        plain: list[Task] = []
+        bounded: list[BoundTask] = []
         for t in new:
+            if _is_bound(t):
+                bounded.append(t)  # type: ignore[arg-type]
+                continue
             if not isinstance(t, Task):
-                raise TaskprioError(f"levels hold Task objects, got {type(t).__name__}")
+                raise TaskprioError(
+                    f"levels hold Task objects or bound tasks (with bounds(robot, *, dt)), got "
+                    f"{type(t).__name__}"
+                )
             if t.name in names:
                 raise TaskprioError(f"task name {t.name!r} is already in the stack")
             names.add(t.name)
-        self._levels.insert(len(self._levels) if index is None else index, new)
+            plain.append(t)
+        at = len(self._levels) if index is None else index
+        self._levels.insert(at, plain)
+        self._bounds.insert(at, bounded)
         self._changed()
 
     def add(self, task: Task, level: int | None = None) -> None:
@@ -349,12 +400,12 @@ class Stack:
 
     def remove(self, name: str) -> Task:
         """Remove a task by name (an emptied level disappears) and return it."""
-        for level in self._levels:
+        for k, level in enumerate(self._levels):
             for t in level:
                 if t.name == name:
                     level.remove(t)
-                    if not level:
-                        self._levels.remove(level)
+                    if not level and not self._bounds[k]:
+                        del self._levels[k], self._bounds[k]
                     self._changed()
                     return t
         raise UnknownNameError("task", name, [t.name for t in self.tasks])
@@ -390,8 +441,10 @@ class Stack:
         weight: ArrayLike | None = None,
         include: Collection[str] | None = None,
     ) -> Problem:
-        """The stack's problem at the robot's cached state: every task's rows and targets
-        (velocity targets, or with ``acceleration`` the targets minus the drift), frozen.
+        """The stack's frozen problem at the robot's cached state.
+
+        Every task's rows and targets: velocity targets, or with ``acceleration`` the targets
+        minus the drift.
 
         Args:
             robot: the updated robot.
@@ -514,15 +567,19 @@ class Stack:
         )
 
     def solve(self, problem: Problem, *, chol: Array | None = None) -> Solution:
-        """Resolve a problem of this stack on its backend; the set-based tasks then hold the
-        rows the solution kept (their ``active``)."""
+        """Resolve a problem of this stack on its backend.
+
+        The set-based tasks then hold the rows the solution kept (their ``active``).
+        """
         sol = resolve(problem, self._backend, chol=chol)
         self.record_active(problem, sol.active)
         return sol
 
     def record_active(self, problem: Problem, active: NDArray[np.bool_]) -> None:
-        """Set each set-based task's active rows to those a solution of ``problem`` kept
-        (``active``: one flag per row of the problem)."""
+        """Set each set-based task's active rows to those a solution of ``problem`` kept.
+
+        ``active`` holds one flag per row of the problem.
+        """
         if problem.modes is None:
             return
         for t in self.tasks:
@@ -564,9 +621,22 @@ class Stack:
             task.set_active(out[flags] != 0.0)  # type: ignore[attr-defined]
         return CompiledVelocityResult(out[: robot.nv], raw=(out, robot.nv, prog.offs))
 
-    def velocity(self, robot: Robot, *, weight: ArrayLike | None = None) -> StackVelocityResult:
-        r"""Joint velocity for the stack at the robot's cached state (velocity targets
-        :math:`\dot x_d + K_p e`); ``weight`` (SPD) makes every inverse the weighted one."""
+    def velocity(
+        self, robot: Robot, *, weight: ArrayLike | None = None, dt: float | None = None
+    ) -> StackVelocityResult:
+        r"""Joint velocity for the stack at the robot's cached state.
+
+        The velocity targets are :math:`\dot x_d + K_p e`; ``weight`` (SPD) makes every inverse
+        the weighted one.
+
+        A stack holding bound tasks is solved as a strict hierarchy with inequalities by
+        :func:`taskprio.hierarchy.resolve_hqp` (each level: its tasks' rows as equalities and
+        its bound tasks' rows as bounds); ``dt`` [s], the control period, is then required
+        (the velocity-level forms of position limits divide by it), and the result's
+        ``backend`` is ``"hqp:"`` followed by the HQP's path.
+        """
+        if any(self._bounds):
+            return self._velocity_hqp(robot, weight, dt)
         if weight is None and self._backend != "reference":
             fast = self._compiled_velocity(robot)
             if fast is not None:
@@ -578,16 +648,55 @@ class Stack:
         )
 
     def velocity_batch(self, robot: Robot, Q: ArrayLike) -> StackVelocityBatchResult:
-        """Joint velocities at B configurations ``Q`` (B, nq): the rows filled per
-        configuration and resolved in batched engine calls
-        (:func:`taskprio.batch.stack_velocity_batch`); the robot is left as it was."""
+        """Joint velocities at B configurations ``Q`` (B, nq), in batched engine calls.
+
+        The rows are filled per configuration and resolved by
+        :func:`taskprio.batch.stack_velocity_batch`; the robot is left as it was.
+        """
         return stack_velocity_batch(self, robot, Q)
+
+    def _velocity_hqp(
+        self, robot: Robot, weight: ArrayLike | None, dt: float | None
+    ) -> StackVelocityResult:
+        """:meth:`velocity` of a stack with bound tasks, through resolve_hqp."""
+        if dt is None:
+            raise TaskprioError(
+                "this stack holds bound tasks (limits, collision avoidance): pass the control "
+                "period, stack.velocity(robot, dt=...)"
+            )
+        if any(t.set_based for t in self.tasks):
+            raise TaskprioError(
+                "set-based tasks and bound tasks in one stack: give the limits as bounds "
+                "(taskprio.tasks.JointPositionLimits) instead of a JointLimitTask"
+            )
+        problem = self._problem(robot, False, weight, None)
+        levels: list[Level] = []
+        index: list[int] = []
+        for k, bounded in enumerate(self._bounds):
+            J, b = problem.level(k)
+            Js, lo, hi = [J], [b], [b]
+            for bt in bounded:
+                Jb, lb, ub = bt.bounds(robot, dt=dt)
+                Js.append(np.asarray(Jb, dtype=float))
+                lo.append(np.asarray(lb, dtype=float))
+                hi.append(np.asarray(ub, dtype=float))
+            Jk = np.vstack(Js)
+            if Jk.shape[0]:
+                levels.append(Level(Jk, np.concatenate(lo), np.concatenate(hi)))
+                index.append(k)
+        res = resolve_hqp(levels, weight=problem.weight, warm_start=self._warm)
+        diags = [LevelDiagnostics(math.nan, 0.0, 0, _EMPTY)] * len(self._bounds)
+        for k, got in zip(index, res.levels):
+            diags[k] = LevelDiagnostics(math.nan, 0.0, int(got.active.size), got.slack)
+        return StackVelocityResult(res.x, tuple(diags), f"hqp:{res.backend}", False, problem.errors)
 
     def acceleration(
         self, robot: Robot, *, weight: ArrayLike | None = None
     ) -> StackAccelerationResult:
-        r"""Joint acceleration for the stack (targets :math:`\ddot x^* - \dot J v`);
-        ``weight`` (e.g. ``robot.mass_matrix``) makes every inverse the weighted one."""
+        r"""Joint acceleration for the stack (targets :math:`\ddot x^* - \dot J v`).
+
+        ``weight`` (e.g. ``robot.mass_matrix``) makes every inverse the weighted one.
+        """
         problem = self._problem(robot, True, weight, None)
         sol = self.solve(problem, chol=_cholesky(problem))
         return StackAccelerationResult(
@@ -624,8 +733,10 @@ class Stack:
 
 
 def _cholesky(problem: Problem) -> Array | None:
-    """The lower Cholesky factor of the problem's weight (None without one), or a
-    TaskprioError saying whether it is not symmetric or not positive definite."""
+    """The lower Cholesky factor of the problem's weight (None without one).
+
+    Raises a TaskprioError saying whether the weight is not symmetric or not positive definite.
+    """
     if problem.weight is None:
         return None
     return as_spd(problem.weight, "weight", size=problem.n)
