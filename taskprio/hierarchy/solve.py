@@ -44,8 +44,10 @@ _MAX_PLANS = 256
 def plan(
     policies: tuple[InversePolicy, ...], sizes: tuple[int, ...]
 ) -> tuple[NDArray[np.int64], Array | None]:
-    """Row offsets and kernel policy rows of a structure (cached; rows None for a user
-    policy, which only the reference can apply)."""
+    """Row offsets and kernel policy rows of a structure (cached).
+
+    The rows are None for a user policy, which only the reference can apply.
+    """
     try:
         key: Any = (policies, sizes)
         got = _PLANS.get(key)
@@ -198,11 +200,8 @@ def _reference(
     problem: Problem, A: Array, b: Array, offs: NDArray[np.int64]
 ) -> tuple[Array, Array, NDArray[np.bool_], Array]:
     """(z, diag (L, 3), active, removed rows) from the reference recursion."""
-    if not (np.isfinite(A).all() and np.isfinite(b).all()) or (
-        A.size and float(np.max(np.abs(A))) > MAX_ENTRY
-    ):
-        raise _first_nonfinite(problem)
-    if b.size and float(np.max(np.abs(b))) > MAX_ENTRY:
+    # NaN compares False: "not <=" catches it as well as an entry above MAX_ENTRY.
+    if not all(a.size == 0 or float(np.max(np.abs(a))) <= MAX_ENTRY for a in (A, b)):
         raise _first_nonfinite(problem)
     L = len(problem.sizes)
     mats = [(A[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]]) for k in range(L)]
