@@ -122,8 +122,11 @@ class _Stop:
 
 @contextmanager
 def _stop_signals() -> Iterator[_Stop]:
-    """Handle SIGINT and SIGTERM with one :class:`_Stop` inside the block (main thread only:
-    elsewhere signals cannot be handled, and the block runs with the handlers in place)."""
+    """Handle SIGINT and SIGTERM with one :class:`_Stop` inside the block.
+
+    Main thread only: elsewhere signals cannot be handled, and the block runs with the handlers
+    in place.
+    """
     stop = _Stop()
     try:
         previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -199,9 +202,11 @@ def _progress(
     bar: Callable[[float, float], None] | None,
     announce: Callable[[int], None] | None = None,
 ) -> Any:
-    """The run's progress callback: at the first tick (the tick count is then known) the
-    output's disk space is checked for the whole run and ``announce(ticks)`` called; then
-    ``bar(t, total)`` is updated at every tick."""
+    """The run's progress callback.
+
+    At the first tick (the tick count is then known) the output's disk space is checked for the
+    whole run and ``announce(ticks)`` called; then ``bar(t, total)`` is updated at every tick.
+    """
     state = {"ticks": 0}
 
     def progress(t: float, total: float) -> None:
@@ -337,8 +342,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------- demo
 def _comparison_grid(kc: Any, scale: float, progress: Any) -> dict[str, tuple[Any, Any]]:
-    """The demo's runs; a run that diverges (Nakamura with the pseudo-inverse may) keeps
-    its partial trajectory, marked partial, as its result."""
+    """The demo's runs.
+
+    A run that diverges (Nakamura with the pseudo-inverse may) keeps its partial trajectory,
+    marked partial, as its result.
+    """
     from taskprio.errors import SimulationDiverged
 
     def guarded(fn: Any, *a: Any, **k: Any) -> tuple[Any, Any]:

@@ -90,8 +90,10 @@ _NEAR_PI_COS = -0.95
 
 # --------------------------------------------------------------------------- kernels
 def _log3(R: Array, out: Array) -> None:
-    r"""Rotation vector :math:`\theta a` of a rotation matrix R, written into ``out`` (3,):
-    :math:`R = \exp([\theta a]_\times)`, :math:`0 \le \theta \le \pi`."""
+    r"""Rotation vector :math:`\theta a` of a rotation matrix R, written into ``out`` (3,).
+
+    :math:`R = \exp([\theta a]_\times)`, :math:`0 \le \theta \le \pi`.
+    """
     sx = 0.5 * (R[2, 1] - R[1, 2])
     sy = 0.5 * (R[0, 2] - R[2, 0])
     sz = 0.5 * (R[1, 0] - R[0, 1])
@@ -158,8 +160,9 @@ def _program(
     out: Array,
     ws: Array,
 ) -> int:
-    """Write every task's rows (J, b, errors E) and resolve; returns 0, or a negative status
-    when the call must take the Python path.
+    """Write every task's rows (J, b, errors E) and resolve.
+
+    Returns 0, or a negative status when the call must take the Python path.
 
     ``code`` = [T, L, task table (T x 11), selected rows and support columns (indexed from
     the table by their position in ``code``), level offsets (L + 1)]; ``P`` = [task
@@ -513,8 +516,10 @@ class Program:
         policies: tuple[InversePolicy, ...],
         projector: str,
     ) -> Program | None:
-        """The program of ``levels`` on ``robot``, or None when a part is not supported
-        (``method`` and ``projector`` are valid, as the Stack checks them)."""
+        """The program of ``levels`` on ``robot``, or None when a part is not supported.
+
+        ``method`` and ``projector`` are valid, as the Stack checks them.
+        """
         if _program_numba is None:
             return None
         tasks = [t for level in levels for t in level]
@@ -613,8 +618,10 @@ class Program:
         )
 
     def _gather(self) -> bool:
-        """Copy every task's current target, gains, weight and feed-forward into P; False
-        (P then partly updated, and unused) when a task's structure changed."""
+        """Copy every task's current target, gains, weight and feed-forward into P.
+
+        Returns False (P then partly updated, and unused) when a task's structure changed.
+        """
         P = self.P
         for bnd in self.bindings:
             t = bnd.task
@@ -676,8 +683,10 @@ class Program:
 
 
 def _layout(robot: Robot, t: Task) -> tuple[int, int, int, list[int]]:
-    """(kind, rows, target size, selected rows within the task) of a supported task (rows
-    -1: a posture target of the wrong size, which the task's compute reports)."""
+    """(kind, rows, target size, selected rows within the task) of a supported task.
+
+    Rows is -1 for a posture target of the wrong size, which the task's compute reports.
+    """
     tp = type(t)
     if tp in _FRAME_KINDS:
         rows = [int(r) for r in t.selected_rows]  # type: ignore[attr-defined]
@@ -703,8 +712,10 @@ _WARM = False
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the engine's kernels and the compiled tick, so
-    that the first control tick of a real-time loop pays neither; a no-op without numba."""
+    """Compile (or load from numba's cache) the engine's kernels and the compiled tick.
+
+    The first control tick of a real-time loop then pays neither; a no-op without numba.
+    """
     global _WARM
     if _program_numba is None or _WARM:
         return

@@ -1,4 +1,4 @@
-r"""Operational-space quantities of a task (Khatib 1987; Khatib et al. 2004 Eq. 27-31, 37).
+r"""Operational-space quantities of a task (Khatib 1987; Khatib et al. 2004).
 
 For a task :math:`\dot x = J \dot q` on a robot :math:`M \ddot q + h = \tau`,
 :math:`h = C \dot q + g`, projecting the dynamics with the dynamically consistent inverse
@@ -6,17 +6,17 @@ gives the task-space dynamics :math:`\Lambda \ddot x + \mu + p = F` with
 
 .. math::
     \Lambda &= (J M^{-1} J^T)^{-1}   &\text{task-space inertia [kg] or [kg m^2]} \\
-    \bar J &= M^{-1} J^T \Lambda      &\text{dynamically consistent inverse (Eq. 27)} \\
+    \bar J &= M^{-1} J^T \Lambda      &\text{dynamically consistent inverse} \\
     \mu &= \bar J^T C \dot q - \Lambda \dot J \dot q &\text{Coriolis and centrifugal forces} \\
     p &= \bar J^T g                   &\text{gravity forces} \\
-    N &= I - \bar J J                 &\text{dynamically consistent null space (Eq. 28)}
+    N &= I - \bar J J                 &\text{dynamically consistent null space}
 
 and torques :math:`N^T \tau_0` produce no task acceleration: :math:`J M^{-1} N^T = 0`.
 
 **Fallback.** When :math:`J M^{-1} J^T` is singular (the task Jacobian loses rank),
-:math:`\Lambda` does not exist and its pseudo-inverse is used (Eq. 37), or, with a damped
-policy, :math:`(J M^{-1} J^T + \lambda^2 I)^{-1}`. :attr:`OperationalSpace.singular` says when
-that happened. All quantities come from one SVD of :math:`J L^{-T}` (:math:`M = L L^T`):
+:math:`\Lambda` does not exist and its pseudo-inverse is used (Khatib et al. 2004), or, with a
+damped policy, :math:`(J M^{-1} J^T + \lambda^2 I)^{-1}`. :attr:`OperationalSpace.singular` says
+when that happened. All quantities come from one SVD of :math:`J L^{-T}` (:math:`M = L L^T`):
 :math:`J L^{-T} = U \Sigma V^T` gives :math:`\Lambda = U\,\mathrm{diag}(f(\sigma)/\sigma)\,U^T`,
 :math:`\bar J = L^{-T} V \mathrm{diag}(f(\sigma)) U^T` and
 :math:`N = I - L^{-T} V_r V_r^T L^T`, which is idempotent even when damped (the r directions
@@ -88,7 +88,7 @@ class OperationalSpace:
 
     @property
     def singular(self) -> bool:
-        r"""True when :math:`\Lambda` does not exist and the Eq. 37 fallback was used."""
+        r"""True when :math:`\Lambda` does not exist and the pseudo-inverse fallback was used."""
         return self.rank < self.jacobian.shape[0]
 
     def force(self, acceleration: ArrayLike) -> Array:
@@ -124,7 +124,7 @@ def operational_space(
         jacobian: task Jacobian J (m, nv), in the task's coordinates.
         drift: :math:`\dot J \dot q` (m,) in the same coordinates (zero if None).
         inverse: policy for the inverse of :math:`J M^{-1} J^T` (default exact
-            :class:`~taskprio.inverses.Pinv`, with the Eq. 37 fallback).
+            :class:`~taskprio.inverses.Pinv`, with the pseudo-inverse fallback).
 
     Raises:
         TaskprioError: bad shapes or non-finite entries; a robot without masses.

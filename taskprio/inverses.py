@@ -10,22 +10,23 @@ with, for :math:`J \in \mathbb{R}^{m \times n}` of any rank and either shape, th
 ============================  ==================================================================
 policy                        :math:`f(\sigma_i)`
 ============================  ==================================================================
-:class:`Pinv` (Eq. 19)        :math:`1/\sigma_i` if :math:`\sigma_i > r\,\sigma_1`, else 0
+:class:`Pinv`                 :math:`1/\sigma_i` if :math:`\sigma_i > r\,\sigma_1`, else 0
                               (r = ``rcond``)
-:class:`Damped` (Eq. 20)      :math:`\sigma_i / (\sigma_i^2 + \lambda^2)`
+:class:`Damped`               :math:`\sigma_i / (\sigma_i^2 + \lambda^2)`
 :class:`VariableDamping`      as :class:`Damped` with Chiaverini's (1997) law
                               :math:`\lambda^2 = (1 - (\sigma_m/\epsilon)^2)\lambda_{max}^2` if
                               :math:`\sigma_m < \epsilon`, else 0
-:class:`LowIsotropic` (Eq.23) :math:`\sigma_i / (\sigma_i^2 + \beta^2)`, and for the smallest one
+:class:`LowIsotropic`         :math:`\sigma_i / (\sigma_i^2 + \beta^2)`, and for the smallest one
                               :math:`\sigma_m / (\sigma_m^2 + \beta^2 + \lambda^2)`
 ============================  ==================================================================
 
 :math:`\sigma_m` is the smallest of the :math:`\min(m, n)` singular values. A weight (an SPD
 metric :math:`W = L L^T`) is handled by the change of variables :math:`z = L^T x`: the weighted
 inverse is :math:`L^{-T} (J L^{-T})^\#`, which for :class:`Pinv` is the minimum-:math:`W`-norm
-least-squares map (appendix A.2 of the notes, valid for rank-deficient :math:`J` too) and, with
-:math:`W = M`, Khatib's dynamically consistent inverse
-:math:`\bar J = M^{-1} J^T (J M^{-1} J^T)^{+}` (Eq. 27 with the Eq. 37 fallback).
+least-squares map (valid for rank-deficient :math:`J` too) and, with :math:`W = M`, Khatib's
+dynamically consistent inverse :math:`\bar J = M^{-1} J^T (J M^{-1} J^T)^{+}` (Khatib 1987),
+with the pseudo-inverse where :math:`\Lambda` does not exist (Khatib et al. 2004).
+The filters are those of Chiaverini (1997); see :doc:`/papers/chiaverini1997`.
 
 The functions (:func:`pinv`, :func:`dls`, ...) return the inverse only. The policies return an
 :class:`Inverse` that also carries the decomposition and diagnostics (smallest singular value,
@@ -183,7 +184,7 @@ class _SpectralPolicy:
 
 @dataclass(frozen=True)
 class Pinv(_SpectralPolicy):
-    """Moore-Penrose pseudo-inverse (notes Eq. 19).
+    """Moore-Penrose pseudo-inverse.
 
     Args:
         rcond: singular values below ``rcond * sigma_max`` are treated as zero.
@@ -199,6 +200,7 @@ class Pinv(_SpectralPolicy):
         return float(self.rcond)
 
     def filter(self, s: Array) -> tuple[Array, float]:
+        """Return (f, 0.0): f_i = 1/s_i for s_i above ``rcond * s_1``, else 0 (no damping)."""
         if s.size == 0:
             return np.zeros(0), 0.0
         keep = s > self.rcond * s[0] if s[0] > 0 else np.zeros(s.shape, dtype=bool)
@@ -209,7 +211,7 @@ class Pinv(_SpectralPolicy):
 
 @dataclass(frozen=True)
 class Damped(_SpectralPolicy):
-    r"""Damped least squares :math:`J^T (J J^T + \lambda^2 I)^{-1}` (notes Eq. 20).
+    r"""Damped least squares :math:`J^T (J J^T + \lambda^2 I)^{-1}` (as in Chiaverini 1997).
 
     Args:
         damping: the damping factor :math:`\lambda` [units of J's singular values].
@@ -221,6 +223,7 @@ class Damped(_SpectralPolicy):
         _damping(self.damping, "damping", allow_zero=True)
 
     def filter(self, s: Array) -> tuple[Array, float]:
+        """Return (s_i / (s_i^2 + damping^2); damping^2), the same for every direction."""
         lam2 = float(self.damping) ** 2
         return _damped_filter(s, lam2), lam2
 
@@ -264,7 +267,7 @@ variable_damping_law = njit(_variable_damping_law)
 
 @dataclass(frozen=True)
 class VariableDamping(_SpectralPolicy):
-    r"""Damped least squares with Chiaverini's variable damping (notes Eq. 21-22, squared ratio).
+    r"""Damped least squares with Chiaverini's (1997) variable damping (squared ratio).
 
     The damping :math:`\lambda^2` of :func:`variable_damping_sq` applies to every direction,
     so away from the singular region (:math:`\sigma_m \ge \epsilon`) this is the exact
@@ -292,6 +295,7 @@ class VariableDamping(_SpectralPolicy):
         _damping(self.lambda_max, "lambda_max")
 
     def filter(self, s: Array) -> tuple[Array, float]:
+        """Return the damped filter with Chiaverini's lambda^2 (the exact inverse if it is 0)."""
         if s.size == 0:
             return np.zeros(0), 0.0
         lam2 = variable_damping_sq(float(s[-1]), eps=self.eps, lambda_max=self.lambda_max)
@@ -302,7 +306,7 @@ class VariableDamping(_SpectralPolicy):
 
 @dataclass(frozen=True)
 class LowIsotropic(_SpectralPolicy):
-    r"""Low-isotropic variable damping (Chiaverini 1997, notes Eq. 23).
+    r"""Low-isotropic variable damping (Chiaverini 1997).
 
     Every direction is damped by :math:`\beta^2`; the smallest singular direction by
     :math:`\beta^2 + \lambda^2` with :math:`\lambda^2` from :func:`variable_damping_sq`.
@@ -323,6 +327,7 @@ class LowIsotropic(_SpectralPolicy):
         _damping(self.beta, "beta", allow_zero=True)
 
     def filter(self, s: Array) -> tuple[Array, float]:
+        """Return (s_i / (s_i^2 + beta^2), lambda^2 added for the smallest; beta^2 + lambda^2)."""
         b2 = float(self.beta) ** 2
         if s.size == 0:
             return np.zeros(0), b2
@@ -345,7 +350,7 @@ def pinv(J: ArrayLike, *, rcond: float = DEFAULT_RCOND) -> Array:
 
 
 def dls(J: ArrayLike, *, damping: float) -> Array:
-    r"""Damped least-squares inverse :math:`J^T (J J^T + \lambda^2 I)^{-1}` (Eq. 20).
+    r"""Damped least-squares inverse :math:`J^T (J J^T + \lambda^2 I)^{-1}` (as in Chiaverini 1997).
 
     For diagnostics use ``Damped(damping=...).compute(J)``.
     """
@@ -358,20 +363,22 @@ def variable_damping(J: ArrayLike, *, eps: float, lambda_max: float) -> Array:
 
 
 def low_isotropic(J: ArrayLike, *, eps: float, lambda_max: float, beta: float) -> Array:
-    """Low-isotropic variable damped inverse (Eq. 23); see :class:`LowIsotropic`."""
+    """Low-isotropic variable damped inverse (Chiaverini 1997); see :class:`LowIsotropic`."""
     return LowIsotropic(eps=eps, lambda_max=lambda_max, beta=beta).compute(J).matrix
 
 
 def weighted_pinv(J: ArrayLike, W: ArrayLike, *, rcond: float = DEFAULT_RCOND) -> Array:
     r"""Weighted pseudo-inverse: the solution map of :math:`\min x^T W x` s.t. :math:`J x = y`.
 
-    For full-row-rank J this is :math:`W^{-1} J^T (J W^{-1} J^T)^{-1}` (appendix A.2); for a
+    For full-row-rank J this is :math:`W^{-1} J^T (J W^{-1} J^T)^{-1}`; for a
     rank-deficient J it is the minimum-W-norm least-squares map
     :math:`L^{-T} (J L^{-T})^+`, :math:`W = L L^T`.
 
     Args:
         J: matrix (m, n), any rank.
         W: symmetric positive definite (n, n).
+        rcond: singular values of :math:`J L^{-T}` below ``rcond * sigma_max`` are treated
+            as zero.
 
     Raises:
         TaskprioError: J or W has the wrong shape, is non-finite, or W is not SPD.
@@ -383,13 +390,16 @@ def weighted_pinv(J: ArrayLike, W: ArrayLike, *, rcond: float = DEFAULT_RCOND) -
 def dynamically_consistent(J: ArrayLike, M: ArrayLike, *, rcond: float = DEFAULT_RCOND) -> Array:
     r"""Khatib's dynamically consistent inverse :math:`\bar J = M^{-1} J^T \Lambda`.
 
-    :math:`\Lambda = (J M^{-1} J^T)^{-1}` when it exists, else its pseudo-inverse (notes Eq. 37).
+    :math:`\Lambda = (J M^{-1} J^T)^{-1}` when it exists, else its pseudo-inverse (Khatib et
+    al. 2004).
     Computed as :math:`L^{-T} (J L^{-T})^+` with :math:`M = L L^T`, which equals
     :math:`M^{-1} J^T (J M^{-1} J^T)^+` exactly and never forms :math:`M^{-1}`.
 
     Args:
         J: task Jacobian (m, n).
         M: joint-space inertia (n, n), symmetric positive definite.
+        rcond: singular values of :math:`J L^{-T}` below ``rcond * sigma_max`` are treated
+            as zero.
 
     Raises:
         TaskprioError: J or M has the wrong shape, is non-finite, or M is not SPD.
@@ -446,8 +456,10 @@ def as_policy(spec: object) -> InversePolicy:
 
 
 def as_policies(inverse: InverseSpec | Sequence[InverseSpec], count: int) -> list[InversePolicy]:
-    """The ``inverse`` argument as one policy per level: a single entry (a string or a policy)
-    for every level, or a sequence of exactly ``count`` entries.
+    """The ``inverse`` argument as one policy per level.
+
+    A single entry (a string or a policy) serves every level; a sequence must have exactly
+    ``count`` entries.
 
     Raises:
         TaskprioError: an entry that is neither "pinv" nor a policy, or a sequence whose

@@ -71,8 +71,11 @@ def _kernel_sources_digest() -> str:
 
 
 def _cache_enabled() -> bool:
-    """Whether numba can cache, in ``taskprio-numba/<digest>`` under ``$NUMBA_CACHE_DIR`` if
-    set, else under the user's cache directory or the temporary directory."""
+    """Whether numba can cache, in ``taskprio-numba/<digest>``.
+
+    The folder is under ``$NUMBA_CACHE_DIR`` if set, else under the user's cache directory or
+    the temporary directory.
+    """
     env = os.environ.get("NUMBA_CACHE_DIR")
     if env:
         roots = [Path(env)]
@@ -94,8 +97,10 @@ CACHE = HAVE_NUMBA and _cache_enabled()
 
 
 def njit(func: F, *, fastmath: bool = False) -> F:
-    """``func`` compiled by numba (no Python objects, no GIL), cached when :data:`CACHE`;
-    ``func`` itself when numba is absent (then only the reference backend answers)."""
+    """``func`` compiled by numba (no Python objects, no GIL), cached when :data:`CACHE`.
+
+    ``func`` itself when numba is absent (then only the reference backend answers).
+    """
     if numba is None:
         return func
     flags: set[str] | bool = set(FASTMATH) if fastmath else False

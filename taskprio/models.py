@@ -170,6 +170,7 @@ def snake(
         n: number of joints (>= 1).
         link_length: length of every link [m].
         link_mass: mass of every link [kg] (uniform cylinders of ``radius``).
+        radius: radius of every link's cylinder [m] (for its inertia).
         floating_base: give the head link a free-flyer joint (a swimming snake); the head is
             then a body of its own, carried by the free flyer.
         name: robot name (default ``snake{n}``).
@@ -206,8 +207,11 @@ BUILTIN_ROBOTS = {
 
 
 def load(name: str) -> Robot:
-    """Load a robot by name: a built-in one (``planar3``, ``anthropomorphic7``, ``snake{n}``)
-    or an example-robot-data robot (``panda``, ``ur5``, ``talos``, ``g1``, ...)."""
+    """Load a robot by name.
+
+    A built-in one (``planar3``, ``anthropomorphic7``, ``snake{n}``) or an example-robot-data
+    robot (``panda``, ``ur5``, ``talos``, ``g1``, ...).
+    """
     from taskprio.robot import EXAMPLE_ROBOTS
 
     if name == "planar3":

@@ -556,8 +556,10 @@ class Robot:
         return self._cache["M"]  # type: ignore[return-value]
 
     def _mass_cholesky(self) -> Array:
-        """Lower Cholesky factor L of :attr:`mass_matrix` (M = L L^T), cached until the next
-        update (read-only)."""
+        """Lower Cholesky factor L of :attr:`mass_matrix` (M = L L^T), read-only.
+
+        Cached until the next update.
+        """
         got = self._cache.get("L")
         if got is None:
             c, info = dpotrf(self.mass_matrix, lower=1, clean=1)

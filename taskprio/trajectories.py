@@ -46,6 +46,7 @@ class Constant:
         object.__setattr__(self, "value", as_vector(value, "value"))
 
     def __call__(self, t: float) -> Sample:
+        """Return (value, zero velocity, zero acceleration) at any t [s]."""
         z = np.zeros_like(self.value)
         return self.value.copy(), z, z.copy()
 
@@ -67,6 +68,7 @@ class Linear:
         object.__setattr__(self, "t0", float(t0))
 
     def __call__(self, t: float) -> Sample:
+        """Return (position, velocity, acceleration) at t [s] on the cosine-blended segment."""
         s, ds, dds = cosine_blend(t - self.t0, self.duration)
         d = self.end - self.start
         return self.start + s * d, ds * d, dds * d
@@ -85,8 +87,10 @@ def _plane_axes(normal: ArrayLike) -> tuple[Array, Array]:
 
 
 class _PlanarCurve:
-    r"""A periodic curve :math:`c + a\,(f_1(\theta) e_1 + f_2(\theta) e_2)`,
-    :math:`\theta = 2\pi t / T`, in the plane through c normal to ``normal``."""
+    r"""A periodic curve :math:`c + a\,(f_1(\theta) e_1 + f_2(\theta) e_2)`.
+
+    :math:`\theta = 2\pi t / T`, in the plane through c normal to ``normal``.
+    """
 
     def __init__(
         self, center: ArrayLike, size: float, period: float, normal: ArrayLike, size_name: str
@@ -113,8 +117,9 @@ class _PlanarCurve:
 
 
 class Circle(_PlanarCurve):
-    r"""A circle :math:`c + r(\cos\omega t\, e_1 + \sin\omega t\, e_2)` in the plane normal to
-    ``normal``, starting at phase 0 (the point c + r e_1).
+    r"""A circle :math:`c + r(\cos\omega t\, e_1 + \sin\omega t\, e_2)`.
+
+    In the plane normal to ``normal``, starting at phase 0 (the point c + r e_1).
 
     Args:
         center: centre [m]. radius: radius [m]. period: time of one turn [s].
@@ -138,8 +143,9 @@ class Circle(_PlanarCurve):
 
 
 class FigureEight(_PlanarCurve):
-    r"""A Gerono lemniscate :math:`c + a \sin\omega t\, e_1 + (a/2) \sin 2\omega t\, e_2`,
-    passing through the centre at t = 0.
+    r"""A Gerono lemniscate :math:`c + a \sin\omega t\, e_1 + (a/2) \sin 2\omega t\, e_2`.
+
+    Passing through the centre at t = 0.
 
     Args:
         center: centre [m]. size: half-width a [m]. period: time of one figure [s].
@@ -160,8 +166,10 @@ class FigureEight(_PlanarCurve):
 
 @dataclass(frozen=True)
 class Waypoints:
-    """Through ``points`` at ``times``, a cosine-blended segment between consecutive points
-    (zero velocity at every waypoint), holding the last point afterwards."""
+    """Through ``points`` at ``times``, a cosine-blended segment between consecutive points.
+
+    Zero velocity at every waypoint, holding the last point afterwards.
+    """
 
     points: Array
     times: Array
@@ -177,6 +185,7 @@ class Waypoints:
         object.__setattr__(self, "times", ts)
 
     def __call__(self, t: float) -> Sample:
+        """Return (position, velocity, acceleration) at t [s] (held at the ends)."""
         ts, p = self.times, self.points
         if t <= ts[0]:
             z = np.zeros(p.shape[1])

@@ -186,8 +186,10 @@ def _time_variants(
 def _scenario_rows(
     sc: Scenario | TorqueScenario, counts: Counts, use_peers: bool
 ) -> tuple[list[Row], float]:
-    """The rows of one scenario (one per peer; one for a torque row) and the largest RSS
-    growth over a timed run of ours [MiB]."""
+    """The rows of one scenario and the largest RSS growth over a timed run of ours [MiB].
+
+    There is one row per peer, and one for a torque row.
+    """
     torque = isinstance(sc, TorqueScenario)
     level: Literal["velocity", "torque"] = "torque" if torque else "velocity"
     v0 = sc.v0 if isinstance(sc, TorqueScenario) else None
@@ -243,9 +245,11 @@ def _scenario_rows(
 
 @contextlib.contextmanager
 def _quiet_peers() -> Iterator[None]:
-    """Silence log records up to WARNING for the block: pink warns on every tick whose
-    configuration is out of limits (rows without limits, where nothing keeps the joints
-    inside); its check still runs, only the printing goes."""
+    """Silence log records up to WARNING for the block.
+
+    pink warns on every tick whose configuration is out of limits (rows without limits, where
+    nothing keeps the joints inside); its check still runs, only the printing goes.
+    """
     logging.disable(logging.WARNING)
     try:
         yield
@@ -345,9 +349,11 @@ def _table(rows: list[Row], memory: dict[str, float]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``taskprio bench [--json] [--quick] [--no-peers] [--ticks N]``; returns
-    the exit code. The JSON holds the rows, the memory figures and the machine's CPU count
-    and 1-minute load average before and after the run (a shared machine's noise)."""
+    """Entry point of ``taskprio bench [--json] [--quick] [--no-peers] [--ticks N]``.
+
+    Returns the exit code. The JSON holds the rows, the memory figures and the machine's CPU
+    count and 1-minute load average before and after the run (a shared machine's noise).
+    """
     parser = argparse.ArgumentParser(prog="taskprio bench", description=__doc__.split("\n")[0])
     parser.add_argument("--json", action="store_true", help="machine-readable rows on stdout")
     parser.add_argument("--quick", action="store_true", help="few ticks, small rows (CI)")

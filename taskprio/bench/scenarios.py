@@ -99,8 +99,10 @@ class _Twinned:
         raise NotImplementedError
 
     def levels(self) -> list[list[Task]]:
-        """Fresh task objects, one list per level, highest priority first (the joint-limit
-        level first in a ``+limits`` row)."""
+        """Fresh task objects, one list per level, highest priority first.
+
+        The joint-limit level comes first in a ``+limits`` row.
+        """
         out = self.task_levels()
         return [[limit_task(self.robot)], *out] if self.limits else out
 
@@ -241,8 +243,10 @@ def _snake_builder(n: int) -> Callable[[], Scenario]:
 
 
 def all_scenarios(quick: bool) -> list[Callable[[], Scenario]]:
-    """Builders of every velocity row without limits (``quick``: the snakes 7 and 14 only);
-    each row's ``+limits`` twin is :meth:`Scenario.with_limits`."""
+    """Builders of every velocity row without limits (``quick``: the snakes 7 and 14 only).
+
+    Each row's ``+limits`` twin is :meth:`Scenario.with_limits`.
+    """
     rows: list[Callable[[], Scenario]] = [
         lambda: panda(False),
         lambda: panda(True),
@@ -274,8 +278,10 @@ class TorqueScenario(_Twinned):
     limits: bool = False
 
     def task_levels(self) -> list[list[Task]]:
-        """One level per task of ``tasks`` (fresh objects; Nakamura with exact projectors,
-        what ``Stack.torque`` resolves)."""
+        """One level per task of ``tasks``, as fresh objects.
+
+        Nakamura with exact projectors, what ``Stack.torque`` resolves.
+        """
         return [[t] for t in self.tasks()]
 
 
@@ -292,8 +298,10 @@ def _position_near(robot: Robot, frame: str, name: str, kp: float = 100.0) -> Po
 
 
 def panda_torque(levels: int) -> TorqueScenario:
-    """Panda at torque level: OSC of the hand + posture (2 levels), or hand position > hand
-    orientation > elbow position > posture (4 levels)."""
+    """Panda at torque level: OSC of the hand + posture (2 levels), or 4 levels.
+
+    The 4 levels are hand position > hand orientation > elbow position > posture.
+    """
     robot = Robot.from_example_robot_data("panda")
     q0 = _panda_q0(robot)
     v0 = 0.1 * np.sin(np.arange(robot.nv))

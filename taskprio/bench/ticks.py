@@ -167,8 +167,11 @@ def time_ticks(
 
 
 def handed_over_fraction(tick: OurTick, runs: list[tuple[int, int]]) -> float:
-    """Fraction of the timed ticks whose result was handed over to the reference, by a
-    second pass over the same ticks (from the start state, the same warm-up and timed runs)."""
+    """Fraction of the timed ticks whose result was handed over to the reference.
+
+    Found by a second pass over the same ticks (from the start state, the same warm-up and
+    timed runs).
+    """
     tick.reset()
     step = tick.step
     handed = total = 0

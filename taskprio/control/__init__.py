@@ -1,5 +1,8 @@
-"""Controllers built on tasks and the Stack: CLIK, acceleration-resolved, operational-space
-(torque-level stacks), whole-body control and thrust allocation (see the submodules)."""
+"""Controllers built on tasks and the Stack (see the submodules).
+
+CLIK, acceleration-resolved, operational-space (torque-level stacks), whole-body control and
+thrust allocation.
+"""
 
 from taskprio.control.clik import CLIK, AccelerationController
 from taskprio.control.osc import OperationalSpaceController, TorqueStackController

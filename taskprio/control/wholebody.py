@@ -267,7 +267,7 @@ def _skew(a: Array) -> Array:
 
 
 def _cross(a: Array, b: Array) -> Array:
-    """a x b of two 3-vectors (np.cross costs ~10 us of dispatch per call at this size)."""
+    """Cross product a x b of two 3-vectors (np.cross costs ~10 us of dispatch at this size)."""
     return np.array(
         [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
     )
@@ -371,7 +371,7 @@ class SupportConsistentDynamics:
 
 
 def selection_matrix(nv: int, n_base: int = BASE_DOF) -> Array:
-    """:math:`S = [0\\; I]` (nv - n_base, nv) selecting the actuated coordinates."""
+    r""":math:`S = [0\; I]` (nv - n_base, nv) selecting the actuated coordinates."""
     S = np.zeros((nv - n_base, nv))
     S[:, n_base:] = np.eye(nv - n_base)
     return S
@@ -446,9 +446,12 @@ class WholeBodyResult:
 
 
 def _svd(a: Array, full_matrices: bool) -> tuple[Array, Array, Array]:
-    """``np.linalg.svd(a, full_matrices)`` of a nonempty matrix by LAPACK's gesdd directly
-    (NumPy's wrapper costs 4-8 us per call at these sizes), applied to :math:`a^T`, which is
-    in Fortran order for a C-ordered a. NumPy (which raises) if gesdd does not converge."""
+    """``np.linalg.svd(a, full_matrices)`` of a nonempty matrix by LAPACK's gesdd directly.
+
+    NumPy's wrapper costs 4-8 us per call at these sizes. Applied to :math:`a^T`, which is in
+    Fortran order for a C-ordered a. Falls back to NumPy (which raises) if gesdd does not
+    converge.
+    """
     ut, s, vtt, info = _gesdd(a.T, full_matrices=int(full_matrices))
     if info != 0:
         return np.linalg.svd(a, full_matrices=full_matrices)
@@ -466,8 +469,9 @@ def _svd_rank(a: Array, rcond: float) -> tuple[Array, Array, Array, int]:
 
 @dataclass(frozen=True)
 class SupportFactorization:
-    r"""The per-state decompositions of :func:`resolve_wholebody` (module docstring), reusable
-    by several solves at the same state (joint-limit activation, task blending).
+    r"""The per-state decompositions of :func:`resolve_wholebody` (module docstring).
+
+    Reusable by several solves at the same state (joint-limit activation, task blending).
 
     Attributes:
         linv: :math:`L^{-1}` with :math:`A = L L^T`.
@@ -566,8 +570,10 @@ def _torque_map(fac: SupportFactorization, weights: Array | None) -> tuple[Array
 
 @dataclass(frozen=True)
 class _Solution:
-    """The accelerations of one solve; :meth:`finish` forms the torques, forces and level
-    diagnostics."""
+    """The accelerations of one solve.
+
+    :meth:`finish` forms the torques, forces and level diagnostics.
+    """
 
     z: Array
     qddot: Array
@@ -613,11 +619,13 @@ def _reduced(
     backend: str,
     every_removed: bool = False,
 ) -> tuple[Solution, Array]:
-    r"""The levels (B, a) solved by the engine in the subspace :math:`z + Z y` (Z orthonormal,
-    the start's null space): levels :math:`B_k Z y = a_k - B_k z`, thresholds relative to
-    :math:`\|B_k\|_F`. Returns the solution in y and :math:`z + Z y`. With ``every_removed``
-    the solution's ``removed`` rows include the last level's (a level without rows is
-    appended: the recursion forms no projector after its last level)."""
+    r"""The levels (B, a) solved by the engine in the subspace :math:`z + Z y`.
+
+    Z is orthonormal, the start's null space: levels :math:`B_k Z y = a_k - B_k z`, thresholds
+    relative to :math:`\|B_k\|_F`. Returns the solution in y and :math:`z + Z y`. With
+    ``every_removed`` the solution's ``removed`` rows include the last level's (a level without
+    rows is appended: the recursion forms no projector after its last level).
+    """
     if not sizes:
         empty = Solution(np.zeros(Z.shape[1]), (), np.ones(0, dtype=bool), Z[:0], "compiled", False)
         return empty, z
@@ -658,11 +666,13 @@ def _solve_levels(
     modes: NDArray[np.int8] | None = None,
     backend: str = "auto",
 ) -> _Solution:
-    """The recursion of the module docstring on the stacked rows J (m, n), a (m,) of the
-    levels (``sizes`` rows each; ``modes`` marks set-based rows as in
-    :class:`~taskprio.hierarchy.Problem`), on the engine started from :math:`z_0` in the range
-    of C, then the force level if ``constraints`` (validated inputs; ``weights`` the diagonal
-    of D there, None for ones)."""
+    """The recursion of the module docstring on the stacked rows J (m, n), a (m,) of the levels.
+
+    ``sizes`` gives the rows of each level; ``modes`` marks set-based rows as in
+    :class:`~taskprio.hierarchy.Problem`. The engine starts from :math:`z_0` in the range of C,
+    then solves the force level if ``constraints`` (validated inputs; ``weights`` the diagonal
+    of D there, None for ones).
+    """
     B_all = J @ fac.linv.T  # B_k = J_k L^{-T}, stacked
     z0, U = fac.z0, fac.uc
     L = len(sizes)
@@ -944,7 +954,9 @@ def force_constraints(
 def _force_qp(
     Bu: Array, r0: Array, Kd: Array, fd0: Array, G: Array, h: Array
 ) -> tuple[Array, float]:
-    r"""Solve the force level over the free torques w (module docstring):
+    r"""Solve the force level over the free torques w (the QP of the module docstring).
+
+    The problem is
 
     .. math::
         \min_{w, s \ge 0} \tfrac12\|B_u w + r_0\|^2 + \tfrac{\epsilon}{2}\|K_d w + f_{d0}\|^2
@@ -1123,10 +1135,13 @@ def contact_report(robot: Robot, contacts: Sequence[Contact], forces: ArrayLike)
 def _flat_foot(
     R: list[list[float]], o: list[float], c: Contact, fc: list[float]
 ) -> tuple[list[float], float, float, float, tuple[float, float] | None]:
-    """:func:`contact_report` of one 6-D contact on Python floats (rotation R and origin o
-    of its frame, wrench fc = [F; M about o]): the wrench [F; M about the sole centre], the
-    normal force, the unilateral and friction violations and the CoP in the sole frame's
-    (x, y) (None when the normal force is below :data:`NORMAL_FORCE_TOL`)."""
+    """:func:`contact_report` of one 6-D contact on Python floats.
+
+    The contact is given by the rotation R and origin o of its frame and the wrench
+    fc = [F; M about o]. Returns the wrench [F; M about the sole centre], the normal force, the
+    unilateral and friction violations and the CoP in the sole frame's (x, y) (None when the
+    normal force is below :data:`NORMAL_FORCE_TOL`).
+    """
     sx, sy, sz = c._centre
     nx, ny, nz = c.normal.tolist()
     fx, fy, fz, mx, my, mz = fc
@@ -1346,8 +1361,10 @@ class WholeBodyController:
 
     # ------------------------------------------------------------------ solve
     def _solve(self, active: set[str]) -> tuple[WholeBodyResult, list[int], list[Array]]:
-        """Solve the active tasks on the support, set-based joint limits activated by the
-        engine (Moe et al. 2016), on this tick's factorization."""
+        """Solve the active tasks on the support, on this tick's factorization.
+
+        Set-based joint limits are activated by the engine (Moe et al. 2016).
+        """
         fac = self._factorization
         if fac is None:
             raise TaskprioError("the whole-body controller has no factorization: call solve(t)")

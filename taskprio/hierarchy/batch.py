@@ -50,8 +50,10 @@ CHUNKS_PER_THREAD = 4
 
 
 class BatchEntryError(TaskprioError):
-    """An entry of a batch that is NaN, infinite or above
-    :data:`~taskprio.hierarchy.problem.MAX_ENTRY`; the message names the first one.
+    """An entry of a batch that is NaN, infinite or above the largest allowed entry.
+
+    The bound is :data:`~taskprio.hierarchy.problem.MAX_ENTRY`; the message names the first
+    such entry.
 
     Attributes:
         argument: ``"J"`` or ``"b"``.
@@ -445,8 +447,10 @@ def _run_kernel(
     diag: Array,
     active: BoolArray,
 ) -> IntArray:
-    """:func:`batch_kernel` on a validated batch with its scratch; returns the statuses (B,)
-    and writes x, diag and (set-based rows) active."""
+    """:func:`batch_kernel` on a validated batch with its scratch.
+
+    Returns the statuses (B,) and writes x, diag and (set-based rows) active.
+    """
     B, M, n = J.shape
     L = offs.shape[0] - 1
     chunks = max(1, min(B, CHUNKS_PER_THREAD * numba.get_num_threads()))

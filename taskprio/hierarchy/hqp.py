@@ -229,8 +229,10 @@ class HQPWarmStart:
 
 
 def _check_rows_finite(J: ArrayLike, k: int) -> None:
-    """Name the first row of a 2-D real J with a NaN or infinite entry (other defects are left
-    to the shape checks)."""
+    """Name the first row of a 2-D real J with a NaN or infinite entry.
+
+    Other defects are left to the shape checks.
+    """
     try:
         a = np.asarray(J, dtype=np.float64)
     except (TypeError, ValueError):
@@ -296,8 +298,10 @@ def _row_scale(A: Array, y: Array, lo: Array, hi: Array) -> Array:
 
 
 def _least_squares(A: Array, r: Array, rho: float, floor: float) -> Array:
-    r"""Least-norm minimiser of :math:`\|A z - r\|^2 + \rho\|z\|^2`; singular values at or below
-    ``floor`` count as zero (directions the level does not have)."""
+    r"""Least-norm minimiser of :math:`\|A z - r\|^2 + \rho\|z\|^2`.
+
+    Singular values at or below ``floor`` count as zero (directions the level does not have).
+    """
     u, s, vt = np.linalg.svd(A, full_matrices=False)
     keep = s > floor
     s, u, vt = s[keep], u[:, keep], vt[keep]
@@ -315,8 +319,10 @@ def _daqp(
     warm: HQPWarmStart | None,
     what: str,
 ) -> tuple[Array, bool]:
-    """One daqp solve (warm-started when ``warm`` holds a dual vector of the right size);
-    whether daqp solved it (else proxsuite did)."""
+    """One daqp solve (warm-started when ``warm`` holds a dual vector of the right size).
+
+    Returns whether daqp solved it (else proxsuite did).
+    """
     kwargs: dict[str, object] = {}
     if warm is not None:
         lam = warm.duals.get(key)
@@ -380,8 +386,11 @@ class _Hard:
         self.hi = np.zeros(0)
 
     def contain(self, y: Array) -> None:
-        """Widen the rows to hold y: a QP solution meets them to daqp's primal tolerance only,
-        and the levels below (with this level's rows pinned) must start feasible."""
+        """Widen the rows to hold y.
+
+        A QP solution meets them to daqp's primal tolerance only, and the levels below (with this
+        level's rows pinned) must start feasible.
+        """
         if self.A.shape[0]:
             v = self.A @ y
             np.minimum(self.lo, v, out=self.lo)
@@ -650,6 +659,8 @@ def resolve_hqp(
 
 
 def _right_solve(J: Array, L: Array) -> Array:
-    r""":math:`J L^{-T}` as :math:`(L^{-1} J^T)^T` (a dense solve: on these sizes NumPy's LU
-    costs less than SciPy's triangular solver's call overhead)."""
+    r""":math:`J L^{-T}` as :math:`(L^{-1} J^T)^T`, by a dense solve.
+
+    On these sizes NumPy's LU costs less than SciPy's triangular solver's call overhead.
+    """
     return np.asarray(np.linalg.solve(L, J.T).T, dtype=np.float64)

@@ -159,8 +159,11 @@ class Problem:
 def validate_levels(
     levels: Sequence[tuple[ArrayLike, ArrayLike]], name: str = "levels"
 ) -> list[tuple[Array, Array]]:
-    """Check a sequence of (J_k, b_k): non-empty, each J_k 2-D with >= 1 row, same columns,
-    finite entries no larger than :data:`MAX_ENTRY`."""
+    """Check a sequence of (J_k, b_k).
+
+    It must be non-empty, each J_k 2-D with >= 1 row and the same columns, with finite entries
+    no larger than :data:`MAX_ENTRY`.
+    """
     if isinstance(levels, np.ndarray) or len(levels) == 0:
         raise TaskprioError(f"{name} must be a non-empty sequence of (J, b) pairs")
     out: list[tuple[Array, Array]] = []

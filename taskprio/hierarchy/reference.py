@@ -9,12 +9,12 @@ first; the unknown x is :math:`\dot q` (velocity level, :math:`b_k = \dot x^*_k`
 :math:`\ddot q` (acceleration level, :math:`b_k = \ddot x^*_k - \dot J_k \dot q`). With
 :math:`N_0 = I`:
 
-``method="nakamura"`` (Nakamura 1987 Eq. 15, generalized to any number of levels by
+``method="nakamura"`` (Nakamura 1987, generalized to any number of levels by
 Siciliano and Slotine 1991):
 
 .. math:: x_k = x_{k-1} + (J_k N_{k-1})^\# (b_k - J_k x_{k-1})
 
-``method="chiaverini"`` (singularity-robust, Chiaverini 1997 Eq. 16 generalized as in the
+``method="chiaverini"`` (singularity-robust, Chiaverini 1997, generalized as in the
 singularity-robust multiple task-priority literature):
 
 .. math:: x = \sum_k N_{k-1} J_k^\# b_k
@@ -87,8 +87,11 @@ PROJECTORS = ("exact", "damped")
 
 
 def thresholds(norm: float, noise: float) -> tuple[float, float]:
-    """(floor, trust) of a level: below floor a direction is round-off (lost), between the two
-    it is the level's but too close to the projector's round-off to invert (frozen)."""
+    """(floor, trust) of a level.
+
+    Below floor a direction is round-off (lost); between the two it is the level's but too
+    close to the projector's round-off to invert (frozen).
+    """
     return (
         max(LOST_DIRECTION_TOL, noise) * norm,
         max(LOST_DIRECTION_TOL, noise / NOISE_MARGIN) * norm,

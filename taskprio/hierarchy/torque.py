@@ -5,7 +5,7 @@ Levels are pairs :math:`(J_k, a_k)`, highest priority first, with
 The robot obeys :math:`M(q)\ddot q + h(q, \dot q) = \tau` with
 :math:`h = C(q, \dot q)\dot q + g(q)` (Pinocchio's ``nonLinearEffects``).
 
-The torque is the Sentis (2005) recursion, which generalizes Khatib et al. (2004) Eq. 28-36
+The torque is the Sentis (2005) recursion, which generalizes Khatib et al. (2004)
 from a task and a posture to n levels. With :math:`N_{0} = I` and
 :math:`J_{k|p} = J_k N_{k-1}` the Jacobian of level k restricted to the motions the higher
 levels leave free,
@@ -19,14 +19,14 @@ levels leave free,
     \tau &= h + \sum_k J_{k|p}^T F_k = M \ddot q_L + h,
 
 where :math:`\ddot q_{k-1} = M^{-1} \sum_{j<k} J_{j|p}^T F_j` is the acceleration the higher
-levels already produce, so :math:`J_k \ddot q_{k-1}` is the term Eq. 33-34 subtract from
-:math:`F^*_p` (the acceleration of level k induced by the higher levels' control).
+levels already produce, so :math:`J_k \ddot q_{k-1}` is the term Khatib et al. (2004) subtract
+from :math:`F^*_p` (the acceleration of level k induced by the higher levels' control).
 Compensating the whole of h is Khatib's :math:`\mu_{k|p} + p_{k|p}` for every level plus the
 bias left in the last null space (:math:`N_L^T h`); with one level it is Khatib's (1987)
 :math:`\Gamma = J^T(\Lambda F^* + \mu + p) + N^T \Gamma_0` with :math:`\Gamma_0 = h`.
 
 When :math:`\Lambda_{k|p}` does not exist (:math:`J_{k|p}` loses rank: a kinematic or an
-algorithmic singularity) its pseudo-inverse is used (Khatib 2004 Eq. 37):
+algorithmic singularity) its pseudo-inverse is used (Khatib et al. 2004):
 :math:`F_k = (J_{k|p} M^{-1} J_{k|p}^T)^{+}(\cdot)`; the level then gets the
 M-weighted least-squares acceleration, and the higher levels are still untouched.
 
@@ -87,8 +87,8 @@ def resolve_torque(
 
     Every level whose restricted Jacobian :math:`J_k N_{k-1}` has full row rank gets
     :math:`J_k \ddot q = a_k` exactly under the model :math:`M \ddot q + h = \tau`; a
-    rank-deficient level gets the M-weighted least-squares acceleration (Eq. 37 fallback);
-    lower levels act only through dynamically consistent null spaces
+    rank-deficient level gets the M-weighted least-squares acceleration (the pseudo-inverse
+    fallback); lower levels act only through dynamically consistent null spaces
     (:math:`J_j M^{-1} N_{k}^T = 0` for j <= k). See the module docstring for the recursion.
 
     Args:
@@ -98,7 +98,7 @@ def resolve_torque(
         mass_matrix: joint-space inertia M(q) (n, n), symmetric positive definite
             [kg m^2, kg].
         bias: h(q, qdot) = C(q, qdot) qdot + g(q) (n,) [N m, N].
-        inverse: ``"pinv"`` (exact, with the Eq. 37 pseudo-inverse fallback) or an inverse
+        inverse: ``"pinv"`` (exact, with the pseudo-inverse fallback) or an inverse
             policy of :mod:`taskprio.inverses` applied to the singular values of
             :math:`J_{k|p} L^{-T}` (the inverse of :math:`\Lambda_{k|p}^{-1}` in the
             :math:`M^{-1}` metric); one for all levels or a sequence with one per level.

@@ -40,9 +40,9 @@ def resolve_velocity(
 ) -> VelocityResult:
     r"""Joint velocity for strictly prioritized velocity tasks :math:`J_k \dot q = \dot x_k`.
 
-    ``method="nakamura"`` (Nakamura 1987 Eq. 15, any number of levels as Siciliano and Slotine
+    ``method="nakamura"`` (Nakamura 1987, any number of levels as Siciliano and Slotine
     1991): :math:`x_k = x_{k-1} + (J_k N_{k-1})^\# (b_k - J_k x_{k-1})`.
-    ``method="chiaverini"`` (Chiaverini 1997 Eq. 16, generalized):
+    ``method="chiaverini"`` (Chiaverini 1997, generalized):
     :math:`x = \sum_k N_{k-1} J_k^\# b_k`.
 
     Args:

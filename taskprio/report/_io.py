@@ -102,10 +102,10 @@ def write_json_atomic(path: str | Path, obj: Any) -> Path:
 
 
 def safe_component(name: str) -> str:
-    """``name`` reduced to one safe path component: a folder name that stays where it is put.
+    r"""``name`` reduced to one safe path component: a folder name that stays where it is put.
 
     Every run of characters other than ASCII letters, digits, ``.``, ``_`` and ``-`` becomes
-    one ``-`` (so ``/``, ``\\`` and ``..`` cannot climb out), leading dots and dashes are
+    one ``-`` (so ``/``, ``\`` and ``..`` cannot climb out), leading dots and dashes are
     dropped (no hidden folder, no option-like name), and the result is cut to
     :data:`MAX_COMPONENT_CHARS`; ``"run"`` if nothing is left.
     """

@@ -81,7 +81,7 @@ def meshcat_viewer_js() -> str:
 
 @lru_cache(maxsize=1)
 def compressed_viewer_js() -> str:
-    """meshcat's viewer script gzip-compressed and base64-encoded (computed once).
+    """The meshcat viewer script gzip-compressed and base64-encoded (computed once).
 
     The page inflates it with the browser's ``DecompressionStream`` (about 0.85 MB of script
     becomes about 0.3 MB of text).

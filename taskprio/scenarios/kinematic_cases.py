@@ -88,8 +88,10 @@ def inverse_by_name(
 
 
 class _Recording:
-    """Wraps a controller to record the end-effector path and its reference as extras
-    ``path_actual`` and ``path_desired`` (3,) [m], world frame."""
+    """Wraps a controller to record the end-effector path and its reference.
+
+    They are the extras ``path_actual`` and ``path_desired`` (3,) [m], world frame.
+    """
 
     def __init__(self, inner: CLIK | AccelerationController, task: PositionTask | FrameTask):
         self.inner = inner
@@ -145,9 +147,12 @@ def _run(
     progress: Progress | None,
     meta: dict[str, Any],
 ) -> tuple[Trajectory, dict[str, Any]]:
-    """Simulate and summarise; a run that diverges (Nakamura's recursion with the
-    pseudo-inverse through the algorithmic singularity) returns its partial trajectory with
-    ``diverged_at`` [s] in the metrics: that is a finding of the study, not an error."""
+    """Simulate and summarise.
+
+    A run that diverges (Nakamura's recursion with the pseudo-inverse through the algorithmic
+    singularity) returns its partial trajectory with ``diverged_at`` [s] in the metrics: that
+    is a finding of the study, not an error.
+    """
     try:
         traj = simulate(
             robot, ctrl, q0, dt=dt, duration=duration, plant=plant, progress=progress, meta=meta

@@ -15,12 +15,12 @@ r"""Torque-level case studies: operational-space tracking, and the Nakamura repl
    laws compared (``law``):
 
    - ``"nakamura"``: :math:`\ddot q = J_1^+ a_1 + (J_2 N_1)^+(a_2 - J_2 J_1^+ a_1)`,
-     :math:`N_1 = I - J_1^+ J_1` (Nakamura 1987 Eq. 15 at acceleration level, exact
+     :math:`N_1 = I - J_1^+ J_1` (Nakamura 1987 at acceleration level, exact
      pseudo-inverses), then :math:`\tau = M \ddot q + h`;
    - ``"singularity_robust"``: :math:`\ddot q = J_1^\# a_1 + N_1 J_2^\# a_2` (Chiaverini 1997
-     Eq. 16 at acceleration level, variable damping), then :math:`\tau = M\ddot q + h`;
+     at acceleration level, variable damping), then :math:`\tau = M\ddot q + h`;
    - ``"dynamically_consistent"``: :func:`taskprio.hierarchy.torque.resolve_torque`, exact
-     (Khatib 2004 / Sentis 2005, Eq. 37 fallback only once the rank is lost);
+     (Khatib et al. 2004 / Sentis 2005, pseudo-inverse fallback only once the rank is lost);
    - ``"dynamically_consistent_damped"``: the same with Chiaverini's variable damping on
      level 2 (the inverse of :math:`\Lambda_{2|1}^{-1}` damped).
 
@@ -155,8 +155,8 @@ NAKAMURA_MASSES = (30.0, 25.0, 20.0)
 NAKAMURA_Q0 = np.array([0.5977, 2.2644, -1.2913])
 NAKAMURA_WAYPOINTS = np.array([[0.0, 0.75], [1.0, 0.75], [0.5, -0.15]])
 NAKAMURA_DURATION = 20.0
-#: Time of the switch between the two path segments [s], and the sigmoid's time constant [s].
-SWITCH_TIME = 10.0
+#: The time constant [s] of the sigmoid switching between the two path segments (the switch
+#: is at half the duration).
 SWITCH_WIDTH = 0.1
 #: Gains: level 1 (position) and level 2 (orientation).
 KP1, KD1 = 50.0, 10.0
@@ -189,6 +189,7 @@ class NakamuraPath:
         self.points = np.hstack([NAKAMURA_WAYPOINTS, np.zeros((3, 1))])
 
     def __call__(self, t: float) -> tuple[Array, Array, Array]:
+        """Return (position [m], velocity [m/s], acceleration [m/s^2]) at t [s], world axes."""
         A, B, C = self.points
         s1, ds1, dds1 = cosine_blend(t, self.half)
         s2, ds2, dds2 = cosine_blend(t - self.half, self.half)

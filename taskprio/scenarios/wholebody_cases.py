@@ -196,8 +196,10 @@ def _run(
     duration: float,
     meta: dict[str, Any],
 ) -> Trajectory:
-    """Simulate a case at the control period on single-threaded BLAS (faster for these
-    small matrices)."""
+    """Simulate a case at the control period on single-threaded BLAS.
+
+    Single-threaded BLAS is faster for these small matrices.
+    """
     with _single_threaded_blas():
         return simulate(rb, ctrl, q0, dt=CONTROL_DT, duration=duration, plant=plant, meta=meta)
 

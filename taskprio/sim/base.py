@@ -24,7 +24,11 @@ class ControlOutput:
 
     Attributes:
         command: qdot, qddot or tau (shape nv), as the controller's ``command_kind`` says.
-        level_error: norm of each level's task error (shape L; NaN for an inactive level).
+        level_error: norm of each level's task error (shape L). For a level without rows
+            (no active task) the stack-based controllers (:class:`~taskprio.control.CLIK`,
+            the acceleration and torque controllers, the underwater ones) write 0.0, the
+            norm of an empty error; :class:`~taskprio.control.wholebody.WholeBodyController`
+            writes NaN.
         sigma_min: smallest singular value of each level's projected Jacobian (shape L).
         damping: damping factor applied at each level (shape L).
         extras: scenario series to record (each a fixed-shape array per tick).

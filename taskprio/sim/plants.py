@@ -23,7 +23,6 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
-from taskprio._validation import as_vector
 from taskprio.errors import TaskprioError
 from taskprio.robot import Robot
 from taskprio.sim.base import CommandKind
@@ -170,10 +169,3 @@ def make_plant(robot: Robot, plant: str, **options: object) -> object:
     except TypeError as e:
         raise TaskprioError(f"plant {plant!r}: bad options {sorted(options)}: {e}") from e
     raise TaskprioError(f"plant {plant!r} unknown; plants are: kinematic, rigid_body, mujoco")
-
-
-def _check_state(robot: Robot, q0: ArrayLike, v0: ArrayLike) -> tuple[Array, Array]:
-    """Validate an initial state against the robot."""
-    q = robot.check_configuration(q0, "q0")
-    v = as_vector(v0, "v0", size=robot.nv)
-    return q.copy(), v.copy()

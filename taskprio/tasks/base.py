@@ -157,8 +157,10 @@ class Task(ABC):
 
     @property
     def velocity_feedforward(self) -> Array | None:
-        """The reference velocity :math:`\\dot x_d` set with the target (None: zero), in the
-        task's full coordinates (before a mask)."""
+        r"""The reference velocity :math:`\dot x_d` set with the target (None: zero).
+
+        In the task's full coordinates (before a mask).
+        """
         return self._ff_velocity
 
     def feedforward_rows(self, full: Array | None, m: int) -> Array:
@@ -184,8 +186,10 @@ class Task(ABC):
 
     # -------------------------------------------------------------- in-place assembly
     def fill_size(self, robot: Robot) -> int | None:
-        """Rows that :meth:`fill` writes at the robot's cached state, if known without
-        evaluating the task (None: the Stack evaluates it first to learn its size)."""
+        """Rows that :meth:`fill` writes at the robot's cached state, if known.
+
+        Known without evaluating the task; None: the Stack evaluates it first to learn its size.
+        """
         return None
 
     def fill(
@@ -220,8 +224,10 @@ class Task(ABC):
         acceleration: bool,
         v: Array,
     ) -> Array:
-        """:meth:`fill` for terms computed by a built-in task (unweighted, no feed-forward):
-        the same arithmetic as :meth:`evaluate` and the targets, with no zero arrays."""
+        """:meth:`fill` for terms computed by a built-in task (unweighted, no feed-forward).
+
+        The same arithmetic as :meth:`evaluate` and the targets, with no zero arrays.
+        """
         m = e.shape[0]
         ffv, ffa = self._ff_velocity, self._ff_acceleration
         vref = None if ffv is None else self.feedforward_rows(ffv, m)

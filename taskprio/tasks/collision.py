@@ -251,7 +251,7 @@ class CollisionAvoidance:
     def _distance(
         self, gmodel: pin.GeometryModel, gdata: pin.GeometryData, i: int, j: int
     ) -> coal.DistanceResult:
-        """coal's distance between two placed geometry objects (the module's request)."""
+        """The coal distance between two placed geometry objects (the module's request)."""
         placements = []
         for idx in (i, j):
             M = gdata.oMg[idx]
@@ -269,8 +269,10 @@ class CollisionAvoidance:
 
     @staticmethod
     def _point_jacobian(robot: Robot, joint: int, point: Array) -> Array:
-        r"""Linear Jacobian (3, nv) of the material point at ``point`` (world) of a joint's body:
-        :math:`J_p = J_v - [p - o_j]_\times J_\omega` (world axes)."""
+        r"""Linear Jacobian (3, nv) of the material point at ``point`` (world) of a joint's body.
+
+        :math:`J_p = J_v - [p - o_j]_\times J_\omega` (world axes).
+        """
         if joint == 0:
             return np.zeros((3, robot.nv))
         Jj = pin.getJointJacobian(robot.model, robot.data, joint, pin.LOCAL_WORLD_ALIGNED)

@@ -133,6 +133,7 @@ class CriterionTask(Task):
         return g
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (criterion gradient, selection of the actuated velocities, zero drift)."""
         iv = 6 if robot.floating_base else 0
         grad = self.gradient(robot)[iv:]
         J = np.zeros((robot.nv - iv, robot.nv))

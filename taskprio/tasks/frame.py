@@ -165,6 +165,7 @@ class PositionTask(_FrameTask):
         self.target = as_vector(target, f"task {self.name!r} target", size=3).copy()
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (position error [m], Jacobian (m, nv), drift) in the task axes, masked."""
         return self._terms(robot, True)  # type: ignore[return-value]
 
     def _terms(self, robot: Robot, drift: bool) -> tuple[Array, Array, Array | None]:
@@ -204,6 +205,7 @@ class OrientationTask(_FrameTask):
         self.target = _as_rotation(target, f"task {self.name!r} target").copy()
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (SO(3) log error [rad], Jacobian (m, nv), drift) in the task axes, masked."""
         return self._terms(robot, True)  # type: ignore[return-value]
 
     def _terms(self, robot: Robot, drift: bool) -> tuple[Array, Array, Array | None]:
@@ -244,6 +246,7 @@ class FrameTask(_FrameTask):
         self.target_rotation, self.target_position = _parse_pose(target, self.name)
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return ([position [m]; orientation [rad]] error, Jacobian, drift) in task axes."""
         return self._terms(robot, True)  # type: ignore[return-value]
 
     def _terms(self, robot: Robot, drift: bool) -> tuple[Array, Array, Array | None]:
@@ -308,10 +311,12 @@ class RelativeFrameTask(_FrameTask):
         self.target_rotation, self.target_position = _parse_pose(target, self.name)
 
     def check(self, robot: Robot) -> None:
+        """Raise if ``frame`` or ``reference`` is an unknown frame name for ``robot``."""
         robot.frame_id(self.frame)
         robot.frame_id(self.reference)
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (relative pose error, Jacobian (m, nv), drift), reference axes."""
         a, b = (
             robot.data.oMf[robot.frame_id(self.reference)],
             robot.data.oMf[robot.frame_id(self.frame)],

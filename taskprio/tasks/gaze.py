@@ -127,6 +127,7 @@ class GazeTask(Task):
         return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (gaze error (2,), Jacobian (2, nv), drift (2,)) along the basis normal to axis."""
         r = self.target_in_frame(robot)
         rho = float(np.linalg.norm(r))
         if rho < MIN_TARGET_DISTANCE:

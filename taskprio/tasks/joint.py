@@ -54,20 +54,24 @@ class ComTask(Task):
         return self._rows.copy()
 
     def feedforward_rows(self, full: Array | None, m: int) -> Array:
+        """Feed-forward ``full`` (3,) reduced to the mask's m rows (zeros if None)."""
         if full is None:
             return np.zeros(m)
         return full if full.shape[0] == m else full[self._rows]
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (CoM error [m], CoM Jacobian (m, nv), CoM drift) in world axes, masked."""
         r = self._rows
         return (self.target - robot.com)[r], robot.com_jacobian[r], robot.com_drift[r]
 
     def fill_size(self, robot: Robot) -> int | None:
+        """Rows :meth:`fill` writes: the mask's row count (None for a subclass)."""
         return int(self._rows.size) if type(self) is ComTask else None
 
     def fill(
         self, robot: Robot, J: Array, b: Array, *, acceleration: bool, v: Array | None = None
     ) -> Array:
+        """Write the CoM rows into ``J`` and targets into ``b`` as :meth:`Task.fill` does."""
         if type(self) is not ComTask:
             return super().fill(robot, J, b, acceleration=acceleration, v=v)
         vv = robot.v if v is None else v
@@ -138,6 +142,7 @@ class PostureTask(Task):
         return np.array(d[iv:]) if iv else np.asarray(d)
 
     def fill_size(self, robot: Robot) -> int | None:
+        """Rows :meth:`fill` writes: nv minus the floating base's 6 (None for a subclass)."""
         if type(self) is not PostureTask:
             return None
         return robot.nv - (6 if robot.floating_base else 0)
@@ -145,6 +150,7 @@ class PostureTask(Task):
     def fill(
         self, robot: Robot, J: Array, b: Array, *, acceleration: bool, v: Array | None = None
     ) -> Array:
+        """Write the posture rows into ``J`` and targets into ``b`` as :meth:`Task.fill` does."""
         if type(self) is not PostureTask:
             return super().fill(robot, J, b, acceleration=acceleration, v=v)
         iv, Jc, drift = self._constant(robot)
@@ -165,6 +171,7 @@ class PostureTask(Task):
         self.target = as_vector(target, f"task {self.name!r} target").copy()
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (q_d minus q on the configuration manifold, selection Jacobian, zero drift)."""
         iq, iv = _actuated_slices(robot)
         q = robot.q
         if self.target.size == robot.nq:
@@ -217,15 +224,18 @@ class JointTask(Task):
         return iv, iq, J
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (position error (1,) [rad or m], Jacobian (1, nv), zero drift (1,))."""
         _, iq, J = self._indices(robot)
         return self.target - robot.q[iq], J.copy(), np.zeros(1)
 
     def fill_size(self, robot: Robot) -> int | None:
+        """Rows :meth:`fill` writes: 1 (None for a subclass)."""
         return 1 if type(self) is JointTask else None
 
     def fill(
         self, robot: Robot, J: Array, b: Array, *, acceleration: bool, v: Array | None = None
     ) -> Array:
+        """Write the joint's row into ``J`` and its target into ``b`` as :meth:`Task.fill` does."""
         if type(self) is not JointTask:
             return super().fill(robot, J, b, acceleration=acceleration, v=v)
         _, iq, Jc = self._indices(robot)
@@ -312,17 +322,20 @@ class JointLimitTask(Task):
         return self._upper
 
     def fill_size(self, robot: Robot) -> int | None:
+        """Rows :meth:`fill` writes: the number of active joints (None for a subclass)."""
         return int(np.count_nonzero(self._active)) if type(self) is JointLimitTask else None
 
     def fill(
         self, robot: Robot, J: Array, b: Array, *, acceleration: bool, v: Array | None = None
     ) -> Array:
+        """Write the active joints' rows into ``J`` and targets into ``b`` (:meth:`Task.fill`)."""
         if type(self) is not JointLimitTask:
             return super().fill(robot, J, b, acceleration=acceleration, v=v)
         e, Jt, drift = self.compute(robot)
         return self._fill_rows(e, Jt, drift, J, b, acceleration, robot.v if v is None else v)
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (band edge minus q per active joint, selection Jacobian, zero drift)."""
         rows = np.flatnonzero(self._active)
         q = robot.q[self._q_index[rows]]
         upper = q >= self._upper[rows]

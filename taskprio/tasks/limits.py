@@ -149,13 +149,14 @@ class JointVelocityLimits:
         self._J.flags.writeable = False
 
     def bounds(self, robot: Robot, *, dt: float) -> tuple[Array, Array, Array]:
-        """Rows :math:`-v_{max} \\le v_i \\le v_{max}`; dt (> 0) is checked, not used."""
+        r"""Rows :math:`-v_{max} \le v_i \le v_{max}`; dt (> 0) is checked, not used."""
         _time_step(dt)
         return self._J.copy(), -self._vmax.copy(), self._vmax.copy()
 
 
 class JointAccelerationLimits:
-    r"""Joint acceleration limits at velocity level:
+    r"""Joint acceleration limits at velocity level.
+
     :math:`v_0 - a_{max}\,dt \le v \le v_0 + a_{max}\,dt`.
 
     Args:

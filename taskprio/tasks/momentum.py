@@ -40,8 +40,9 @@ ANGULAR_MOMENTUM_DAMPING = 10.0
 
 
 def centroidal_momentum_terms(robot: Robot, data: pin.Data | None = None) -> tuple[Array, Array]:
-    r""":math:`A_G` (6, nv) and :math:`\dot A_G v` (6,) at the robot's state (world axes, about
-    the CoM, [linear; angular]).
+    r""":math:`A_G` (6, nv) and :math:`\dot A_G v` (6,) at the robot's state.
+
+    World axes, about the CoM, rows [linear; angular].
 
     Args:
         robot: the updated robot.
@@ -85,6 +86,7 @@ class AngularMomentumTask(Task):
         self.target = as_vector(target, f"task {self.name!r} target", size=3).copy()
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (zero error, A_k (3, nv), drift (3,)), world axes; :meth:`evaluate` adds k_d."""
         if self._model is not robot.model:
             self._model, self._data = robot.model, robot.model.createData()
         Ag, drift = centroidal_momentum_terms(robot, self._data)

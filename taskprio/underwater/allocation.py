@@ -69,14 +69,14 @@ class AllocationResult:
 
 
 class ThrustAllocator:
-    """Weighted pseudo-inverse allocation with prioritized saturation handling.
+    r"""Weighted pseudo-inverse allocation with prioritized saturation handling.
 
     Args:
         lower: lower thrust limits (p,) [N].
         upper: upper thrust limits (p,) [N].
         priorities: groups of wrench-component indices, highest priority first; components
             not listed form a last group. Default: one group with all components.
-        weights: positive thrust weights (p,) of :math:`W = \\mathrm{diag}` (a larger weight
+        weights: positive thrust weights (p,) of :math:`W = \mathrm{diag}` (a larger weight
             makes a thruster less used). Default ones.
     """
 

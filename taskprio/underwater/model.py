@@ -84,7 +84,7 @@ def _cross_pairs(a: Array, b: Array) -> Array:
 
 
 def _cross(a: Array, b: Array) -> Array:
-    """a x b for 3-vectors (numpy.cross costs ~10 us of Python overhead per call)."""
+    """Cross product a x b of two 3-vectors (numpy.cross costs ~10 us of overhead per call)."""
     return np.array(
         [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
     )
@@ -282,8 +282,10 @@ class UnderwaterModel:
         )
 
     def without_hydrodynamics(self) -> UnderwaterModel:
-        """The rigid robot alone: no added mass, damping, buoyancy or current (the thrusters
-        stay). A controller built on it ignores the fluid."""
+        """The rigid robot alone: no added mass, damping, buoyancy or current.
+
+        The thrusters stay. A controller built on it ignores the fluid.
+        """
         return UnderwaterModel(
             self.robot,
             [lk.scaled(0.0) for lk in self.links],
@@ -480,7 +482,9 @@ class UnderwaterModel:
         r""":math:`\dot\zeta = M(q)^{-1}(\tau + B(q) u - b(q, \zeta, t))` (nv,).
 
         Args:
-            q: configuration. v: velocity. tau: generalized force (nv,) [N, N m].
+            q: configuration (nq,).
+            v: velocity :math:`\zeta` (nv,).
+            tau: generalized force (nv,) [N, N m].
             t: time [s] (for the current).
             thrust: optional thrust u (p,) [N] of the model's thrusters.
         """

@@ -335,8 +335,10 @@ class MujocoFluidPlant:
         return q, v
 
     def energy(self) -> float:
-        """Rigid-body kinetic plus gravity and buoyancy potential energy [J] (MuJoCo's
-        fluid model has no energy of the fluid, so this is not conserved even ideally)."""
+        """Rigid-body kinetic plus gravity and buoyancy potential energy [J].
+
+        MuJoCo's fluid model has no energy of the fluid, so this is not conserved even ideally.
+        """
         q, v = self.state()
         pm = self.model.robot.model
         pd = pm.createData()

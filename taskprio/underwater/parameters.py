@@ -165,7 +165,7 @@ class StripDrag:
 
 
 def _cross_rows(w: Array, p: Array) -> Array:
-    """w x p_k for every row p_k of p (n, 3)."""
+    """Cross product w x p_k for every row p_k of p (n, 3)."""
     out = np.empty_like(p)
     out[:, 0] = w[1] * p[:, 2] - w[2] * p[:, 1]
     out[:, 1] = w[2] * p[:, 0] - w[0] * p[:, 2]
@@ -341,7 +341,9 @@ def spheroid_added_mass(
     REMUS 100 model uses ``roll_factor`` :math:`r_{44} = 0.3`.
 
     Args:
-        length: 2a [m]. diameter: 2b [m]. rho: fluid density [kg/m^3].
+        length: the spheroid's length 2a [m].
+        diameter: the spheroid's diameter 2b [m].
+        rho: fluid density [kg/m^3].
         roll_factor: :math:`r_{44}`, the roll added inertia as a fraction of :math:`I_x`.
     """
     a, b = 0.5 * positive(length, "length"), 0.5 * positive(diameter, "diameter")
@@ -365,9 +367,9 @@ def spheroid_hull(
     linear_damping: ArrayLike | None = None,
     quadratic_damping: ArrayLike | None = None,
 ) -> LinkHydro:
-    """A prolate-spheroid hull centred at the frame origin, axis along the frame's x.
+    r"""A prolate-spheroid hull centred at the frame origin, axis along the frame's x.
 
-    Added mass from :func:`spheroid_added_mass`, buoyancy :math:`\\rho g \\nabla` at the
+    Added mass from :func:`spheroid_added_mass`, buoyancy :math:`\rho g \nabla` at the
     centre, optional damping matrices (6, 6).
     """
     ma = spheroid_added_mass(length, diameter, rho=rho, roll_factor=roll_factor)
@@ -389,7 +391,10 @@ def cylinder_inertia(mass: float, radius: float, length: float, start: float = 0
     """Uniform solid cylinder along the frame's x from ``start`` to ``start + length``.
 
     Args:
-        mass: [kg] (> 0). radius, length: [m] (> 0). start: [m].
+        mass: the cylinder's mass [kg] (> 0).
+        radius: the cylinder's radius [m] (> 0).
+        length: the cylinder's length [m] (> 0).
+        start: the x where the cylinder begins [m]; it spans start to start + length.
 
     Raises:
         TaskprioError: a mass, radius or length not finite and > 0, or a start not finite.

@@ -162,8 +162,10 @@ def _loop(
     applied: Any,
     thrust: Any,
 ) -> str:
-    """The ticks of :func:`run`, appended to ``rows``, ``lev`` and ``extras``; returns the
-    stop reason ("" for a complete run)."""
+    """The ticks of :func:`run`, appended to ``rows``, ``lev`` and ``extras``.
+
+    Returns the stop reason ("" for a complete run).
+    """
     stop_reason = ""
     for k in range(n + 1):
         t = k * dt
@@ -486,7 +488,10 @@ SNAKE_PRIORITIES = ((2, 4), (0, 1, 5), (3,))
 def _sinusoid(
     amplitude: float, omega: float, phase: float, ramp: float
 ) -> Callable[[float], tuple[Array, Array, Array]]:
-    r"""x = A r(t) sin(w t + phase) with the smoothstep ramp r = 3 s^2 - 2 s^3, s = t / ramp."""
+    r"""Reference x = A r(t) sin(w t + phase), with the smoothstep ramp r = 3 s^2 - 2 s^3.
+
+    Here s = t / ramp, clipped to [0, 1].
+    """
 
     def ref(t: float) -> tuple[Array, Array, Array]:
         u = min(max(t / ramp, 0.0), 1.0)

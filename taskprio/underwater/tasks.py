@@ -58,8 +58,11 @@ _EULER_MEMO: dict[
 
 
 def _euler_rate_terms(robot: Robot, frame: str) -> tuple[Array, Array, Array]:
-    """Euler angles, their Jacobian (3, nv) and drift (3,) for ``frame`` (memoized on the
-    robot's (q, v), so that tasks on the same frame compute them once per state)."""
+    """Euler angles, their Jacobian (3, nv) and drift (3,) for ``frame``.
+
+    Memoized on the robot's (q, v), so that tasks on the same frame compute them once per
+    state.
+    """
     key = (id(robot), frame)
     state = robot.q.tobytes() + robot.v.tobytes()
     hit = _EULER_MEMO.get(key)
@@ -96,8 +99,10 @@ def _euler_rate_terms_uncached(robot: Robot, frame: str) -> tuple[Array, Array, 
 
 
 class _EulerTask(Task):
-    """Rows ``_rows`` of the ZYX Euler angles (roll, pitch, yaw) of a vehicle frame [rad];
-    errors wrapped to (-pi, pi]."""
+    """Rows ``_rows`` of the ZYX Euler angles (roll, pitch, yaw) of a vehicle frame [rad].
+
+    Errors are wrapped to (-pi, pi].
+    """
 
     _rows = slice(0, 3)
 
@@ -167,6 +172,7 @@ class DepthTask(Task):
         self.target = as_vector(target, f"task {self.name!r} target", size=1).copy()
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
+        """Return (depth error (1,) [m], Jacobian (1, nv), drift (1,)): world z, NED down."""
         z = robot.frame_position(self.frame)[2:]
         jac = robot.frame_jacobian(self.frame)[2:3]
         drift = robot.frame_drift(self.frame)[2:3]

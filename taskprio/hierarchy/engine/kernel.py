@@ -79,6 +79,7 @@ TOO_LARGE = (1023 + 499) << 52
 
 
 def frobenius(a: Array) -> float:
+    """Frobenius norm of the matrix a (square root of the sum of its squared entries)."""
     acc = 0.0
     for i in range(a.shape[0]):
         for j in range(a.shape[1]):
@@ -87,7 +88,7 @@ def frobenius(a: Array) -> float:
 
 
 def apply_n(y: Array, Q: Array, wq: Array, r: int, out: Array) -> None:
-    """out = N y = y - Q^T diag(w) Q y over the first r rows of Q (out and y distinct)."""
+    """Write out = N y = y - Q^T diag(w) Q y over the first r rows of Q (out and y distinct)."""
     n = y.shape[0]
     for t in range(n):
         out[t] = y[t]
@@ -129,7 +130,7 @@ def complement_rows(Q: Array, comp: IntArray, r: int, K: Array) -> None:
 
 
 def level_residual(Jk: Array, bk: Array, x: Array, y: Array) -> None:
-    """y = b_k - J_k x."""
+    """Write the level residual y = b_k - J_k x."""
     m, n = Jk.shape
     for i in range(m):
         acc = 0.0
@@ -139,9 +140,10 @@ def level_residual(Jk: Array, bk: Array, x: Array, y: Array) -> None:
 
 
 def selection_scale(J: Array, cols: IntArray, mark: IntArray) -> float:
-    """c if every row of J is c e_j^T (distinct j, common c > 0), else -1.0; fills ``cols``.
+    """Return c if every row of J is c e_j^T (distinct j, common c > 0), else -1.0.
 
-    ``mark`` (n) flags the selected columns (exactly cols[:m] when it returns c > 0).
+    Fills ``cols`` with the columns j; ``mark`` (n) flags the selected columns (exactly
+    cols[:m] when it returns c > 0).
     """
     m, n = J.shape
     c = -1.0
@@ -170,9 +172,11 @@ def selection_scale(J: Array, cols: IntArray, mark: IntArray) -> float:
 
 
 def all_finite(J: Array, b: Array) -> bool:
-    """Whether every entry of J and b is finite and at most MAX_ENTRY (below 2^499) in
-    magnitude: its exponent field is below that of 2^499 (an integer reduction over the bit
-    patterns, which vectorizes)."""
+    """Whether every entry of J and b is finite and at most MAX_ENTRY (below 2^499).
+
+    Tested as: its exponent field is below that of 2^499 (an integer reduction over the bit
+    patterns, which vectorizes).
+    """
     bad = 0
     for u in J.view(np.int64).flat:
         bad += int((u & EXPONENT) >= TOO_LARGE)
@@ -191,8 +195,10 @@ def count_above(s: Array, k: int, tol: float) -> int:
 
 
 def workspace_size(M: int, n: int) -> int:
-    """Length of the float64 workspace of :func:`recursion_ws` for levels of M rows in all on n
-    columns (its int64 buffers are views of its tail)."""
+    """Length of the float64 workspace of :func:`recursion_ws`.
+
+    For levels of M rows in all on n columns; its int64 buffers are views of its tail.
+    """
     Mq = max(M, 1)
     R, C, fsvd, isvd = svd_scratch(Mq, n)
     return 3 * Mq * n + 2 * R * C + 8 * Mq + 5 * n + fsvd + 4 * n + Mq + isvd

@@ -59,8 +59,11 @@ def pinv_filter(s: Array, k: int, rcond: float, f: Array) -> None:
 
 
 def damped_filter(s: Array, k: int, lam2: float, extra_last: float, f: Array) -> None:
-    """f[:k] = s / (s^2 + lambda^2), the last one with ``extra_last`` added to its
-    denominator (:class:`Damped`, :class:`VariableDamping`, :class:`LowIsotropic`)."""
+    """Write f[:k] = s / (s^2 + lambda^2), the last one with ``extra_last`` added.
+
+    ``extra_last`` is added to the last denominator (:class:`Damped`, :class:`VariableDamping`,
+    :class:`LowIsotropic`).
+    """
     for i in range(k):
         den = s[i] * s[i] + lam2
         if i == k - 1:
@@ -69,8 +72,10 @@ def damped_filter(s: Array, k: int, lam2: float, extra_last: float, f: Array) ->
 
 
 def spectral_filter(s: Array, k: int, pol: Array, f: Array) -> float:
-    """f[:k] = the spectral filter f(s[:k]) of a policy row (code, p1, p2, p3), k >= 1;
-    returns lambda^2."""
+    """Write f[:k] = the spectral filter f(s[:k]) of a policy row (code, p1, p2, p3), k >= 1.
+
+    Returns lambda^2.
+    """
     code = int(pol[0])
     if code == PINV:
         pinv_filter(s, k, pol[1], f)
@@ -106,8 +111,10 @@ def ambiguous(s: Array, rank: int, pol: Array) -> bool:
 
 
 def kept_filter(s: Array, rank: int, pol: Array, f: Array) -> float:
-    """f[:rank] and lambda^2 of the policy on the kept singular values s[:rank] (as the
-    reference)."""
+    """Write f[:rank] and return lambda^2 of the policy on the kept singular values s[:rank].
+
+    As the reference does.
+    """
     if rank == 0:
         return 0.0
     return spectral_filter(s, rank, pol, f)

@@ -43,8 +43,10 @@ JACOBI_MAX_SWEEPS = 60
 def jacobi_sweeps(
     w: Array, m: int, n: int, z: Array, p: int, nrm: Array, seat: IntArray, rot: Array
 ) -> None:
-    """One-sided Jacobi on the rows of W = w[:m, :n], in place: rotations W <- G^T W until the
-    rows are pairwise orthogonal; the rows of Z = z[:m, :p] get the same rotations.
+    """One-sided Jacobi on the rows of W = w[:m, :n], in place.
+
+    Rotations W <- G^T W until the rows are pairwise orthogonal; the rows of Z = z[:m, :p] get
+    the same rotations.
 
     Scratch: nrm (m), seat (m + 1), rot (3 (m + 1) // 2).
     """
@@ -142,8 +144,10 @@ def order_desc(s: Array, k: int, order: IntArray) -> None:
 
 
 def svd_scratch(M: int, n: int) -> tuple[int, int, int, int]:
-    """Scratch of :func:`svd_into` for at most M rows and n columns: rows and columns of its
-    two matrices (W, Z), then the lengths of its float and int vectors."""
+    """Scratch of :func:`svd_into` for at most M rows and n columns.
+
+    Rows and columns of its two matrices (W, Z), then the lengths of its float and int vectors.
+    """
     r = min(M, n)
     return r, max(M, n), 2 * r + 3 * ((r + 1) // 2), n + 2 * r + 1
 
@@ -161,8 +165,10 @@ def svd_into(
     fs: Array,
     iw: IntArray,
 ) -> int:
-    """Thin SVD a = U diag(s) V^T of a (m x n): writes s[:k] (descending) and vt[:k] (k x n),
-    k = min(m, n), and with ``with_y`` uty[:k] = U^T y for y[:m]; returns k.
+    """Thin SVD a = U diag(s) V^T of a (m x n); returns k = min(m, n).
+
+    Writes s[:k] (descending) and vt[:k] (k x n), and with ``with_y`` uty[:k] = U^T y for
+    y[:m].
 
     Scratch: the matrices w, z and the vectors fs, iw of :func:`svd_scratch`. The compiled
     Jacobi SVD (:func:`jacobi_sweeps`) below :data:`JACOBI_MAX_ROWS`, LAPACK above or when

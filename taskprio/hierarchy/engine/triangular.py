@@ -18,7 +18,7 @@ Array = NDArray[np.float64]
 
 
 def rows_times_inverse_transpose(J: Array, L: Array, out: Array) -> None:
-    r"""out = J L^{-T}: each row a of out solves :math:`L a^T = j^T` (forward substitution)."""
+    r"""Write out = J L^{-T}: row a of out solves :math:`L a^T = j^T` (forward substitution)."""
     m, n = J.shape
     for i in range(m):
         for c in range(n):
@@ -29,7 +29,7 @@ def rows_times_inverse_transpose(J: Array, L: Array, out: Array) -> None:
 
 
 def solve_transpose(L: Array, z: Array, x: Array) -> None:
-    r"""x with :math:`L^T x = z` (back substitution)."""
+    r"""Write x with :math:`L^T x = z` (back substitution)."""
     n = z.shape[0]
     for c in range(n - 1, -1, -1):
         acc = z[c]
