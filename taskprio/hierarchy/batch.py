@@ -140,16 +140,6 @@ class AccelerationBatchResult:
     handed_over: BoolArray
 
 
-def bounded(J: Array, b: Array, limit: float) -> bool:
-    """Whether every entry of J and b has a magnitude of at most ``limit`` (False for NaN)."""
-    bad = 0
-    for u in J.flat:
-        bad += not abs(u) <= limit
-    for u in b:
-        bad += not abs(u) <= limit
-    return bad == 0
-
-
 def batch_kernel(
     J: Array,
     b: Array,
@@ -188,9 +178,8 @@ def batch_kernel(
     step = (B + chunks - 1) // chunks
     for c in numba.prange(chunks):
         for i in range(c * step, min(B, (c + 1) * step)):
-            if not bounded(J[i], b[i], MAX_ENTRY):
-                status[i] = NONFINITE
-            elif set_based:
+            # The engine returns NONFINITE itself for an entry not finite or above MAX_ENTRY.
+            if set_based:
                 status[i] = solve_ws(
                     J[i],
                     b[i],
@@ -231,7 +220,6 @@ def batch_kernel(
 if HAVE_NUMBA:
     # The only caller of the engine's kernels that nothing else calls: numba keys its cache
     # on this file, and the engine's digest folder on theirs, so both stay fresh.
-    bounded = numba.jit(nopython=True, nogil=True, cache=CACHE)(bounded)
     batch_kernel = numba.jit(nopython=True, nogil=True, parallel=True, cache=CACHE)(batch_kernel)
 
 
