@@ -334,7 +334,7 @@ def test_svd_fallback_and_not_spd(
 ) -> None:
     """When LAPACK's gesdd reports no convergence the solver takes NumPy's SVD (same
     result); a mass matrix that is not SPD is an error."""
-    import taskprio.control.wholebody as wb
+    import taskprio.control.wholebody.support as wb
 
     n = 20
     A, h = _spd(rng, n), rng.normal(size=n)
