@@ -27,11 +27,12 @@ from typing import Any
 
 from taskprio.errors import TaskprioError
 
+# The run's size estimate and the message of a failed write, public here as before.
+from taskprio.scenarios.runner import OUTPUT_BYTES_PER_TICK
+from taskprio.scenarios.runner import WRITE_FAILED as WRITE_FAILED
+
 #: Where runs are written without ``--out``: ``./taskprio-out/<scenario>/``.
 DEFAULT_OUT = Path("taskprio-out")
-#: Estimated output size per recorded tick [bytes] (trajectory and replay; an upper bound),
-#: checked against the free disk space once the run's tick count is known (its first tick).
-OUTPUT_BYTES_PER_TICK = 2048
 
 #: Exit status: the run completed and was written.
 EXIT_OK = 0
@@ -58,7 +59,6 @@ INTERRUPTED_AFTER_WRITING = "interrupted while writing, after the run was writte
 SIMULATING = (
     "simulating {name}: {ticks} ticks (SIGINT or SIGTERM stops it, keeping the ticks so far)"
 )
-WRITE_FAILED = "could not write the run into {path}: {reason}; the folder keeps what it had"
 DIVERGED_NOTHING = "{reason}; no tick was recorded, nothing written"
 FORCE_HELP = "replace an earlier taskprio run in the output folder (never other files)"
 BENCH_MISSING = (
@@ -198,23 +198,19 @@ def _check_timing(args: argparse.Namespace) -> None:
 
 
 def _progress(
-    output: Any,
     bar: Callable[[float, float], None] | None,
     announce: Callable[[int], None] | None = None,
-) -> Any:
+) -> Callable[[float, float], None]:
     """The run's progress callback.
 
-    At the first tick (the tick count is then known) the output's disk space is checked for the
-    whole run and ``announce(ticks)`` called; then ``bar(t, total)`` is updated at every tick.
+    ``announce(ticks)`` at the first tick (the tick count is then known), then
+    ``bar(t, total)`` at every tick.
     """
     state = {"ticks": 0}
 
     def progress(t: float, total: float) -> None:
-        if state["ticks"] == 0 and t > 0:
-            ticks = round(total / t + 1)
-            output.check_space(ticks * OUTPUT_BYTES_PER_TICK)
-            if announce is not None:
-                announce(ticks)
+        if state["ticks"] == 0 and t > 0 and announce is not None:
+            announce(round(total / t + 1))
         state["ticks"] += 1
         if bar is not None:
             bar(t, total)
@@ -222,16 +218,16 @@ def _progress(
     return progress
 
 
-def _simulate(scenario: Any, opts: Any, output: Any, err: Any, show_bar: bool) -> Any:
-    """Run the scenario with a progress callback (and a bar on a terminal)."""
-    from dataclasses import replace
-
+@contextmanager
+def _bar(scenario: Any, err: Any, show_bar: bool) -> Iterator[Callable[[float, float], None]]:
+    """The progress callback of a run: a bar on a terminal, one announcement line otherwise."""
     if not show_bar:
 
         def announce(ticks: int) -> None:
             _say(err, SIMULATING.format(name=scenario.name, ticks=ticks))
 
-        return scenario.run(replace(opts, progress=_progress(output, None, announce)))
+        yield _progress(None, announce)
+        return
     from rich.markup import escape
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -251,19 +247,23 @@ def _simulate(scenario: Any, opts: Any, output: Any, err: Any, show_bar: bool) -
             if shown["ticks"] % 50 == 0 or t >= total:
                 bar.update(task, total=total, completed=t, t=t)
 
-        return scenario.run(replace(opts, progress=_progress(output, update)))
+        yield _progress(update)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    """Run one scenario and write its outputs; returns the exit status (:data:`EXIT_CODES`)."""
+    """Run one scenario and write its outputs; returns the exit status (:data:`EXIT_CODES`).
+
+    The run goes through :func:`taskprio.scenarios.run_to_folder`, as every sweep run does.
+    """
     from taskprio.errors import SimulationDiverged
-    from taskprio.report.writer import RunOutput, run_metrics, safe_component, write_run
-    from taskprio.scenarios.loader import RunOptions, find_scenario
+    from taskprio.report.writer import safe_component
+    from taskprio.scenarios.loader import RunOptions
+    from taskprio.scenarios.runner import WriteInterrupted, run_to_folder, scenario_for
 
     err = _console(stderr=True)
     with _stop_signals() as stop:
         try:
-            scenario = find_scenario(args.scenario)
+            scenario = scenario_for(args.scenario)
             opts = RunOptions(
                 duration=args.duration,
                 dt=args.dt,
@@ -275,54 +275,39 @@ def cmd_run(args: argparse.Namespace) -> int:
             scenario.check_options(opts)
             _check_timing(args)
             out_dir = Path(args.out) if args.out else DEFAULT_OUT / safe_component(scenario.name)
-            with RunOutput(out_dir, force=args.force) as output:
-                start = time.perf_counter()
-                try:
-                    result = _simulate(
-                        scenario, opts, output, err, err.is_terminal and not args.json
-                    )
-                except SimulationDiverged as e:
-                    _say(err, DIVERGED_NOTHING.format(reason=e), "red")
-                    return EXIT_DIVERGED
+
+            def simulated() -> None:
                 stop.armed = False
-                wall = time.perf_counter() - start
-                traj = result.trajectory
-                metrics = run_metrics(
-                    traj,
-                    result.robot,
-                    scenario=scenario.name,
-                    wall_time_s=wall,
-                    extra=result.extra,
-                    duration=args.duration,
-                )
-                try:
-                    outputs = write_run(
-                        output,
-                        traj,
-                        result.robot,
-                        metrics,
-                        settings=result.settings,
+
+            try:
+                with _bar(scenario, err, err.is_terminal and not args.json) as progress:
+                    run = run_to_folder(
+                        scenario,
+                        out_dir,
+                        options=opts,
+                        force=args.force,
                         gif=args.gif,
-                        description=scenario.description,
+                        progress=progress,
+                        on_simulated=simulated,
+                        bytes_per_tick=OUTPUT_BYTES_PER_TICK,
                     )
-                except OSError as e:  # disk full or removed under us: nothing was swapped in
-                    raise TaskprioError(
-                        WRITE_FAILED.format(path=output.out_dir, reason=e.strerror or e)
-                    ) from e
-                except KeyboardInterrupt:
-                    done = output.committed
-                    _say(err, INTERRUPTED_AFTER_WRITING if done else INTERRUPTED_WRITING, "red")
-                    return stop.exit_code(EXIT_INTERRUPTED)
+            except SimulationDiverged as e:
+                _say(err, DIVERGED_NOTHING.format(reason=e), "red")
+                return EXIT_DIVERGED
+            except WriteInterrupted as e:
+                _say(err, INTERRUPTED_AFTER_WRITING if e.committed else INTERRUPTED_WRITING, "red")
+                return stop.exit_code(EXIT_INTERRUPTED)
         except KeyboardInterrupt:
             _say(err, INTERRUPTED_BEFORE, "red")
             return stop.exit_code(EXIT_INTERRUPTED)
+    metrics, traj = run.metrics, run.result.trajectory
     if args.json:
         sys.stdout.write(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     else:
         out = _console()
         out.print(summary_table(metrics))
-        _say(out, f"wrote {len(outputs.files)} files into {outputs.out_dir}")
-        _say(out, f"report: {outputs.report}")
+        _say(out, f"wrote {len(run.files)} files into {run.out_dir}")
+        _say(out, f"report: {run.report}")
     if traj.partial:
         _say(
             err,

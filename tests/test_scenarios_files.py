@@ -553,3 +553,56 @@ def test_broken_torque_files_are_located(
         read_scenario(write(tmp_path, text))
     assert info.value.field == field and words in str(info.value)
     assert info.value.line == line_of(text, at)
+
+
+# ----------------------------------------------------------------------------- one run, one folder
+def test_run_to_folder_writes_one_run_with_located_overrides(tmp_path: Path) -> None:
+    import json
+
+    from taskprio.errors import TaskprioError
+    from taskprio.scenarios import run_to_folder
+
+    path = write(tmp_path, GOOD)
+    out = tmp_path / "out"
+    run = run_to_folder(path, out, overrides={"simulation.duration": 0.1})
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics == json.loads(json.dumps(run.metrics)) and not run.partial
+    assert metrics["simulated_time"] == pytest.approx(0.1, abs=0.0101)
+    # The same run as taskprio's loader gives it, file edited by hand.
+    edited = write(tmp_path, GOOD.replace("duration = 0.2", "duration = 0.1"), "e.toml")
+    direct = file_scenario(edited).run(RunOptions())
+    assert np.array_equal(direct.trajectory.q, run.result.trajectory.q)
+    # The folder's rules: an earlier run only with force; foreign files never.
+    with pytest.raises(TaskprioError, match="earlier taskprio run"):
+        run_to_folder(path, out)
+    run_to_folder(path, out, overrides={"simulation.duration": 0.05}, force=True)
+    (out / "mine.txt").write_text("x")
+    with pytest.raises(TaskprioError, match="did not write"):
+        run_to_folder(path, out, force=True)
+    assert (out / "mine.txt").read_text() == "x"
+    # An override is checked and located like a value of the file.
+    with pytest.raises(ScenarioError) as info:
+        run_to_folder(path, tmp_path / "bad", overrides={"simulation.dt": -1.0})
+    line = next(i for i, ln in enumerate(GOOD.splitlines(), 1) if ln.startswith("dt ="))
+    assert info.value.field == "simulation.dt" and info.value.line == line
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(TaskprioError, match="is not a table"):
+        run_to_folder(path, tmp_path / "bad", overrides={"simulation.dt.x": 1.0})
+
+
+def test_run_to_folder_takes_a_document_and_refuses_overrides_without_a_file(
+    tmp_path: Path,
+) -> None:
+    import tomllib
+
+    from taskprio.errors import TaskprioError
+    from taskprio.scenarios import run_to_folder, scenario_for
+    from taskprio.scenarios.loader import Scenario
+
+    doc = tomllib.loads(GOOD)
+    run = run_to_folder(doc, tmp_path / "doc", overrides={"simulation.duration": 0.05})
+    assert run.metrics["simulated_time"] == pytest.approx(0.05, abs=0.0101)
+    assert doc["simulation"]["duration"] == 0.2  # the caller's document is not edited
+    entry = Scenario("code-case", "", "planar3", lambda o: file_scenario("x").run(o))
+    with pytest.raises(TaskprioError, match="defined in code"):
+        scenario_for(entry, overrides={"simulation.duration": 1.0})

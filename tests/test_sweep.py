@@ -14,11 +14,12 @@ import pandas as pd
 import pytest
 
 from taskprio.errors import TaskprioError, UnknownNameError
+from taskprio.report._io import MANIFEST_NAME
 from taskprio.scenarios.loader import builtin_files
 from taskprio.scenarios.schema import ScenarioError
 from taskprio.sweep import command
 from taskprio.sweep.engine import run_sweep
-from taskprio.sweep.run import ROW_FILE, run_point, scalar_metrics, set_key
+from taskprio.sweep.run import read_row, row_path, run_point, scalar_metrics, set_key
 from taskprio.sweep.spec import builtin_sweep_files, parse_set, read_plan
 
 CIRCLE = next(f for f in builtin_files() if f.stem == "planar3-circle").read_text(encoding="utf-8")
@@ -148,8 +149,23 @@ def test_one_run_writes_its_folder_and_its_row(tmp_path: Path) -> None:
     assert metrics["inverse"] == "dls"
     assert metrics["simulated_time"] == pytest.approx(0.1, abs=0.0101)  # within a tick
     assert row["level1_rms_error"] == metrics["levels"][0]["rms_error"]
-    assert row == json.loads((folder / ROW_FILE).read_text())
+    assert row == json.loads(row_path(folder).read_text()) == read_row(folder)
+    assert row_path(folder) == tmp_path / "run.sweep-run.json"
     assert (folder / "report.html").is_file()
+    # The run folder holds one run and its marker, nothing else: taskprio run may replace it.
+    listed = json.loads((folder / MANIFEST_NAME).read_text())["files"]
+    assert sorted(p.name for p in folder.iterdir()) == sorted([*listed, MANIFEST_NAME])
+    again = run_point(CIRCLE, str(tmp_path / "s.toml"), params, str(folder), 0)
+    assert again["status"] == "ok"
+
+
+def test_a_run_folder_with_a_foreign_file_is_refused_and_kept(tmp_path: Path) -> None:
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "notes.txt").write_text("mine")
+    row = run_point(CIRCLE, str(tmp_path / "s.toml"), {}, str(folder), 0)
+    assert row["status"] == "invalid" and "did not write" in row["reason"]
+    assert row["folder"] == "" and (folder / "notes.txt").read_text() == "mine"
 
 
 def test_a_bad_value_is_a_row_with_the_located_reason(tmp_path: Path) -> None:

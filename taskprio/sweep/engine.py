@@ -9,7 +9,9 @@ that run's row says so). There is no scheduler, pool or retry loop here.
 Layout of the output folder::
 
     sweep.json            what was swept (file, keys, number of runs)
-    runs/run-0001/        the normal outputs of one run and its row (sweep-run.json)
+    runs/run-0001/        the outputs of one run (taskprio.scenarios.run_to_folder: a run
+                          folder like taskprio run's, nothing else in it)
+    runs/run-0001.sweep-run.json   its row, written once the folder is complete
     results.parquet       one row per finished run: parameters, status, reason, wall time,
     results.csv           every scalar metric
     sweep.html            the self-contained report

@@ -2,8 +2,11 @@
 
 :func:`run_point` is what every worker executes. It never raises for a run that goes wrong:
 an invalid value, an exception or a divergence is the row's ``status`` with its ``reason``,
-so one bad run never ends the sweep. Its row is also written into the run's folder
-(:data:`ROW_FILE`), which is how ``--resume`` knows the run is complete.
+so one bad run never ends the sweep. The run itself goes through
+:func:`taskprio.scenarios.run_to_folder`, as ``taskprio run`` does: its folder holds the
+outputs of one run and nothing else. The row is written *beside* the folder
+(``runs/run-0001.sweep-run.json`` next to ``runs/run-0001/``, :func:`row_path`), once the run
+folder is complete, which is how ``--resume`` knows the run is done.
 """
 
 from __future__ import annotations
@@ -12,7 +15,6 @@ import hashlib
 import json
 import math
 import os
-import re
 import tempfile
 import time
 import traceback
@@ -21,16 +23,30 @@ from pathlib import Path
 from typing import Any
 
 from taskprio.errors import TaskprioError
+from taskprio.scenarios.runner import set_key
 
-#: The row of a finished run, in its folder.
+__all__ = [
+    "COMPLETE",
+    "ROW_FILE",
+    "STATUSES",
+    "fingerprint",
+    "read_row",
+    "row_path",
+    "run_id",
+    "run_point",
+    "scalar_metrics",
+    "set_key",
+    "write_atomic",
+    "write_json",
+]
+
+#: The name ending of a finished run's row, beside its folder (:func:`row_path`).
 ROW_FILE = "sweep-run.json"
 #: Status of a run: completed, diverged (partial results kept), invalid value, failed,
 #: interrupted (Ctrl-C reached the worker; partial results kept).
 STATUSES = ("ok", "diverged", "invalid", "failed", "interrupted")
 #: Statuses ``--resume`` does not run again (an invalid or failed run is retried).
 COMPLETE = ("ok", "diverged")
-
-_INDEX = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")
 
 
 def run_id(index: int) -> str:
@@ -42,38 +58,6 @@ def fingerprint(text: str, params: Mapping[str, Any]) -> str:
     """A digest of the scenario text and one run's parameters (resume matches on it)."""
     blob = json.dumps({"text": text, "params": dict(params)}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode("utf-8")).hexdigest()[:16]
-
-
-def set_key(doc: dict[str, Any], key: str, value: Any) -> None:
-    """Set ``doc[key]`` for a dotted key with ``[i]`` indices (``current.velocity[1]``).
-
-    Missing tables on the way are created; an index must exist.
-
-    Raises:
-        TaskprioError: the path crosses a value that is not a table or array, or an index
-            is out of range.
-    """
-    node: Any = doc
-    parts = key.split(".")
-    for n, part in enumerate(parts):
-        m = _INDEX.fullmatch(part)
-        if m is None:
-            raise TaskprioError(f"key {key!r}: {part!r} is not a name with optional [i] indices")
-        name, indices = m.group(1), [int(i) for i in re.findall(r"\d+", m.group(2))]
-        last = n == len(parts) - 1
-        if not isinstance(node, dict):
-            raise TaskprioError(f"key {key!r}: {'.'.join(parts[:n])!r} is not a table")
-        if last and not indices:
-            node[name] = value
-            return
-        node = node.setdefault(name, {} if indices == [] else [])
-        for j, i in enumerate(indices):
-            if not isinstance(node, list) or i >= len(node):
-                raise TaskprioError(f"key {key!r}: {name} has no entry [{i}]")
-            if last and j == len(indices) - 1:
-                node[i] = value
-                return
-            node = node[i]
 
 
 def scalar_metrics(metrics: Mapping[str, Any]) -> dict[str, float | None]:
@@ -131,10 +115,16 @@ def write_json(path: Path, obj: Mapping[str, Any]) -> Path:
     return write_atomic(path, json.dumps(dict(obj), indent=2, default=str).encode("utf-8"))
 
 
+def row_path(folder: str | Path) -> Path:
+    """Where the row of the run in ``folder`` is kept: beside it, ``<folder>.sweep-run.json``."""
+    p = Path(folder)
+    return p.parent / f"{p.name}.{ROW_FILE}"
+
+
 def read_row(folder: Path) -> dict[str, Any] | None:
-    """The row a finished run left in its folder, or None (no row, or unreadable)."""
+    """The row a finished run left beside its folder, or None (no row, or unreadable)."""
     try:
-        row = json.loads((folder / ROW_FILE).read_text(encoding="utf-8"))
+        row = json.loads(row_path(folder).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
     return row if isinstance(row, dict) else None
@@ -145,6 +135,9 @@ def run_point(
 ) -> dict[str, Any]:
     """Run one point of a sweep and write its outputs into ``folder``; returns its row.
 
+    The folder is replaced if it holds an earlier taskprio run (a run of this sweep that
+    was not complete); it is refused, as by ``taskprio run``, if it holds anything else.
+
     Args:
         text: the scenario file's text (workers need not see the file itself).
         source: the scenario file's path, for errors and to find a robot file beside it.
@@ -154,43 +147,24 @@ def run_point(
 
     Returns:
         ``run``, ``index``, the parameters, ``status`` (one of :data:`STATUSES`),
-        ``reason``, ``wall_time_s`` [s], ``folder``, ``fingerprint`` and the
-        :func:`scalar_metrics`.
+        ``reason``, ``wall_time_s`` [s], ``folder`` (empty when nothing was written),
+        ``fingerprint`` and the :func:`scalar_metrics`.
     """
-    from taskprio.report.writer import run_metrics, write_run
-    from taskprio.scenarios.loader import RunOptions, parse_document, scenario_from_document
+    from taskprio.scenarios.runner import run_to_folder
 
     row: dict[str, Any] = {"run": run_id(index), "index": index, **dict(params)}
-    row.update(status="ok", reason="", wall_time_s=None, folder=folder)
+    row.update(status="ok", reason="", wall_time_s=None, folder="")
     row["fingerprint"] = fingerprint(text, params)
     start = time.perf_counter()
-    out = Path(folder)
     try:
-        doc, locate = parse_document(text, file=source)
-        for key, value in params.items():
-            set_key(doc, key, value)
-        scenario = scenario_from_document(
-            doc, file=source, base_dir=Path(source).resolve().parent, locate=locate
-        )
-        result = scenario.run(RunOptions())
-        wall = time.perf_counter() - start
-        traj = result.trajectory
-        metrics = run_metrics(
-            traj, result.robot, scenario=scenario.name, wall_time_s=wall, extra=result.extra
-        )
-        write_run(
-            out,
-            traj,
-            result.robot,
-            metrics,
-            settings=result.settings,
-            description=scenario.description,
-        )
+        run = run_to_folder(source, folder, text=text, overrides=params, force=True)
+        traj = run.result.trajectory
+        row["folder"] = str(run.out_dir)
         if traj.partial:
             interrupted = str(traj.stop_reason).startswith("interrupted")
             status = "interrupted" if interrupted else "diverged"
             row.update(status=status, reason=str(traj.stop_reason))
-        row.update(scalar_metrics(metrics))
+        row.update(scalar_metrics(run.metrics))
     except TaskprioError as e:
         row.update(status="invalid", reason=str(e))
     except Exception as e:  # any failure of one run is that run's row
@@ -198,5 +172,5 @@ def run_point(
         at = f" (at {Path(last[0].filename).name}:{last[0].lineno})" if last else ""
         row.update(status="failed", reason=f"{type(e).__name__}: {e}{at}")
     row["wall_time_s"] = time.perf_counter() - start
-    write_json(out / ROW_FILE, row)
+    write_json(row_path(folder), row)
     return row
