@@ -14,16 +14,19 @@ from taskprio.sim import simulate
 from taskprio.stack import Stack
 from taskprio.tasks import (
     AngularMomentumTask,
+    Bounded,
     ComTask,
     CriterionTask,
     FrameTask,
     GazeTask,
     JointLimitTask,
     JointTask,
+    OrientationCone,
     OrientationTask,
     PositionTask,
     PostureTask,
     RelativeFrameTask,
+    SupportPolygonCoM,
     Task,
 )
 
@@ -31,6 +34,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "AngularMomentumTask",
+    "Bounded",
     "ComTask",
     "CriterionTask",
     "Damped",
@@ -40,6 +44,7 @@ __all__ = [
     "JointLimitTask",
     "JointTask",
     "LowIsotropic",
+    "OrientationCone",
     "OrientationTask",
     "Pinv",
     "PositionTask",
@@ -48,6 +53,7 @@ __all__ = [
     "Robot",
     "SimulationDiverged",
     "Stack",
+    "SupportPolygonCoM",
     "Task",
     "TaskprioError",
     "UnknownNameError",

@@ -32,6 +32,7 @@ from taskprio.compiled import Program
 from taskprio.errors import TaskprioError, UnknownNameError
 from taskprio.hierarchy import (
     AccelerationResult,
+    HQPResult,
     HQPWarmStart,
     Level,
     LevelDiagnostics,
@@ -54,10 +55,13 @@ Array = NDArray[np.float64]
 
 @runtime_checkable
 class BoundTask(Protocol):
-    """A task given as bounds ``lower <= J x <= upper`` on x rather than as a target.
+    r"""A task given as bounds ``lower <= J x <= upper`` on x rather than as a target.
 
-    At velocity level x is qdot; the limit and collision tasks of :mod:`taskprio.tasks.limits`
-    and :mod:`taskprio.tasks.collision` are such tasks.
+    ``bounds`` gives rows on x = v (joint velocity), or on x = :math:`\dot v` when the
+    object's ``variable`` attribute is ``"acceleration"`` (:class:`~taskprio.tasks.TorqueLimits`).
+    An optional ``acceleration_bounds(robot, *, dt)`` gives its own rows on :math:`\dot v`
+    (:class:`~taskprio.tasks.Bounded`); see :func:`bound_rows` for the rest. The limit,
+    collision and bounded tasks of :mod:`taskprio.tasks` are such tasks.
     """
 
     def bounds(self, robot: Robot, *, dt: float) -> tuple[Array, Array, Array]:
@@ -67,6 +71,45 @@ class BoundTask(Protocol):
 
 def _is_bound(item: object) -> bool:
     return not isinstance(item, Task) and isinstance(item, BoundTask)
+
+
+def bound_rows(
+    task: BoundTask, robot: Robot, dt: float, *, acceleration: bool
+) -> tuple[Array, Array, Array]:
+    r"""The rows (J, lower, upper) of a bound task: on x = v, or on :math:`\dot v`.
+
+    With ``acceleration`` the rows are on :math:`\dot v`.
+
+    At acceleration level a task with ``acceleration_bounds`` gives those rows and a task
+    whose ``variable`` is ``"acceleration"`` its ``bounds``; any other task's velocity rows
+    :math:`l \le J v \le u` are asked of the velocity one step later,
+    :math:`v^+ = v + \dot v\,dt` (the semi-implicit Euler step of the plants):
+
+    .. math:: (l - J v)/dt \le J \dot v \le (u - J v)/dt,
+
+    exact for constant J (joint position, velocity and acceleration limits), first order for
+    collision rows (the drift :math:`\dot J v` is left out).
+
+    Raises:
+        TaskprioError: a bound on :math:`\dot v` asked for at velocity level.
+    """
+    on_acceleration = getattr(task, "variable", "velocity") == "acceleration"
+    if not acceleration:
+        if on_acceleration:
+            raise TaskprioError(
+                f"{type(task).__name__} bounds joint accelerations: solve the stack with "
+                "stack.acceleration(robot, dt=...) or stack.torque(robot, dt=...)"
+            )
+        return task.bounds(robot, dt=dt)
+    if on_acceleration:
+        return task.bounds(robot, dt=dt)
+    own = getattr(task, "acceleration_bounds", None)
+    if own is not None:
+        got: tuple[Array, Array, Array] = own(robot, dt=dt)
+        return got
+    J, lo, hi = task.bounds(robot, dt=dt)
+    Jv = J @ robot.v
+    return J, (lo - Jv) / dt, (hi - Jv) / dt
 
 
 class _LevelErrors:
@@ -239,6 +282,8 @@ class Stack:
         #: Per level, its bound tasks (solved with resolve_hqp, see :meth:`velocity`).
         self._bounds: list[list[BoundTask]] = []
         self._warm = HQPWarmStart()
+        #: The HQP levels' buffers (J, lower, upper) of the last structure, by its row counts.
+        self._hqp_buffers: dict[tuple[object, ...], list[tuple[Array, Array, Array]]] = {}
         self._policies: tuple[InversePolicy, ...] | None = None
         self._changed()
         for level in levels:
@@ -636,7 +681,9 @@ class Stack:
         ``backend`` is ``"hqp:"`` followed by the HQP's path.
         """
         if any(self._bounds):
-            return self._velocity_hqp(robot, weight, dt)
+            res, problem, diags = self._hqp(robot, False, weight, dt)
+            backend = f"hqp:{res.backend}"
+            return StackVelocityResult(res.x, diags, backend, False, problem.errors)
         if weight is None and self._backend != "reference":
             fast = self._compiled_velocity(robot)
             if fast is not None:
@@ -655,55 +702,84 @@ class Stack:
         """
         return stack_velocity_batch(self, robot, Q)
 
-    def _velocity_hqp(
-        self, robot: Robot, weight: ArrayLike | None, dt: float | None
-    ) -> StackVelocityResult:
-        """:meth:`velocity` of a stack with bound tasks, through resolve_hqp."""
+    def _hqp(
+        self, robot: Robot, acceleration: bool, weight: ArrayLike | None, dt: float | None
+    ) -> tuple[HQPResult, Problem, tuple[LevelDiagnostics, ...]]:
+        """Resolve a stack with bound tasks by resolve_hqp (x = v, or with ``acceleration`` vdot).
+
+        Level k is its tasks' rows as equalities (the Problem's rows: velocity targets, or
+        acceleration targets minus the drift) followed by its bound tasks' rows (see
+        :class:`BoundTask`); a level with no row is left out. Returns the HQP result, the
+        problem and one diagnostics entry per stack level (``rank``: the active rows,
+        ``residual``: the slack of every row, ``sigma_min`` NaN, ``damping`` 0).
+        """
         if dt is None:
+            call = "acceleration" if acceleration else "velocity"
             raise TaskprioError(
                 "this stack holds bound tasks (limits, collision avoidance): pass the control "
-                "period, stack.velocity(robot, dt=...)"
+                f"period, stack.{call}(robot, dt=...)"
             )
         if any(t.set_based for t in self.tasks):
             raise TaskprioError(
                 "set-based tasks and bound tasks in one stack: give the limits as bounds "
                 "(taskprio.tasks.JointPositionLimits) instead of a JointLimitTask"
             )
-        problem = self._problem(robot, False, weight, None)
+        problem = self._problem(robot, acceleration, weight, None)
+        rows: list[list[tuple[Array, Array, Array]]] = []
+        counts: list[int] = []
+        for k, bounded in enumerate(self._bounds):
+            got = [bound_rows(bt, robot, dt, acceleration=acceleration) for bt in bounded]
+            rows.append(got)
+            counts.append(problem.sizes[k] + sum(J.shape[0] for J, _, _ in got))
+        key = (acceleration, robot.nv, *counts)
+        buffers = self._hqp_buffers.get(key)
+        if buffers is None:
+            buffers = [(np.empty((m, robot.nv)), np.empty(m), np.empty(m)) for m in counts]
+            self._hqp_buffers = {key: buffers}  # one structure per tick in a control loop
         levels: list[Level] = []
         index: list[int] = []
-        for k, bounded in enumerate(self._bounds):
-            J, b = problem.level(k)
-            Js, lo, hi = [J], [b], [b]
-            for bt in bounded:
-                Jb, lb, ub = bt.bounds(robot, dt=dt)
-                Js.append(np.asarray(Jb, dtype=float))
-                lo.append(np.asarray(lb, dtype=float))
-                hi.append(np.asarray(ub, dtype=float))
-            Jk = np.vstack(Js)
-            if Jk.shape[0]:
-                levels.append(Level(Jk, np.concatenate(lo), np.concatenate(hi)))
-                index.append(k)
+        for k, (got, (Jk, lo, hi)) in enumerate(zip(rows, buffers)):
+            if not Jk.shape[0]:
+                continue
+            J0, b0 = problem.level(k)
+            r = J0.shape[0]
+            Jk[:r], lo[:r], hi[:r] = J0, b0, b0
+            for Jb, lb, ub in got:
+                m = Jb.shape[0]
+                Jk[r : r + m], lo[r : r + m], hi[r : r + m] = Jb, lb, ub
+                r += m
+            levels.append(Level(Jk, lo, hi))
+            index.append(k)
+        if not levels:
+            raise TaskprioError("the stack has no rows at this state: nothing to resolve")
         res = resolve_hqp(levels, weight=problem.weight, warm_start=self._warm)
         diags = [LevelDiagnostics(math.nan, 0.0, 0, _EMPTY)] * len(self._bounds)
-        for k, got in zip(index, res.levels):
-            diags[k] = LevelDiagnostics(math.nan, 0.0, int(got.active.size), got.slack)
-        return StackVelocityResult(res.x, tuple(diags), f"hqp:{res.backend}", False, problem.errors)
+        for k, lev in zip(index, res.levels):
+            diags[k] = LevelDiagnostics(math.nan, 0.0, int(lev.active.size), lev.slack)
+        return res, problem, tuple(diags)
 
     def acceleration(
-        self, robot: Robot, *, weight: ArrayLike | None = None
+        self, robot: Robot, *, weight: ArrayLike | None = None, dt: float | None = None
     ) -> StackAccelerationResult:
         r"""Joint acceleration for the stack (targets :math:`\ddot x^* - \dot J v`).
 
         ``weight`` (e.g. ``robot.mass_matrix``) makes every inverse the weighted one.
+
+        A stack holding bound tasks is solved by :func:`taskprio.hierarchy.resolve_hqp` on
+        x = :math:`\dot v` (each bound task's acceleration rows, see :func:`bound_rows`);
+        ``dt`` [s] is then required and ``backend`` is ``"hqp:"`` and the HQP's path.
         """
+        if any(self._bounds):
+            res, problem, diags = self._hqp(robot, True, weight, dt)
+            backend = f"hqp:{res.backend}"
+            return StackAccelerationResult(res.x, diags, backend, False, problem.errors)
         problem = self._problem(robot, True, weight, None)
         sol = self.solve(problem, chol=_cholesky(problem))
         return StackAccelerationResult(
             sol.x, sol.levels, sol.backend, sol.handed_over, self.errors(problem, sol)
         )
 
-    def torque(self, robot: Robot) -> StackTorqueResult:
+    def torque(self, robot: Robot, *, dt: float | None = None) -> StackTorqueResult:
         r"""Joint torques for the stack with the robot's cached M(q) and h(q, v).
 
         The acceleration targets are resolved with the weight M (Khatib 2004, Sentis 2005):
@@ -713,8 +789,14 @@ class Stack:
         ``method="chiaverini"`` or ``projector="damped"`` is refused rather than solved
         another way.
 
+        A stack holding bound tasks (e.g. :class:`~taskprio.tasks.TorqueLimits`) is solved by
+        :func:`taskprio.hierarchy.resolve_hqp` on x = :math:`\ddot q` with the weight M (the
+        least :math:`\ddot q^T M \ddot q` among the lexicographic optima); ``dt`` [s] is then
+        required and ``backend`` is ``"hqp:"`` and the HQP's path.
+
         Raises:
-            TaskprioError: such a stack, an empty stack, a robot without masses.
+            TaskprioError: such a stack, an empty stack, a robot without masses, a stack with
+                bound tasks and no ``dt``.
         """
         if self._method != "nakamura" or self._projector != "exact":
             raise TaskprioError(
@@ -723,6 +805,11 @@ class Stack:
                 f"projector {self._projector!r}"
             )
         M, h = robot.mass_matrix, robot.nonlinear_effects
+        if any(self._bounds):
+            hqp, bound_problem, diags = self._hqp(robot, True, M, dt)
+            tau = M @ hqp.x + h
+            backend = f"hqp:{hqp.backend}"
+            return StackTorqueResult(tau, hqp.x, diags, backend, False, bound_problem.errors)
         chol = cholesky(M)
         problem = self._problem(robot, True, M, None)
         sol = self.solve(problem, chol=chol)

@@ -4,6 +4,7 @@ See :mod:`taskprio.tasks.base` for the interface and the targets it builds.
 """
 
 from taskprio.tasks.base import Task, TaskTerms
+from taskprio.tasks.bounded import Bounded, OrientationCone, SupportPolygonCoM
 from taskprio.tasks.collision import CollisionAvoidance, Obstacle
 from taskprio.tasks.criterion import CriterionTask
 from taskprio.tasks.frame import FrameTask, OrientationTask, PositionTask, RelativeFrameTask
@@ -19,6 +20,7 @@ from taskprio.tasks.momentum import AngularMomentumTask
 
 __all__ = [
     "AngularMomentumTask",
+    "Bounded",
     "CollisionAvoidance",
     "ComTask",
     "CriterionTask",
@@ -30,10 +32,12 @@ __all__ = [
     "JointTask",
     "JointVelocityLimits",
     "Obstacle",
+    "OrientationCone",
     "OrientationTask",
     "PositionTask",
     "PostureTask",
     "RelativeFrameTask",
+    "SupportPolygonCoM",
     "Task",
     "TaskTerms",
     "TorqueLimits",

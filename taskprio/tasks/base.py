@@ -18,6 +18,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -25,6 +26,9 @@ from numpy.typing import ArrayLike, NDArray
 from taskprio._validation import as_vector, positive
 from taskprio.errors import TaskprioError
 from taskprio.robot import Robot
+
+if TYPE_CHECKING:
+    from taskprio.tasks.bounded import Bounded
 
 Array = NDArray[np.float64]
 Reference = Callable[[float], tuple[Array, Array, Array]]
@@ -289,6 +293,31 @@ class Task(ABC):
             + self.row_gain(self.kd, m) * (terms.velocity_ref - xdot)
             + self.row_gain(self.kp, m) * terms.error
             - terms.drift
+        )
+
+    def within(
+        self,
+        lower: ArrayLike | None = None,
+        upper: ArrayLike | None = None,
+        *,
+        gain: ArrayLike | None = None,
+    ) -> Bounded:
+        r"""This task's output kept within bounds instead of driven to its target.
+
+        ``task.within(lower, upper)`` is :class:`taskprio.tasks.Bounded` (task, lower=lower,
+        upper=upper): the bound task :math:`y_{lo} \le y \le y_{hi}` on :math:`y = -e`
+        (the value measured from the target), for a stack level.
+
+        Args:
+            lower: lower bound per row or for all rows (None or ``-inf``: none).
+            upper: upper bound (None or ``inf``: none).
+            gain: the approach rate [1/s] (default
+                :data:`taskprio.tasks.bounded.DEFAULT_BOUND_GAIN`).
+        """
+        from taskprio.tasks.bounded import DEFAULT_BOUND_GAIN, Bounded
+
+        return Bounded(
+            self, lower=lower, upper=upper, gain=DEFAULT_BOUND_GAIN if gain is None else gain
         )
 
     def __repr__(self) -> str:

@@ -196,7 +196,11 @@ class TorqueLimits:
 
     Attributes:
         v_indices: velocity index (row of M) of each row.
+        variable: ``"acceleration"``: the rows are on :math:`\dot v` (a
+            :class:`~taskprio.Stack` uses them at acceleration and torque level only).
     """
+
+    variable = "acceleration"
 
     def __init__(self, robot: Robot, *, limits: ArrayLike | None = None) -> None:
         self.v_indices, self._tmax = _per_joint(robot, limits, robot.torque_limits, "torque limits")
