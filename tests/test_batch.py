@@ -274,6 +274,7 @@ def test_stack_velocity_batch_equals_stack_velocity(panda: Robot, limits: bool) 
     if limits:
         assert np.array_equal(stack["limits"].active, before)
     assert res.backend == "compiled" and not res.handed_over.any()
+    assert res.fill == ("python" if limits else "batched")
     assert res.qdot.shape == (16, panda.nv) and res.sigma_min.shape == (16, len(stack))
     assert res.fill_seconds > 0.0 and res.solve_seconds > 0.0
     if limits:
