@@ -606,3 +606,159 @@ def test_run_to_folder_takes_a_document_and_refuses_overrides_without_a_file(
     entry = Scenario("code-case", "", "planar3", lambda o: file_scenario("x").run(o))
     with pytest.raises(TaskprioError, match="defined in code"):
         scenario_for(entry, overrides={"simulation.duration": 1.0})
+
+
+# ----------------------------------------------------------------------------- whole body
+def _talos_file() -> str:
+    from taskprio.scenarios.wholebody_cases import HUMANOIDS
+
+    pose = "\n".join(f"{j} = {a!r}" for j, a in HUMANOIDS["talos"].pose.items())
+    return f"""\
+[scenario]
+name = "talos-file"
+
+[robot]
+name = "talos"
+floating_base = true
+[robot.pose]
+{pose}
+
+[controller]
+level = "torque"
+
+[simulation]
+duration = 0.2
+dt = 0.002
+
+[[contacts]]
+name = "left_foot"
+frame = "left_sole_link"
+rectangle = {{ half_length = 0.105, half_width = 0.069, offset = [-0.005, 0.0, 0.0] }}
+
+[[contacts]]
+name = "right_foot"
+frame = "right_sole_link"
+rectangle = {{ half_length = 0.105, half_width = 0.069, offset = [-0.005, 0.0, 0.0] }}
+
+[[pushes]]
+time = 0.1
+duration = 0.05
+force = [60.0, 20.0, 0.0]
+body = "base_link"
+
+[[levels]]
+  [[levels.tasks]]
+  type = "joint_limits"
+  name = "joint_limits"
+[[levels]]
+  [[levels.tasks]]
+  type = "com"
+  name = "com"
+  kp = 40.0
+  [[levels.tasks]]
+  type = "orientation"
+  name = "pelvis"
+  frame = "base_link"
+  kp = 40.0
+[[levels]]
+  [[levels.tasks]]
+  type = "position"
+  name = "hand"
+  frame = "gripper_left_base_link"
+  target = [0.4, 0.3, 0.9]
+  kp = 50.0
+  schedule = {{ on = 0.04, off = 0.12, ramp = 0.04 }}
+[[levels]]
+  [[levels.tasks]]
+  type = "posture"
+  name = "posture"
+  kp = 30.0
+"""
+
+
+def _without_timing(m: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in m.items() if k not in ("controller_us", "wall_time_s")}
+
+
+def test_a_wholebody_file_runs_as_the_python_construction(tmp_path: Path) -> None:
+    """Talos on its feet, pushed, a hand task switched on and off: file == Python, tick by tick."""
+    from taskprio.control.wholebody import WholeBodyController, foot_contacts
+    from taskprio.scenarios.wholebody_cases import HUMANOIDS
+    from taskprio.sim import simulate
+    from taskprio.sim.mujoco_contact import ContactPlant
+    from taskprio.stack import Stack
+    from taskprio.tasks import ComTask, JointLimitTask, OrientationTask, PositionTask, PostureTask
+
+    text = _talos_file()
+    entry = file_scenario(write(tmp_path, text))
+    got = entry.run(RunOptions())
+    assert entry.level == "torque" and not got.trajectory.partial
+
+    rb = Robot.from_example_robot_data("talos")
+    q0 = rb.neutral()
+    for joint, angle in HUMANOIDS["talos"].pose.items():
+        q0[rb.joint_q_index(joint)] = angle
+    contacts = foot_contacts("talos")
+    rb.update(q0)
+    q0[2] -= min(float(c.world_points(rb)[:, 2].min()) for c in contacts)
+    rb.update(q0)
+    stack = Stack(
+        [
+            [JointLimitTask("joint_limits", rb, band=0.05)],
+            [
+                ComTask("com", np.array(rb.com), kp=40.0),
+                OrientationTask("pelvis", "base_link", rb.frame_rotation("base_link"), kp=40.0),
+            ],
+            [PositionTask("hand", "gripper_left_base_link", [0.4, 0.3, 0.9], kp=50.0)],
+            [PostureTask("posture", q0[7:], kp=30.0)],
+        ]
+    )
+    ctrl = WholeBodyController(rb, stack, contacts, inactive=["hand"])
+    ctrl.switch("hand", True, start=0.04, duration=0.04)
+    ctrl.switch("hand", False, start=0.12, duration=0.04)
+    plant = ContactPlant(rb, contacts, timestep=1e-3)
+    plant.apply_force("base_link", [60.0, 20.0, 0.0], 0.1, 0.05)
+    traj = simulate(rb, ctrl, q0, dt=0.002, duration=0.2, plant=plant, meta=got.trajectory.meta)
+
+    mine = got.trajectory
+    np.testing.assert_allclose(mine.q, traj.q, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(mine.tau, traj.tau, rtol=0, atol=1e-6)
+    activation = mine.extras["activation"][:, 3]  # the hand: off, ramped on, ramped off
+    assert activation[0] == 0.0 and activation.max() == 1.0 and activation[-1] == 0.0
+    a = run_metrics(mine, got.robot, scenario="t", wall_time_s=None)
+    b = run_metrics(traj, rb, scenario="t", wall_time_s=None)
+    assert _without_timing(a).keys() == _without_timing(b).keys()
+    for key, value in _without_timing(a).items():
+        if isinstance(value, float):
+            assert value == pytest.approx(b[key], rel=1e-6, abs=1e-9), key
+    # The push moved the robot: the file's push reached the plant.
+    assert np.abs(mine.v[-1, :3]).max() > 1e-3
+
+
+@pytest.mark.parametrize(
+    ("edit", "field", "needle"),
+    [
+        (('name = "talos"', 'name = "talos"\nq0 = [0.0]'), "robot.pose", "q0 or pose"),
+        (('level = "torque"', 'level = "acceleration"'), "controller.level", "torque"),
+        (('frame = "left_sole_link"', 'frame = "left_shoe"'), "contacts[0].frame", "left_shoe"),
+        (('body = "base_link"', 'body = "nobody"'), "pushes[0].body", "nobody"),
+        (("off = 0.12", "off = 0.05"), "levels[2].tasks[0].schedule.off", "ramp"),
+        (
+            ('left_sole_link"\n', 'left_sole_link"\npoints = [[0.0, 0.0, 0.0]]\n'),
+            "contacts[0]",
+            "exactly one",
+        ),
+        (("force = [60.0, 20.0, 0.0]", "force = [60.0, 20.0]"), "pushes[0].force", "3 entries"),
+        (("leg_left_1_joint = ", "leg_left_9_joint = "), "robot.pose.leg_left_9_joint", "joint"),
+    ],
+)
+def test_broken_wholebody_files_are_located(
+    tmp_path: Path, edit: tuple[str, str], field: str, needle: str
+) -> None:
+    text = _talos_file().replace(*edit, 1)
+    assert text != _talos_file()
+    path = write(tmp_path, text)
+    with pytest.raises(ScenarioError) as info:
+        find_scenario(str(path)).run(RunOptions(duration=0.002))
+    assert info.value.field == field and needle in info.value.problem
+    assert info.value.line is not None and info.value.file == str(path)

@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pinocchio as pin
 from numpy.typing import NDArray
 
 from taskprio.errors import SimulationDiverged, TaskprioError, UnknownNameError
@@ -45,7 +44,6 @@ from taskprio.scenarios.schema import (
     ScenarioError,
     ScenarioSpec,
     TaskSpec,
-    TrajectorySpec,
     validate,
 )
 from taskprio.sim.base import ControlOutput
@@ -331,7 +329,8 @@ def _resolve_robot(
             )
 
 
-def _error(spec: ScenarioSpec, path: str, problem: str) -> ScenarioError:
+def field_error(spec: ScenarioSpec, path: str, problem: str) -> ScenarioError:
+    """A :class:`ScenarioError` at field ``path`` of ``spec``'s file, with its line."""
     locate = spec.raw.get("_locate")
     return ScenarioError(
         path, problem, file=spec.source, line=locate(path) if callable(locate) else None
@@ -346,13 +345,13 @@ def load_robot(spec: ScenarioSpec) -> Robot:
         try:
             robot = models.load(spec.robot["name"])
         except UnknownNameError as e:
-            raise _error(
+            raise field_error(
                 spec,
                 "robot.name",
                 f"{e.name!r} is not a known robot; robots are: {', '.join(e.valid)}",
             ) from e
         if "floating_base" in spec.robot and spec.robot["floating_base"] != robot.floating_base:
-            raise _error(spec, "robot.floating_base", "can only be set for a URDF robot")
+            raise field_error(spec, "robot.floating_base", "can only be set for a URDF robot")
         return robot
     key = "urdf" if "urdf" in spec.robot else "mjcf"
     try:
@@ -364,7 +363,7 @@ def load_robot(spec: ScenarioSpec) -> Robot:
             package_dirs=[str(Path(spec.robot["urdf"]).parent)],
         )
     except TaskprioError as e:
-        raise _error(spec, f"robot.{key}", str(e)) from e
+        raise field_error(spec, f"robot.{key}", str(e)) from e
 
 
 def load_scenario(source: str | Path) -> tuple[ScenarioSpec, Robot]:
@@ -382,25 +381,27 @@ def check_against_robot(spec: ScenarioSpec, robot: Robot) -> None:
     """Check frames, joints and vector sizes of a scenario against its robot."""
     if spec.q0 is not None:
         if len(spec.q0) != robot.nq:
-            raise _error(spec, "robot.q0", f"must have nq = {robot.nq} entries, got {len(spec.q0)}")
+            raise field_error(
+                spec, "robot.q0", f"must have nq = {robot.nq} entries, got {len(spec.q0)}"
+            )
         try:
             robot.check_configuration(spec.q0)
         except TaskprioError as e:
-            raise _error(spec, "robot.q0", str(e)) from e
+            raise field_error(spec, "robot.q0", str(e)) from e
     frames = robot.frame_names
     for level in spec.levels:
         for task in level.tasks:
             frame = task.settings.get("frame")
             if frame is not None and frame not in frames:
                 shown = ", ".join(sorted(frames)[:40])
-                raise _error(
+                raise field_error(
                     spec,
                     f"{task.path}.frame",
                     f"frame {frame!r} is not in robot {robot.name!r}; frames are: {shown}",
                 )
             joint = task.settings.get("joint")
             if joint is not None and joint not in robot.joint_names:
-                raise _error(
+                raise field_error(
                     spec,
                     f"{task.path}.joint",
                     f"joint {joint!r} is not in robot "
@@ -413,122 +414,73 @@ def check_against_robot(spec: ScenarioSpec, robot: Robot) -> None:
                 and target is not None
                 and len(target) not in (robot.nq, robot.nq - (7 if robot.floating_base else 0))
             ):
-                raise _error(spec, f"{task.path}.target", f"must have nq = {robot.nq} entries")
+                raise field_error(spec, f"{task.path}.target", f"must have nq = {robot.nq} entries")
             if (
                 task.type == "criterion"
                 and task.settings.get("criterion") == "manipulability"
                 and "frame" not in task.settings
             ):
-                raise _error(
+                raise field_error(
                     spec, f"{task.path}.frame", "the manipulability criterion needs a frame"
                 )
+    _check_wholebody(spec, robot)
+    _check_bounds(spec, robot)
+
+
+def _check_wholebody(spec: ScenarioSpec, robot: Robot) -> None:
+    """The pose's joints, the contacts' frames and the pushed bodies of a file."""
+    for joint in spec.pose:
+        if joint not in robot.joint_names:
+            raise field_error(
+                spec,
+                f"robot.pose.{joint}",
+                f"joint {joint!r} is not in robot {robot.name!r}; joints are: "
+                f"{', '.join(robot.joint_names)}",
+            )
+    if spec.contacts and not robot.floating_base:
+        raise field_error(
+            spec, "robot", f"robot {robot.name!r} has a fixed base; contacts need a floating one"
+        )
+    frames = robot.frame_names
+    named = [(f"{c.path}.frame", c.frame) for c in spec.contacts]
+    named += [(f"{p.path}.body", p.body) for p in spec.pushes]
+    for path, frame in named:
+        if frame not in frames:
+            shown = ", ".join(sorted(frames)[:40])
+            raise field_error(
+                spec, path, f"{frame!r} is not a frame of robot {robot.name!r}; frames are: {shown}"
+            )
+
+
+def _check_bounds(spec: ScenarioSpec, robot: Robot) -> None:
+    """Build every limit task now (joint counts, pairs), so a bad one fails before running."""
+    from taskprio.scenarios.build import build_obstacles, build_task
+    from taskprio.scenarios.schema import LIMIT_TYPES
+
+    obstacles = build_obstacles(spec)
+    q0 = robot.neutral() if spec.q0 is None else np.asarray(spec.q0, dtype=float)
+    for level in spec.levels:
+        for task in level.tasks:
+            if task.type not in LIMIT_TYPES:
+                continue
+            if task.type == "collision_avoidance":
+                for i, pair in enumerate(task.settings["pairs"]):
+                    one = TaskSpec(
+                        task.type, task.name, {**task.settings, "pairs": [pair]}, None, task.path
+                    )
+                    try:
+                        build_task(one, robot, q0, obstacles).geometry(robot)
+                    except TaskprioError as e:
+                        raise field_error(spec, f"{task.path}.pairs[{i}]", str(e)) from e
+                continue
+            try:
+                build_task(task, robot, q0, obstacles)
+            except TaskprioError as e:
+                key = "limits" if "limits" in task.settings else "type"
+                raise field_error(spec, f"{task.path}.{key}", str(e)) from e
 
 
 # ----------------------------------------------------------------------------- building
-def _reference(traj: TrajectorySpec, start: Array) -> Callable[[float], tuple[Array, Array, Array]]:
-    from taskprio import trajectories as tr
-
-    p = traj.params
-    if traj.type == "constant":
-        return tr.Constant(p["value"])
-    if traj.type == "linear":
-        return tr.Linear(p.get("start", start), p["end"], p["duration"], p.get("t0", 0.0))
-    if traj.type == "circle":
-        return tr.Circle(
-            p.get("center", start), p["radius"], p["period"], p.get("normal", (0.0, 0.0, 1.0))
-        )
-    if traj.type == "figure_eight":
-        return tr.FigureEight(
-            p.get("center", start), p["size"], p["period"], p.get("normal", (1.0, 0.0, 0.0))
-        )
-    return tr.Waypoints(np.asarray(p["points"], dtype=float), p["times"])
-
-
-def _gains(s: Mapping[str, Any]) -> dict[str, float]:
-    return {k: float(s[k]) for k in ("kp", "kd") if k in s}
-
-
-def _build_task(t: TaskSpec, robot: Robot, q0: Array) -> Any:
-    from taskprio import tasks as T
-
-    s = t.settings
-    robot.update(q0)
-    kw: dict[str, Any] = _gains(s)
-    if "mask" in s:
-        kw["mask"] = tuple(s["mask"])
-    if "axes" in s:
-        kw["axes"] = s["axes"]
-    if t.type == "position":
-        start = robot.frame_position(s["frame"])
-        task: Any = T.PositionTask(t.name, s["frame"], s.get("target", start), **kw)
-    elif t.type == "orientation":
-        rot = (
-            pin.rpy.rpyToMatrix(*s["target_rpy"])
-            if "target_rpy" in s
-            else robot.frame_rotation(s["frame"])
-        )
-        task = T.OrientationTask(t.name, s["frame"], rot, **kw)
-    elif t.type == "pose":
-        pose = robot.frame_transform(s["frame"])
-        if "target" in s:
-            pose.translation = np.asarray(s["target"], dtype=float)
-        if "target_rpy" in s:
-            pose.rotation = pin.rpy.rpyToMatrix(*s["target_rpy"])
-        start = np.array(pose.translation)
-        task = T.FrameTask(t.name, s["frame"], pose, **kw)
-    elif t.type == "posture":
-        task = T.PostureTask(t.name, s.get("target", q0), **_gains(s))
-    elif t.type == "joint":
-        task = T.JointTask(
-            t.name,
-            s["joint"],
-            s.get("target", float(q0[robot.joint_q_index(s["joint"])])),
-            **_gains(s),
-        )
-        start = np.array([task.target[0]])
-    elif t.type == "com":
-        start = np.array(robot.com)
-        task = T.ComTask(t.name, s.get("target", start), **kw)
-    elif t.type == "joint_limits":
-        task = T.JointLimitTask(t.name, robot, band=s.get("band", 0.05), **_gains(s))
-    else:
-        extra = {"frame": s["frame"]} if "frame" in s else {}
-        task = T.CriterionTask(t.name, s["criterion"], gain=s.get("gain", 1.0), **extra)
-    if t.trajectory is not None:
-        if t.type == "position":
-            start = np.asarray(s.get("target", start), dtype=float)
-        ref = _reference(t.trajectory, start)
-        if t.type == "pose":
-            rotation = np.array(task.target_rotation)
-
-            def pose_ref(
-                time: float, ref: Any = ref, rotation: Array = rotation
-            ) -> tuple[Array, Array, Array]:
-                x, xd, xdd = ref(time)
-                m = np.eye(4)
-                m[:3, :3], m[:3, 3] = rotation, x
-                return m, np.concatenate([xd, np.zeros(3)]), np.concatenate([xdd, np.zeros(3)])
-
-            task.follow(pose_ref)
-        else:
-            task.follow(ref)
-    return task
-
-
-def _inverse(controller: Mapping[str, Any], name: str) -> Any:
-    from taskprio.inverses import Damped, LowIsotropic, Pinv, VariableDamping
-
-    if name == "pinv":
-        return Pinv()
-    if name == "dls":
-        return Damped(damping=controller["damping"])
-    if name == "variable_damping":
-        return VariableDamping(eps=controller["eps"], lambda_max=controller["lambda_max"])
-    return LowIsotropic(
-        eps=controller["eps"], lambda_max=controller["lambda_max"], beta=controller["beta"]
-    )
-
-
 class _Named:
     """A controller with the scenario's level names that records the tool path."""
 
@@ -557,9 +509,8 @@ def run_spec(spec: ScenarioSpec, robot: Robot, opts: RunOptions | None = None) -
     """Build the Stack, controller and plant of a validated scenario and simulate it."""
     from taskprio.control.clik import CLIK, AccelerationController
     from taskprio.control.osc import TorqueStackController
-    from taskprio.sim import simulate
+    from taskprio.scenarios.build import build_stack
     from taskprio.sim.plants import KinematicPlant, make_plant
-    from taskprio.stack import Stack
 
     o = opts or RunOptions()
     ctrl = dict(spec.controller)
@@ -571,26 +522,23 @@ def run_spec(spec: ScenarioSpec, robot: Robot, opts: RunOptions | None = None) -
         if getattr(o, key) is not None:
             sim[key] = getattr(o, key)
     if ctrl["level"] == "velocity" and sim["plant"] != "kinematic":
-        raise _error(
+        raise field_error(
             spec,
             "simulation.plant",
             f"plant {sim['plant']!r} needs an acceleration-level controller (controller.level)",
         )
-    q0 = np.asarray(spec.q0, dtype=float) if spec.q0 is not None else robot.neutral()
-    built = [[_build_task(t, robot, q0) for t in level.tasks] for level in spec.levels]
-    stack = Stack(
-        built,
-        method=ctrl["method"],
-        inverse=_inverse(ctrl, ctrl["inverse"]),
-        projector=ctrl["projector"],
-    )
+    if spec.wholebody:
+        from taskprio.scenarios.floating import run_wholebody
+
+        return run_wholebody(spec, robot, ctrl, sim, o)
+    stack, q0, built = build_stack(spec, robot, ctrl, sim)
     inner: Any
     if ctrl["level"] == "velocity":
         inner = CLIK(robot, stack, velocity_limit=ctrl.get("velocity_limit"))
         plant: Any = KinematicPlant(robot)
     elif ctrl["level"] == "torque":
         if sim["plant"] == "kinematic":
-            raise _error(spec, "simulation.plant", "a torque command needs a dynamic plant")
+            raise field_error(spec, "simulation.plant", "a torque command needs a dynamic plant")
         inner = TorqueStackController(
             robot,
             stack,
@@ -628,25 +576,51 @@ def run_spec(spec: ScenarioSpec, robot: Robot, opts: RunOptions | None = None) -
         "joint_names": robot.joint_names,
         "seed": sim["seed"],
     }
+    traj = simulate_run(robot, controller, q0, sim, plant=plant, progress=o.progress, meta=meta)
+    return RunResult(traj, robot, {}, run_settings(spec, ctrl, sim))
+
+
+def simulate_run(
+    robot: Robot,
+    controller: Any,
+    q0: Array,
+    simulation: Mapping[str, Any],
+    *,
+    plant: Any,
+    progress: Callable[[float, float], None] | None,
+    meta: dict[str, Any],
+) -> Trajectory:
+    """:func:`taskprio.sim.simulate` at the file's dt and duration; a divergence's ticks kept.
+
+    A run that diverges returns its partial trajectory (``partial``, ``stop_reason``
+    ``diverged: ...``); one that diverges before its first tick raises.
+    """
+    from taskprio.sim import simulate
+
     try:
-        traj = simulate(
+        return simulate(
             robot,
             controller,
             q0,
-            dt=sim["dt"],
-            duration=sim["duration"],
+            dt=simulation["dt"],
+            duration=simulation["duration"],
             plant=plant,
-            progress=o.progress,
+            progress=progress,
             meta=meta,
         )
     except SimulationDiverged as e:
-        # The partial trajectory is the result (marked partial, stop_reason 'diverged: ...').
         if not isinstance(e.trajectory, Trajectory) or len(e.trajectory) == 0:
             raise
-        traj = e.trajectory
+        return e.trajectory
+
+
+def run_settings(
+    spec: ScenarioSpec, controller: Mapping[str, Any], simulation: Mapping[str, Any]
+) -> dict[str, Any]:
+    """The settings a run's report lists: the file's tables and the effective values."""
     settings = {k: v for k, v in spec.raw.items() if not k.startswith("_")}
-    settings["effective"] = {"controller": ctrl, "simulation": sim}
-    return RunResult(traj, robot, {}, settings)
+    settings["effective"] = {"controller": dict(controller), "simulation": dict(simulation)}
+    return settings
 
 
 # ----------------------------------------------------------------------------- registry
