@@ -762,3 +762,260 @@ def test_broken_wholebody_files_are_located(
         find_scenario(str(path)).run(RunOptions(duration=0.002))
     assert info.value.field == field and needle in info.value.problem
     assert info.value.line is not None and info.value.file == str(path)
+
+
+# ----------------------------------------------------------------------------- bounds
+PANDA_BOUNDS = """\
+[scenario]
+name = "panda-bounds"
+
+[robot]
+name = "panda"
+q0 = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8, 0.02, 0.02]
+
+[simulation]
+duration = 1.0
+dt = 0.01
+
+[[levels]]
+  [[levels.tasks]]
+  type = "joint_position_limits"
+  gain = 0.5
+  [[levels.tasks]]
+  type = "joint_velocity_limits"
+  limits = 1.0
+[[levels]]
+  [[levels.tasks]]
+  type = "position"
+  name = "box"
+  frame = "panda_hand_tcp"
+  mask = [0, 0, 1]
+  upper = 0.5
+  gain = 5.0
+[[levels]]
+  [[levels.tasks]]
+  type = "position"
+  name = "reach"
+  frame = "panda_hand_tcp"
+  target = [0.5, 0.1, 0.7]
+  kp = 4.0
+[[levels]]
+  [[levels.tasks]]
+  type = "posture"
+  kp = 1.0
+"""
+
+PANDA_BALL = """\
+[scenario]
+name = "panda-ball"
+
+[robot]
+name = "panda"
+q0 = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8, 0.02, 0.02]
+
+[simulation]
+duration = 1.5
+dt = 0.005
+
+[[obstacles]]
+name = "ball"
+shape = "sphere"
+size = [0.05]
+position = [0.47, 0.0, 0.7]
+
+[[obstacles]]
+name = "plate"
+shape = "box"
+size = [0.3, 0.3, 0.02]
+position = [0.3, -0.5, 0.2]
+quaternion = [0.0, 0.0, 0.3826834323650898, 0.9238795325112867]
+
+[[levels]]
+  [[levels.tasks]]
+  type = "collision_avoidance"
+  pairs = [["panda_hand", "ball"], ["panda_link7", "plate"]]
+  d_safe = 0.03
+  d_influence = 0.15
+  gain = 0.3
+  [[levels.tasks]]
+  type = "joint_velocity_limits"
+  limits = 0.5
+[[levels]]
+  [[levels.tasks]]
+  type = "position"
+  name = "reach"
+  frame = "panda_hand_tcp"
+  [levels.tasks.trajectory]
+  type = "linear"
+  end = [0.47, 0.0, 0.95]
+  duration = 1.2
+[[levels]]
+  [[levels.tasks]]
+  type = "posture"
+  kp = 1.0
+"""
+
+
+def test_limit_and_bound_tasks_of_a_file_are_the_python_ones_and_hold(tmp_path: Path) -> None:
+    from taskprio import models
+    from taskprio.tasks import Bounded, JointPositionLimits, JointVelocityLimits, PositionTask
+
+    spec, robot = load_scenario(write(tmp_path, PANDA_BOUNDS))
+    result = file_scenario(write(tmp_path, PANDA_BOUNDS)).run(RunOptions())
+    traj = result.trajectory
+    assert not traj.partial and len(traj) == 101
+    # The file's tasks are those built by hand, row for row, at random configurations.
+    from taskprio.scenarios.build import build_stack
+
+    stack, q0, built = build_stack(spec, robot, spec.controller, spec.simulation)
+    hand = models.load("panda")
+    by_hand = [
+        JointPositionLimits(hand, gain=0.5),
+        JointVelocityLimits(hand, limits=1.0),
+        Bounded(
+            PositionTask("box", "panda_hand_tcp", [0.0, 0.0, 0.0], mask=(0, 0, 1)),
+            upper=0.5,
+            gain=5.0,
+        ),
+    ]
+    lo, hi = robot.position_limits
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q = lo + rng.random(robot.nq) * (hi - lo)
+        v = rng.normal(size=robot.nv)
+        robot.update(q, v)
+        hand.update(q, v)
+        for mine, theirs in zip([*built[0], built[1][0]], by_hand):
+            for a, b in zip(mine.bounds(robot, dt=0.01), theirs.bounds(hand, dt=0.01)):
+                np.testing.assert_array_equal(a, b)
+    # Closed loop: the limits and the box are never left; the reach stops at the box.
+    assert np.all(traj.q >= lo - 1e-9) and np.all(traj.q <= hi + 1e-9)
+    assert np.abs(traj.v).max() <= 1.0 + 1e-9
+    z = []
+    for q in traj.q:
+        hand.update(q)
+        z.append(hand.frame_position("panda_hand_tcp")[2])
+    assert max(z) <= 0.5 + 1e-6 and z[-1] > 0.49
+
+
+def test_collision_avoidance_of_a_file_keeps_the_safety_distance(tmp_path: Path) -> None:
+    import pinocchio as pin
+
+    from taskprio import models
+    from taskprio.tasks import CollisionAvoidance, Obstacle
+
+    path = write(tmp_path, PANDA_BALL)
+    spec, _ = load_scenario(path)
+    plate = next(o for o in spec.obstacles if o.name == "plate")
+    quat = pin.Quaternion(0.9238795325112867, 0.0, 0.0, 0.3826834323650898)  # w, x, y, z
+    np.testing.assert_allclose(plate.rotation, quat.toRotationMatrix(), atol=1e-15)
+    traj = file_scenario(path).run(RunOptions()).trajectory
+    assert not traj.partial
+    # The distance, measured by coal on a damper built by hand, never below d_safe.
+    robot = models.load("panda")
+    ball = Obstacle("ball", "sphere", (0.05,), np.array([0.47, 0.0, 0.7]))
+    measure = CollisionAvoidance([("panda_hand", "ball")], 0.03, 0.15, 0.3, obstacles=[ball])
+    distances = []
+    for q in traj.q:
+        robot.update(q)
+        measure.bounds(robot, dt=0.005)
+        distances.append(min(s.distance for s in measure.states))
+    assert min(distances) >= 0.03 - 1e-3
+    assert distances[0] > 0.1 and min(distances) < 0.06  # the reach did press towards it
+
+
+def test_obstacle_rpy_is_pinocchio_s(tmp_path: Path) -> None:
+    import pinocchio as pin
+
+    text = PANDA_BALL.replace(
+        "quaternion = [0.0, 0.0, 0.3826834323650898, 0.9238795325112867]", "rpy = [0.3, -1.1, 2.0]"
+    )
+    spec, _ = load_scenario(write(tmp_path, text))
+    plate = next(o for o in spec.obstacles if o.name == "plate")
+    np.testing.assert_allclose(plate.rotation, pin.rpy.rpyToMatrix(0.3, -1.1, 2.0), atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    ("text", "edit", "field", "needle"),
+    [
+        (
+            PANDA_BOUNDS,
+            ('type = "joint_velocity_limits"', 'type = "joint_speed_limits"'),
+            "levels[0].tasks[1].type",
+            "joint_velocity_limits",
+        ),
+        (
+            PANDA_BOUNDS,
+            ("upper = 0.5", "upper = 0.5\n  lower = 0.7"),
+            "levels[1].tasks[0].upper",
+            "above upper",
+        ),
+        (
+            PANDA_BOUNDS,
+            ('frame = "panda_hand_tcp"', 'frame = "panda_paw"'),
+            "levels[1].tasks[0].frame",
+            "panda_paw",
+        ),
+        (
+            PANDA_BOUNDS,
+            ("upper = 0.5", "upper = [0.5, 0.6]"),
+            "levels[1].tasks[0].upper",
+            "1 numbers",
+        ),
+        (
+            PANDA_BOUNDS,
+            ("  gain = 5.0\n", "  gain = 5.0\n  kp = 1.0\n"),
+            "levels[1].tasks[0].kp",
+            "no target motion",
+        ),
+        (
+            PANDA_BOUNDS,
+            ("limits = 1.0", "limits = [1.0, 1.0]"),
+            "levels[0].tasks[1].limits",
+            "limits",
+        ),
+        (
+            PANDA_BOUNDS,
+            ('type = "joint_velocity_limits"\n  limits = 1.0', 'type = "torque_limits"'),
+            "levels[0].tasks[1].type",
+            "torque limits bound",
+        ),
+        (
+            PANDA_BOUNDS,
+            ('type = "joint_velocity_limits"\n  limits = 1.0', 'type = "joint_limits"'),
+            "levels[0].tasks[1].type",
+            "set-based",
+        ),
+        (PANDA_BOUNDS, ("gain = 0.5", "gain = 1.5"), "levels[0].tasks[0].gain", "<= 1"),
+        (
+            PANDA_BALL,
+            ('["panda_link7", "plate"]', '["panda_link7", "plank"]'),
+            "levels[0].tasks[0].pairs[1]",
+            "plank",
+        ),
+        (
+            PANDA_BALL,
+            ("d_influence = 0.15", "d_influence = 0.02"),
+            "levels[0].tasks[0].d_influence",
+            "larger than d_safe",
+        ),
+        (PANDA_BALL, ("0.9238795325112867]", "0.9]"), "obstacles[1].quaternion", "unit"),
+        (PANDA_BALL, ('shape = "box"', 'shape = "cone"'), "obstacles[1].shape", "capsule"),
+        (
+            PANDA_BALL,
+            ("size = [0.3, 0.3, 0.02]", "size = [0.3, 0.3]"),
+            "obstacles[1].size",
+            "3 entries",
+        ),
+    ],
+)
+def test_broken_bound_files_are_located(
+    tmp_path: Path, text: str, edit: tuple[str, str], field: str, needle: str
+) -> None:
+    edited = text.replace(*edit, 1)
+    assert edited != text
+    path = write(tmp_path, edited)
+    with pytest.raises(ScenarioError) as info:
+        find_scenario(str(path))
+    assert info.value.field == field, info.value
+    assert needle in info.value.problem and info.value.line is not None

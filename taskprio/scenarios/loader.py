@@ -556,7 +556,8 @@ def run_spec(spec: ScenarioSpec, robot: Robot, opts: RunOptions | None = None) -
     tool = None
     for level, specs in zip(built, spec.levels):
         for task, ts in zip(level, specs.tasks):
-            if tool is None and ts.type in ("position", "pose"):
+            bounded = "lower" in ts.settings or "upper" in ts.settings
+            if tool is None and ts.type in ("position", "pose") and not bounded:
                 tool = (ts.settings["frame"], task)
     controller = _Named(inner, [lv.name for lv in spec.levels], tool, robot)
     params = (
