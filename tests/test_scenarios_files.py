@@ -867,7 +867,7 @@ def test_limit_and_bound_tasks_of_a_file_are_the_python_ones_and_hold(tmp_path: 
     # The file's tasks are those built by hand, row for row, at random configurations.
     from taskprio.scenarios.build import build_stack
 
-    stack, q0, built = build_stack(spec, robot, spec.controller, spec.simulation)
+    built = build_stack(spec, robot, spec.controller, spec.simulation)[2]
     hand = models.load("panda")
     by_hand = [
         JointPositionLimits(hand, gain=0.5),
