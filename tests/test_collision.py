@@ -217,3 +217,100 @@ def test_bad_pairs(panda: Robot) -> None:
         CollisionAvoidance([("panda_hand", "nowhere")], 0.0, 0.1, 0.1).bounds(panda, dt=0.01)
     with pytest.raises(TaskprioError, match="same joint"):
         CollisionAvoidance([("panda_hand", "panda_link7")], 0.0, 0.1, 0.1).bounds(panda, dt=0.01)
+
+
+# ----------------------------------------------------------------------------- the case study
+def _case_distances(robot: Robot, qs: np.ndarray) -> np.ndarray:
+    """(T, P) smallest distance of each named pair of the case at each configuration, from
+    Pinocchio's computeDistances on a collision model built here (the URDF's meshes as their
+    convex hulls, the case's obstacles as coal shapes), never through the task."""
+    from taskprio.scenarios import hqp_cases as hc
+
+    model = robot.model
+    gmodel = pin.buildGeomFromUrdf(
+        model, str(robot.urdf_path), pin.COLLISION, package_dirs=robot.package_dirs
+    )
+    for obj in gmodel.geometryObjects:
+        if isinstance(obj.geometry, coal.BVHModelBase):
+            obj.geometry.buildConvexRepresentation(False)
+            obj.geometry = obj.geometry.convex
+    shapes = {
+        "table": coal.Box(*hc.TABLE.size),
+        "pole": coal.Capsule(hc.POLE.size[0], hc.POLE.size[1]),
+    }
+    for o in (hc.TABLE, hc.POLE):
+        placement = pin.SE3(np.eye(3), np.asarray(o.pose, dtype=float))
+        gmodel.addGeometryObject(pin.GeometryObject(o.name, 0, 0, placement, shapes[o.name]))
+    owner = []
+    for p, (body, obstacle) in enumerate(hc.named_pairs()):
+        j = gmodel.getGeometryId(obstacle)
+        for i, g in enumerate(gmodel.geometryObjects):
+            if g.parentFrame == model.getFrameId(body) and g.name not in shapes:
+                gmodel.addCollisionPair(pin.CollisionPair(i, j))
+                owner.append(p)
+    gdata = gmodel.createData()
+    data = model.createData()
+    out = np.full((qs.shape[0], len(hc.named_pairs())), np.inf)
+    for t, q in enumerate(qs):
+        pin.computeDistances(model, data, gmodel, gdata, q)
+        for k, p in enumerate(owner):
+            out[t, p] = min(out[t, p], gdata.distanceResults[k].min_distance)
+    return out
+
+
+def test_case_never_goes_below_d_safe_nor_past_a_limit(panda: Robot) -> None:
+    """panda_collision_reach: every named pair stays at least d_safe apart at every recorded
+    state (independent distances), every joint inside its limits, and the recorded distance
+    series is those distances; the hand passes the pole and ends near the target."""
+    from taskprio.scenarios import hqp_cases as hc
+
+    traj, metrics = hc.panda_collision_reach(duration=2.0, peers=False)
+    assert traj.meta["pairs"] == [f"{a}|{b}" for a, b in hc.named_pairs()]
+    dist = _case_distances(panda, traj.q)
+    assert np.min(dist) >= hc.D_SAFE
+    assert np.min(dist) < hc.D_SAFE + 0.01  # a bound was reached: the damper did the work
+    np.testing.assert_allclose(traj.extras["pair_distance"], dist, rtol=0, atol=1e-5)
+    lo, hi = panda.position_limits
+    assert np.all(traj.q >= lo - 1e-9) and np.all(traj.q <= hi + 1e-9)
+    assert np.all(np.abs(traj.command) <= panda.velocity_limits + 1e-9)
+    assert metrics["below_d_safe_ticks"] == 0
+    assert metrics["min_distance"] == pytest.approx(np.min(traj.extras["pair_distance"]))
+    hand = traj.extras["path_actual"]
+    assert hand[-1, 1] > hc.POLE.pose[1] + 0.1  # it went past the pole
+    assert metrics["final_hand_error"] < 0.05
+    assert traj.level_names == ["limits+collision", "hand", "posture"]
+
+
+def test_case_runs_the_peers_on_the_same_reach(panda: Robot, monkeypatch) -> None:
+    """Each installed peer's series are measured on its own configurations (independent
+    distances); a peer whose modules are missing is reported as such, not run."""
+    from taskprio.scenarios import hqp_cases as hc
+
+    traj, metrics = hc.panda_collision_reach(duration=0.3, peers=True)
+    ran = [p for p in hc.PEERS if hc.peer_missing(p) is None]
+    for peer in hc.PEERS:
+        got = metrics["peers"][peer]
+        if peer not in ran:
+            assert "not installed" in got["unavailable"]
+            continue
+        qs = traj.extras[f"{peer}_q"]
+        assert qs.shape == traj.q.shape
+        np.testing.assert_allclose(qs[0], hc.PANDA_Q0)
+        assert np.max(np.abs(qs[-1] - qs[0])) > 1e-3  # it moved
+        dist = _case_distances(panda, qs)
+        np.testing.assert_allclose(traj.extras[f"{peer}_pair_distance"], dist, atol=1e-5)
+        assert got["min_distance"] == pytest.approx(float(np.min(dist)), abs=1e-5)
+    monkeypatch.setitem(hc.PEERS, "pink", ("no_such_module_for_this_test",))
+    _, metrics = hc.panda_collision_reach(duration=0.05, peers=True)
+    assert (
+        "no_such_module_for_this_test is not installed" in metrics["peers"]["pink"]["unavailable"]
+    )
+
+
+def test_case_study_is_registered_with_its_file() -> None:
+    from taskprio.scenarios.loader import builtin_scenarios
+    from taskprio.scenarios.studies import STUDIES
+
+    assert STUDIES["panda_collision_reach"].level == "velocity"
+    entry = builtin_scenarios()["panda-collision-reach"]
+    assert entry.study == "panda_collision_reach" and entry.robot == "panda"
