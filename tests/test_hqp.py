@@ -24,7 +24,13 @@ import quadprog
 from numpy.typing import NDArray
 
 from taskprio.errors import TaskprioError
-from taskprio.hierarchy.hqp import HQPWarmStart, Level, resolve_hqp
+from taskprio.hierarchy.hqp import (
+    HQPResult,
+    HQPWarmStart,
+    Level,
+    resolve_hqp,
+    resolve_hqp_cascade,
+)
 from taskprio.hierarchy.velocity import resolve_velocity
 from taskprio.inverses import Damped
 
@@ -60,6 +66,13 @@ ORACLE_SHORT = 1e-8
 #: the oracle's own misses, detected by the solver's better witness; measured: 96 % on the
 #: ill-conditioned family, 99-100 % on the others).
 ORACLE_COMPARED_MIN = 0.9
+
+#: The backend of the active-set fast path.
+FAST = "active-set"
+
+#: Fraction of a family's problems the fast path must certify from a cold start (the rest go
+#: to the cascade; measured 94-97 % per family, the equality stacks not counted).
+COLD_FAST_MIN = 0.85
 
 #: Seeded problems per family in the default run (6 families: >= 10^3 in all, about 40 s).
 CI_PROBLEMS = 170
@@ -103,57 +116,79 @@ def _quadprog(G: Array, a: Array, C: Array, d: Array, meq: int) -> Array:
     return np.asarray(quadprog.solve_qp(G, a, C, d, meq)[0])
 
 
-#: Widening factor of the oracle's second attempt when quadprog finds its own widened fixed
-#: rows inconsistent (its round-off on degenerate sets; rare).
+#: Widening factor of the oracle's second attempt at a level whose widened fixed rows quadprog
+#: finds inconsistent (its round-off on degenerate sets; rare). From that level on the oracle
+#: solves a wider problem, whose optimum may be below the exact one, so the comparison stops
+#: there (:func:`check_against_oracle`).
 ORACLE_RETRY_WIDEN = 100.0
 
 
-def oracle(
-    levels: list[tuple[Array, Array, Array]], weight: Array | None = None
-) -> tuple[list[float], Array]:
+@dataclass
+class OracleAnswer:
+    """The oracle's optimal slack norm per level, its least-norm x, and the first level it
+    had to solve with widened fixed rows (None: none)."""
+
+    norms: list[float]
+    x_min: Array
+    widened_from: int | None
+
+
+def oracle(levels: list[tuple[Array, Array, Array]], weight: Array | None = None) -> OracleAnswer:
     """Optimal slack norm of each level and the least-norm x, by a quadprog cascade."""
-    try:
-        return _oracle(levels, weight, 1.0)
-    except ValueError:  # quadprog: "constraints are inconsistent"
-        return _oracle(levels, weight, ORACLE_RETRY_WIDEN)
-
-
-def _oracle(
-    levels: list[tuple[Array, Array, Array]], weight: Array | None, widen: float
-) -> tuple[list[float], Array]:
     n = levels[0][0].shape[1]
     fixed: list[tuple[Array, Array, Array, Array]] = []
     norms: list[float] = []
-    for J, lo, hi in levels:
-        m = J.shape[0]
-        eq = np.flatnonzero(lo == hi)
-        cols, rhs = [], []
-        for i in eq:  # J_i x - w_i = b_i: quadprog's leading equality block
-            row = np.concatenate([J[i], -np.eye(m)[i]])
-            cols.append(row)
-            rhs.append(lo[i])
-        for i in np.flatnonzero(lo != hi):
-            row = np.concatenate([J[i], -np.eye(m)[i]])
-            if np.isfinite(lo[i]):
-                cols.append(row)
-                rhs.append(lo[i])
-            if np.isfinite(hi[i]):
-                cols.append(-row)
-                rhs.append(-hi[i])
-        fc, fr = _fixed_rows(fixed, n, m, widen)
-        C = np.array(cols + fc).reshape(-1, n + m).T
-        d = np.array(rhs + fr)
-        delta = ORACLE_TIKHONOV * float(np.linalg.norm(J, 2)) ** 2
-        G = 2.0 * np.diag(np.concatenate([np.full(n, delta), np.ones(m)]))
-        x = _quadprog(G, np.zeros(n + m), C, d, eq.size)[:n]
+    widen, widened_from = 1.0, None
+    for k, (J, lo, hi) in enumerate(levels):
+        try:
+            x = _oracle_level(J, lo, hi, fixed, n, widen)
+        except ValueError:  # quadprog: "constraints are inconsistent"
+            widen, widened_from = ORACLE_RETRY_WIDEN, k
+            x = _oracle_level(J, lo, hi, fixed, n, widen)
         s = _violation(J, lo, hi, x)
         norms.append(float(np.linalg.norm(s)))
         fixed.append((J, lo, hi, s))
     W = np.eye(n) if weight is None else weight
     cols, rhs = _fixed_rows(fixed, n, 0, widen)
     C = np.array(cols).reshape(-1, n).T
-    x_min = _quadprog(2.0 * W, np.zeros(n), C, np.array(rhs), 0)
-    return norms, x_min
+    try:
+        x_min = _quadprog(2.0 * W, np.zeros(n), C, np.array(rhs), 0)
+    except ValueError:
+        widened_from = len(levels) if widened_from is None else widened_from
+        cols, rhs = _fixed_rows(fixed, n, 0, ORACLE_RETRY_WIDEN)
+        x_min = _quadprog(2.0 * W, np.zeros(n), np.array(cols).reshape(-1, n).T, np.array(rhs), 0)
+    return OracleAnswer(norms, x_min, widened_from)
+
+
+def _oracle_level(
+    J: Array,
+    lo: Array,
+    hi: Array,
+    fixed: list[tuple[Array, Array, Array, Array]],
+    n: int,
+    widen: float,
+) -> Array:
+    """One level of the oracle: min ||w||^2 + delta ||x||^2 within the fixed rows."""
+    m = J.shape[0]
+    eq = np.flatnonzero(lo == hi)
+    cols, rhs = [], []
+    for i in eq:  # J_i x - w_i = b_i: quadprog's leading equality block
+        cols.append(np.concatenate([J[i], -np.eye(m)[i]]))
+        rhs.append(lo[i])
+    for i in np.flatnonzero(lo != hi):
+        row = np.concatenate([J[i], -np.eye(m)[i]])
+        if np.isfinite(lo[i]):
+            cols.append(row)
+            rhs.append(lo[i])
+        if np.isfinite(hi[i]):
+            cols.append(-row)
+            rhs.append(-hi[i])
+    fc, fr = _fixed_rows(fixed, n, m, widen)
+    C = np.array(cols + fc).reshape(-1, n + m).T
+    d = np.array(rhs + fr)
+    delta = ORACLE_TIKHONOV * float(np.linalg.norm(J, 2)) ** 2
+    G = 2.0 * np.diag(np.concatenate([np.full(n, delta), np.ones(m)]))
+    return _quadprog(G, np.zeros(n + m), C, d, eq.size)[:n]
 
 
 # --------------------------------------------------------------------------- generators
@@ -227,38 +262,93 @@ def make_problem(seed: int, family: str) -> Problem:
     return Problem(levels, weight)
 
 
-def check_against_oracle(problem: Problem) -> bool:
+def check_against_oracle(problem: Problem, *results: HQPResult) -> bool:
     """The solver's optimal slack norms and least-norm x equal the oracle's.
 
+    ``results`` are the solver's answers to compare (default: one cold ``resolve_hqp``).
     Level by level, from the top: the solver's slack norm may never exceed the oracle's (it
     would have traded a level's optimum away). If it is clearly *smaller* while every higher
     level matched, the solver's x is a witness that the oracle missed the optimum of that
-    level (:data:`ORACLE_SHORT`); the comparison stops there and False is returned.
-    True when every level and the least norm were compared.
+    level (:data:`ORACLE_SHORT`); the comparison stops there and False is returned. It stops
+    too at the first level the oracle solved with widened fixed rows
+    (:data:`ORACLE_RETRY_WIDEN`). True when every level and the least norm were compared.
     """
-    res = resolve_hqp(problem.hqp_levels(), weight=problem.weight)
-    norms, x_min = oracle(problem.levels, problem.weight)
-    for k, ((J, lo, hi), level, want) in enumerate(zip(problem.levels, res.levels, norms)):
-        scale = float(np.max(_row_scale(J, lo, hi, x_min)))
+    if not results:
+        results = (resolve_hqp(problem.hqp_levels(), weight=problem.weight),)
+    want = oracle(problem.levels, problem.weight)
+    return all(_compare(problem, res, want) for res in results)
+
+
+def _compare(problem: Problem, res: HQPResult, want: OracleAnswer) -> bool:
+    stop = len(problem.levels) + 1 if want.widened_from is None else want.widened_from
+    for k, ((J, lo, hi), level) in enumerate(zip(problem.levels, res.levels)):
+        scale = float(np.max(_row_scale(J, lo, hi, want.x_min)))
         # The reported slack is the real violation of the returned x (zeros snapped).
         actual = _violation(J, lo, hi, res.x)
         np.testing.assert_allclose(level.slack, actual, atol=1e-8 * scale, err_msg=f"level {k}")
-        assert level.slack_norm <= want + SLACK_AGREEMENT * scale, (
-            f"level {k}: slack norm {level.slack_norm!r}, oracle {want!r} ({res.backend})"
+        np.testing.assert_array_equal(
+            level.active, _at_bound(J, lo, hi, res.x), err_msg=f"level {k} active rows"
         )
-        if level.slack_norm < want - ORACLE_SHORT * scale:
+        if k >= stop:
             return False
-    W = np.eye(x_min.size) if problem.weight is None else problem.weight
-    got, best = float(res.x @ W @ res.x), float(x_min @ W @ x_min)
-    assert got <= best * (1.0 + NORM_AGREEMENT) + NORM_AGREEMENT, f"x^T W x = {got}, oracle {best}"
+        best = want.norms[k]
+        assert level.slack_norm <= best + SLACK_AGREEMENT * scale, (
+            f"level {k}: slack norm {level.slack_norm!r}, oracle {best!r} ({res.backend})"
+        )
+        if level.slack_norm < best - ORACLE_SHORT * scale:
+            return False
+    if stop <= len(problem.levels):
+        return False
+    W = np.eye(want.x_min.size) if problem.weight is None else problem.weight
+    got, best_norm = float(res.x @ W @ res.x), float(want.x_min @ W @ want.x_min)
+    assert got <= best_norm * (1.0 + NORM_AGREEMENT) + NORM_AGREEMENT, (
+        f"x^T W x = {got}, oracle {best_norm} ({res.backend})"
+    )
     return True
+
+
+def _at_bound(J: Array, lo: Array, hi: Array, x: Array) -> Array:
+    """Rows at or beyond a bound at x (to 1e-9 of the row scale), and the equality rows."""
+    v = J @ x
+    tol = 1e-9 * (
+        np.linalg.norm(J, axis=1) * np.linalg.norm(x)
+        + np.maximum(
+            np.where(np.isfinite(lo), np.abs(lo), 0.0), np.where(np.isfinite(hi), np.abs(hi), 0.0)
+        )
+        + 1.0
+    )
+    s = _violation(J, lo, hi, x)
+    at = (np.abs(v - lo) <= tol) | (np.abs(v - hi) <= tol) | (np.abs(s) > tol) | (lo == hi)
+    return np.flatnonzero(at)
+
+
+def solve_cold_and_warm(problem: Problem) -> tuple[HQPResult, HQPResult]:
+    """A cold solve with a new warm start, then the same problem again from its active set.
+
+    The second answer comes from the active-set fast path (asserted): started from the
+    certified (or the cascade's) active set, it certifies the lexicographic optimum.
+    """
+    ws = HQPWarmStart()
+    cold = resolve_hqp(problem.hqp_levels(), weight=problem.weight, warm_start=ws)
+    warm = resolve_hqp(problem.hqp_levels(), weight=problem.weight, warm_start=ws)
+    if cold.backend != "recursion":  # equality stacks never reach a QP
+        assert warm.backend == FAST, f"warm solve by {warm.backend}, cold by {cold.backend}"
+    return cold, warm
 
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_matches_independent_cascade(family: str) -> None:
-    compared = sum(check_against_oracle(make_problem(seed, family)) for seed in range(CI_PROBLEMS))
+    """Cold and warm answers against the oracle; the warm one by the fast path (asserted)."""
+    compared = fast = 0
+    for seed in range(CI_PROBLEMS):
+        problem = make_problem(seed, family)
+        cold, warm = solve_cold_and_warm(problem)
+        compared += check_against_oracle(problem, cold, warm)
+        fast += cold.backend == FAST
     # The oracle may miss an optimum now and then; it must stay the exception.
     assert compared >= ORACLE_COMPARED_MIN * CI_PROBLEMS
+    # Cold, the fast path certifies most problems by itself (measured: 94-97 %).
+    assert fast >= COLD_FAST_MIN * CI_PROBLEMS
 
 
 def test_default_run_draws_over_a_thousand_problems() -> None:
@@ -284,8 +374,9 @@ def _equality_stack(rng: np.random.Generator, n: int, kind: str) -> list[tuple[A
 def test_equalities_give_the_nakamura_recursion(kind: str, weighted: bool) -> None:
     """Equality stacks: the recursion's x to 1e-9, through both paths of the solver.
 
-    The QP path is forced by a top level of bounds that never bind (|x_i| <= 10^3), so the
-    cascade, not the delegation to the recursion, is what is compared.
+    A top level of bounds that never bind (|x_i| <= 10^3) keeps the stack from the
+    delegation to the recursion: the fast path (the engine on the active rows, certified)
+    and the cascade of QPs are compared, each with its backend asserted.
     """
     rng = np.random.default_rng(7)
     for _ in range(40):
@@ -301,7 +392,13 @@ def test_equalities_give_the_nakamura_recursion(kind: str, weighted: bool) -> No
         np.testing.assert_allclose(eq_only.x, want, atol=1e-9)
         loose = Level(np.eye(n), -1e3 * np.ones(n), 1e3 * np.ones(n))
         cascade = resolve_hqp([loose, *[Level(J, b) for J, b in stack]], weight=W)
-        assert cascade.backend != "recursion"
+        assert cascade.backend == FAST
+        np.testing.assert_allclose(cascade.x, want, atol=1e-9)
+        for (J, b), level in zip(stack, cascade.levels[1:]):
+            np.testing.assert_allclose(level.slack, J @ want - b, atol=1e-9)
+        # The same through the cascade of QPs (the fast path's fallback).
+        cascade = resolve_hqp_cascade([loose, *[Level(J, b) for J, b in stack]], weight=W)
+        assert cascade.backend not in (FAST, "recursion")
         np.testing.assert_allclose(cascade.x, want, atol=1e-9)
         for (J, b), level in zip(stack, cascade.levels[1:]):
             np.testing.assert_allclose(level.slack, J @ want - b, atol=1e-9)
@@ -364,13 +461,45 @@ def test_warm_start_gives_the_same_answer() -> None:
     ws = HQPWarmStart()
     for seed in range(50):
         problem = make_problem(seed, "infeasible")
-        cold = resolve_hqp(problem.hqp_levels())
+        cold = resolve_hqp_cascade(problem.hqp_levels())
         for _ in range(2):  # the second call starts from the first one's active sets
             warm = resolve_hqp(problem.hqp_levels(), warm_start=ws)
             for a, b in zip(cold.levels, warm.levels):
-                # Warm and cold daqp runs may stop their proximal loops at other points.
+                # The cascade's daqp runs stop their proximal loops near the optimum.
                 assert abs(a.slack_norm - b.slack_norm) <= 1e-7 * (1.0 + a.slack_norm)
             np.testing.assert_allclose(warm.x, cold.x, atol=1e-7)
+
+
+def test_warm_active_set_is_certified_in_one_solve() -> None:
+    """A control loop's second tick on the same rows: one engine recursion, certified."""
+    ws = HQPWarmStart()
+    for seed in range(30):
+        problem = make_problem(seed, "feasible")
+        first = resolve_hqp(problem.hqp_levels(), warm_start=ws)
+        if first.backend == "recursion" or ws.active is None:
+            continue
+        again = ws.active.solve(ws.active.A, 1)
+        assert again == 1
+        np.testing.assert_allclose(ws.active.y, first.x, atol=1e-12)
+
+
+def test_degenerate_vertex_certifies() -> None:
+    """More rows at a bound than directions: a vertex, its multipliers not unique.
+
+    x_1 <= 1, 2 x_1 + x_2 <= 3 and x_2 <= 1 on top, then x = (1.2, 3): the answer (1, 1) has
+    three active rows on R^2. The basic multipliers on the first two rows have a wrong sign
+    (-3.8 on x_1 <= 1); the non-negative ones (0.2 on x_1 <= 1, 2 on x_2 <= 1) certify it
+    (NNLS). Closed form and oracle.
+    """
+    J0 = np.array([[1.0, 0.0], [2.0, 1.0], [0.0, 1.0]])
+    lo0, hi0 = np.full(3, -np.inf), np.array([1.0, 3.0, 1.0])
+    J1, b1 = np.eye(2), np.array([1.2, 3.0])
+    res = resolve_hqp([Level(J0, lo0, hi0), Level(J1, b1)])
+    assert res.backend == FAST
+    np.testing.assert_allclose(res.x, [1.0, 1.0], atol=1e-12)
+    np.testing.assert_array_equal(res.levels[0].active, [0, 1, 2])
+    np.testing.assert_allclose(res.levels[1].slack, [-0.2, -2.0], atol=1e-12)
+    assert check_against_oracle(Problem([(J0, lo0, hi0), (J1, b1, b1)], None), res)
 
 
 # --------------------------------------------------------------------------- bad input

@@ -57,16 +57,24 @@ from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import as_matrix, as_spd
 from taskprio.errors import TaskprioError
+from taskprio.hierarchy.hqp_active import (
+    BAD_INPUT,
+    EQUALITY,
+    INACTIVE,
+    LOWER,
+    SLACK_TOL,
+    UPPER,
+    ActiveSetWorkspace,
+)
 from taskprio.hierarchy.velocity import resolve_velocity
 from taskprio.inverses import Damped
 
 Array = NDArray[np.float64]
 IndexArray = NDArray[np.intp]
 
-#: Relative size below which a row's slack (its violation) counts as zero: well above the
-#: ~1e-13 accuracy of daqp's active-set solution on these small problems, far below any
-#: violation a robot would notice.
-SLACK_TOL = 1e-9
+#: Hierarchies the active-set fast path may solve per call before the problem goes to the
+#: cascade: this many plus one per inequality row (a warm tick needs one or two).
+FAST_BASE_ITERATIONS = 8
 
 #: Relative violation above which an inequality row is pinned (eliminated from the free
 #: space) rather than kept as an inequality widened by its slack: far above the QP's
@@ -218,14 +226,18 @@ class HQPResult:
 
 @dataclass
 class HQPWarmStart:
-    """Active sets of the previous solve, reused when the next one has the same structure.
+    """Active sets and buffers of the previous solve, reused when the next has the same structure.
 
-    Pass the same object to successive :func:`resolve_hqp` calls of a control loop: a level
-    QP whose size (variables, constraints) matches the previous tick's starts daqp from that
-    tick's multipliers, so an unchanged active set costs one factorisation and no iteration.
+    Pass the same object to successive :func:`resolve_hqp` calls of a control loop. The
+    active-set fast path (:mod:`taskprio.hierarchy.hqp_active`) keeps its buffers and the
+    certified active set of the last call in ``active`` (for the same level sizes and columns),
+    so an unchanged active set costs one engine recursion and its certificate; a level QP of
+    the cascade whose size matches the previous call's starts daqp from that call's
+    multipliers (``duals``).
     """
 
     duals: dict[int, Array] = field(default_factory=dict)
+    active: ActiveSetWorkspace | None = None
 
 
 def _check_rows_finite(J: ArrayLike, k: int) -> None:
@@ -626,10 +638,14 @@ def resolve_hqp(
         regularization: :math:`\rho \ge 0` [units of :math:`\|J\|^2`], adds
             :math:`\rho\|\Delta y\|^2` to every level's objective (a damped hierarchy, smooth
             through singularities, no longer strictly lexicographic); 0 is exact.
-        warm_start: an :class:`HQPWarmStart` kept between calls of a control loop.
+        warm_start: an :class:`HQPWarmStart` kept between calls of a control loop: the fast
+            path's buffers and last active set, the cascade's multipliers.
 
     Returns:
-        :class:`HQPResult`: ``x``, per level ``slack`` and ``active``, ``backend``.
+        :class:`HQPResult`: ``x``, per level ``slack`` and ``active``, ``backend``
+        (``"active-set"`` when the fast path of :mod:`taskprio.hierarchy.hqp_active`
+        certified the answer; with ``regularization > 0`` or when it does not certify, the
+        cascade's, see :func:`resolve_hqp_cascade`).
 
     Raises:
         TaskprioError: empty stack, a level with no rows, mismatched shapes, NaN, a row with
@@ -637,25 +653,140 @@ def resolve_hqp(
             regularization, or a level QP that daqp cannot solve. Infeasible levels never
             raise: their slack says how far they are.
     """
-    mats = _validate(levels)
+    return _solve(levels, weight, regularization, warm_start, True)
+
+
+def resolve_hqp_cascade(
+    levels: Sequence[Level],
+    *,
+    weight: ArrayLike | None = None,
+    regularization: float = 0.0,
+    warm_start: HQPWarmStart | None = None,
+) -> HQPResult:
+    """:func:`resolve_hqp` by the cascade of QPs alone (the module docstring), never the fast path.
+
+    The reference the fast path is tested against, and its fallback; same arguments, result
+    and errors as :func:`resolve_hqp` (``backend`` ``"recursion"``, ``"least-squares"``,
+    ``"daqp"`` or ``"daqp+proxsuite"``).
+    """
+    return _solve(levels, weight, regularization, warm_start, False)
+
+
+def _solve(
+    levels: Sequence[Level],
+    weight: ArrayLike | None,
+    regularization: float,
+    warm_start: HQPWarmStart | None,
+    fast: bool,
+) -> HQPResult:
+    """:func:`resolve_hqp` (``fast``: try the active-set path first) or the cascade alone."""
+    mats = _as_arrays(levels)
     n = mats[0][0].shape[1]
     rho = float(regularization)
     if not np.isfinite(rho) or rho < 0.0:
         raise TaskprioError(f"regularization must be finite and >= 0, got {regularization!r}")
     L = None if weight is None else as_spd(weight, "weight", size=n)
-    if all(np.array_equal(lo, hi) for _, lo, hi in mats):
+    ws = _workspace(mats, warm_start)
+    offs = ws.offs
+    if np.array_equal(ws.lo, ws.hi):
+        _validate(levels)  # the recursion's own messages do not name levels and rows
         inverse = Damped(damping=float(np.sqrt(rho))) if rho > 0.0 else "pinv"
         x = resolve_velocity(
             [(J, lo) for J, lo, _ in mats], method="nakamura", inverse=inverse, weight=weight
         ).qdot
-        backend = "recursion"
+        return HQPResult(x, tuple(_report(J, lo, hi, x) for J, lo, hi in mats), "recursion")
+    A = ws.A if L is None else np.ascontiguousarray(_right_solve(ws.A, L))
+    code = -1
+    if fast and rho == 0.0:
+        code = ws.solve(A, FAST_BASE_ITERATIONS + int(np.count_nonzero(ws.lo != ws.hi)))
+        if code == BAD_INPUT:
+            _validate(levels)  # names the level and the row
+    if code > 0:
+        y = ws.y.copy()
+        backend = "active-set"
     else:
-        scaled = mats if L is None else [(_right_solve(J, L), lo, hi) for J, lo, hi in mats]
+        scaled = [(A[offs[k] : offs[k + 1]], lo, hi) for k, (_, lo, hi) in enumerate(mats)]
         y, solvers = _cascade(scaled, rho, warm_start)
-        x = y if L is None else np.asarray(np.linalg.solve(L.T, y), dtype=np.float64)
         backend = "+".join(sorted(solvers)) or "least-squares"
+        _guess_state(ws, A, y)
+    x = y if L is None else np.asarray(np.linalg.solve(L.T, y), dtype=np.float64)
+    if backend == "active-set" and L is None:
+        # Views of fresh copies: the workspace is overwritten by the next call.
+        slack, active = ws.slack.copy(), ws.active.copy()
+        found = tuple(
+            HQPLevel(slack[a:b], active[a : a + c])
+            for a, b, c in zip(offs[:-1].tolist(), offs[1:].tolist(), ws.counts.tolist())
+        )
+        return HQPResult(x, found, backend)
     # Slack and active rows are reported on the original matrices, at x.
     return HQPResult(x, tuple(_report(J, lo, hi, x) for J, lo, hi in mats), backend)
+
+
+def _as_arrays(levels: Sequence[Level]) -> list[tuple[Array, Array, Array]]:
+    """Each level's (J, lower, upper) as float64 arrays.
+
+    Levels given as float64 arrays of the right shapes are taken as they are (their values are
+    checked by the fast path's kernel, and :func:`_validate` names a bad one); anything else
+    goes through :func:`_validate`.
+    """
+    if not isinstance(levels, list | tuple) or not levels:
+        return _validate(levels)
+    out: list[tuple[Array, Array, Array]] = []
+    n = -1
+    for level in levels:
+        if type(level) is not Level:
+            return _validate(levels)
+        J, lo, hi = level.J, level.lower, level.upper
+        if not (
+            type(J) is np.ndarray
+            and J.dtype == np.float64
+            and J.ndim == 2
+            and J.shape[0] > 0
+            and J.shape[1] > 0
+            and (n < 0 or J.shape[1] == n)
+        ):
+            return _validate(levels)
+        n = J.shape[1]
+        for v in (lo, hi):
+            if not (type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (J.shape[0],)):
+                return _validate(levels)
+        out.append((J, lo, hi))  # type: ignore[arg-type]
+    return out
+
+
+def _workspace(
+    mats: list[tuple[Array, Array, Array]], warm: HQPWarmStart | None
+) -> ActiveSetWorkspace:
+    """The fast path's buffers (the warm start's when the structure matches), rows copied in.
+
+    The returned ``mats`` views are replaced by views of the stacked buffers.
+    """
+    sizes = tuple(J.shape[0] for J, _, _ in mats)
+    n = mats[0][0].shape[1]
+    ws = None if warm is None else warm.active
+    if ws is None or ws.sizes != sizes or ws.n != n:
+        ws = ActiveSetWorkspace(sizes, n)
+        if warm is not None:
+            warm.active = ws
+    offs = ws.offs
+    for k, (J, lo, hi) in enumerate(mats):
+        a, b = offs[k], offs[k + 1]
+        ws.A[a:b] = J
+        ws.lo[a:b] = lo
+        ws.hi[a:b] = hi
+        mats[k] = (ws.A[a:b], ws.lo[a:b], ws.hi[a:b])
+    return ws
+
+
+def _guess_state(ws: ActiveSetWorkspace, A: Array, y: Array) -> None:
+    """The active set of the cascade's answer y, as the fast path's start for the next call."""
+    values = A @ y
+    tol = SLACK_TOL * _row_scale(A, y, ws.lo, ws.hi)
+    upper = values >= ws.hi - tol
+    lower = values <= ws.lo + tol
+    ws.state[:] = np.where(
+        ws.lo == ws.hi, EQUALITY, np.where(upper, UPPER, np.where(lower, LOWER, INACTIVE))
+    )
 
 
 def _right_solve(J: Array, L: Array) -> Array:
