@@ -725,12 +725,13 @@ class Stack:
                 "(taskprio.tasks.JointPositionLimits) instead of a JointLimitTask"
             )
         problem = self._problem(robot, acceleration, weight, None)
+        offs = problem.offsets.tolist()
         rows: list[list[tuple[Array, Array, Array]]] = []
         counts: list[int] = []
         for k, bounded in enumerate(self._bounds):
             got = [bound_rows(bt, robot, dt, acceleration=acceleration) for bt in bounded]
             rows.append(got)
-            counts.append(problem.sizes[k] + sum(J.shape[0] for J, _, _ in got))
+            counts.append(offs[k + 1] - offs[k] + sum(J.shape[0] for J, _, _ in got))
         key = (acceleration, robot.nv, *counts)
         buffers = self._hqp_buffers.get(key)
         if buffers is None:
@@ -738,12 +739,13 @@ class Stack:
             self._hqp_buffers = {key: buffers}  # one structure per tick in a control loop
         levels: list[Level] = []
         index: list[int] = []
+        J_all, b_all = problem.J, problem.b
         for k, (got, (Jk, lo, hi)) in enumerate(zip(rows, buffers)):
             if not Jk.shape[0]:
                 continue
-            J0, b0 = problem.level(k)
-            r = J0.shape[0]
-            Jk[:r], lo[:r], hi[:r] = J0, b0, b0
+            a, r = offs[k], offs[k + 1] - offs[k]
+            Jk[:r] = J_all[a : a + r]
+            lo[:r] = hi[:r] = b_all[a : a + r]
             for Jb, lb, ub in got:
                 m = Jb.shape[0]
                 Jk[r : r + m], lo[r : r + m], hi[r : r + m] = Jb, lb, ub
