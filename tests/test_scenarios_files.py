@@ -1019,3 +1019,117 @@ def test_broken_bound_files_are_located(
         find_scenario(str(path))
     assert info.value.field == field, info.value
     assert needle in info.value.problem and info.value.line is not None
+
+
+# ----------------------------------------------------------------------------- underwater
+def _fossen_file(duration: float = 1.0) -> str:
+    """The BlueROV2 Heavy written out by its coefficients (Wu 2018), as a user would."""
+    from taskprio.underwater import vehicles as V
+
+    thrusters = "\n".join(
+        f"[[thrusters]]\nname = {t.name!r}\nposition = {t.position.tolist()!r}\n"
+        f"direction = {t.direction.tolist()!r}\nmin_thrust = {t.min_thrust!r}\n"
+        f"max_thrust = {t.max_thrust!r}\n"
+        for t in V.bluerov2_heavy().thrusters
+    ).replace("'", '"')
+    neg = [-x for x in V.BLUEROV2_ADDED], [-x for x in V.BLUEROV2_LINEAR]
+    return f"""\
+[scenario]
+name = "my-rov-dive"
+study = "vehicle_dive"
+
+[vehicle]
+name = "bluerov2_heavy"
+mass = {V.BLUEROV2_MASS!r}
+inertia = {list(V.BLUEROV2_INERTIA)!r}
+r_g = {list(V.BLUEROV2_RG)!r}
+M_A = {neg[0]!r}
+D_linear = {neg[1]!r}
+D_quadratic = {[-x for x in V.BLUEROV2_QUADRATIC]!r}
+weight = {V.BLUEROV2_WEIGHT!r}
+buoyancy = {V.BLUEROV2_BUOYANCY!r}
+r_b = [0.0, 0.0, 0.0]
+ellipsoid = {list(V.BLUEROV2_SHAPE.semi_axes)!r}
+
+{thrusters}
+[controller]
+level = "torque"
+
+[simulation]
+duration = {duration!r}
+
+[current]
+velocity = [0.1, -0.05, 0.0]
+"""
+
+
+def test_a_vehicle_by_its_coefficients_equals_the_python_one_and_dives(tmp_path: Path) -> None:
+    from taskprio.scenarios.studies import validate_study
+    from taskprio.scenarios.vehicle_files import fossen_from_values
+    from taskprio.underwater.current import Current
+    from taskprio.underwater.scenarios import vehicle_dive
+    from taskprio.underwater.vehicles import bluerov2_heavy
+
+    path = write(tmp_path, _fossen_file())
+    import tomllib
+
+    run = validate_study(tomllib.loads(path.read_text()), file=str(path), locate=None)
+    water = Current([0.1, -0.05, 0.0])
+    mine, theirs = (
+        fossen_from_values(run.values["vehicle.fossen"], water),
+        bluerov2_heavy(current=water),
+    )
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        q = mine.robot.neutral()
+        q[:3] = rng.normal(size=3)
+        q[3:7] = rng.normal(size=4)
+        q[3:7] /= np.linalg.norm(q[3:7])
+        v = rng.normal(size=6)
+        mine.robot.update(q, v)
+        theirs.robot.update(q, v)
+        np.testing.assert_array_equal(mine.robot.mass_matrix, theirs.robot.mass_matrix)
+        np.testing.assert_array_equal(mine.robot.nonlinear_effects, theirs.robot.nonlinear_effects)
+        np.testing.assert_allclose(mine.thruster_matrix(q), theirs.thruster_matrix(q), atol=1e-15)
+    for a, b in zip(mine.links, theirs.links, strict=True):
+        for name in ("added_mass", "linear_damping", "quadratic_damping", "center_of_buoyancy"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert a.buoyancy == b.buoyancy and a.shape == b.shape
+    assert [(t.min_thrust, t.max_thrust) for t in mine.thrusters] == [
+        (t.min_thrust, t.max_thrust) for t in theirs.thrusters
+    ]
+    # It runs, as the built-in dive does with the same current.
+    got = file_scenario(path).run(RunOptions())
+    traj, _ = vehicle_dive(duration=1.0, current=(0.1, -0.05, 0.0))
+    assert not got.trajectory.partial and len(got.trajectory) == len(traj)
+    np.testing.assert_allclose(got.trajectory.q, traj.q, rtol=0, atol=1e-12)
+    assert got.trajectory.q[-1, 2] > got.trajectory.q[0, 2]  # it dives (NED: z down)
+
+
+@pytest.mark.parametrize(
+    ("edit", "field", "needle"),
+    [
+        (("mass = ", "M_RB = [1.0]\nmass = "), "vehicle.M_RB", "M_RB (6 x 6) or as mass"),
+        (("r_b = [0.0, 0.0, 0.0]", "r_b = [0.0, 0.0]"), "vehicle.r_b", "3 numbers"),
+        (("buoyancy = ", "buoyancy = -"), "vehicle.buoyancy", ">= 0"),
+        (("M_A = [", "M_A = [-100.0, "), "vehicle.M_A", "6 numbers"),
+        (("M_A = [", "M_A = [-100.0, 0.0, 0.0, 0.0, 0.0, 0.0] # ["), "vehicle", "added_mass"),
+        (("min_thrust = -40.0", "min_thrust = 60.0"), "thrusters[0].max_thrust", ">= min_thrust"),
+        (
+            ('[[thrusters]]\nname = "T1"', '[[thrusters]]\ncolour = "red"\nname = "T1"'),
+            "thrusters[0].colour",
+            "fields of a thruster",
+        ),
+        (("ellipsoid = ", "hull = "), "vehicle.hull", "fields of [vehicle] are"),
+    ],
+)
+def test_broken_vehicle_files_are_located(
+    tmp_path: Path, edit: tuple[str, str], field: str, needle: str
+) -> None:
+    text = _fossen_file().replace(*edit, 1)
+    assert text != _fossen_file()
+    path = write(tmp_path, text)
+    with pytest.raises(ScenarioError) as info:
+        file_scenario(path)
+    assert info.value.field == field, info.value
+    assert needle in info.value.problem and info.value.line is not None

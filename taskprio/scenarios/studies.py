@@ -13,6 +13,11 @@ file, the line and the field, with the fields the study takes. The tables::
     [scenario]    name, description?, study
     [robot]       name, floating_base? (whole body: true)     fixed base and whole body
     [vehicle]     name, links? (snake)                        underwater
+                  or Fossen's coefficients (vehicle_dive: mass, inertia | M_RB, r_g,
+                  M_A, D_linear, D_quadratic, weight?, buoyancy, r_b, ellipsoid?; see
+                  :mod:`taskprio.scenarios.vehicle_files`)
+    [[thrusters]] position, direction, min_thrust, max_thrust, name?
+                                                              (a vehicle by coefficients)
     [controller]  level?, method?, inverse?, eps?, lambda_max?, damping?, beta?,
                   hydrodynamics?, velocity_gain?, keep_forces_inside?, relax_levels?
     [simulation]  duration?, dt?, plant?
@@ -41,8 +46,12 @@ from typing import Any
 from taskprio.robot import Robot
 from taskprio.scenarios.schema import ScenarioError
 from taskprio.scenarios.study import CaseOutput, Field, Locate, Study, StudyRun
+from taskprio.scenarios.vehicle_files import FOSSEN_KEYS, fossen_from_values, validate_fossen
 
-__all__ = ["STUDIES", "Field", "Study", "StudyRun", "validate_study"]
+__all__ = ["FOSSEN_STUDIES", "STUDIES", "Field", "Study", "StudyRun", "validate_study"]
+
+#: The studies whose ``[vehicle]`` may be given by Fossen's coefficients (a single hull).
+FOSSEN_STUDIES = ("vehicle_dive",)
 
 
 # ----------------------------------------------------------------------------- validation
@@ -105,13 +114,22 @@ def validate_study(doc: Mapping[str, Any], *, file: str, locate: Locate | None) 
     fixed[study.robot_table] = (
         ("name", "floating_base") if study.kind == "whole-body" else ("name",)
     )
+    vehicle_table = doc.get("vehicle")
+    fossen = (
+        name in FOSSEN_STUDIES
+        and isinstance(vehicle_table, Mapping)
+        and any(k in vehicle_table for k in FOSSEN_KEYS if k != "name")
+    )
+    if fossen:
+        fixed["vehicle"] = FOSSEN_KEYS
+        fixed["thrusters"] = ()
     tables = sorted({p.split(".")[0] for p in by_path} | set(fixed) | {"controller", "sweep"})
     for table, content in doc.items():
         if table not in tables:
             raise error(
                 table, f"unknown table for study {name!r}; its tables are: {', '.join(tables)}"
             )
-        if table == "sweep":
+        if table == "sweep" or (fossen and table == "thrusters"):
             continue
         if not isinstance(content, Mapping):
             raise error(table, f"must be a table, got {type(content).__name__}")
@@ -129,10 +147,14 @@ def validate_study(doc: Mapping[str, Any], *, file: str, locate: Locate | None) 
                     f"{', '.join(allowed) or 'none'}",
                 )
     robot_tab = doc.get(study.robot_table)
+    values: dict[str, Any] = {}
+    if fossen and isinstance(vehicle_table, Mapping):
+        values["vehicle.fossen"] = validate_fossen(vehicle_table, doc.get("thrusters"), error)
+        robot_tab = {"name": values["vehicle.fossen"]["name"]}
     if not isinstance(robot_tab, Mapping) or "name" not in robot_tab:
         raise error(f"{study.robot_table}.name", "is required")
     robot = robot_tab["name"]
-    if robot not in study.robots:
+    if robot not in study.robots and not fossen:
         raise error(
             f"{study.robot_table}.name",
             f"{robot!r} is not allowed for study {name!r}; allowed: {', '.join(study.robots)}",
@@ -144,7 +166,6 @@ def validate_study(doc: Mapping[str, Any], *, file: str, locate: Locate | None) 
         raise error(
             "controller.level", f"study {name!r} runs at level {study.level!r}, got {level!r}"
         )
-    values: dict[str, Any] = {}
     for f in study.fields:
         table, key = f.path.split(".", 1)
         content = doc.get(table, {})
@@ -293,6 +314,8 @@ def _nakamura_meta(robot: str, values: Mapping[str, Any]) -> dict[str, Any]:
 def _underwater_model(robot: str, values: Mapping[str, Any]) -> Robot:
     from taskprio.underwater import vehicles
 
+    if "vehicle.fossen" in values:
+        return fossen_from_values(values["vehicle.fossen"], None).robot
     if robot == "eelume_snake":
         return vehicles.eelume_snake(values["vehicle.links"]).robot
     model: Robot = getattr(vehicles, robot)().robot
@@ -313,6 +336,9 @@ def _underwater(case: str, keywords: Mapping[str, str]) -> Callable[..., CaseOut
                 **{p.split(".")[1]: values[p] for p in _MISMATCH if p in values},
                 center_of_buoyancy=values.get("mismatch.center_of_buoyancy", (0.0, 0.0, 0.0)),
             )
+        if "vehicle.fossen" in values:
+            coefficients = values["vehicle.fossen"]
+            kwargs["vehicle"] = lambda current: fossen_from_values(coefficients, current)
         fn: Callable[..., CaseOutput] = getattr(us, case)
         return fn(duration=values["simulation.duration"], **kwargs)
 

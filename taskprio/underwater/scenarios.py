@@ -599,6 +599,7 @@ def vehicle_dive(
     current: Sequence[float] = (0.0, 0.0, 0.0),
     plant: str = "underwater",
     model_error: ModelError | None = None,
+    vehicle: Callable[[Current], UnderwaterModel] | None = None,
 ) -> tuple[Trajectory, dict[str, float]]:
     """BlueROV2 Heavy dive to 5 m and turn to heading 90 deg, holding x, y, roll, pitch.
 
@@ -608,13 +609,17 @@ def vehicle_dive(
         current: constant current in the NED world [m/s] (known to the controller).
         plant: the true plant, ``"underwater"`` or ``"mujoco"``.
         model_error: perturbation of the true plant's parameters (``"underwater"`` only).
+        vehicle: ``vehicle(current) -> UnderwaterModel``, another single-hull vehicle (frame
+            ``base``, its thrusters) to dive instead of the BlueROV2 Heavy, e.g. one built by
+            :func:`~taskprio.underwater.vehicles.fossen_vehicle`.
 
     Metrics also give ``xy_error_m``, the steady-state horizontal position error [m].
 
     Metrics: ``depth_error_m``, ``heading_error_rad``, ``roll_pitch_max_rad`` (whole run),
     ``depth_settling_time_s`` (last time outside 5 cm), plus the common ones.
     """
-    true = bluerov2_heavy(current=Current(np.asarray(current, float)))
+    water = Current(np.asarray(current, float))
+    true = bluerov2_heavy(current=water) if vehicle is None else vehicle(water)
     q0 = true.robot.neutral()
     q0[2] = DIVE_START
     levels: list[list[Task]] = [
