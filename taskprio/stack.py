@@ -392,8 +392,15 @@ class Stack:
 
     @property
     def level_names(self) -> list[str]:
-        """One name per level: its tasks' names joined by '+'."""
-        return ["+".join(t.name for t in level) for level in self._levels]
+        """One name per level: its tasks' names joined by '+'.
+
+        A level of bound tasks only is named after them (their ``name``, else their class).
+        """
+        return [
+            "+".join(t.name for t in level)
+            or "+".join(str(getattr(b, "name", type(b).__name__)) for b in bounded)
+            for level, bounded in zip(self._levels, self._bounds)
+        ]
 
     def __len__(self) -> int:
         return len(self._levels)
@@ -699,7 +706,16 @@ class Stack:
 
         The rows are filled per configuration and resolved by
         :func:`taskprio.batch.stack_velocity_batch`; the robot is left as it was.
+
+        Raises:
+            TaskprioError: the stack holds bound tasks (the batch resolves equalities only:
+                call :meth:`velocity` per configuration).
         """
+        if any(self._bounds):
+            raise TaskprioError(
+                "velocity_batch resolves equality levels only; this stack holds bound tasks: "
+                "call stack.velocity(robot, dt=...) per configuration"
+            )
         return stack_velocity_batch(self, robot, Q)
 
     def _hqp(

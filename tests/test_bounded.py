@@ -74,15 +74,19 @@ def _com(robot: Robot):
 
 # ----------------------------------------------------------------------------- Bounded
 def test_position_box_rows_against_pinocchio(panda: Robot) -> None:
-    """y = the hand position (target 0), J v = ydot and Jdot v = yddot by finite differences;
-    the bound rows equal the closed forms built from those independent values."""
+    """y = the hand position (target 0), J v = ydot and Jdot v = yddot by finite differences
+    (random and near-singular states); the bound rows equal the closed forms built from those
+    independent values."""
     rng = np.random.default_rng(0)
     pos = _frame(panda, "panda_hand", "translation")
     lower = np.array([0.2, -0.3, -np.inf])
     upper = np.array([0.6, np.inf, 0.8])
     gain = np.array([2.0, 5.0, 20.0])
     box = Bounded(tp.PositionTask("hand", "panda_hand"), lower=lower, upper=upper, gain=gain)
-    states = (panda.random_configuration(rng) for _ in range(15))
+    # random states, then the arm almost stretched (joint 4 at its limit): J near singular
+    stretched = np.array([0.0, 0.3, 0.0, -0.0698, 0.0, 0.2, 0.0, 0.0, 0.0])
+    states = [panda.random_configuration(rng) for _ in range(15)]
+    states += [stretched, stretched + 1e-6 * rng.normal(size=9)]
     for v, y, ydot, yddot in _moving(panda, pos, rng, states):
         np.testing.assert_allclose(box.output(panda), y, atol=1e-12)
         J, lo, hi = box.bounds(panda, dt=DT)

@@ -151,3 +151,41 @@ def test_floating_base_gets_no_rows() -> None:
     ):
         assert task.v_indices.min() >= 6
         assert task.v_indices.size == robot.nv - 6
+
+
+def test_acceleration_level_rows_keep_the_next_state_inside(panda: Robot) -> None:
+    """At acceleration level (taskprio.stack.bound_rows) every acceleration inside the rows
+    keeps, after one semi-implicit Euler step v+ = v + a dt, q+ = q (+) v+ dt (Pinocchio),
+    the joints inside their limits, their speeds within the limits and |a| within the
+    acceleration limits; TorqueLimits' rows are its own (on accelerations already)."""
+    from taskprio.stack import bound_rows
+
+    rng = np.random.default_rng(5)
+    lo, hi = panda.position_limits
+    vmax = panda.velocity_limits
+    amax = rng.uniform(5.0, 50.0, size=panda.nv)
+    pos, vel = JointPositionLimits(panda), JointVelocityLimits(panda)
+    acc = JointAccelerationLimits(panda, amax)
+    for _ in range(20):
+        q = panda.random_configuration(rng)
+        v = rng.uniform(-1.0, 1.0, size=panda.nv) * vmax * 0.5
+        panda.update(q, v)
+        for task, check in (
+            (pos, lambda a, q1, v1: np.all(q1 <= hi + 1e-12) and np.all(q1 >= lo - 1e-12)),
+            (vel, lambda a, q1, v1: np.all(np.abs(v1) <= vmax * (1 + 1e-12))),
+            (acc, lambda a, q1, v1: np.all(np.abs(a) <= amax * (1 + 1e-12))),
+        ):
+            J, lower, upper = bound_rows(task, panda, DT, acceleration=True)
+            np.testing.assert_array_equal(J, task.bounds(panda, dt=DT)[0])
+            for a_rows in _samples(rng, lower, upper, 10):
+                a = J.T @ a_rows
+                v1 = v + DT * a
+                q1 = pin.integrate(panda.model, q, v1 * DT)
+                assert check(a, q1, v1), type(task).__name__
+    tau = TorqueLimits(panda)
+    assert tau.variable == "acceleration"
+    got = bound_rows(tau, panda, DT, acceleration=True)
+    for a, b in zip(got, tau.bounds(panda, dt=DT)):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(TaskprioError, match="TorqueLimits bounds joint accelerations"):
+        bound_rows(tau, panda, DT, acceleration=False)

@@ -296,3 +296,12 @@ def test_every_level_names_what_it_needs(panda: tp.Robot) -> None:
         tau_stack.velocity(panda, dt=DT)
     with pytest.raises(tp.TaskprioError, match="nakamura"):
         tp.Stack([TorqueLimits(panda), hand], method="chiaverini").torque(panda, dt=DT)
+    with pytest.raises(tp.TaskprioError, match="velocity_batch resolves equality levels only"):
+        tau_stack.velocity_batch(panda, Q0[None, :])
+
+
+def test_levels_of_bound_tasks_are_named_after_them(panda: tp.Robot) -> None:
+    hand, posture = _tasks(panda, 0.1)
+    cone = tp.OrientationCone("panda_hand", (0, 0, 1), 0.3, name="cone")
+    stack = tp.Stack([[JointPositionLimits(panda), cone], [hand, cone], posture])
+    assert stack.level_names == ["JointPositionLimits+cone", "hand", "p"]
