@@ -2,12 +2,14 @@
 
 Draws N random configurations q of the Franka Panda and, for each, a hand target within 10 cm
 of where the hand is; the stack is "hand position to the target > posture" (strict priority,
-Nakamura's recursion, variable damping). The rows of every sample are filled with the stack's
-own tasks (one Pinocchio pass and ``Stack.build`` per sample), then all N problems are solved
-by ``resolve_velocity_batch``: the compiled engine once per problem, in parallel over the
-CPU's cores (``NUMBA_NUM_THREADS``). Prints the time of the fill and of the solve, checks a
-few samples against the single resolver, and with ``--out`` saves ``q``, ``target`` and
-``qdot`` to a ``.npz`` file.
+Nakamura's recursion, variable damping). The rows of all N samples are written at once by the
+stack's batched fill (:class:`taskprio.batch.BatchFill`: Pinocchio per configuration, the
+rows in NumPy over the batch); the hand's velocity target is :math:`K_p (x_d - x)`, so each
+sample's own target :math:`x_{d,i}` adds :math:`K_p (x_{d,i} - x_{d,0})` to the common one.
+Then all N problems are solved by ``resolve_velocity_batch`` in parallel over the CPU's cores
+(``NUMBA_NUM_THREADS``). Prints the time of the fill and of the solve, checks a few samples
+against ``Stack.build`` with their own target and the single resolver, and with ``--out``
+saves ``q``, ``target`` and ``qdot`` to a ``.npz`` file.
 
 Run: ``python examples/batch_dataset.py [--samples N] [--out dataset.npz]``.
 """
@@ -20,13 +22,18 @@ import time
 import numpy as np
 
 import taskprio as tp
+from taskprio.batch import BatchFill
 from taskprio.hierarchy.batch import resolve_velocity_batch
 
 
 def main(samples: int = 100_000, out: str | None = None) -> None:
+    """Generate, time and check the dataset; save it with ``out``."""
     robot = tp.Robot.from_example_robot_data("panda")  # offline, from example-robot-data
     q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8, 0.02, 0.02])
-    hand = tp.PositionTask("hand", "panda_hand", np.zeros(3), kp=5.0)  # [m]
+    kp = 5.0
+    robot.update(q0)
+    x0 = robot.frame_position("panda_hand").copy()
+    hand = tp.PositionTask("hand", "panda_hand", x0, kp=kp)  # [m]
     stack = tp.Stack(
         [hand, tp.PostureTask("posture", q0, kp=1.0)],
         method="nakamura",
@@ -36,39 +43,40 @@ def main(samples: int = 100_000, out: str | None = None) -> None:
     Q = np.array([robot.random_configuration(rng) for _ in range(samples)])
     offsets = rng.uniform(-0.1, 0.1, size=(samples, 3))  # [m]
 
+    t0 = time.perf_counter()  # the kernels load from numba's cache (compile on a first run)
     robot.update(Q[0])
-    first = stack.build(robot)
-    t0 = time.perf_counter()  # the kernel loads from numba's cache (compiles on a first run)
-    resolve_velocity_batch(first.J[None], first.b[None], first.sizes, inverse=stack.policies())
+    fill = BatchFill.plan(stack, robot)
+    assert fill is not None  # a position and a posture task: the batched fill applies
+    sizes = fill.first.sizes
+    resolve_velocity_batch(fill.first.J[None], fill.first.b[None], sizes, inverse=stack.policies())
     warm = time.perf_counter() - t0
 
     start = time.perf_counter()
+    J, b = fill.fill(Q)
     targets = np.empty((samples, 3))
-    J = np.empty((samples, *first.J.shape))
-    b = np.empty((samples, first.b.shape[0]))
-    for i, q in enumerate(Q):
-        robot.update(q)
-        targets[i] = robot.frame_position("panda_hand") + offsets[i]
-        hand.set_target(targets[i])
-        problem = stack.build(robot)
-        J[i], b[i] = problem.J, problem.b
+    # The hand's position: the target minus the error that the common target x0 gave.
+    targets[:] = x0 - b[:, :3] / kp + offsets
+    b[:, :3] += kp * (targets - x0)
     filled = time.perf_counter()
-    result = resolve_velocity_batch(
-        J, b, first.sizes, method=stack.method, inverse=stack.policies()
-    )
+    result = resolve_velocity_batch(J, b, sizes, method=stack.method, inverse=stack.policies())
     solved = time.perf_counter()
 
-    fill, solve = filled - start, solved - filled
+    t_fill, t_solve = filled - start, solved - filled
     print(f"{samples} samples (q, target) -> qdot, backend {result.backend}")
-    print(f"  (kernel ready in {warm:.2f} s before the timing)")
-    print(f"  fill  {fill:7.3f} s  ({fill / samples * 1e6:6.1f} us per sample: Pinocchio + rows)")
-    print(f"  solve {solve:7.3f} s  ({solve / samples * 1e6:6.1f} us per sample, batched)")
-    print(f"  total {fill + solve:7.3f} s")
+    print(f"  (kernels ready in {warm:.2f} s before the timing)")
+    per = 1e6 / samples
+    print(f"  fill  {t_fill:7.3f} s  ({t_fill * per:6.1f} us per sample: Pinocchio + rows)")
+    print(f"  solve {t_solve:7.3f} s  ({t_solve * per:6.1f} us per sample, batched)")
+    print(f"  total {t_fill + t_solve:7.3f} s")
     print(f"  hand level lost a direction in {int((result.sigma_min[:, 0] == 0.0).sum())} samples")
 
-    for i in range(min(samples, 3)):  # the batch gives what the single resolver gives
-        levels = [(J[i, :3], b[i, :3]), (J[i, 3:], b[i, 3:])]
-        one = tp.resolve_velocity(levels, inverse=stack.policies())
+    for i in range(min(samples, 3)):  # the rows Stack.build writes, the single resolver's answer
+        robot.update(Q[i])
+        hand.set_target(targets[i])
+        p = stack.build(robot)
+        assert np.allclose(p.J, J[i], rtol=0.0, atol=1e-14)
+        assert np.allclose(p.b, b[i], rtol=0.0, atol=1e-12)
+        one = tp.resolve_velocity([p.level(k) for k in range(2)], inverse=stack.policies())
         assert np.allclose(one.qdot, result.qdot[i], rtol=1e-12, atol=1e-12)
     if out is not None:
         np.savez(out, q=Q, target=targets, qdot=result.qdot)

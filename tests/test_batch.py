@@ -40,14 +40,19 @@ INVERSES = {
 TOL = 1e-12
 
 
-def _levels(J: np.ndarray, b: np.ndarray, sizes: tuple[int, ...]) -> list:
+def levels(J: np.ndarray, b: np.ndarray, sizes: tuple[int, ...]) -> list:
     offs = np.concatenate([[0], np.cumsum(sizes)])
     return [(J[offs[k] : offs[k + 1]], b[offs[k] : offs[k + 1]]) for k in range(len(sizes))]
 
 
-def _mixed_batch(rng: np.random.Generator, B: int) -> tuple[np.ndarray, np.ndarray]:
-    """Random, rank-deficient, conflicting and ill-conditioned problems of rows (6, 3, 9); the
-    last level is a posture (the identity) in the first half, random in the second."""
+def mixed_batch(
+    rng: np.random.Generator, B: int, smallest: float = 1e-7
+) -> tuple[np.ndarray, np.ndarray]:
+    """Random, rank-deficient, conflicting and ill-conditioned problems of rows (6, 3, 9).
+
+    The last level is a posture (the identity) in the first half, random in the second;
+    every fourth problem's level 1 has singular values down to ``smallest``.
+    """
     J = rng.normal(size=(B, sum(SIZES), N))
     b = rng.normal(size=(B, sum(SIZES)))
     J[: B // 2, 9:] = np.eye(N)  # a posture level (a selection level of the engine)
@@ -59,9 +64,9 @@ def _mixed_batch(rng: np.random.Generator, B: int) -> tuple[np.ndarray, np.ndarr
             J[i, 6] = a[0]
         elif kind == 2:  # level 2 entirely in the row space of level 1
             J[i, 6:9] = rng.normal(size=(3, 6)) @ J[i, :6]
-        elif kind == 3:  # level 1 with singular values down to 1e-7 (kappa ~ 3e7)
+        elif kind == 3:  # level 1 ill-conditioned (kappa ~ 3 / smallest)
             u, _, vt = np.linalg.svd(J[i, :6], full_matrices=False)
-            J[i, :6] = (u * np.array([3.0, 2.0, 1.0, 0.5, 1e-3, 1e-7])) @ vt
+            J[i, :6] = (u * np.array([3.0, 2.0, 1.0, 0.5, 1e-3, smallest])) @ vt
     return J, b
 
 
@@ -75,7 +80,7 @@ def _close(a: np.ndarray, b: np.ndarray, tol: float = TOL) -> bool:
 def test_velocity_batch_equals_single_engine(combo: tuple[str, str], inverse: str) -> None:
     method, projector = combo
     rng = np.random.default_rng(1)
-    J, b = _mixed_batch(rng, 24)
+    J, b = mixed_batch(rng, 24)
     res = resolve_velocity_batch(
         J, b, SIZES, method=method, inverse=INVERSES[inverse], projector=projector
     )
@@ -83,7 +88,7 @@ def test_velocity_batch_equals_single_engine(combo: tuple[str, str], inverse: st
     assert res.qdot.shape == (24, N) and res.rank.shape == (24, 3) and res.rank.dtype == np.int64
     for i in range(24):
         one = resolve_velocity(
-            _levels(J[i], b[i], SIZES),
+            levels(J[i], b[i], SIZES),
             method=method,
             inverse=INVERSES[inverse],
             projector=projector,
@@ -103,13 +108,13 @@ def test_velocity_batch_equals_single_engine(combo: tuple[str, str], inverse: st
 def test_batch_agrees_with_the_reference_recursion() -> None:
     """The batch (engine) against the single reference: different code on both sides."""
     rng = np.random.default_rng(2)
-    J, b = _mixed_batch(rng, 8)
+    J, b = mixed_batch(rng, 8)
     J, b = J[::4], b[::4]  # the random, well-conditioned problems
     res = resolve_velocity_batch(J, b, SIZES, inverse=Damped(damping=0.05))
     assert res.backend == "compiled"
     for i in range(J.shape[0]):
         ref = resolve_velocity(
-            _levels(J[i], b[i], SIZES), inverse=Damped(damping=0.05), backend="reference"
+            levels(J[i], b[i], SIZES), inverse=Damped(damping=0.05), backend="reference"
         )
         assert ref.backend == "reference"
         assert _close(res.qdot[i], ref.qdot, 1e-10)
@@ -120,12 +125,12 @@ def test_batch_agrees_with_the_reference_recursion() -> None:
 
 def test_acceleration_batch_equals_single() -> None:
     rng = np.random.default_rng(3)
-    J, b = _mixed_batch(rng, 8)
+    J, b = mixed_batch(rng, 8)
     res = resolve_acceleration_batch(J, b, SIZES, method="chiaverini", inverse="pinv")
     assert res.backend == "compiled" and res.qddot.shape == (8, N)
     for i in range(8):
         one = resolve_acceleration(
-            _levels(J[i], b[i], SIZES), method="chiaverini", backend="compiled"
+            levels(J[i], b[i], SIZES), method="chiaverini", backend="compiled"
         )
         assert one.backend == "compiled"
         assert _close(res.qddot[i], one.qddot)
@@ -144,7 +149,7 @@ def test_hand_overs_are_answered_by_the_reference() -> None:
     assert res.backend == "compiled"
     assert res.handed_over.tolist() == [True, False] * 3
     for i in range(6):
-        one = resolve_velocity(_levels(J[i], b[i], sizes), inverse=pol)
+        one = resolve_velocity(levels(J[i], b[i], sizes), inverse=pol)
         assert one.handed_over == res.handed_over[i]
         assert one.backend == ("reference" if one.handed_over else "compiled")
         assert _close(res.qdot[i], one.qdot)
@@ -160,11 +165,11 @@ class _Tikhonov:
 
 def test_user_policy_hands_every_problem_over() -> None:
     rng = np.random.default_rng(5)
-    J, b = _mixed_batch(rng, 4)
+    J, b = mixed_batch(rng, 4)
     res = resolve_velocity_batch(J, b, SIZES, inverse=_Tikhonov())
     assert res.backend == "reference" and res.handed_over.all()
     for i in range(4):
-        one = resolve_velocity(_levels(J[i], b[i], SIZES), inverse=_Tikhonov())
+        one = resolve_velocity(levels(J[i], b[i], SIZES), inverse=_Tikhonov())
         assert one.handed_over and one.backend == "reference"
         assert _close(res.qdot[i], one.qdot)
 
@@ -200,7 +205,7 @@ def test_set_based_rows_are_activated_per_problem() -> None:
 
 def test_thread_count_does_not_change_the_answer() -> None:
     rng = np.random.default_rng(7)
-    J, b = _mixed_batch(rng, 64)
+    J, b = mixed_batch(rng, 64)
     before = numba.get_num_threads()
     try:
         numba.set_num_threads(1)
@@ -214,7 +219,7 @@ def test_thread_count_does_not_change_the_answer() -> None:
 
 def test_bad_batches_name_the_argument_and_index() -> None:
     rng = np.random.default_rng(8)
-    J, b = _mixed_batch(rng, 5)
+    J, b = mixed_batch(rng, 5)
     with pytest.raises(TaskprioError, match=r"J must have shape \(B, M, n\)"):
         resolve_velocity_batch(J[0], b, SIZES)
     with pytest.raises(TaskprioError, match=r"b must have shape \(B, M\) = \(5, 18\)"):

@@ -28,6 +28,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from taskprio.errors import TaskprioError
+from taskprio.hierarchy.batch_jax import solve_batch_jax
+from taskprio.hierarchy.batch_lq import fast_batch_kernel, fast_workspace_size
 from taskprio.hierarchy.engine.kernel import (
     HAND_OVER,
     NONFINITE,
@@ -43,6 +45,12 @@ from taskprio.jit import CACHE, HAVE_NUMBA, numba
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
+
+#: The backend name of the JAX recursion (:mod:`taskprio.hierarchy.batch_jax`), accepted by
+#: the batch functions beside the backends of :func:`taskprio.hierarchy.resolve`.
+JAX = "jax"
+#: The message for set-based rows given to the JAX backend.
+JAX_MODES = "backend 'jax' does not take set-based rows (modes): use backend 'auto' or 'compiled'"
 
 #: Chunks per thread of a batch: more than one, so that a thread slowed down by another
 #: process does not hold the whole call back, few enough that the workspaces stay small.
@@ -83,7 +91,7 @@ class BatchSolution:
         active: per problem and row, whether the solution kept it (B, M); all True without
             set-based rows.
         backend: ``"compiled"`` when the engine's kernel answered the problems that were not
-            handed over, else ``"reference"``.
+            handed over, ``"jax"`` when the JAX recursion did, else ``"reference"``.
         handed_over: per problem, True when the engine gave it to the reference (B,).
     """
 
@@ -105,8 +113,8 @@ class VelocityBatchResult:
         sigma_min: smallest singular value of each level's projected Jacobian (B, L).
         damping: damping factor lambda applied to each level's smallest direction (B, L).
         rank: numerical rank of each level's projected Jacobian (B, L), int64.
-        backend: the path that answered the problems not handed over: ``"compiled"`` or
-            ``"reference"``.
+        backend: the path that answered the problems not handed over: ``"compiled"``,
+            ``"jax"`` or ``"reference"``.
         handed_over: per problem, True when the engine gave it to the reference (B,).
     """
 
@@ -127,8 +135,8 @@ class AccelerationBatchResult:
         sigma_min: smallest singular value of each level's projected Jacobian (B, L).
         damping: damping factor lambda applied to each level's smallest direction (B, L).
         rank: numerical rank of each level's projected Jacobian (B, L), int64.
-        backend: the path that answered the problems not handed over: ``"compiled"`` or
-            ``"reference"``.
+        backend: the path that answered the problems not handed over: ``"compiled"``,
+            ``"jax"`` or ``"reference"``.
         handed_over: per problem, True when the engine gave it to the reference (B,).
     """
 
@@ -363,7 +371,9 @@ def solve_batch(
             sign of its outward direction), shape (B, M) (see
             :class:`~taskprio.hierarchy.Problem`); None when every row is an equality.
         backend: ``"auto"`` (the engine where it can answer), ``"compiled"`` (the engine; an
-            error without numba) or ``"reference"`` (the NumPy recursion, one by one).
+            error without numba), ``"reference"`` (the NumPy recursion, one by one) or
+            ``"jax"`` (:mod:`taskprio.hierarchy.batch_jax`, on JAX's device; an error naming
+            the package without jax; no set-based rows).
 
     Returns:
         :class:`BatchSolution`.
@@ -376,7 +386,8 @@ def solve_batch(
             backend, a policy count that is not the number of levels, ``"compiled"`` without
             numba.
     """
-    check_backend(backend)
+    if backend != JAX:
+        check_backend(backend)
     check_method(method, projector)
     Ja, ba, sz = check_batch(J, b, sizes, empty_levels=True)
     B, M, n = Ja.shape
@@ -394,6 +405,10 @@ def solve_batch(
     active = np.ones((B, M), dtype=bool)
     handed = np.zeros(B, dtype=bool)
     offs, rows = plan(pols_t, sz)
+    if backend == JAX:
+        if md is not None:
+            raise TaskprioError(JAX_MODES)
+        return _solve_jax(Ja, ba, sz, pols_t, rows, method, projector)
     engine = backend != "reference" and HAVE_NUMBA and rows is not None
     if backend == "compiled" and not HAVE_NUMBA:
         raise TaskprioError(NUMBA_MISSING)
@@ -412,15 +427,51 @@ def solve_batch(
         handed = status == HAND_OVER
         for i in np.flatnonzero(handed).tolist():
             _reference_into(Ja, ba, sz, pols_t, method, projector, md, i, x, diag, active)
+    return _solution(x, diag, active, "compiled" if engine else "reference", handed)
+
+
+def _solution(
+    x: Array, diag: Array, active: BoolArray, backend: str, handed: BoolArray
+) -> BatchSolution:
+    """The :class:`BatchSolution` of x (B, n) and the diagnostics diag (B, L, 3)."""
     return BatchSolution(
         x,
         diag[:, :, 0].copy(),
         diag[:, :, 1].copy(),
         diag[:, :, 2].astype(np.int64),
         active,
-        "compiled" if engine else "reference",
+        backend,
         handed,
     )
+
+
+def _solve_jax(
+    J: Array,
+    b: Array,
+    sizes: tuple[int, ...],
+    policies: tuple[InversePolicy, ...],
+    rows: Array | None,
+    method: str,
+    projector: str,
+) -> BatchSolution:
+    """:func:`solve_batch` with ``backend="jax"``: the JAX recursion.
+
+    The reference answers where it must (a user policy: every problem; a repeated smallest
+    singular value under low-isotropic damping: those problems).
+    """
+    bad = _first_bad(J, b)
+    if bad is not None:
+        raise _entry_error(J, b, bad)
+    B, M, n = J.shape
+    x = np.zeros((B, n))
+    diag = np.zeros((B, len(sizes), 3))
+    active = np.ones((B, M), dtype=bool)
+    handed = np.ones(B, dtype=bool)
+    if rows is not None and B:
+        x, diag, handed = solve_batch_jax(J, b, sizes, rows, method, projector)
+    for i in np.flatnonzero(handed).tolist():
+        _reference_into(J, b, sizes, policies, method, projector, None, i, x, diag, active)
+    return _solution(x, diag, active, JAX if rows is not None else "reference", handed)
 
 
 def _run_kernel(
@@ -447,6 +498,24 @@ def _run_kernel(
     status = np.empty(B, dtype=np.int64)
     act = np.empty((B, M) if set_based else (1, 1), dtype=np.int64)
     rows = (chunks, Mq) if set_based else (chunks, 1)
+    if not set_based and method == "nakamura" and projector == "exact":
+        # The LQ path for well-conditioned levels, the engine's recursion for the rest.
+        fast_batch_kernel(
+            J,
+            b,
+            offs,
+            pols,
+            x,
+            diag,
+            status,
+            np.empty(B, dtype=np.int64),
+            np.empty((chunks, workspace_size(M, n))),
+            np.empty((chunks, Mq, n)),
+            np.empty((chunks, Mq)),
+            np.empty((chunks, fast_workspace_size(M, n))),
+            np.empty((chunks, 2 * n), dtype=np.int64),
+        )
+        return status
     batch_kernel(
         J,
         b,
@@ -520,8 +589,9 @@ def resolve_velocity_batch(
         inverse: ``"pinv"``, a built-in policy of :mod:`taskprio.inverses` or a user policy
             (answered by the reference), one for every level or a sequence of one per level.
         projector: ``"exact"`` or ``"damped"`` (Chiaverini only).
-        backend: ``"auto"`` (the engine where it can answer), ``"compiled"`` or
-            ``"reference"``.
+        backend: ``"auto"`` (the engine where it can answer), ``"compiled"``,
+            ``"reference"`` or ``"jax"`` (the JAX recursion on a GPU or the CPU, equal to the
+            reference to about 1e-9; needs the ``gpu`` extra).
 
     Returns:
         :class:`VelocityBatchResult`: ``qdot`` (B, n) [rad/s], ``sigma_min``, ``damping``,
