@@ -696,6 +696,51 @@ def test_weighted_null_space_motion_is_w_orthogonal_to_w_inverse_jt():
     )
 
 
+@pytest.mark.parametrize("resolver", ["velocity", "acceleration", "torque"])
+def test_the_weight_is_factored_once_per_solve(monkeypatch, resolver):
+    """One Cholesky factorisation of W (or M) per weighted solve, whichever LAPACK entry.
+
+    The validation of the weight factors it; the solve then reuses that factor. The answer
+    is still the W-weighted one: ``x^T W x`` minimal among the solutions of the stack,
+    checked against the KKT system of the two levels (full row rank, so exact).
+    """
+    import taskprio._validation as validation
+    import taskprio.hierarchy.solve as solve_module
+    from taskprio.hierarchy import resolve_torque
+
+    calls = []
+    numpy_cholesky = np.linalg.cholesky
+    scipy_potrf = solve_module.dpotrf
+
+    def counted_numpy(a):
+        calls.append("numpy")
+        return numpy_cholesky(a)
+
+    def counted_scipy(*args, **kwargs):
+        calls.append("scipy")
+        return scipy_potrf(*args, **kwargs)
+
+    monkeypatch.setattr(validation.np.linalg, "cholesky", counted_numpy)
+    monkeypatch.setattr(solve_module, "dpotrf", counted_scipy)
+    rng = np.random.default_rng(12)
+    n = 6
+    W = random_spd(rng, n, cond=1e3)
+    levels = [(rng.standard_normal((2, n)), rng.standard_normal(2)) for _ in range(2)]
+    if resolver == "velocity":
+        x = resolve_velocity(levels, weight=W).qdot
+    elif resolver == "acceleration":
+        x = resolve_acceleration(levels, weight=W).qddot
+    else:
+        x = resolve_torque(levels, mass_matrix=W, bias=np.zeros(n)).qddot
+    assert len(calls) == 1, calls
+    # min x^T W x subject to both levels (4 independent rows on 6 unknowns): KKT.
+    S = np.vstack([J for J, _ in levels])
+    b = np.concatenate([b for _, b in levels])
+    kkt = np.block([[W, S.T], [S, np.zeros((4, 4))]])
+    expected = np.linalg.solve(kkt, np.concatenate([np.zeros(n), b]))[:n]
+    np.testing.assert_allclose(x, expected, rtol=1e-9, atol=1e-11)
+
+
 @pytest.mark.parametrize(("method", "projector"), VALID_COMBINATIONS)
 def test_identity_weight_is_unweighted_and_acceleration_is_velocity(method, projector):
     rng = np.random.default_rng(11)

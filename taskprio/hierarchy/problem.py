@@ -86,6 +86,9 @@ class Problem:
         rows: per task name, its rows in J (a slice).
         errors: per level, the stacked task errors (set-based tasks: their candidate rows).
         names: one name per level.
+        chol: the lower Cholesky factor L of ``weight`` (W = L L^T) when it is known (the
+            validation of the weight computes it), so that the solve does not factor W again;
+            None: :func:`~taskprio.hierarchy.resolve` factors it.
     """
 
     J: Array
@@ -100,6 +103,7 @@ class Problem:
     rows: Mapping[str, slice] = field(default_factory=dict)
     errors: tuple[Array, ...] = ()
     names: tuple[str, ...] = ()
+    chol: Array | None = None
 
     @classmethod
     def from_levels(
@@ -122,9 +126,10 @@ class Problem:
         check_method(method, projector)
         mats = validate_levels(levels, name)
         n = mats[0][0].shape[1]
-        W = None
+        W = chol = None
         if weight is not None:
-            as_spd(weight, "weight", size=n)  # symmetric positive definite, or it names why
+            # Symmetric positive definite, or it names why; its factor is kept for the solve.
+            chol = as_spd(weight, "weight", size=n)
             W = as_matrix(weight, "weight", cols=n)
         J = mats[0][0] if len(mats) == 1 else np.vstack([J for J, _ in mats])
         b = mats[0][1] if len(mats) == 1 else np.concatenate([b for _, b in mats])
@@ -136,6 +141,7 @@ class Problem:
             projector,
             tuple(as_policies(inverse, len(mats))),
             W,
+            chol=chol,
         )
 
     @property

@@ -11,6 +11,7 @@ W = M).
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 import numpy as np
@@ -101,7 +102,8 @@ def resolve(problem: Problem, backend: str = "auto", *, chol: Array | None = Non
     Args:
         problem: the levels, their policies and options.
         backend: which implementation answers (see :mod:`taskprio.hierarchy.problem`).
-        chol: the lower Cholesky factor of ``problem.weight`` when the caller has it.
+        chol: the lower Cholesky factor of ``problem.weight`` when the caller has it
+            (default: ``problem.chol``, else W is factored here).
 
     Returns:
         :class:`~taskprio.hierarchy.problem.Solution`: x, per-level diagnostics over the
@@ -117,10 +119,9 @@ def resolve(problem: Problem, backend: str = "auto", *, chol: Array | None = Non
     J, b = problem.J, problem.b
     if problem.weight is not None:
         if chol is None:
-            chol = cholesky(problem.weight)
-        if not np.isfinite(J).all():
-            raise _first_nonfinite(problem)
-        # A = J L^{-T}: the triangular solve A L^T = J.
+            chol = problem.chol if problem.chol is not None else cholesky(problem.weight)
+        # A = J L^{-T}: the triangular solve A L^T = J. A NaN or infinite entry of J gives
+        # one in A, which both backends refuse (naming the entry of J).
         A = np.empty(J.shape)
         if HAVE_NUMBA:
             rows_times_inverse_transpose(
@@ -146,9 +147,49 @@ def resolve(problem: Problem, backend: str = "auto", *, chol: Array | None = Non
         else:
             sol = _engine(problem, A, b, offs, pols)
             if sol is not None:
-                return _finish(problem, chol, *sol, "compiled", False)
+                return _finish(problem, offs, chol, *sol, "compiled", False)
             handed_over = True
-    return _finish(problem, chol, *_reference(problem, A, b, offs), "reference", handed_over)
+    return _finish(problem, offs, chol, *_reference(problem, A, b, offs), "reference", handed_over)
+
+
+class _Scratch:
+    """The engine's buffers of one problem shape, overwritten by every call (none returned).
+
+    ``modes`` and ``norms`` hold zeros (no set-based rows; each level's own norm).
+    """
+
+    __slots__ = ("Jc", "Q", "bc", "modes", "norms", "offc", "wq", "ws")
+
+    def __init__(self, M: int, n: int, L: int, set_based: bool) -> None:
+        Mq = max(M, 1)
+        self.Q = np.empty((Mq, n))
+        self.wq = np.empty(Mq)
+        self.ws = np.empty(workspace_size(M, n))
+        rows = Mq if set_based else 1  # the set-based scratch is used only with such rows
+        self.Jc = np.empty((rows, n))
+        self.bc = np.empty(rows)
+        self.offc = np.empty(L + 1, dtype=np.int64)
+        self.modes = np.zeros(M, dtype=np.int64)
+        self.norms = np.zeros(L)
+
+
+#: Per thread (a sweep resolves in several), the scratch of the shapes last solved.
+_SCRATCH = threading.local()
+_MAX_SCRATCH = 32
+
+
+def _scratch(M: int, n: int, L: int, set_based: bool) -> _Scratch:
+    """This thread's scratch for the shape (a control loop allocates it once)."""
+    cache: dict[tuple[int, int, int, bool], _Scratch] | None = getattr(_SCRATCH, "cache", None)
+    if cache is None:
+        cache = _SCRATCH.cache = {}
+    key = (M, n, L, set_based)
+    got = cache.get(key)
+    if got is None:
+        if len(cache) >= _MAX_SCRATCH:
+            cache.clear()
+        got = cache[key] = _Scratch(M, n, L, set_based)
+    return got
 
 
 def _engine(
@@ -157,19 +198,17 @@ def _engine(
     """(z, diag (L, 3), active, removed rows) from the engine, None to hand over."""
     M, n = A.shape
     L = len(problem.sizes)
-    modes = np.zeros(M, dtype=np.int64) if problem.modes is None else problem.modes.astype(np.int64)
-    norms = np.zeros(L) if problem.norms is None else problem.norms
+    set_based = problem.modes is not None
+    sc = _scratch(M, n, L, set_based)
+    if set_based:
+        modes = problem.modes.astype(np.int64)  # type: ignore[union-attr]
+    else:
+        modes = sc.modes
+    norms = sc.norms if problem.norms is None else problem.norms
     x = np.empty(n)
     diag = np.empty((L, 3))
     active = np.empty(M, dtype=np.int64)
-    Mq = max(M, 1)
-    Q = np.empty((Mq, n))
-    wq = np.empty(Mq)
-    ws = np.empty(workspace_size(M, n))
-    if problem.modes is None:  # the set-based scratch is not used
-        Jc, bc, offc = np.empty((1, n)), np.empty(1), np.empty(L + 1, dtype=np.int64)
-    else:
-        Jc, bc, offc = np.empty((Mq, n)), np.empty(Mq), np.empty(L + 1, dtype=np.int64)
+    Q, wq, ws, Jc, bc, offc = sc.Q, sc.wq, sc.ws, sc.Jc, sc.bc, sc.offc
     r = solve_ws(
         A,
         b,
@@ -193,7 +232,7 @@ def _engine(
         return None
     if r == NONFINITE:
         raise _first_nonfinite(problem)
-    return x, diag, active.astype(bool), Q[:r]
+    return x, diag, active.astype(bool), Q[:r].copy()
 
 
 def _reference(
@@ -222,6 +261,7 @@ def _reference(
 
 def _finish(
     problem: Problem,
+    offs: NDArray[np.int64],
     chol: Array | None,
     z: Array,
     diag: Array,
@@ -240,7 +280,6 @@ def _finish(
         x, _ = dtrtrs(chol, z, lower=1, trans=1)  # L^T x = z
         x = np.asarray(x)
     res = problem.J @ x - problem.b
-    offs = problem.offsets
     all_active = bool(active.all())
     levels = []
     for k, d in enumerate(diag.tolist()):

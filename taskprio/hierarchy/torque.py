@@ -59,6 +59,7 @@ fixed by the higher levels. The recursion itself is the velocity resolver's, run
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -121,8 +122,9 @@ def resolve_torque(
     chol = as_spd(mass_matrix, "mass_matrix", size=n)  # names an asymmetric or indefinite M
     M = as_matrix(mass_matrix, "mass_matrix", cols=n)
     h = as_vector(bias, "bias", size=n)
-    problem = Problem.from_levels(first, inverse=inverse, weight=M)
-    return torque_result(resolve(problem, backend, chol=chol), chol, h)
+    # M is validated (and factored) once, above, under its own name.
+    problem = replace(Problem.from_levels(first, inverse=inverse), weight=M, chol=chol)
+    return torque_result(resolve(problem, backend), chol, h)
 
 
 def torque_result(solution: Solution, chol: Array, bias: Array) -> TorqueResult:

@@ -15,6 +15,9 @@ error decays exactly as :math:`e^{-K_p t}` for a fixed target.
 
 from __future__ import annotations
 
+import math
+from typing import TypeGuard
+
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
@@ -34,13 +37,52 @@ def _jacobian(robot: Robot, fid: int) -> Array:
     return jac if jac.ndim == 2 else jac.reshape(6, robot.nv)
 
 
+#: Largest entry of :math:`|R^T R - I|` of a matrix accepted as a rotation.
+ROTATION_TOL = 1e-6
+
+
+def _is_rotation(R: Array) -> bool:
+    r"""Whether a finite 3 x 3 R has :math:`\max|R^T R - I| \le` ROTATION_TOL and det R >= 0.
+
+    On Python floats: a per-tick target costs no NumPy call. The columns' dot products are
+    the entries of :math:`R^T R`; det R is the triple product :math:`c_0 \cdot (c_1 \times
+    c_2)` of the columns.
+    """
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    gram = (
+        a * a + d * d + g * g - 1.0,
+        b * b + e * e + h * h - 1.0,
+        c * c + f * f + i * i - 1.0,
+        a * b + d * e + g * h,
+        a * c + d * f + g * i,
+        b * c + e * f + h * i,
+    )
+    if max(abs(x) for x in gram) > ROTATION_TOL:
+        return False
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    return det >= 0.0
+
+
+def _float_matrix(value: object, shape: tuple[int, int]) -> TypeGuard[Array]:
+    """Whether ``value`` is a float64 ndarray of ``shape`` with finite entries (no copy made).
+
+    The per-tick case, checked without the general validation's conversions; anything else
+    takes :func:`taskprio._validation.as_matrix`, which names what is wrong.
+    """
+    if not (type(value) is np.ndarray and value.dtype == np.float64 and value.shape == shape):
+        return False
+    flat = value.ravel()
+    return math.isfinite(flat.dot(flat))  # NaN, inf (or overflow: then the full check)
+
+
 def _as_rotation(value: ArrayLike, name: str) -> Array:
-    R = as_matrix(value, name, cols=3)
+    """A copy of ``value`` as a rotation matrix, or a TaskprioError naming ``name``."""
+    R = value if _float_matrix(value, (3, 3)) else as_matrix(value, name, cols=3)
     if R.shape != (3, 3):
         raise TaskprioError(f"{name} must be a 3 x 3 rotation matrix, got shape {R.shape}")
-    if np.max(np.abs(R.T @ R - np.eye(3))) > 1e-6 or np.linalg.det(R) < 0:
+    if not _is_rotation(R):
         raise TaskprioError(f"{name} is not a rotation matrix (R^T R != I or det < 0)")
-    return R
+    return np.array(R, dtype=float)
 
 
 class _FrameTask(Task):
@@ -202,7 +244,7 @@ class OrientationTask(_FrameTask):
         self._set_value(np.eye(3) if target is None else target)
 
     def _set_value(self, target: ArrayLike) -> None:
-        self.target = _as_rotation(target, f"task {self.name!r} target").copy()
+        self.target = _as_rotation(target, f"task {self.name!r} target")
 
     def compute(self, robot: Robot) -> tuple[Array, Array, Array]:
         """Return (SO(3) log error [rad], Jacobian (m, nv), drift) in the task axes, masked."""
@@ -263,6 +305,8 @@ def _parse_pose(target: pin.SE3 | ArrayLike, task: str) -> tuple[Array, Array]:
     """(rotation, position) of a pose target given as ``pin.SE3`` or a 4 x 4 matrix."""
     if isinstance(target, pin.SE3):
         T = np.asarray(target.homogeneous)
+    elif _float_matrix(target, (4, 4)):
+        T = target
     else:
         T = as_matrix(target, f"task {task!r} target", cols=4)
         if T.shape != (4, 4):
