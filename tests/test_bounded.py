@@ -246,6 +246,14 @@ def _random_convex(rng: np.random.Generator, k: int, scale: float = 0.3) -> np.n
     return pts[hull.vertices]
 
 
+def _same_set(N: np.ndarray, b: np.ndarray, hull: np.ndarray, pts: np.ndarray) -> None:
+    """{p : N p <= b} holds the points scipy's Delaunay locates in the hull (off the edges)."""
+    inside = Delaunay(hull).find_simplex(pts) >= 0
+    margin = N @ pts.T - b[:, None]
+    clear = np.min(np.abs(margin), axis=0) > 1e-9
+    assert np.array_equal(np.all(margin <= 0, axis=0)[clear], inside[clear])
+
+
 def test_halfplanes_against_scipy(rng: np.random.Generator) -> None:
     """N p <= b exactly for the points Delaunay locates inside the hull; b - N p is each
     edge line's distance by the cross product; either vertex order gives the same set."""
@@ -257,12 +265,8 @@ def test_halfplanes_against_scipy(rng: np.random.Generator) -> None:
             P = P * np.array([1.0, 1e-3])
         N, b = polygon_halfplanes(P)
         np.testing.assert_allclose(np.linalg.norm(N, axis=1), 1.0)
-        tri = Delaunay(P)
         pts = P.mean(axis=0) + rng.normal(size=(200, 2)) * np.ptp(P, axis=0)
-        inside = tri.find_simplex(pts) >= 0
-        margin = N @ pts.T - b[:, None]
-        clear = np.min(np.abs(margin), axis=0) > 1e-9
-        assert np.array_equal(np.all(margin <= 0, axis=0)[clear], inside[clear])
+        _same_set(N, b, P, pts)
         for i in range(P.shape[0]):
             a, e = P[i], P[(i + 1) % P.shape[0]] - P[i]
             rel = pts - a
@@ -325,3 +329,15 @@ def test_com_polygon_rows_against_pinocchio(panda: Robot) -> None:
     np.testing.assert_allclose(poly.normals, N3)
     np.testing.assert_allclose(poly.offsets, b3)
     assert poly.bounds(panda, dt=DT)[0].shape == (3, panda.nv)
+
+
+def test_polygon_accepts_the_whole_body_support_polygon(rng: np.random.Generator) -> None:
+    """The hull taskprio.control.wholebody computes (its convex_hull, behind support_polygon)
+    of contact-like point clouds is accepted and gives the same set as scipy's hull."""
+    from taskprio.control.wholebody import convex_hull
+
+    for _ in range(20):
+        feet = np.vstack([c + rng.uniform(-0.1, 0.1, size=(4, 2)) for c in rng.normal(size=(2, 2))])
+        N, b = polygon_halfplanes(convex_hull(feet))
+        pts = feet.mean(axis=0) + rng.normal(size=(100, 2)) * np.ptp(feet, axis=0)
+        _same_set(N, b, feet[ConvexHull(feet).vertices], pts)
