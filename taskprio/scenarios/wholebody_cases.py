@@ -53,7 +53,17 @@ from taskprio.stack import Stack
 from taskprio.tasks import ComTask, JointLimitTask, OrientationTask, PositionTask, PostureTask
 from taskprio.tasks.gaze import GazeTask
 
-__all__ = ["HUMANOIDS", "Humanoid", "humanoid", "push_recovery", "reach", "squat"]
+__all__ = [
+    "HUMANOIDS",
+    "Humanoid",
+    "case_metrics",
+    "humanoid",
+    "push_recovery",
+    "reach",
+    "run_case",
+    "squat",
+    "standing_stack",
+]
 
 Array = NDArray[np.float64]
 
@@ -174,9 +184,14 @@ def _feet_centre(robot: Robot, contacts: list[Contact]) -> Array:
     return np.asarray(np.mean([c.world_points(robot).mean(axis=0) for c in contacts], axis=0))
 
 
-def _standing_stack(
+def standing_stack(
     robot: Robot, spec: Humanoid, contacts: list[Contact], q0: Array, *, com_height: float
 ) -> tuple[Stack, ComTask]:
+    """The standing hierarchy of the module docstring and its CoM task.
+
+    Levels: set-based joint limits; the CoM over the feet centre at ``com_height`` [m] and the
+    pelvis orientation of q0; the posture q0.
+    """
     robot.update(q0)
     centre = _feet_centre(robot, contacts)
     com = ComTask("com", [centre[0], centre[1], com_height], kp=BALANCE_KP)
@@ -188,7 +203,7 @@ def _standing_stack(
     return stack, com
 
 
-def _run(
+def run_case(
     rb: Robot,
     ctrl: WholeBodyController,
     q0: Array,
@@ -204,9 +219,10 @@ def _run(
         return simulate(rb, ctrl, q0, dt=CONTROL_DT, duration=duration, plant=plant, meta=meta)
 
 
-def _metrics(
+def case_metrics(
     robot: Robot, traj: Trajectory, contacts: list[Contact], com_target: Array | None
 ) -> dict[str, Any]:
+    """The metrics of the module docstring from a trajectory (CoM errors with a target)."""
     model, data = robot.model, robot.model.createData()
     fids = [robot.frame_id(c.frame) for c in contacts]
     start = []
@@ -288,7 +304,7 @@ def push_recovery(
     if friction is not None:
         contacts = foot_contacts(robot, friction=friction)
     rb.update(q0)
-    stack, com = _standing_stack(rb, spec, contacts, q0, com_height=float(rb.com[2]))
+    stack, com = standing_stack(rb, spec, contacts, q0, com_height=float(rb.com[2]))
     ctrl = WholeBodyController(
         rb, stack, contacts, keep_forces_inside=keep_forces_inside, relax_levels=relax_levels
     )
@@ -296,10 +312,10 @@ def push_recovery(
     d = np.asarray(direction, dtype=float)
     force = push_per_kg * rb.total_mass * d / np.linalg.norm(d)
     plant.apply_force(spec.pelvis, force, push_time, push_duration)
-    traj = _run(
+    traj = run_case(
         rb, ctrl, q0, plant, duration, {"scenario": "push_recovery", "push_force": force.tolist()}
     )
-    m = _metrics(rb, traj, contacts, com.target)
+    m = case_metrics(rb, traj, contacts, com.target)
     err = np.linalg.norm(traj.extras["com"] - com.target, axis=1)
     after = traj.t >= push_time
     end = push_time + push_duration
@@ -356,7 +372,7 @@ def reach(
     if friction is not None:
         contacts = foot_contacts(robot, friction=friction)
     rb.update(q0)
-    stack, com = _standing_stack(rb, spec, contacts, q0, com_height=float(rb.com[2]))
+    stack, com = standing_stack(rb, spec, contacts, q0, com_height=float(rb.com[2]))
     forward = (0.25 if robot == "g1" else 0.35) if reach_forward is None else reach_forward
     hand0 = rb.frame_position(spec.left_hand)
     target = hand0 + np.array([forward, 0.0, 0.05])
@@ -373,10 +389,10 @@ def reach(
     ctrl.switch("left_hand", True, start=switch_on, duration=ramp)
     ctrl.switch("left_hand", False, start=off, duration=ramp)
     plant = ContactPlant(rb, contacts, timestep=MUJOCO_DT)
-    traj = _run(
+    traj = run_case(
         rb, ctrl, q0, plant, duration, {"scenario": "reach", "hand_target": target.tolist()}
     )
-    m = _metrics(rb, traj, contacts, com.target)
+    m = case_metrics(rb, traj, contacts, com.target)
     toes = max(float(c.world_points(rb)[:, 0].max()) for c in contacts)
     model, data = rb.model, rb.model.createData()
     fid = rb.frame_id(spec.left_hand)
@@ -424,7 +440,7 @@ def squat(
     rb, spec, contacts, q0 = humanoid(robot)
     rb.update(q0)
     z0 = float(rb.com[2])
-    stack, com = _standing_stack(rb, spec, contacts, q0, com_height=z0)
+    stack, com = standing_stack(rb, spec, contacts, q0, com_height=z0)
     d = (0.08 if robot == "g1" else 0.12) if depth is None else depth
     xy = com.target[:2].copy()
     w = 2.0 * math.pi / period
@@ -438,9 +454,9 @@ def squat(
     com.follow(ref)
     ctrl = WholeBodyController(rb, stack, contacts)
     plant = ContactPlant(rb, contacts, timestep=MUJOCO_DT)
-    traj = _run(rb, ctrl, q0, plant, duration, {"scenario": "squat"})
+    traj = run_case(rb, ctrl, q0, plant, duration, {"scenario": "squat"})
     targets = np.array([ref(float(t))[0] for t in traj.t])
-    m = _metrics(rb, traj, contacts, None)
+    m = case_metrics(rb, traj, contacts, None)
     err = np.linalg.norm(traj.extras["com"] - targets, axis=1)
     zerr = np.abs(traj.extras["com"][:, 2] - targets[:, 2])
     m["com_error_max"] = float(err.max())

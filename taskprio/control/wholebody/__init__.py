@@ -99,7 +99,9 @@ minimum-norm least-squares solution of :math:`D(f + F N_c y) = 0`.
 **Modules.** :mod:`~taskprio.control.wholebody.contacts` (contacts and their rows),
 :mod:`~taskprio.control.wholebody.support` (support-consistent dynamics, the factorization),
 :mod:`~taskprio.control.wholebody.resolve` (the levels on the support),
-:mod:`~taskprio.control.wholebody.forces` (the force level),
+:mod:`~taskprio.control.wholebody.forces` (the contact-force rows),
+:mod:`~taskprio.control.wholebody.constrained` (contact forces and torque limits as levels of
+the hierarchy, solved by :func:`~taskprio.hierarchy.resolve_hqp`),
 :mod:`~taskprio.control.wholebody.polygon` and :mod:`~taskprio.control.wholebody.report`
 (support polygon, contact-force checks), :mod:`~taskprio.control.wholebody.controller`.
 
@@ -122,6 +124,7 @@ from taskprio.control.wholebody.contacts import (
 from taskprio.control.wholebody.controller import CONTACT_DAMPING, WholeBodyController
 from taskprio.control.wholebody.forces import (
     FORCE_COST,
+    FRICTION_FACETS,
     HQP_MISSING,
     MIN_NORMAL_FORCE,
     MOMENT_WEIGHT,
@@ -152,6 +155,7 @@ __all__ = [
     "FOOT_CONTACTS",
     "FORCE_COST",
     "FRICTION",
+    "FRICTION_FACETS",
     "HQP_MISSING",
     "MIN_NORMAL_FORCE",
     "MOMENT_WEIGHT",

@@ -12,7 +12,7 @@ from numpy.typing import ArrayLike, NDArray
 from taskprio._validation import as_vector, positive
 from taskprio.control.wholebody.contacts import Contact, support_jacobian
 from taskprio.control.wholebody.forces import (
-    HQP_MISSING,
+    FRICTION_FACETS,
     MIN_NORMAL_FORCE,
     ForceConstraints,
     force_constraints,
@@ -28,7 +28,7 @@ from taskprio.control.wholebody.support import (
     torque_map,
 )
 from taskprio.errors import TaskprioError, UnknownNameError
-from taskprio.hierarchy import Solution
+from taskprio.hierarchy import HQPWarmStart, Solution
 from taskprio.inverses import InverseSpec, as_policies
 from taskprio.robot import Robot
 from taskprio.sim.base import CommandKind, ControlOutput
@@ -37,6 +37,10 @@ from taskprio.stack import Stack
 __all__ = ["CONTACT_DAMPING", "WholeBodyController"]
 
 Array = NDArray[np.float64]
+
+#: Relative excess over a torque limit that counts as a clipped joint: the torque level meets
+#: its bounds to round-off (about 1e-12 relative), which is no saturation.
+SATURATION_TOL = 1e-9
 
 #: Default contact damping :math:`K_c` [1/s]: decays a measured contact velocity in ~ 20 ms.
 CONTACT_DAMPING = 50.0
@@ -108,19 +112,26 @@ class WholeBodyController:
         torque_limits: (nv,) symmetric bounds [N m]; default the robot's (``inf`` where none);
             the command is clipped and the clipped joints counted in ``extras["saturated"]``.
         inactive: names of tasks that start switched off (activation 0).
-        keep_forces_inside: add the force level (:func:`force_constraints`): the contact
+        keep_forces_inside: add the contact level (:func:`force_constraints`): the contact
             forces are kept unilateral, inside the linearized friction cones and with the CoP
-            inside the soles, by the internal forces and the freedom of the lowest
-            ``relax_levels`` levels (a QP through qpsolvers and daqp).
-        relax_levels: levels the force level may override, counted from the lowest.
-        min_normal_force: smallest normal force [N] the force level keeps per contact.
+            inside the soles, a level of the hierarchy above the lowest ``relax_levels``
+            levels (:mod:`~taskprio.control.wholebody.constrained`, solved by
+            :func:`~taskprio.hierarchy.resolve_hqp`).
+        relax_levels: levels the constraint levels may override, counted from the lowest
+            (at least ``len(stack)``: the constraints on top of every task).
+        min_normal_force: smallest normal force [N] the contact level keeps per contact.
+        limit_torques: add the torque level :math:`|\Gamma_i| \le` ``torque_limits`` below
+            the contact level (the command then needs no clipping where the level is
+            feasible).
+        friction_facets: faces of each linearized friction cone (>= 3).
 
     Extras recorded per tick: ``com`` (3,) [m]; ``contact_wrench`` (n_c, 6); ``normal_force``,
     ``unilateral_violation``, ``friction_violation`` [N], ``cop_violation`` [m] (n_c,)
     (:class:`ContactReport`); ``support_margin`` (1,) [m] signed distance of the CoM's ground
     projection to the support polygon (> 0 inside); ``contact_speed`` (1,) [m/s, rad/s]
     :math:`\|J_s v\|`; ``saturated`` (1,) number of clipped joints; ``force_slack`` (1,)
-    the force level's largest accepted violation (0 without it); ``activation``
+    the contact level's largest accepted violation (0 without it); ``torque_slack`` (1,) the
+    torque level's largest accepted excess [N m]; ``activation``
     (n_tasks,) in the order of ``stack.tasks``.
     """
 
@@ -140,6 +151,8 @@ class WholeBodyController:
         keep_forces_inside: bool = False,
         relax_levels: int = 1,
         min_normal_force: float = MIN_NORMAL_FORCE,
+        limit_torques: bool = False,
+        friction_facets: int = FRICTION_FACETS,
     ) -> None:
         if not robot.floating_base:
             raise TaskprioError(
@@ -165,11 +178,16 @@ class WholeBodyController:
             raise TaskprioError(f"relax_levels must be >= 0, got {relax_levels}")
         self.relax_levels = int(relax_levels)
         self.min_normal_force = positive(min_normal_force, "min_normal_force", allow_zero=True)
-        if keep_forces_inside:
-            try:
-                import qpsolvers  # noqa: F401
-            except ImportError as e:
-                raise TaskprioError(HQP_MISSING) from e
+        self.limit_torques = bool(limit_torques)
+        if (
+            isinstance(friction_facets, bool)
+            or not isinstance(friction_facets, int)
+            or friction_facets < 3
+        ):
+            raise TaskprioError(f"friction_facets must be an integer >= 3, got {friction_facets!r}")
+        self.friction_facets = friction_facets
+        # The constrained hierarchy's active sets, reused from one tick to the next.
+        self._warm_start = HQPWarmStart()
         self._constraints: ForceConstraints | None = None
         self._support: Array = np.zeros((0, robot.nv))
         lim = (
@@ -239,6 +257,8 @@ class WholeBodyController:
             weights,
             problem.modes,
             self.stack.backend,
+            torque_limits=self.torque_limits[BASE_DOF:] if self.limit_torques else None,
+            warm_start=self._warm_start,
         )
         self.stack.record_active(problem, sol.active)
         errors = Stack.errors(
@@ -259,14 +279,20 @@ class WholeBodyController:
         self._support = Js
         cs = -drift - self.contact_damping * (Js @ robot.v)
         self._constraints = (
-            force_constraints(robot, self.contacts, min_normal_force=self.min_normal_force)
+            force_constraints(
+                robot,
+                self.contacts,
+                min_normal_force=self.min_normal_force,
+                facets=self.friction_facets,
+            )
             if self.keep_forces_inside and self.contacts
             else None
         )
         # One decomposition per state, shared by every solve.
         fac = factorize_support(robot.mass_matrix, robot.nonlinear_effects, Js, cs)
         self._factorization = fac
-        distribute = self.distribute_forces and self._constraints is None
+        hqp = self._constraints is not None or self.limit_torques
+        distribute = self.distribute_forces and not hqp
         self._torques = torque_map(fac, self._force_weights if distribute else None)
         alpha = {name: r.value(t) for name, r in self._ramps.items()}
         full = {n for n, a in alpha.items() if a > 0.0}
@@ -288,7 +314,10 @@ class WholeBodyController:
                 (a * (r.contact_forces - r0.contact_forces) for a, r in zip(w, r_all)),
                 np.zeros_like(r0.contact_forces),
             )
+            # The blend is a convex combination of the solves: forces inside every cone and
+            # torques within their limits stay so (the constraints are convex in Gamma).
             slack = max([r0.force_slack] + [r.force_slack for r in r_all])
+            torque_slack = max([r0.torque_slack] + [r.torque_slack for r in r_all])
             res = WholeBodyResult(
                 tau,
                 qdd,
@@ -299,6 +328,7 @@ class WholeBodyController:
                 slack,
                 res.backend,
                 res.handed_over,
+                torque_slack,
             )
         return res, index, errors
 
@@ -312,7 +342,9 @@ class WholeBodyController:
         report = contact_report(robot, self.contacts, res.contact_forces)
         self.last_result, self.last_report = res, report
         tau = np.clip(res.tau, -self.torque_limits, self.torque_limits)
-        saturated = int(np.count_nonzero(np.abs(res.tau) > self.torque_limits))
+        saturated = int(
+            np.count_nonzero(np.abs(res.tau) > self.torque_limits * (1.0 + SATURATION_TOL))
+        )
         L = len(self.stack)
         level_error = np.full(L, np.nan)
         sigma = np.full(L, np.inf)
@@ -341,6 +373,7 @@ class WholeBodyController:
             "contact_speed": np.array([float(np.linalg.norm(Js @ robot.v))]),
             "saturated": np.array([float(saturated)]),
             "force_slack": np.array([res.force_slack]),
+            "torque_slack": np.array([res.torque_slack]),
             "activation": np.array([self._ramps[tk.name].value(t) for tk in self.stack.tasks]),
         }
         return ControlOutput(tau, level_error, sigma, damping, extras)

@@ -20,6 +20,7 @@ from taskprio.robot import Robot
 
 __all__ = [
     "FORCE_COST",
+    "FRICTION_FACETS",
     "HQP_MISSING",
     "MIN_NORMAL_FORCE",
     "MOMENT_WEIGHT",
@@ -29,7 +30,6 @@ __all__ = [
     "TANGENTIAL_WEIGHT",
     "ForceConstraints",
     "force_constraints",
-    "force_qp",
     "force_weights",
 ]
 
@@ -41,22 +41,25 @@ TANGENTIAL_WEIGHT = 1.0
 NORMAL_WEIGHT = 0.05
 MOMENT_WEIGHT = 10.0  # [1/m]: a moment of 0.1 N m counts as a 1 N tangential force.
 
-#: Message when the optional QP dependency is missing.
+#: Deprecated: the message of a missing QP solver. The force level is now a level of the
+#: hierarchy solved by :func:`~taskprio.hierarchy.resolve_hqp`, whose solvers (daqp,
+#: proxsuite) are core dependencies, so nothing raises it any more.
 HQP_MISSING = (
     "keep_forces_inside needs a QP solver: install it with `pip install 'qpsolvers[daqp]'`"
 )
 
-#: Weight of :math:`\|D f\|^2` [1/N^2 relative to the relaxed levels' squared residuals]
-#: in the force QP: small, so the relaxed levels are met first, enough to spread the forces.
+#: Deprecated, unused: the penalty weights of the former force QP (a weighted
+#: :math:`\|D f\|^2`, a squared slack cost and a Tikhonov term). The force level is now a
+#: level of the hierarchy with exact lexicographic priorities, which needs no weights: a
+#: violation is accepted only when every point that keeps the levels above violates it, and
+#: the distribution is its own level (:mod:`~taskprio.control.wholebody.constrained`).
 FORCE_COST = 1e-3
-
-#: Weight of the squared slack of a force constraint [per N^2]: a violation costs far more
-#: than any residual of the relaxed levels, so it is accepted only when the strict levels
-#: leave no other way.
 SLACK_COST = 1e6
-
-#: Tikhonov term of the force QP on the free torques: keeps the Hessian positive definite.
 QP_REGULARIZATION = 1e-9
+
+#: Default number of facets of the linearised friction cones: the pyramid inscribed in the
+#: cone with faces normal to the two floor tangents (as TSID and OpenSoT use).
+FRICTION_FACETS = 4
 
 #: Default smallest normal force [N] the force level keeps per contact (per point for point
 #: contacts): a margin against a foot unloading completely.
@@ -81,15 +84,23 @@ def force_constraints(
     contacts: Sequence[Contact],
     *,
     min_normal_force: float = MIN_NORMAL_FORCE,
+    facets: int = FRICTION_FACETS,
 ) -> ForceConstraints:
     r"""Unilaterality, linearized friction cones and CoP bounds at the robot's state.
 
     Per contact with normal :math:`n` (world) and tangents :math:`t_1, t_2` (the frame's x
-    axis projected on the floor, and :math:`n \times t_1`):
+    axis projected on the floor, and :math:`n \times t_1`); F the contact force [N] in world
+    axes (of each point for point contacts, of the wrench for 6-D ones):
 
     - unilateral: :math:`n^T F \ge f_{min}` (per point for point contacts);
-    - friction: the inscribed pyramid :math:`|t_i^T F| \le \tfrac{\mu}{\sqrt 2}\, n^T F`,
-      which implies :math:`\|F_t\| \le \mu f_n` (per point for point contacts);
+    - friction: the cone :math:`\|F_t\| \le \mu\, n^T F` linearised by the pyramid of p =
+      ``facets`` faces inscribed in it, with face normals
+      :math:`d_j = \cos\theta_j t_1 + \sin\theta_j t_2`, :math:`\theta_j = 2\pi j / p`:
+      :math:`d_j^T F \le \mu \cos(\pi / p)\, n^T F` (the apothem of the regular p-gon
+      inscribed in the circle of radius :math:`\mu f_n`; its vertices lie on the cone, so
+      the pyramid implies :math:`\|F_t\| \le \mu f_n` and leaves out at most a fraction
+      :math:`1 - \cos(\pi/p)` of the friction; p = 4 is
+      :math:`|t_i^T F| \le \tfrac{\mu}{\sqrt 2} n^T F`);
     - centre of pressure (6-D contacts): inside the convex hull of the sole points, one row
       per hull edge, in the sole frame's (x, y) as :class:`ContactReport` measures it:
       :math:`\nu_e^T((c - a_e) f_n + [R^T (n \times M_c)]_{xy}) \ge 0` with :math:`M_c` the
@@ -98,8 +109,21 @@ def force_constraints(
 
     These are exactly the checks of :func:`contact_report` (the pyramid is inside its cone),
     so forces satisfying them report no violation.
+
+    Args:
+        robot: updated at the state.
+        contacts: the contacts, in the order of the support Jacobian.
+        min_normal_force: :math:`f_{min}` [N] (>= 0).
+        facets: p, the number of faces of each friction pyramid (an integer >= 3).
+
+    Raises:
+        TaskprioError: a negative ``min_normal_force`` or fewer than 3 facets.
     """
     fmin = positive(min_normal_force, "min_normal_force", allow_zero=True)
+    if isinstance(facets, bool) or not isinstance(facets, int | np.integer) or facets < 3:
+        raise TaskprioError(f"facets must be an integer >= 3, got {facets!r}")
+    angles = 2.0 * math.pi * np.arange(facets) / facets
+    apothem = math.cos(math.pi / facets)
     m_s = sum(c.dim for c in contacts)
     rows: list[Array] = []
     bounds: list[float] = []
@@ -111,7 +135,9 @@ def force_constraints(
         t1 = R[:, 0] - (R[:, 0] @ n) * n
         t1 /= np.linalg.norm(t1)
         t2 = np.cross(n, t1)
-        mu = c.friction / math.sqrt(2.0)
+        # One row d_j - mu cos(pi / p) n per face: d_j^T F <= mu cos(pi / p) n^T F.
+        cone = np.outer(np.cos(angles), t1) + np.outer(np.sin(angles), t2)
+        cone -= c.friction * apothem * n
         if c.kind == "6d":
             centre = o + R @ c.sole_centre
             # Mc = [skew(o - centre), I] f_c; the CoP offset in the sole's (x, y) is
@@ -121,10 +147,9 @@ def force_constraints(
             Fn = np.concatenate([n, np.zeros(3)])
             local: list[Array] = [-Fn]
             lb: list[float] = [-fmin]
-            for t in (t1, t2):
-                Ft = np.concatenate([t, np.zeros(3)])
-                local += [Ft - mu * Fn, -Ft - mu * Fn]
-                lb += [0.0, 0.0]
+            for face in cone:
+                local.append(np.concatenate([face, np.zeros(3)]))
+                lb.append(0.0)
             hull = c.sole_polygon
             for i in range(len(hull)):
                 a, b = hull[i], hull[(i + 1) % len(hull)]
@@ -140,9 +165,7 @@ def force_constraints(
         else:
             for k in range(c.points.shape[0]):
                 sl = slice(col + 3 * k, col + 3 * k + 3)
-                for r, h in [(-n, -fmin)] + [
-                    (sgn * t - mu * n, 0.0) for t in (t1, t2) for sgn in (1.0, -1.0)
-                ]:
+                for r, h in [(-n, -fmin)] + [(face, 0.0) for face in cone]:
                     full = np.zeros(m_s)
                     full[sl] = r
                     rows.append(full)
@@ -150,42 +173,6 @@ def force_constraints(
         col += c.dim
     G = np.vstack(rows) if rows else np.zeros((0, m_s))
     return ForceConstraints(G, np.array(bounds))
-
-
-def force_qp(
-    Bu: Array, r0: Array, Kd: Array, fd0: Array, G: Array, h: Array
-) -> tuple[Array, float]:
-    r"""Solve the force level over the free torques w (the QP below).
-
-    The problem is
-
-    .. math::
-        \min_{w, s \ge 0} \tfrac12\|B_u w + r_0\|^2 + \tfrac{\epsilon}{2}\|K_d w + f_{d0}\|^2
-        + \tfrac{\rho}{2}\|s\|^2 \quad \text{s.t.} \quad G w - s \le h.
-
-    Returns:
-        (w, the largest slack).
-
-    Raises:
-        TaskprioError: qpsolvers or daqp missing, or the solver failing.
-    """
-    try:
-        import qpsolvers
-    except ImportError as e:  # pragma: no cover - depends on the environment
-        raise TaskprioError(HQP_MISSING) from e
-    if "daqp" not in qpsolvers.available_solvers:  # pragma: no cover
-        raise TaskprioError(HQP_MISSING)
-    nw, nc = Bu.shape[1], G.shape[0]
-    H = np.zeros((nw + nc, nw + nc))
-    H[:nw, :nw] = Bu.T @ Bu + FORCE_COST * (Kd.T @ Kd) + QP_REGULARIZATION * np.eye(nw)
-    H[nw:, nw:] = SLACK_COST * np.eye(nc)
-    g = np.concatenate([Bu.T @ r0 + FORCE_COST * (Kd.T @ fd0), np.zeros(nc)])
-    A = np.hstack([G, -np.eye(nc)])
-    lb = np.concatenate([np.full(nw, -np.inf), np.zeros(nc)])
-    x = qpsolvers.solve_qp(H, g, A, h, lb=lb, solver="daqp")
-    if x is None:
-        raise TaskprioError("the force QP failed (daqp returned no solution)")
-    return np.asarray(x[:nw]), float(np.max(x[nw:], initial=0.0))
 
 
 def force_weights(contacts: Sequence[Contact]) -> Array:

@@ -2,7 +2,9 @@ r"""The levels resolved on the support: the engine started in the support basis.
 
 :func:`resolve_wholebody` (pure numerics) and :func:`solve_levels`, which the controller calls
 on its per-state factorization; the recursion is in the docstring of
-:mod:`taskprio.control.wholebody`.
+:mod:`taskprio.control.wholebody`. With whole-body constraints (contact forces, torque
+limits) the same levels and the constraint levels are one hierarchy of bounds, solved by
+:func:`~taskprio.hierarchy.resolve_hqp` (:mod:`~taskprio.control.wholebody.constrained`).
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import as_matrix, as_vector
-from taskprio.control.wholebody.forces import ForceConstraints, force_qp
+from taskprio.control.wholebody.constrained import solve_constrained
+from taskprio.control.wholebody.forces import ForceConstraints
 from taskprio.control.wholebody.support import (
     BASE_DOF,
     SupportFactorization,
@@ -22,9 +25,9 @@ from taskprio.control.wholebody.support import (
     torque_map,
 )
 from taskprio.errors import TaskprioError
-from taskprio.hierarchy import LevelDiagnostics, Problem, Solution, resolve
+from taskprio.hierarchy import HQPWarmStart, LevelDiagnostics, Problem, Solution, resolve
 from taskprio.hierarchy.problem import check_backend
-from taskprio.inverses import InversePolicy, InverseSpec, Pinv, as_policies
+from taskprio.inverses import InversePolicy, InverseSpec, as_policies
 
 __all__ = ["LevelSolution", "WholeBodyResult", "resolve_wholebody", "solve_levels"]
 
@@ -44,10 +47,15 @@ class WholeBodyResult:
             :math:`J_k \ddot q - a_k`).
         support_rank: rank of :math:`J_s` (independent contact constraints).
         torque_rank: rank of :math:`\Phi` (independent accelerations the torques produce).
-        force_slack: with force constraints, the largest violation [N or N m] the QP had to
-            accept (0 when the strict levels leave room for forces inside the cone).
-        backend: the path that resolved the levels: ``"reference"`` or ``"compiled"``.
+        force_slack: with force constraints, the largest violation [N or N m] the contact
+            level had to accept (0 when the levels above it leave room for forces inside the
+            cones and soles).
+        backend: the path that resolved the levels: ``"reference"`` or ``"compiled"`` (the
+            recursion), or with constraint levels the backend of
+            :func:`~taskprio.hierarchy.resolve_hqp` prefixed by ``"hqp:"``.
         handed_over: True when the engine gave the levels to the reference.
+        torque_slack: with torque limits as a level, the largest excess [N m] over a limit
+            the torque level had to accept.
     """
 
     tau: Array
@@ -59,6 +67,7 @@ class WholeBodyResult:
     force_slack: float = 0.0
     backend: str = "reference"
     handed_over: bool = False
+    torque_slack: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -70,7 +79,8 @@ class LevelSolution:
         qddot: the joint acceleration (n,).
         gamma: the actuated torques when the force level set them, else None (then
             :meth:`finish` forms them as :math:`T (z - z_0) + c`).
-        slack: the force level's largest accepted violation (0 without it).
+        slack: the contact level's largest accepted violation (0 without it).
+        torque_slack: the torque level's largest accepted excess (0 without it).
         levels: the engine's diagnostics per level (residuals over the rows it kept).
         active: the rows the engine kept.
         backend, handed_over: the path that answered.
@@ -84,6 +94,7 @@ class LevelSolution:
     active: NDArray[np.bool_]  # the rows the engine kept
     backend: str
     handed_over: bool
+    torque_slack: float = 0.0
 
     def finish(self, fac: SupportFactorization, torques: tuple[Array, Array]) -> WholeBodyResult:
         """The :class:`WholeBodyResult`: torques, forces, diagnostics.
@@ -115,6 +126,7 @@ class LevelSolution:
             self.slack,
             self.backend,
             self.handed_over,
+            self.torque_slack,
         )
 
 
@@ -127,31 +139,27 @@ def _reduced(
     z: Array,
     Z: Array,
     backend: str,
-    every_removed: bool = False,
 ) -> tuple[Solution, Array]:
     r"""The levels (B, a) solved by the engine in the subspace :math:`z + Z y`.
 
     Z is orthonormal, the start's null space: levels :math:`B_k Z y = a_k - B_k z`, thresholds
-    relative to :math:`\|B_k\|_F`. Returns the solution in y and :math:`z + Z y`. With
-    ``every_removed`` the solution's ``removed`` rows include the last level's (a level without
-    rows is appended: the recursion forms no projector after its last level).
+    relative to :math:`\|B_k\|_F`. Returns the solution in y and :math:`z + Z y`.
     """
     if not sizes:
         empty = Solution(np.zeros(Z.shape[1]), (), np.ones(0, dtype=bool), Z[:0], "compiled", False)
         return empty, z
     offs = np.cumsum((0, *sizes))
     norms = np.array([float(np.linalg.norm(B[offs[k] : offs[k + 1]])) for k in range(len(sizes))])
-    extra = (0,) if every_removed else ()
     problem = Problem(
         np.ascontiguousarray(B @ Z),
         a - B @ z,
-        (*sizes, *extra),
+        tuple(sizes),
         "nakamura",
         "exact",
-        (*policies, *(Pinv(),) * len(extra)),
+        tuple(policies),
         None,
         modes,
-        np.concatenate([norms, np.zeros(len(extra))]),
+        norms,
     )
     sol = resolve(problem, backend)
     # sigma_min reads 0 once a level has lost a direction of the full space (rank below
@@ -175,87 +183,47 @@ def solve_levels(
     weights: Array | None,
     modes: NDArray[np.int8] | None = None,
     backend: str = "auto",
+    *,
+    torque_limits: Array | None = None,
+    warm_start: HQPWarmStart | None = None,
 ) -> LevelSolution:
-    """The recursion of :mod:`~taskprio.control.wholebody` on the stacked rows J (m, n), a (m,).
+    """The levels on the stacked rows J (m, n), a (m,) (validated inputs).
 
     ``sizes`` gives the rows of each level; ``modes`` marks set-based rows as in
-    :class:`~taskprio.hierarchy.Problem`. The engine starts from :math:`z_0` in the range of C,
-    then solves the force level if ``constraints`` (validated inputs; ``weights`` the diagonal
-    of D there, None for ones).
+    :class:`~taskprio.hierarchy.Problem`. Without constraints: the recursion of
+    :mod:`~taskprio.control.wholebody`, the engine started from :math:`z_0` in the range of C.
+    With ``constraints`` (contact forces) or ``torque_limits`` (n_a,): the hierarchy of
+    :func:`~taskprio.control.wholebody.constrained.solve_constrained`, the constraint levels
+    above the lowest ``relax_levels`` levels, ``weights`` (the diagonal of D) its last level;
+    its levels are exact (``policies`` do not apply).
     """
-    B_all = J @ fac.linv.T  # B_k = J_k L^{-T}, stacked
-    z0, U = fac.z0, fac.uc
-    L = len(sizes)
-    n_strict = max(0, L - relax_levels) if constraints is not None else L
-    row_strict = int(sum(sizes[:n_strict]))
-    rows, relaxed_rows = slice(0, row_strict), slice(row_strict, None)
-    part = None if modes is None else modes[rows]
-    sol, z = _reduced(
-        B_all[rows],
-        target[rows],
-        sizes[:n_strict],
-        policies[:n_strict],
-        part,
-        z0,
-        U,
-        backend,
-        every_removed=constraints is not None,
-    )
-    levels = list(sol.levels)
-    active = sol.active
-    gamma: Array | None = None
-    slack = 0.0
-    if constraints is not None:
-        # The free directions after the strict levels: the complement of the removed ones.
-        Y = U
-        if sol.removed.shape[0]:
-            _, _, vt = np.linalg.svd(sol.removed, full_matrices=True)
-            Y = U @ vt[sol.removed.shape[0] :].T
-        part = None if modes is None else modes[relaxed_rows]
-        rel, _ = _reduced(
-            B_all[relaxed_rows],
-            target[relaxed_rows],
-            sizes[n_strict:],
-            policies[n_strict:],
-            part,
-            z,
-            Y,
-            backend,
+    if constraints is not None or torque_limits is not None:
+        c = solve_constrained(
+            J,
+            target,
+            sizes,
+            fac,
+            constraints=constraints,
+            torque_limits=torque_limits,
+            relax_levels=relax_levels,
+            force_weights=weights,
+            modes=modes,
+            warm_start=warm_start,
         )
-        d = np.ones(fac.force_map.shape[0]) if weights is None else weights
-        # Free torques: those moving z within the range of P after the strict levels (its
-        # basis Y), and the internal-force torques N_c that move nothing.
-        F, f0, Cp = fac.force_map, fac.force_offset, fac.c_pinv
-        gamma_s = Cp @ (z - z0)
-        f_s = F @ gamma_s + f0
-        T = np.hstack([Cp @ Y, fac.vct[fac.torque_rank :].T])
-        K = F @ T  # df / dw
-        relaxed = B_all[relaxed_rows]
-        Bu = np.hstack([relaxed @ Y, np.zeros((relaxed.shape[0], T.shape[1] - Y.shape[1]))])
-        w, slack = force_qp(
-            Bu,
-            relaxed @ z - target[relaxed_rows],
-            d[:, None] * K,
-            d * f_s,
-            constraints.matrix @ K,
-            constraints.bound - constraints.matrix @ f_s,
+        return LevelSolution(
+            c.z,
+            fac.linv.T @ c.z,
+            c.gamma,
+            c.force_slack,
+            c.levels,
+            c.active,
+            f"hqp:{c.backend}",
+            False,
+            c.torque_slack,
         )
-        gamma = gamma_s + T @ w
-        z = z + Y @ w[: Y.shape[1]]
-        # The QP moves z in the strict levels' null space: only the relaxed residuals change.
-        res = relaxed @ z - target[relaxed_rows]
-        row = 0
-        for k, m in enumerate(sizes[n_strict:]):
-            dk = rel.levels[k]
-            rk = res[row : row + m]
-            if part is not None:
-                rk = rk[rel.active[row : row + m]]
-            levels.append(LevelDiagnostics(dk.sigma_min, dk.damping, dk.rank, rk))
-            row += m
-        active = np.concatenate([active, rel.active])
-    qddot = fac.linv.T @ z
+    sol, z = _reduced(J @ fac.linv.T, target, sizes, policies, modes, fac.z0, fac.uc, backend)
     return LevelSolution(
-        z, qddot, gamma, slack, tuple(levels), active, sol.backend, sol.handed_over
+        z, fac.linv.T @ z, None, 0.0, sol.levels, sol.active, sol.backend, sol.handed_over
     )
 
 
@@ -273,6 +241,8 @@ def resolve_wholebody(
     force_constraints: ForceConstraints | None = None,
     relax_levels: int = 1,
     backend: str = "auto",
+    torque_limits: ArrayLike | None = None,
+    warm_start: HQPWarmStart | None = None,
 ) -> WholeBodyResult:
     r"""Actuated torques for prioritized task accelerations under contacts (Sentis 2005).
 
@@ -298,15 +268,21 @@ def resolve_wholebody(
         factorization: :func:`factorize_support` of these same inputs, to reuse between
             solves at one state (then ``mass_matrix``, ``bias``, ``support`` and
             ``support_acceleration`` are not decomposed again).
-        force_constraints: :math:`G f \le h_f` (:func:`force_constraints`): the force level of
-            the package docstring, solved as a QP over the internal forces and the freedom of
-            the lowest ``relax_levels`` levels (a QP through qpsolvers). None: forces only
-            reported.
-        relax_levels: how many of the lowest levels the force level may override (>= 0;
-            those levels are then met in the least-squares sense together, without priority
-            among them).
+        force_constraints: :math:`G f \le h_f` (:func:`force_constraints`) as the contact
+            level of the hierarchy (:mod:`~taskprio.control.wholebody.constrained`), above the
+            lowest ``relax_levels`` levels. None: forces only reported.
+        relax_levels: how many of the lowest levels sit below the constraint levels (>= 0;
+            a value at least the number of levels puts the constraints on top). Those
+            levels keep their priorities among themselves (the former force QP met them
+            together in the least-squares sense).
         backend: ``"auto"``, ``"reference"`` or ``"compiled"``: which implementation of the
-            recursion runs (started from :math:`z_0` in the range of C).
+            recursion runs (started from :math:`z_0` in the range of C); the constrained
+            hierarchy is solved by :func:`~taskprio.hierarchy.resolve_hqp`.
+        torque_limits: :math:`\Gamma_{max}` (n - n_base,) [N m] (``inf`` where none): the
+            torque level :math:`|\Gamma_i| \le \Gamma_{max,i}` below the contact level.
+            None: no torque level.
+        warm_start: a :class:`~taskprio.hierarchy.HQPWarmStart` kept between the ticks of a
+            control loop (constrained hierarchy only).
 
     Returns:
         :class:`WholeBodyResult`.
@@ -343,10 +319,31 @@ def resolve_wholebody(
     d = None if force_weights is None else as_vector(force_weights, "force_weights", size=cs.size)
     fac = factorize_support(A, h, Js, cs, n_base=n_base) if factorization is None else factorization
     constraints = force_constraints if Js.shape[0] else None
+    if constraints is not None and constraints.matrix.shape[1] != cs.size:
+        raise TaskprioError(
+            f"force_constraints has {constraints.matrix.shape[1]} columns, the support "
+            f"{cs.size} rows"
+        )
+    limits = None
+    if torque_limits is not None:
+        limits = as_vector(torque_limits, "torque_limits", size=n - n_base)
+        if np.any(np.isnan(limits)) or np.any(limits < 0.0):
+            raise TaskprioError("torque_limits must be >= 0 (inf where a joint has none)")
     J_all = np.vstack([J for J, _ in mats]) if mats else np.zeros((0, n))
     a_all = np.concatenate([a for _, a in mats]) if mats else np.zeros(0)
     sizes = [J.shape[0] for J, _ in mats]
     sol = solve_levels(
-        J_all, a_all, sizes, policies, fac, constraints, relax_levels, d, backend=backend
+        J_all,
+        a_all,
+        sizes,
+        policies,
+        fac,
+        constraints,
+        relax_levels,
+        d,
+        backend=backend,
+        torque_limits=limits,
+        warm_start=warm_start,
     )
-    return sol.finish(fac, torque_map(fac, d if constraints is None else None))
+    hqp = constraints is not None or limits is not None
+    return sol.finish(fac, torque_map(fac, None if hqp else d))
