@@ -473,16 +473,25 @@ class Stack:
         return self.task(name)
 
     def check(self, robot: Robot) -> None:
-        """Raise early if a task names a frame or joint the robot lacks."""
-        for t in self.tasks:
+        """Raise early if a task or bound task names a frame or joint the robot lacks."""
+        for t in [*self.tasks, *(b for level in self._bounds for b in level)]:
             check = getattr(t, "check", None)
             if check is not None:
                 check(robot)
 
     def update_references(self, t: float) -> None:
-        """Sample every task's followed reference at time t [s]."""
+        """Sample every task's followed reference at time t [s].
+
+        Bound tasks with an ``update_reference`` (a :class:`~taskprio.tasks.Bounded` whose
+        task follows a reference: a moving box) are sampled too.
+        """
         for task in self.tasks:
             task.update_reference(t)
+        for level in self._bounds:
+            for bound in level:
+                update = getattr(bound, "update_reference", None)
+                if update is not None:
+                    update(t)
 
     # ----------------------------------------------------------------- the problem
     def build(

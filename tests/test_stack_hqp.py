@@ -305,3 +305,21 @@ def test_levels_of_bound_tasks_are_named_after_them(panda: tp.Robot) -> None:
     cone = tp.OrientationCone("panda_hand", (0, 0, 1), 0.3, name="cone")
     stack = tp.Stack([[JointPositionLimits(panda), cone], [hand, cone], posture])
     assert stack.level_names == ["JointPositionLimits+cone", "hand", "p"]
+
+
+def test_a_moving_box_and_unknown_frames(panda: tp.Robot) -> None:
+    """A bound whose task follows a reference moves with it (stack.update_references), and
+    stack.check names a frame a bound task lacks."""
+    hand, posture = _tasks(panda, 0.1)
+    task = tp.PositionTask("origin", "panda_hand")
+    box = tp.Bounded(task, lower=-0.05, upper=0.05)
+    task.follow(lambda t: (np.array([t, 0.0, 0.0]), np.zeros(3), np.zeros(3)))
+    stack = tp.Stack([box, hand, posture])
+    panda.update(Q0)
+    stack.update_references(0.3)
+    np.testing.assert_allclose(
+        box.output(panda), panda.frame_position("panda_hand") - [0.3, 0.0, 0.0], atol=1e-14
+    )
+    bad = tp.Stack([tp.OrientationCone("no_such_frame", (0, 0, 1), 0.3), hand])
+    with pytest.raises(tp.UnknownNameError, match="no_such_frame"):
+        bad.check(panda)

@@ -161,6 +161,16 @@ class Bounded:
             )
         return lo, hi, g
 
+    def update_reference(self, t: float) -> None:
+        """Sample the wrapped task's followed reference at time t [s]: the origin of y moves."""
+        self.task.update_reference(t)
+
+    def check(self, robot: Robot) -> None:
+        """Raise if the wrapped task names a frame or joint the robot lacks."""
+        check = getattr(self.task, "check", None)
+        if check is not None:
+            check(robot)
+
     def output(self, robot: Robot) -> Array:
         """The bounded output :math:`y = -e` at the robot's cached state, shape (m,)."""
         e, _, _ = self.task.compute(robot)
@@ -280,10 +290,6 @@ class OrientationCone(Bounded):
     def angle(self, robot: Robot) -> float:
         r""":math:`\theta` [rad] at the cached state (from the output, clipped to [-1, 1])."""
         return float(np.arccos(np.clip(self.output(robot)[0], -1.0, 1.0)))
-
-    def check(self, robot: Robot) -> None:
-        """Raise if the frame is unknown."""
-        self.task.check(robot)  # type: ignore[attr-defined]
 
 
 def polygon_halfplanes(polygon: ArrayLike, margin: float = 0.0) -> tuple[Array, Array]:
