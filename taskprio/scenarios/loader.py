@@ -685,6 +685,7 @@ def scenario_from_document(
         frozenset({"duration", "dt", "method", "inverse", "plant", "seed"}),
         {"method": METHODS, "inverse": INVERSES, "plant": PLANTS},
         file,
+        kind="whole-body" if spec.wholebody else "fixed-base",
         level=spec.controller["level"],
     )
 
