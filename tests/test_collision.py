@@ -286,7 +286,7 @@ def test_case_runs_the_peers_on_the_same_reach(panda: Robot, monkeypatch) -> Non
     distances); a peer whose modules are missing is reported as such, not run."""
     from taskprio.scenarios import hqp_cases as hc
 
-    traj, metrics = hc.panda_collision_reach(duration=0.3, peers=True)
+    traj, metrics = hc.panda_collision_reach(duration=0.2, peers=True)
     ran = [p for p in hc.PEERS if hc.peer_missing(p) is None]
     for peer in hc.PEERS:
         got = metrics["peers"][peer]
@@ -307,10 +307,18 @@ def test_case_runs_the_peers_on_the_same_reach(panda: Robot, monkeypatch) -> Non
     )
 
 
-def test_case_study_is_registered_with_its_file() -> None:
-    from taskprio.scenarios.loader import builtin_scenarios
+def test_case_study_is_registered_and_its_file_runs() -> None:
+    """The shipped file is the study's entry; run from the file it gives the case's run (same
+    configurations as calling the case function with the file's settings)."""
+    from taskprio.scenarios import hqp_cases as hc
+    from taskprio.scenarios.loader import RunOptions, builtin_scenarios
     from taskprio.scenarios.studies import STUDIES
 
     assert STUDIES["panda_collision_reach"].level == "velocity"
     entry = builtin_scenarios()["panda-collision-reach"]
     assert entry.study == "panda_collision_reach" and entry.robot == "panda"
+    result = entry.run(RunOptions(duration=0.2))
+    direct, _ = hc.panda_collision_reach(duration=0.2, dt=0.01, peers=True)
+    assert result.trajectory.meta["scenario"] == "panda-collision-reach"
+    np.testing.assert_array_equal(result.trajectory.q, direct.q)
+    assert set(result.extra["peers"]) == set(hc.PEERS)
