@@ -292,9 +292,26 @@ def _compare(problem: Problem, res: HQPResult, want: OracleAnswer) -> bool:
         if k >= stop:
             return False
         best = want.norms[k]
-        assert level.slack_norm <= best + SLACK_AGREEMENT * scale, (
-            f"level {k}: slack norm {level.slack_norm!r}, oracle {best!r} ({res.backend})"
-        )
+        if level.slack_norm > best + SLACK_AGREEMENT * scale:
+            # A second opinion: quadprog on this level with the levels above fixed at the
+            # solver's slacks (no worse than the oracle's, checked above). The oracle's own
+            # are off by its round-off (~1e-10), which on a thin wedge of S_k buys a lower level
+            # far more than the tolerance: a trade the definition forbids.
+            fixed = [
+                (Jh, loh, hih, lv.slack)
+                for (Jh, loh, hih), lv in zip(problem.levels[:k], res.levels[:k])
+            ]
+            n = J.shape[1]
+            try:
+                x = _oracle_level(J, lo, hi, fixed, n, 1.0)
+            except ValueError:
+                x = _oracle_level(J, lo, hi, fixed, n, ORACLE_RETRY_WIDEN)
+            second = float(np.linalg.norm(_violation(J, lo, hi, x)))
+            assert level.slack_norm <= second + SLACK_AGREEMENT * scale, (
+                f"level {k}: slack norm {level.slack_norm!r}, oracle {best!r}, second opinion "
+                f"{second!r} ({res.backend})"
+            )
+            return False  # the oracle's lower levels stand on another set
         if level.slack_norm < best - ORACLE_SHORT * scale:
             return False
     if stop <= len(problem.levels):
