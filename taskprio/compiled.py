@@ -410,6 +410,7 @@ class _Binding:
         "ff_src",
         "fixed",
         "fixed_values",
+        "held",
         "kp",
         "kp_value",
         "m",
@@ -457,6 +458,9 @@ class _Binding:
         )
         self.fixed = operator.attrgetter(*names) if names else None
         self.fixed_values = self.fixed(task) if self.fixed is not None else None
+        #: Per copy, the source last copied when it is an array no one can write (read-only
+        #: and owning its data, as a joint limit's band edges): its values are in P already.
+        self.held: list[object] = [None] * len(self.copies)
 
 
 class Program:
@@ -644,11 +648,15 @@ class Program:
             if ffv is not bnd.ff_src:
                 bnd.ff[...] = 0.0 if ffv is None else t.feedforward_rows(ffv, bnd.m)
                 bnd.ff_src = ffv
-            for dst, name in bnd.copies:
+            held = bnd.held
+            for j, (dst, name) in enumerate(bnd.copies):
                 src = getattr(t, name)
+                if src is held[j]:
+                    continue
                 if bnd.sized and src.shape != dst.shape:
                     return False
                 dst[...] = src
+                held[j] = None if src.flags.writeable or not src.flags.owndata else src
         return True
 
     def run(self, robot: Robot) -> Array | bool | None:

@@ -1562,3 +1562,69 @@ def test_a_fixed_posture_target_compiles_again(panda: Robot) -> None:
     posture.set_target(panda.neutral())
     stack.velocity(panda)
     assert isinstance(stack._program, Program)
+
+
+def test_only_targets_no_one_can_write_are_held_between_ticks(panda: Robot) -> None:
+    """The tick skips copying a target only when it is an array no one can write (read-only
+    and owning its data, as a joint limit's band edges); a read-only *view* whose base is
+    edited between ticks is copied again, and the tick equals the Python path after each."""
+    rng = np.random.default_rng(31)
+    q = panda.random_configuration(rng)
+    panda.update(q)
+    limits = JointLimitTask("limits", panda, band=0.3)
+    base = _near_home(panda).translation.copy()
+    view = base[:]
+    view.flags.writeable = False
+    pose = FrameTask("pose", "panda_hand", _near_home(panda))
+    pose.target_position = view  # a read-only view: its base stays writable
+    stack = Stack([limits, pose, PostureTask("posture", panda.neutral())])
+    first = _check(stack, panda)
+    prog = stack._program
+    assert prog is not None
+    held = {name for b in prog.bindings for (_, name), h in zip(b.copies, b.held) if h is not None}
+    assert held == {"lower_edges", "upper_edges"}
+    base[0] += 0.05  # seen through the view only
+    second = _check(stack, panda)
+    assert stack._program is prog
+    assert np.max(np.abs(second.qdot - first.qdot)) > 1e-6
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_pose_targets_are_validated_rotations_stored_as_copies(seed: int) -> None:
+    """A pose or orientation target is accepted when it is a rotation (pin.exp3 of a random
+    vector, checked by Pinocchio's own log/exp round trip) and refused when R^T R differs
+    from I by more than 1e-6 or det R < 0 (a reflection), or when it holds NaN; the stored
+    target is a copy of the caller's array."""
+    rng = np.random.default_rng(seed)
+    R = pin.exp3(rng.normal(size=3) * 2.0)
+    np.testing.assert_allclose(pin.exp3(pin.log3(R)), R, atol=1e-12)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, rng.normal(size=3)
+    pose = FrameTask("pose", "ee", T)
+    ori = OrientationTask("ori", "ee", R)
+    T[:3, :3] = np.eye(3)  # the caller reuses its arrays
+    R[...] = np.eye(3)
+    assert not np.array_equal(pose.target_rotation, np.eye(3))
+    assert not np.array_equal(ori.target, np.eye(3))
+    np.testing.assert_array_equal(pose.target_rotation, ori.target)
+    near = pin.exp3(rng.normal(size=3)) + 1e-8 * rng.normal(size=(3, 3))
+    OrientationTask("near", "ee", near)  # within the tolerance
+    skewed = pin.exp3(rng.normal(size=3))
+    skewed[rng.integers(3), rng.integers(3)] += 1e-4
+    reflection = pin.exp3(rng.normal(size=3)) @ np.diag([1.0, 1.0, -1.0])
+    assert np.linalg.det(reflection) < 0
+    for bad in (skewed, reflection):
+        with pytest.raises(TaskprioError, match="is not a rotation matrix"):
+            OrientationTask("bad", "ee", bad)
+        Tb = np.eye(4)
+        Tb[:3, :3] = bad
+        with pytest.raises(TaskprioError, match="is not a rotation matrix"):
+            FrameTask("bad", "ee", Tb)
+    nan = np.eye(3)
+    nan[1, 2] = np.nan
+    with pytest.raises(TaskprioError, match="NaN or infinite"):
+        OrientationTask("nan", "ee", nan)
+    Tn = np.eye(4)
+    Tn[0, 3] = np.inf
+    with pytest.raises(TaskprioError, match="NaN or infinite"):
+        FrameTask("inf", "ee", Tn)
