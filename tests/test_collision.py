@@ -300,11 +300,12 @@ def test_case_runs_the_peers_on_the_same_reach(panda: Robot, monkeypatch) -> Non
         dist = _case_distances(panda, qs)
         np.testing.assert_allclose(traj.extras[f"{peer}_pair_distance"], dist, atol=1e-5)
         assert got["min_distance"] == pytest.approx(float(np.min(dist)), abs=1e-5)
-    monkeypatch.setitem(hc.PEERS, "pink", ("no_such_module_for_this_test",))
+    for peer in list(hc.PEERS):
+        monkeypatch.setitem(hc.PEERS, peer, ("no_such_module_for_this_test",))
     _, metrics = hc.panda_collision_reach(duration=0.05, peers=True)
-    assert (
-        "no_such_module_for_this_test is not installed" in metrics["peers"]["pink"]["unavailable"]
-    )
+    for peer in hc.PEERS:
+        missing = metrics["peers"][peer]["unavailable"]
+        assert "no_such_module_for_this_test is not installed" in missing
 
 
 def test_case_study_is_registered_and_its_file_runs() -> None:
