@@ -14,6 +14,13 @@ without it would drive the joint outward (Moe et al. 2016), re-solving inside th
 after each growth of the active set. A level left with no active rows is skipped; its
 diagnostics read ``sigma_min = inf`` (no direction to lose), ``damping = 0``, ``rank = 0``
 and an empty residual.
+
+Levels may also hold bound tasks (:class:`BoundTask`: limits, collision avoidance,
+:class:`~taskprio.tasks.Bounded` outputs). A stack with one is solved at every level
+(:meth:`Stack.velocity`, :meth:`Stack.acceleration`, :meth:`Stack.torque`) as a strict
+hierarchy of inequalities by :func:`taskprio.hierarchy.resolve_hqp`: each level's task rows
+as equalities and its bound tasks' rows (:func:`bound_rows`) as bounds, warm-started from the
+previous tick's active sets.
 """
 
 from __future__ import annotations

@@ -7,7 +7,9 @@ a point. The output of a wrapped :class:`~taskprio.tasks.base.Task` is its negat
 axes and units), so that :math:`\dot y = J v`. A task whose target is the origin (the default
 of :class:`~taskprio.tasks.PositionTask`, :class:`~taskprio.tasks.ComTask` and
 :class:`~taskprio.tasks.JointTask`) has :math:`y = x`: a frame position [m] in the task axes,
-the CoM [m] in the world, a joint value [rad].
+the CoM [m] in the world, a joint value [rad]. J, the drift and the output are the task's
+own: for an orientation (the SO(3) log) :math:`\dot y = J v` holds at the target and to first
+order near it.
 
 **Velocity level** (x = v, the rows given by :meth:`Bounded.bounds`): the first-order
 approach of the bound at rate :math:`\gamma` [1/s] (the ``gain``),
