@@ -210,13 +210,25 @@ def run_case(
     plant: ContactPlant,
     duration: float,
     meta: dict[str, Any],
+    *,
+    progress: Any = None,
 ) -> Trajectory:
     """Simulate a case at the control period on single-threaded BLAS.
 
-    Single-threaded BLAS is faster for these small matrices.
+    Single-threaded BLAS is faster for these small matrices. ``progress(t, duration)`` is
+    called after every tick when given.
     """
     with _single_threaded_blas():
-        return simulate(rb, ctrl, q0, dt=CONTROL_DT, duration=duration, plant=plant, meta=meta)
+        return simulate(
+            rb,
+            ctrl,
+            q0,
+            dt=CONTROL_DT,
+            duration=duration,
+            plant=plant,
+            meta=meta,
+            progress=progress,
+        )
 
 
 def case_metrics(

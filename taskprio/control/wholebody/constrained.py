@@ -62,6 +62,7 @@ from taskprio.hierarchy import (
 
 __all__ = [
     "DEGENERATE_RETRY_REGULARIZATION",
+    "RETRY_MARK",
     "ConstrainedSolution",
     "constraint_levels",
     "solve_constrained",
@@ -78,6 +79,9 @@ Array = NDArray[np.float64]
 #: push or a fast reach with low friction). The damped hierarchy moves the slack of the
 #: level above by about 1e-5 relative.
 DEGENERATE_RETRY_REGULARIZATION = 1e-8
+
+#: What the backend of a retried solve contains (``"hqp:daqp+retry-regularized"``).
+RETRY_MARK = "+retry-"
 
 
 def torque_basis(fac: SupportFactorization) -> Array:
@@ -176,12 +180,14 @@ def _resolve(
             raise
         failure = e
     try:
-        return resolve_hqp(levels, regularization=DEGENERATE_RETRY_REGULARIZATION), "+regularized"
+        return resolve_hqp(
+            levels, regularization=DEGENERATE_RETRY_REGULARIZATION
+        ), f"{RETRY_MARK}regularized"
     except TaskprioError as e:
         failure = e
     for kept in range(len(levels) - 1, 0, -1):
         try:
-            return resolve_hqp(levels[:kept]), f"+without-lowest-{len(levels) - kept}"
+            return resolve_hqp(levels[:kept]), f"{RETRY_MARK}without-lowest-{len(levels) - kept}"
         except TaskprioError as e:
             failure = e
     raise failure

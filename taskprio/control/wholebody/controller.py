@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import as_vector, positive
+from taskprio.control.wholebody.constrained import RETRY_MARK
 from taskprio.control.wholebody.contacts import Contact, support_jacobian
 from taskprio.control.wholebody.forces import (
     FRICTION_FACETS,
@@ -131,7 +132,10 @@ class WholeBodyController:
     projection to the support polygon (> 0 inside); ``contact_speed`` (1,) [m/s, rad/s]
     :math:`\|J_s v\|`; ``saturated`` (1,) number of clipped joints; ``force_slack`` (1,)
     the contact level's largest accepted violation (0 without it); ``torque_slack`` (1,) the
-    torque level's largest accepted excess [N m]; ``activation``
+    torque level's largest accepted excess [N m]; ``torque_ratio`` (1,) the largest
+    :math:`|\tau_i| / \tau_{max,i}` before clipping; ``constraint_retry`` (1,) 1 when the
+    constrained hierarchy needed a retry this tick
+    (:func:`~taskprio.control.wholebody.constrained.solve_constrained`); ``activation``
     (n_tasks,) in the order of ``stack.tasks``.
     """
 
@@ -345,6 +349,8 @@ class WholeBodyController:
         saturated = int(
             np.count_nonzero(np.abs(res.tau) > self.torque_limits * (1.0 + SATURATION_TOL))
         )
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.abs(res.tau[BASE_DOF:]) / self.torque_limits[BASE_DOF:]
         L = len(self.stack)
         level_error = np.full(L, np.nan)
         sigma = np.full(L, np.inf)
@@ -374,6 +380,8 @@ class WholeBodyController:
             "saturated": np.array([float(saturated)]),
             "force_slack": np.array([res.force_slack]),
             "torque_slack": np.array([res.torque_slack]),
+            "torque_ratio": np.array([float(np.max(ratio, initial=0.0))]),
+            "constraint_retry": np.array([float(RETRY_MARK in res.backend)]),
             "activation": np.array([self._ramps[tk.name].value(t) for tk in self.stack.tasks]),
         }
         return ControlOutput(tau, level_error, sigma, damping, extras)
