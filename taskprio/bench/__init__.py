@@ -8,7 +8,8 @@ a variant slower than the run's budget allows; see :data:`taskprio.bench.ticks.F
 
 Rows (:mod:`taskprio.bench.scenarios`): Panda pose > posture and pose > elbow > posture,
 Talos and G1 lfoot > rfoot > CoM > posture (floating base), snakes of 7 to 112 joints, each
-beside its twin ``<row> +limits``; then the torque rows (Panda OSC + posture, Panda 4 levels,
+beside its twin ``<row> +limits``, the Panda, Talos and G1 rows also beside ``<row> +hard
+limits``; ``panda collision``; then the torque rows (Panda OSC + posture, Panda 4 levels,
 Talos fixed base 4 levels) and their ``+limits`` twins.
 
 Variants of a row, all on the same tasks:
@@ -32,7 +33,15 @@ Variants of a row, all on the same tasks:
     short range, becomes an equality row when the solution would drive it outward); pink
     gets ``[pink.limits.ConfigurationLimit(model)]`` and mink
     ``[mink.ConfigurationLimit(model)]`` (each at its default gain), which bound every
-    joint with finite position limits: the same joints (``peer_limited_dofs``).
+    joint with finite position limits: the same joints (``peer_limited_dofs``);
+  - a ``+hard limits`` row: our stack has ``JointPositionLimits(robot, gain=0.5)`` and
+    ``JointVelocityLimits(robot)`` as one inequality level on top (a strict hierarchy with
+    inequalities, :func:`taskprio.hierarchy.resolve_hqp`); pink and mink get their
+    ``ConfigurationLimit`` at the same gain and their ``VelocityLimit`` with the same
+    bounds;
+  - ``panda collision``: our stack has ``CollisionAvoidance`` on 3 pairs on top; mink gets
+    ``CollisionAvoidanceLimit`` and pink ``SelfCollisionBarrier`` (pink has no collision
+    limit) on the same pairs, distances and rate (:mod:`taskprio.bench.peers`).
 
 Torque rows (``Robot.update(q, v)`` + ``Stack.torque(robot)`` + a semi-implicit Euler step
 with the returned acceleration) have no peer (pink and mink are kinematic); beside them the
@@ -66,7 +75,13 @@ from threadpoolctl import threadpool_limits
 from taskprio import compiled
 from taskprio.bench import peers
 from taskprio.bench.peers import PEERS, PeerTick
-from taskprio.bench.scenarios import Scenario, TorqueScenario, all_scenarios, torque_scenarios
+from taskprio.bench.scenarios import (
+    Scenario,
+    TorqueScenario,
+    all_scenarios,
+    collision_scenarios,
+    torque_scenarios,
+)
 from taskprio.bench.ticks import (
     FULL,
     QUICK,
@@ -77,8 +92,7 @@ from taskprio.bench.ticks import (
     time_ticks,
 )
 from taskprio.jit import HAVE_NUMBA
-from taskprio.stack import Stack
-from taskprio.tasks import JointLimitTask
+from taskprio.tasks import JointLimitTask, JointPositionLimits
 
 __all__ = ["Row", "main", "run"]
 
@@ -88,10 +102,12 @@ class Row:
     """One benchmark row (one scenario against one peer), as printed by ``--json``.
 
     Attributes:
-        name: scenario (``<row> +limits`` with the joint-limit level on top).
+        name: scenario (``<row> +limits`` with the joint-limit level on top, ``<row> +hard
+            limits`` with hard position and velocity limits on top).
         level: ``"velocity"`` or ``"torque"``.
-        limits: the row has limits on both sides.
-        guarded_dofs: joints our joint-limit level guards (0 without limits).
+        limits: the row has joint limits on both sides.
+        guarded_dofs: joints our joint-limit level (set-based or hard position limits)
+            guards (0 without limits).
         median_us, p90_us: our tick (the Stack as shipped, backend ``"auto"``) [us].
         backend: ``.backend`` of our result on the start state.
         handed_over_fraction: fraction of our timed ticks handed over to the reference.
@@ -138,9 +154,12 @@ class Row:
         return {f.name: getattr(self, f.name) for f in fields(self) if f.metadata.get("json", True)}
 
 
-def _guarded(stack: Stack) -> int:
-    """Joints guarded by the stack's joint-limit tasks."""
-    return sum(len(t.guarded_v_indices) for t in stack.tasks if isinstance(t, JointLimitTask))
+def _guarded(sc: Scenario | TorqueScenario) -> int:
+    """Joints guarded by the row's joint-limit tasks (set-based, or hard position limits)."""
+    tasks = [t for level in sc.levels() for t in level]
+    return sum(len(t.guarded_v_indices) for t in tasks if isinstance(t, JointLimitTask)) + sum(
+        len(t.v_indices) for t in tasks if isinstance(t, JointPositionLimits)
+    )
 
 
 def _peer_ticks(sc: Scenario, use_peers: bool) -> tuple[dict[str, PeerTick], dict[str, str]]:
@@ -220,7 +239,7 @@ def _scenario_rows(
                 sc.name,
                 level,
                 sc.limits,
-                _guarded(ours.stack),
+                _guarded(sc),
                 ours_m,
                 ours_90,
                 start.backend,
@@ -284,12 +303,18 @@ def run(
     growth = 0.0
     builds: list[Callable[[], Scenario | TorqueScenario]] = [
         *all_scenarios(quick),
+        *collision_scenarios(),
         *torque_scenarios(),
     ]
     with threadpool_limits(limits=1, user_api="blas"), _quiet_peers():
         for build in builds:
             base = build()
-            for sc in (base, base.with_limits()):
+            variants: list[Scenario | TorqueScenario] = [base]
+            if base.collision is None:
+                variants.append(base.with_limits())
+            if isinstance(base, Scenario) and base.hard_twin:
+                variants.append(base.with_hard_limits())
+            for sc in variants:
                 if log:
                     log(f"{sc.name} ...")
                 got, grown = _scenario_rows(sc, counts, use_peers)
@@ -335,7 +360,10 @@ def _table(rows: list[Row], memory: dict[str, float]) -> str:
         "shipped (backend auto), h/o = fraction of its ticks handed over to the reference, "
         "ref = the same tasks on backend='reference'; x = other/ours; tq/vel = torque tick / "
         "velocity tick of the same tasks; +limits: JointLimitTask(band=0.1) on top, pink and "
-        "mink with ConfigurationLimit (other rows: no limits on any side)"
+        "mink with ConfigurationLimit; +hard limits: JointPositionLimits + JointVelocityLimits "
+        "as one inequality level on top, pink and mink with ConfigurationLimit + VelocityLimit "
+        "(same gain and bounds); panda collision: CollisionAvoidance on 3 pairs on top, mink "
+        "CollisionAvoidanceLimit, pink SelfCollisionBarrier (other rows: no limits on any side)"
     )
     absent = sorted({f"{r.peer}: {r.peer_status}" for r in rows if r.peer_status != "ok"})
     lines += [f"absent {a}" for a in absent if not a.startswith("none:")]

@@ -1,4 +1,4 @@
-"""Peer ticks: pink (Pinocchio) and mink (MuJoCo) on the same robot and tasks, when installed.
+r"""Peer ticks: pink (Pinocchio) and mink (MuJoCo) on the same robot and tasks, when installed.
 
 Both peers solve one weighted QP per tick (daqp); a strict level of ours becomes a cost
 ``PEER_COSTS[level]``, and position tasks are frame tasks with a zero orientation cost. Their
@@ -9,7 +9,21 @@ adds velocity limits, which our stacks do not have):
 * a ``+limits`` row: pink ``[pink.limits.ConfigurationLimit(model)]`` (its default gain 0.5)
   and mink ``[mink.ConfigurationLimit(model)]`` (its default gain 0.95), which guard every
   joint with finite position limits: the joints our ``JointLimitTask`` guards (the MuJoCo
-  twins carry the same ranges).
+  twins carry the same ranges);
+* a ``+hard limits`` row: pink ``ConfigurationLimit(model, config_limit_gain=0.5)`` +
+  ``VelocityLimit(model)``, mink ``ConfigurationLimit(mj, gain=0.5)`` +
+  ``VelocityLimit(mj, {joint: v_max})``, with our position gain
+  (:data:`~taskprio.bench.scenarios.HARD_LIMIT_GAIN`) and the Pinocchio model's velocity
+  limits of every 1-DoF joint: the bounds of our ``JointPositionLimits`` and
+  ``JointVelocityLimits``;
+* a collision row: mink ``CollisionAvoidanceLimit`` on the same geometry pairs (the twin
+  carries the obstacles) with ``minimum_distance_from_collisions = d_safe``,
+  ``collision_detection_distance = d_influence`` and ``gain = xi dt / (d_i - d_s)``, so that
+  its bound :math:`\dot d \ge -\text{gain} (d - d_s) / dt` is our damper; pink has no
+  collision *limit*, its equivalent is the barrier ``SelfCollisionBarrier`` on a collision
+  model holding the same pairs (ours, obstacles included), with ``d_min = d_safe`` and
+  ``gain = xi / (d_i - d_s)`` (:math:`\dot d \ge -\text{gain}(d - d_s)`, the same rate; it
+  binds at every distance, not only below d_influence) and no safe-displacement cost.
 """
 
 from __future__ import annotations
@@ -22,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from taskprio.bench.scenarios import DT, PEER_COSTS, Scenario
+from taskprio.bench.scenarios import DT, HARD_LIMIT_GAIN, PEER_COSTS, Scenario
 
 Array = NDArray[np.float64]
 
@@ -51,8 +65,11 @@ class PeerTick:
 
     @property
     def limited_dofs(self) -> int:
-        """Number of velocity coordinates the limits bound (0 without limits)."""
-        return sum(len(lim.indices) for lim in self.limits)
+        """Number of velocity coordinates the joint limits bound (0 without limits).
+
+        Collision limits and barriers bound no coordinate of their own and count 0.
+        """
+        return sum(len(getattr(lim, "indices", ())) for lim in self.limits)
 
 
 def available(peer: str) -> str | None:
@@ -90,11 +107,53 @@ def _mujoco_q(sc: Scenario, mj: Any) -> Array:
     return qpos
 
 
+def _mink_velocity_limits(sc: Scenario, mj: Any) -> dict[str, float]:
+    """The Pinocchio model's velocity limit of every 1-DoF joint, by MuJoCo joint name."""
+    import mujoco
+
+    model = sc.robot.model
+    out: dict[str, float] = {}
+    for jid in range(1, model.njoints):
+        joint = model.joints[jid]
+        name = str(model.names[jid])
+        limit = float(model.velocityLimit[int(joint.idx_v)])
+        found = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_JOINT, name) >= 0
+        if joint.nq == 1 and joint.nv == 1 and np.isfinite(limit) and found:
+            out[name] = limit
+    return out
+
+
+def _mink_collision(sc: Scenario, mj: Any) -> Any:
+    """The mink CollisionAvoidanceLimit of the row's pairs (module docstring).
+
+    The geoms of each robot body against the obstacle geom of the same name, with our
+    distances and rate.
+    """
+    import mink
+    import mujoco
+
+    spec = sc.collision
+    assert spec is not None
+    pairs = []
+    for body, obstacle in spec.pairs:
+        bid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_BODY, body)
+        geoms = [g for g in range(mj.ngeom) if mj.geom_bodyid[g] == bid]
+        pairs.append((geoms, [obstacle]))
+    return mink.CollisionAvoidanceLimit(
+        mj,
+        pairs,
+        gain=spec.gain * DT / (spec.d_influence - spec.d_safe),
+        minimum_distance_from_collisions=spec.d_safe,
+        collision_detection_distance=spec.d_influence,
+    )
+
+
 def pink_tick(sc: Scenario) -> PeerTick:
     """A pink control tick on the scenario (update configuration, solve, integrate)."""
     import pink
     import pinocchio as pin
-    from pink.limits import ConfigurationLimit
+    from pink.barriers import SelfCollisionBarrier
+    from pink.limits import ConfigurationLimit, VelocityLimit
     from pink.tasks import ComTask, FrameTask, PostureTask
 
     model = sc.robot.model
@@ -115,16 +174,38 @@ def pink_tick(sc: Scenario) -> PeerTick:
             t = PostureTask(cost=cost)
             t.set_target(sc.q0)
         tasks.append(t)
-    limits = [ConfigurationLimit(model)] if sc.limits else []
-    conf = pink.Configuration(model, data, sc.q0.copy())
+    limits: list[Any] = [ConfigurationLimit(model)] if sc.limits else []
+    if sc.hard_limits:
+        limits = [ConfigurationLimit(model, HARD_LIMIT_GAIN), VelocityLimit(model)]
+    barriers: list[Any] = []
+    collision: dict[str, Any] = {}
+    if sc.collision is not None:
+        spec = sc.collision
+        gmodel, gdata = spec.task().geometry(sc.robot)
+        collision = {"collision_model": gmodel, "collision_data": gdata}
+        rate = spec.gain / (spec.d_influence - spec.d_safe)
+        barriers = [
+            SelfCollisionBarrier(
+                len(gmodel.collisionPairs), gain=rate, safe_displacement_gain=0.0, d_min=spec.d_safe
+            )
+        ]
+    conf = pink.Configuration(model, data, sc.q0.copy(), **collision)
     state = {"q": sc.q0.copy()}
 
     def step() -> None:
         conf.update(state["q"])
-        v = pink.solve_ik(conf, tasks, DT, solver=QP_SOLVER, limits=limits, safety_break=False)
+        v = pink.solve_ik(
+            conf,
+            tasks,
+            DT,
+            solver=QP_SOLVER,
+            limits=limits,
+            barriers=barriers or None,
+            safety_break=False,
+        )
         state["q"] = conf.integrate(v, DT)
 
-    return PeerTick("pink", step, tuple(limits), tuple(tasks))
+    return PeerTick("pink", step, (*limits, *barriers), tuple(tasks))
 
 
 def mink_tick(sc: Scenario) -> PeerTick:
@@ -166,7 +247,14 @@ def mink_tick(sc: Scenario) -> PeerTick:
             t = mink.PostureTask(mj, cost=cost)
             t.set_target(conf.q.copy())
         tasks.append(t)
-    limits = [mink.ConfigurationLimit(mj)] if sc.limits else []
+    limits: list[Any] = [mink.ConfigurationLimit(mj)] if sc.limits else []
+    if sc.hard_limits:
+        limits = [
+            mink.ConfigurationLimit(mj, gain=HARD_LIMIT_GAIN),
+            mink.VelocityLimit(mj, _mink_velocity_limits(sc, mj)),
+        ]
+    if sc.collision is not None:
+        limits.append(_mink_collision(sc, mj))
     state = {"q": conf.q.copy()}
 
     def step() -> None:

@@ -5,7 +5,13 @@ the same tasks can be given to the peers (pink, mink) as weighted costs (a stric
 ours is a cost of weight :data:`PEER_COSTS` there, decreasing with the priority). A torque
 row is a :class:`TorqueScenario` (no peer). Every row has a twin named ``<row> +limits``
 (:meth:`Scenario.with_limits`, :meth:`TorqueScenario.with_limits`) whose stack has
-``JointLimitTask("limits", robot, band=0.1)`` as its first level (:func:`limit_task`).
+``JointLimitTask("limits", robot, band=0.1)`` as its first level (:func:`limit_task`). The
+Panda, Talos and G1 velocity rows have a second twin ``<row> +hard limits``
+(:meth:`Scenario.with_hard_limits`): hard position and velocity limits as one inequality
+level on top (:func:`hard_limit_tasks`), solved as a strict hierarchy by
+:func:`taskprio.hierarchy.resolve_hqp`. ``panda collision`` (:func:`panda_collision`) puts
+:class:`~taskprio.tasks.CollisionAvoidance` on 3 pairs (hand and link 5 against a table box
+and a pole capsule) on top of the Panda's pose > elbow > posture.
 
 This module builds no peer: the MuJoCo twin a scenario names for mink is built by
 :mod:`taskprio.bench.twins`, and :mod:`taskprio.bench.peers` reads the scenarios.
@@ -29,11 +35,14 @@ from taskprio.tasks import (
     ComTask,
     FrameTask,
     JointLimitTask,
+    JointPositionLimits,
+    JointVelocityLimits,
     OrientationTask,
     PositionTask,
     PostureTask,
     Task,
 )
+from taskprio.tasks.collision import CollisionAvoidance, Obstacle
 
 Array = NDArray[np.float64]
 
@@ -49,6 +58,14 @@ LIMIT_BAND = 0.1
 #: Suffix of the name of a row with the joint-limit level on top.
 LIMITS_SUFFIX = " +limits"
 
+#: Suffix of the name of a row with hard position and velocity limits on top.
+HARD_LIMITS_SUFFIX = " +hard limits"
+
+#: Position-limit gain of the ``+hard limits`` rows, on every side: the fraction of the
+#: distance to a limit one step may cover (pink's default; mink's ConfigurationLimit gets the
+#: same instead of its 0.95).
+HARD_LIMIT_GAIN = 0.5
+
 #: Peer cost of a level: strict priorities approximated by weights 1, 1e-1, 1e-2, 1e-3.
 PEER_COSTS = (1.0, 1e-1, 1e-2, 1e-3)
 
@@ -56,6 +73,41 @@ PEER_COSTS = (1.0, 1e-1, 1e-2, 1e-3)
 def limit_task(robot: Robot) -> JointLimitTask:
     """The set-based joint-limit task of the ``+limits`` rows (every finite limit guarded)."""
     return JointLimitTask("limits", robot, band=LIMIT_BAND)
+
+
+def hard_limit_tasks(robot: Robot) -> list[Task]:
+    """The top level of the ``+hard limits`` rows, as bounds on v.
+
+    Position limits at gain :data:`HARD_LIMIT_GAIN` and the model's velocity limits.
+    """
+    return [JointPositionLimits(robot, gain=HARD_LIMIT_GAIN), JointVelocityLimits(robot)]  # type: ignore[list-item]
+
+
+@dataclass(frozen=True)
+class CollisionSpec:
+    r"""Collision pairs of a row, the same for every side.
+
+    Attributes:
+        pairs: (robot frame, obstacle) names; each frame carries one collision geometry.
+        obstacles: the static obstacles (also added to the peers' models).
+        d_safe: distance never to go below [m].
+        d_influence: distance below which a pair's row binds [m].
+        gain: approach speed allowed at ``d_influence`` [m/s] (our velocity damper
+            :math:`\dot d \ge -\xi (d - d_s)/(d_i - d_s)`; the peers get the same rate
+            :math:`\xi/(d_i - d_s)`, see :mod:`taskprio.bench.peers`).
+    """
+
+    pairs: tuple[tuple[str, str], ...]
+    obstacles: tuple[Obstacle, ...]
+    d_safe: float
+    d_influence: float
+    gain: float
+
+    def task(self) -> CollisionAvoidance:
+        """Our collision-avoidance task on these pairs (a fresh object)."""
+        return CollisionAvoidance(
+            self.pairs, self.d_safe, self.d_influence, self.gain, obstacles=self.obstacles
+        )
 
 
 @dataclass(frozen=True)
@@ -84,10 +136,16 @@ class _Twinned:
     base_name: str
     robot: Robot
     limits: bool
+    #: The row has hard position and velocity limits on top (velocity rows only).
+    hard_limits: bool = False
+    #: Collision pairs whose avoidance is the top level (velocity rows only).
+    collision: CollisionSpec | None = None
 
     @property
     def name(self) -> str:
-        """Row name (``<base_name> +limits`` for a row with limits)."""
+        """Row name (``<base_name> +limits`` or ``+hard limits`` for a row with limits)."""
+        if self.hard_limits:
+            return self.base_name + HARD_LIMITS_SUFFIX
         return self.base_name + (LIMITS_SUFFIX if self.limits else "")
 
     def with_limits(self) -> Self:
@@ -101,14 +159,24 @@ class _Twinned:
     def levels(self) -> list[list[Task]]:
         """Fresh task objects, one list per level, highest priority first.
 
-        The joint-limit level comes first in a ``+limits`` row.
+        The joint-limit level comes first in a ``+limits`` row, the hard limits in a
+        ``+hard limits`` row, the collision avoidance in a collision row.
         """
         out = self.task_levels()
+        if self.collision is not None:
+            out = [[self.collision.task()], *out]  # type: ignore[list-item]
+        if self.hard_limits:
+            return [hard_limit_tasks(self.robot), *out]
         return [[limit_task(self.robot)], *out] if self.limits else out
 
     def stack(self, backend: str = "auto") -> Stack:
         """The row's stack on ``backend`` (fresh tasks each call)."""
         return Stack(self.levels(), backend=backend)
+
+    @property
+    def bounded(self) -> bool:
+        """The stack holds bound tasks (solved by resolve_hqp, which needs the period)."""
+        return self.hard_limits or self.collision is not None
 
 
 @dataclass(frozen=True)
@@ -123,6 +191,12 @@ class Scenario(_Twinned):
         twin: builder of the MuJoCo model for mink (None: mink is not run on this row).
         limits: the stack has the joint-limit level on top, the peers their configuration
             limits.
+        hard_limits: the stack has hard position and velocity limits on top
+            (:func:`hard_limit_tasks`), the peers their configuration and velocity limits
+            with the same gain and bounds.
+        collision: the stack has collision avoidance on these pairs on top, the peers
+            theirs on the same pairs.
+        hard_twin: the row has a ``+hard limits`` twin in the run.
     """
 
     base_name: str
@@ -131,6 +205,13 @@ class Scenario(_Twinned):
     tasks: tuple[TaskSpec, ...]
     twin: Callable[[], Any] | None = None
     limits: bool = False
+    hard_limits: bool = False
+    collision: CollisionSpec | None = None
+    hard_twin: bool = False
+
+    def with_hard_limits(self) -> Scenario:
+        """The same row with hard position and velocity limits on top (the robot is shared)."""
+        return replace(self, hard_limits=True, limits=True)
 
     def task_levels(self) -> list[list[Task]]:
         """Our tasks of the specifications, one list per ``level`` value (fresh objects)."""
@@ -189,6 +270,42 @@ def panda(three_levels: bool) -> Scenario:
         q0,
         _offset_targets(robot, q0, specs),
         lambda: mjcf_from_example_robot("panda", floating=False),
+        hard_twin=True,
+    )
+
+
+#: Distances and approach speed of the ``panda collision`` row: d_safe, d_influence [m] and
+#: the speed allowed at d_influence [m/s].
+COLLISION_D_SAFE, COLLISION_D_INFLUENCE, COLLISION_GAIN = 0.02, 0.10, 0.5
+
+
+def panda_collision() -> Scenario:
+    """Panda pose > elbow > posture under collision avoidance of 3 pairs.
+
+    A table box 17 cm below the hand and a vertical pole capsule 18 cm beside it, both within
+    the influence distance at the start: pairs (hand, table), (hand, pole), (link 5, pole).
+    """
+    base = panda(True)
+    robot = base.robot
+    robot.update(base.q0)
+    hand = robot.frame_position("panda_hand")
+    obstacles = (
+        Obstacle("table", "box", (0.6, 0.8, 0.04), hand + np.array([0.0, 0.0, -0.17])),
+        Obstacle("pole", "capsule", (0.03, 0.8), hand + np.array([0.0, 0.18, 0.0])),
+    )
+    spec = CollisionSpec(
+        (("panda_hand", "table"), ("panda_hand", "pole"), ("panda_link5", "pole")),
+        obstacles,
+        COLLISION_D_SAFE,
+        COLLISION_D_INFLUENCE,
+        COLLISION_GAIN,
+    )
+    return replace(
+        base,
+        base_name="panda collision",
+        twin=lambda: mjcf_from_example_robot("panda", floating=False, obstacles=obstacles),
+        collision=spec,
+        hard_twin=False,
     )
 
 
@@ -216,6 +333,7 @@ def humanoid(name: str) -> Scenario:
         q0,
         _offset_targets(robot, q0, specs),
         lambda: mjcf_from_example_robot(name, floating=True),
+        hard_twin=True,
     )
 
 
@@ -245,7 +363,9 @@ def _snake_builder(n: int) -> Callable[[], Scenario]:
 def all_scenarios(quick: bool) -> list[Callable[[], Scenario]]:
     """Builders of every velocity row without limits (``quick``: the snakes 7 and 14 only).
 
-    Each row's ``+limits`` twin is :meth:`Scenario.with_limits`.
+    Each row's ``+limits`` twin is :meth:`Scenario.with_limits`, its ``+hard limits`` twin
+    (rows with ``hard_twin``) :meth:`Scenario.with_hard_limits`; ``panda collision`` is
+    :func:`collision_scenarios`.
     """
     rows: list[Callable[[], Scenario]] = [
         lambda: panda(False),
@@ -256,6 +376,11 @@ def all_scenarios(quick: bool) -> list[Callable[[], Scenario]]:
     sizes = SNAKE_SIZES[:2] if quick else SNAKE_SIZES
     rows += [_snake_builder(n) for n in sizes]
     return rows
+
+
+def collision_scenarios() -> list[Callable[[], Scenario]]:
+    """Builders of the collision rows (no twins)."""
+    return [panda_collision]
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,7 @@ class OurTick:
 
         def step() -> Result:
             robot.update(state["q"])
-            res = stack.velocity(robot)
+            res = stack.velocity(robot, dt=DT)
             state["q"] = pin.integrate(model, state["q"], res.qdot * DT)
             return res
 
@@ -91,7 +91,7 @@ class OurTick:
             self.robot.update(self._q0, self._v0)
             return self.stack.torque(self.robot)
         self.robot.update(self._q0)
-        return self.stack.velocity(self.robot)
+        return self.stack.velocity(self.robot, dt=DT)
 
     @staticmethod
     def output(res: Result) -> Array:

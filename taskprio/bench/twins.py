@@ -6,17 +6,26 @@ the snake's +-90 degrees), so that a configuration limit means the same on both 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
+import pinocchio as pin
+
 from taskprio.robot import example_robot_data_share, example_robot_path
+from taskprio.tasks.collision import Obstacle
 
 
-def mjcf_from_example_robot(name: str, *, floating: bool) -> Any:
+def mjcf_from_example_robot(
+    name: str, *, floating: bool, obstacles: Sequence[Obstacle] = ()
+) -> Any:
     """MuJoCo model of an example-robot-data URDF (visual meshes dropped, static bodies kept).
 
     Args:
         name: example-robot-data robot (``"panda"``, ``"talos"``, ``"g1"``, ...).
         floating: add a free joint to the root body.
+        obstacles: static obstacles added to the world as geoms of the same name, shape, size
+            and pose (a box's size is given to MuJoCo as half sides, a capsule's as radius and
+            half length; both have their axis along the obstacle's z).
 
     Returns:
         The compiled ``mujoco.MjModel``.
@@ -34,6 +43,21 @@ def mjcf_from_example_robot(name: str, *, floating: bool) -> Any:
     spec = mujoco.MjSpec.from_string(urdf)
     if floating:
         spec.worldbody.first_body().add_freejoint()
+    kinds = {"sphere": mujoco.mjtGeom.mjGEOM_SPHERE, "box": mujoco.mjtGeom.mjGEOM_BOX}
+    kinds["capsule"] = mujoco.mjtGeom.mjGEOM_CAPSULE
+    for ob in obstacles:
+        T = ob.placement()
+        size = [0.5 * v for v in ob.size] if ob.shape == "box" else list(ob.size)
+        if ob.shape == "capsule":
+            size[1] *= 0.5
+        q = pin.Quaternion(T.rotation)
+        spec.worldbody.add_geom(
+            name=ob.name,
+            type=kinds[ob.shape],
+            size=[*size, 0.0, 0.0][:3],
+            pos=T.translation.tolist(),
+            quat=[q.w, q.x, q.y, q.z],
+        )
     return spec.compile()
 
 
