@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Collection, Iterable, Sequence
 from dataclasses import FrozenInstanceError, dataclass
+from itertools import accumulate
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -757,7 +758,10 @@ class Stack:
                 "(taskprio.tasks.JointPositionLimits) instead of a JointLimitTask"
             )
         problem = self._problem(robot, acceleration, weight, None)
-        offs = problem.offsets.tolist()
+        offs = [0, *accumulate(problem.sizes)]
+        J_all, b_all = problem.J, problem.b
+        levels: list[Level] = []
+        index: list[int] = []
         rows: list[list[tuple[Array, Array, Array]]] = []
         counts: list[int] = []
         for k, bounded in enumerate(self._bounds):
@@ -769,13 +773,15 @@ class Stack:
         if buffers is None:
             buffers = [(np.empty((m, robot.nv)), np.empty(m), np.empty(m)) for m in counts]
             self._hqp_buffers = {key: buffers}  # one structure per tick in a control loop
-        levels: list[Level] = []
-        index: list[int] = []
-        J_all, b_all = problem.J, problem.b
         for k, (got, (Jk, lo, hi)) in enumerate(zip(rows, buffers)):
             if not Jk.shape[0]:
                 continue
             a, r = offs[k], offs[k + 1] - offs[k]
+            index.append(k)
+            if not got:  # tasks only: the problem's rows as they are
+                b0 = b_all[a : a + r]
+                levels.append(Level(J_all[a : a + r], b0, b0))
+                continue
             Jk[:r] = J_all[a : a + r]
             lo[:r] = hi[:r] = b_all[a : a + r]
             for Jb, lb, ub in got:
@@ -783,7 +789,6 @@ class Stack:
                 Jk[r : r + m], lo[r : r + m], hi[r : r + m] = Jb, lb, ub
                 r += m
             levels.append(Level(Jk, lo, hi))
-            index.append(k)
         if not levels:
             raise TaskprioError("the stack has no rows at this state: nothing to resolve")
         res = resolve_hqp(levels, weight=problem.weight, warm_start=self._warm)
