@@ -352,3 +352,40 @@ def test_plant_options_are_validated(arm):
         KinematicPlant(arm, input_kind="torque")
     with pytest.raises(TaskprioError, match="integrator 'rk45' unknown"):
         MujocoPlant(arm, integrator="rk45")
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_clik_outputs_are_the_stack_result_per_level(seed):
+    """CLIK's level errors, sigma_min and damping are, per level, the norm of the stack's task
+    errors and its diagnostics (compiled tick), checked against the reference backend with
+    the norm taken independently (the root of the sum of squares); the command is qdot."""
+    from taskprio.control import CLIK
+    from taskprio.inverses import Damped
+    from taskprio.stack import Stack
+    from taskprio.tasks import FrameTask, JointLimitTask, PositionTask, PostureTask
+
+    robot = models.anthropomorphic7()
+    rng = np.random.default_rng(seed)
+    q = robot.random_configuration(rng)
+    robot.update(robot.random_configuration(rng))
+
+    def levels() -> list[Any]:
+        return [
+            JointLimitTask("limits", robot, band=0.3),
+            FrameTask("pose", "ee", robot.frame_transform("ee")),
+            PositionTask("elbow", "elbow", robot.frame_position("elbow") + 0.05),
+            PostureTask("posture", robot.neutral()),
+        ]
+
+    ctrl = CLIK(robot, Stack(levels(), inverse=Damped(damping=0.01)))
+    ref_stack = Stack(levels(), inverse=Damped(damping=0.01), backend="reference")
+    out = ctrl(0.0, q, np.zeros(robot.nv))
+    assert ctrl.stack.velocity(robot).backend == "compiled"  # what CLIK's tick ran
+    robot.update(q)
+    ref = ref_stack.velocity(robot)
+    assert ref.backend == "reference"
+    np.testing.assert_allclose(out.command, ref.qdot, rtol=1e-10, atol=1e-12)
+    norms = [math.sqrt(sum(float(x) ** 2 for x in e)) for e in ref.errors]
+    np.testing.assert_allclose(out.level_error, norms, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(out.sigma_min, [d.sigma_min for d in ref.levels], rtol=1e-9)
+    np.testing.assert_allclose(out.damping, [d.damping for d in ref.levels], rtol=1e-9)

@@ -14,6 +14,8 @@ optionally M-weighted; a dynamic plant receives :math:`\tau = M \ddot q + h`.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -49,8 +51,18 @@ def _velocity_limit(value: ArrayLike, nv: int) -> Array:
 
 
 def _diagnostics(result: object) -> tuple[Array, Array]:
+    """Per level, the smallest kept singular value and the damping of a stack result."""
     levels = result.levels  # type: ignore[attr-defined]
     return (np.array([d.sigma_min for d in levels]), np.array([d.damping for d in levels]))
+
+
+def _error_norms(errors: tuple[Array, ...]) -> Array:
+    """Per level, the Euclidean norm of its task errors (0.0 for a level without rows).
+
+    The result's ``error_norms``, as one dot product per level (a control tick pays no
+    general-purpose norm call).
+    """
+    return np.array([math.sqrt(float(e.dot(e))) for e in errors])
 
 
 class CLIK:
@@ -99,7 +111,7 @@ class CLIK:
             qdot = qdot * scale
             extras["velocity_scale"] = np.array(scale)
         sigma, damping = _diagnostics(res)
-        return ControlOutput(qdot, res.error_norms, sigma, damping, extras)
+        return ControlOutput(qdot, _error_norms(res.errors), sigma, damping, extras)
 
     def step(self, q: ArrayLike, dt: float, t: float = 0.0) -> tuple[Array, ControlOutput]:
         """One CLIK step: command at (t, q), then integrate on the manifold for dt seconds."""
@@ -135,4 +147,4 @@ class AccelerationController:
         weight = self.robot.mass_matrix if self.weighted else None
         res = self.stack.acceleration(self.robot, weight=weight)
         sigma, damping = _diagnostics(res)
-        return ControlOutput(res.qddot, res.error_norms, sigma, damping)
+        return ControlOutput(res.qddot, _error_norms(res.errors), sigma, damping)

@@ -39,6 +39,8 @@ def _jacobian(robot: Robot, fid: int) -> Array:
 
 #: Largest entry of :math:`|R^T R - I|` of a matrix accepted as a rotation.
 ROTATION_TOL = 1e-6
+#: The end of the message refusing a rotation target (after the argument's name).
+ROTATION_REFUSED = "is not a rotation matrix (R^T R != I or det < 0)"
 
 
 def _is_rotation(R: Array) -> bool:
@@ -81,7 +83,7 @@ def _as_rotation(value: ArrayLike, name: str) -> Array:
     if R.shape != (3, 3):
         raise TaskprioError(f"{name} must be a 3 x 3 rotation matrix, got shape {R.shape}")
     if not _is_rotation(R):
-        raise TaskprioError(f"{name} is not a rotation matrix (R^T R != I or det < 0)")
+        raise TaskprioError(f"{name} {ROTATION_REFUSED}")
     return np.array(R, dtype=float)
 
 
@@ -311,7 +313,10 @@ def _parse_pose(target: pin.SE3 | ArrayLike, task: str) -> tuple[Array, Array]:
         T = as_matrix(target, f"task {task!r} target", cols=4)
         if T.shape != (4, 4):
             raise TaskprioError(f"task {task!r} target must be 4 x 4 or a pin.SE3")
-    return _as_rotation(T[:3, :3], f"task {task!r} target rotation"), np.array(T[:3, 3], float)
+    # T is finite here (a pin.SE3 always is): only the rotation remains to be checked.
+    if not _is_rotation(T[:3, :3]):
+        raise TaskprioError(f"task {task!r} target rotation {ROTATION_REFUSED}")
+    return np.array(T[:3, :3]), np.array(T[:3, 3])
 
 
 def _skew(a: Array) -> Array:
