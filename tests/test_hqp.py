@@ -30,6 +30,7 @@ from taskprio.hierarchy.hqp import (
     Level,
     resolve_hqp,
     resolve_hqp_cascade,
+    resolve_hqp_stacked,
 )
 from taskprio.hierarchy.velocity import resolve_velocity
 from taskprio.inverses import Damped
@@ -116,11 +117,12 @@ def _quadprog(G: Array, a: Array, C: Array, d: Array, meq: int) -> Array:
     return np.asarray(quadprog.solve_qp(G, a, C, d, meq)[0])
 
 
-#: Widening factor of the oracle's second attempt at a level whose widened fixed rows quadprog
-#: finds inconsistent (its round-off on degenerate sets; rare). From that level on the oracle
-#: solves a wider problem, whose optimum may be below the exact one, so the comparison stops
-#: there (:func:`check_against_oracle`).
-ORACLE_RETRY_WIDEN = 100.0
+#: Widening factors of the oracle's further attempts at a level whose widened fixed rows
+#: quadprog finds inconsistent (its round-off on degenerate sets; rare). From that level on
+#: the oracle solves a wider problem, whose optimum may be below the exact one, so the
+#: comparison stops there (:func:`check_against_oracle`); when every attempt fails, the
+#: oracle stops at that level.
+ORACLE_RETRY_WIDEN = (100.0, 1e4)
 
 
 @dataclass
@@ -133,6 +135,18 @@ class OracleAnswer:
     widened_from: int | None
 
 
+def _oracle_widened(
+    J: Array, lo: Array, hi: Array, fixed: list[tuple[Array, Array, Array, Array]], n: int
+) -> tuple[Array | None, float]:
+    """The level by the first widening of :data:`ORACLE_RETRY_WIDEN` quadprog accepts."""
+    for widen in ORACLE_RETRY_WIDEN:
+        try:
+            return _oracle_level(J, lo, hi, fixed, n, widen), widen
+        except ValueError:
+            continue
+    return None, ORACLE_RETRY_WIDEN[-1]
+
+
 def oracle(levels: list[tuple[Array, Array, Array]], weight: Array | None = None) -> OracleAnswer:
     """Optimal slack norm of each level and the least-norm x, by a quadprog cascade."""
     n = levels[0][0].shape[1]
@@ -141,23 +155,27 @@ def oracle(levels: list[tuple[Array, Array, Array]], weight: Array | None = None
     widen, widened_from = 1.0, None
     for k, (J, lo, hi) in enumerate(levels):
         try:
-            x = _oracle_level(J, lo, hi, fixed, n, widen)
+            x: Array | None = _oracle_level(J, lo, hi, fixed, n, widen)
         except ValueError:  # quadprog: "constraints are inconsistent"
-            widen, widened_from = ORACLE_RETRY_WIDEN, k
-            x = _oracle_level(J, lo, hi, fixed, n, widen)
+            widened_from = k if widened_from is None else widened_from
+            x, widen = _oracle_widened(J, lo, hi, fixed, n)
+        if x is None:
+            return OracleAnswer(norms, np.full(n, np.nan), widened_from)
         s = _violation(J, lo, hi, x)
         norms.append(float(np.linalg.norm(s)))
         fixed.append((J, lo, hi, s))
     W = np.eye(n) if weight is None else weight
-    cols, rhs = _fixed_rows(fixed, n, 0, widen)
-    C = np.array(cols).reshape(-1, n).T
-    try:
-        x_min = _quadprog(2.0 * W, np.zeros(n), C, np.array(rhs), 0)
-    except ValueError:
-        widened_from = len(levels) if widened_from is None else widened_from
-        cols, rhs = _fixed_rows(fixed, n, 0, ORACLE_RETRY_WIDEN)
-        x_min = _quadprog(2.0 * W, np.zeros(n), np.array(cols).reshape(-1, n).T, np.array(rhs), 0)
-    return OracleAnswer(norms, x_min, widened_from)
+    for attempt in (widen, *ORACLE_RETRY_WIDEN):
+        cols, rhs = _fixed_rows(fixed, n, 0, attempt)
+        try:
+            x_min = _quadprog(
+                2.0 * W, np.zeros(n), np.array(cols).reshape(-1, n).T, np.array(rhs), 0
+            )
+        except ValueError:
+            widened_from = len(levels) if widened_from is None else widened_from
+            continue
+        return OracleAnswer(norms, x_min, widened_from)
+    return OracleAnswer(norms, np.full(n, np.nan), len(levels))
 
 
 def _oracle_level(
@@ -281,8 +299,9 @@ def check_against_oracle(problem: Problem, *results: HQPResult) -> bool:
 
 def _compare(problem: Problem, res: HQPResult, want: OracleAnswer) -> bool:
     stop = len(problem.levels) + 1 if want.widened_from is None else want.widened_from
+    x_scale = want.x_min if np.all(np.isfinite(want.x_min)) else res.x
     for k, ((J, lo, hi), level) in enumerate(zip(problem.levels, res.levels)):
-        scale = float(np.max(_row_scale(J, lo, hi, want.x_min)))
+        scale = float(np.max(_row_scale(J, lo, hi, x_scale)))
         # The reported slack is the real violation of the returned x (zeros snapped).
         actual = _violation(J, lo, hi, res.x)
         np.testing.assert_allclose(level.slack, actual, atol=1e-8 * scale, err_msg=f"level {k}")
@@ -303,9 +322,11 @@ def _compare(problem: Problem, res: HQPResult, want: OracleAnswer) -> bool:
             ]
             n = J.shape[1]
             try:
-                x = _oracle_level(J, lo, hi, fixed, n, 1.0)
+                x: Array | None = _oracle_level(J, lo, hi, fixed, n, 1.0)
             except ValueError:
-                x = _oracle_level(J, lo, hi, fixed, n, ORACLE_RETRY_WIDEN)
+                x, _ = _oracle_widened(J, lo, hi, fixed, n)
+            if x is None:
+                return False  # quadprog refuses every widening: nothing to compare with
             second = float(np.linalg.norm(_violation(J, lo, hi, x)))
             assert level.slack_norm <= second + SLACK_AGREEMENT * scale, (
                 f"level {k}: slack norm {level.slack_norm!r}, oracle {best!r}, second opinion "
@@ -549,3 +570,29 @@ def test_bad_weight_and_regularization() -> None:
         resolve_hqp(lv, weight=-np.eye(2))
     with pytest.raises(TaskprioError, match="regularization"):
         resolve_hqp(lv, regularization=-1.0)
+
+
+def test_stacked_rows_give_the_same_answer() -> None:
+    """resolve_hqp_stacked on one buffer (the warm start's, filled in place) = resolve_hqp."""
+    ws = HQPWarmStart()
+    for seed in range(40):
+        problem = make_problem(seed, "infeasible")
+        want = resolve_hqp(problem.hqp_levels())
+        sizes = [J.shape[0] for J, _, _ in problem.levels]
+        J, lo, hi = ws.rows(sizes, problem.levels[0][0].shape[1])
+        J[:] = np.vstack([J for J, _, _ in problem.levels])
+        lo[:] = np.concatenate([lo for _, lo, _ in problem.levels])
+        hi[:] = np.concatenate([hi for _, _, hi in problem.levels])
+        got = resolve_hqp_stacked(J, lo, hi, sizes, warm_start=ws)
+        assert got.backend == want.backend or "recursion" not in (got.backend, want.backend)
+        np.testing.assert_allclose(got.x, want.x, atol=1e-9)
+        for a, b in zip(got.levels, want.levels):
+            np.testing.assert_allclose(a.slack, b.slack, atol=1e-9)
+            np.testing.assert_array_equal(a.active, b.active)
+
+
+def test_stacked_rows_bad_input() -> None:
+    with pytest.raises(TaskprioError, match=r"levels\[1\] row 0: lower > upper"):
+        resolve_hqp_stacked(np.eye(3), np.array([0.0, 2.0, 0.0]), np.array([1.0, 1.0, 1.0]), [1, 2])
+    with pytest.raises(TaskprioError, match="do not stack"):
+        resolve_hqp_stacked(np.eye(3), np.zeros(3), np.ones(3), [1, 1])

@@ -47,6 +47,7 @@ independent quadprog cascade are in ``docs/hqp.md``.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -238,6 +239,15 @@ class HQPWarmStart:
 
     duals: dict[int, Array] = field(default_factory=dict)
     active: ActiveSetWorkspace | None = None
+
+    def rows(self, sizes: Sequence[int], n: int) -> tuple[Array, Array, Array]:
+        """Stacked buffers (J (M, n), lower (M,), upper (M,)) for levels of ``sizes`` rows.
+
+        Fill them in place and pass them to :func:`resolve_hqp_stacked` with this warm start:
+        nothing is copied. They stay the same arrays while the structure does not change.
+        """
+        ws = _workspace_for(tuple(int(m) for m in sizes), int(n), self)
+        return ws.A, ws.lo, ws.hi
 
 
 def _check_rows_finite(J: ArrayLike, k: int) -> None:
@@ -653,7 +663,8 @@ def resolve_hqp(
             regularization, or a level QP that daqp cannot solve. Infeasible levels never
             raise: their slack says how far they are.
     """
-    return _solve(levels, weight, regularization, warm_start, True)
+    ws = _workspace(_as_arrays(levels), warm_start)
+    return _solve(ws, levels, weight, regularization, warm_start, True)
 
 
 def resolve_hqp_cascade(
@@ -669,27 +680,88 @@ def resolve_hqp_cascade(
     and errors as :func:`resolve_hqp` (``backend`` ``"recursion"``, ``"least-squares"``,
     ``"daqp"`` or ``"daqp+proxsuite"``).
     """
-    return _solve(levels, weight, regularization, warm_start, False)
+    ws = _workspace(_as_arrays(levels), warm_start)
+    return _solve(ws, levels, weight, regularization, warm_start, False)
+
+
+def resolve_hqp_stacked(
+    J: Array,
+    lower: Array,
+    upper: Array,
+    sizes: Sequence[int],
+    *,
+    weight: ArrayLike | None = None,
+    warm_start: HQPWarmStart | None = None,
+) -> HQPResult:
+    """:func:`resolve_hqp` on levels already stacked: level k is ``sizes[k]`` rows of J.
+
+    For a control loop that writes its rows into one buffer: with the arrays of
+    :meth:`HQPWarmStart.rows` (filled in place) nothing is copied, no :class:`Level` is built,
+    and an unchanged active set costs one engine recursion and its certificate.
+
+    Args:
+        J: (M, n) float64, the rows of every level, highest priority first.
+        lower: (M,) float64 lower bounds.
+        upper: (M,) float64 upper bounds.
+        sizes: rows per level (positive, summing to M).
+        weight: as for :func:`resolve_hqp`.
+        warm_start: as for :func:`resolve_hqp`.
+
+    Returns:
+        As :func:`resolve_hqp` (without regularization).
+
+    Raises:
+        TaskprioError: as :func:`resolve_hqp`, naming the level and row.
+    """
+    sizes = tuple(int(m) for m in sizes)
+    if not (
+        isinstance(J, np.ndarray)
+        and isinstance(lower, np.ndarray)
+        and isinstance(upper, np.ndarray)
+        and J.ndim == 2
+        and sizes
+        and min(sizes) > 0
+        and sum(sizes) == J.shape[0]
+        and lower.shape == upper.shape == (J.shape[0],)
+    ):
+        offs = np.concatenate([[0], np.cumsum(sizes)]).astype(int).tolist()
+        levels = [
+            Level(np.asarray(J)[a:b], np.asarray(lower)[a:b], np.asarray(upper)[a:b])
+            for a, b in itertools.pairwise(offs)
+        ]
+        _validate(levels)  # names what is wrong
+        raise TaskprioError(
+            f"J {np.shape(J)}, lower {np.shape(lower)}, upper {np.shape(upper)} do not stack "
+            f"levels of sizes {sizes}"
+        )
+    ws = _workspace_for(sizes, J.shape[1], warm_start)
+    for dst, src in ((ws.A, J), (ws.lo, lower), (ws.hi, upper)):
+        if dst is not src:
+            dst[...] = src
+    return _solve(ws, None, weight, 0.0, warm_start, True)
 
 
 def _solve(
-    levels: Sequence[Level],
+    ws: ActiveSetWorkspace,
+    levels: Sequence[Level] | None,
     weight: ArrayLike | None,
     regularization: float,
     warm_start: HQPWarmStart | None,
     fast: bool,
 ) -> HQPResult:
-    """:func:`resolve_hqp` (``fast``: try the active-set path first) or the cascade alone."""
-    mats = _as_arrays(levels)
-    n = mats[0][0].shape[1]
+    """:func:`resolve_hqp` (``fast``: try the active-set path first) or the cascade alone.
+
+    The rows are in ``ws``; ``levels`` (when given) are what the caller passed, for the
+    messages of :func:`_validate`.
+    """
+    n = ws.n
     rho = float(regularization)
     if not np.isfinite(rho) or rho < 0.0:
         raise TaskprioError(f"regularization must be finite and >= 0, got {regularization!r}")
     L = None if weight is None else as_spd(weight, "weight", size=n)
-    ws = _workspace(mats, warm_start)
-    offs = ws.offs
-    if np.array_equal(ws.lo, ws.hi):
-        _validate(levels)  # the recursion's own messages do not name levels and rows
+    bounded = int(np.count_nonzero(ws.lo != ws.hi))
+    if not bounded:
+        mats = _level_views(ws, levels)  # validated: the recursion's messages name no rows
         inverse = Damped(damping=float(np.sqrt(rho))) if rho > 0.0 else "pinv"
         x = resolve_velocity(
             [(J, lo) for J, lo, _ in mats], method="nakamura", inverse=inverse, weight=weight
@@ -698,28 +770,47 @@ def _solve(
     A = ws.A if L is None else np.ascontiguousarray(_right_solve(ws.A, L))
     code = -1
     if fast and rho == 0.0:
-        code = ws.solve(A, FAST_BASE_ITERATIONS + int(np.count_nonzero(ws.lo != ws.hi)))
+        code = ws.solve(A, FAST_BASE_ITERATIONS + bounded)
         if code == BAD_INPUT:
-            _validate(levels)  # names the level and the row
-    if code > 0:
-        y = ws.y.copy()
-        backend = "active-set"
-    else:
-        scaled = [(A[offs[k] : offs[k + 1]], lo, hi) for k, (_, lo, hi) in enumerate(mats)]
-        y, solvers = _cascade(scaled, rho, warm_start)
-        backend = "+".join(sorted(solvers)) or "least-squares"
-        _guess_state(ws, A, y)
-    x = y if L is None else np.asarray(np.linalg.solve(L.T, y), dtype=np.float64)
-    if backend == "active-set" and L is None:
+            _level_views(ws, levels)  # names the level and the row
+    if code > 0 and L is None:
         # Views of fresh copies: the workspace is overwritten by the next call.
         slack, active = ws.slack.copy(), ws.active.copy()
         found = tuple(
             HQPLevel(slack[a:b], active[a : a + c])
-            for a, b, c in zip(offs[:-1].tolist(), offs[1:].tolist(), ws.counts.tolist())
+            for (a, b), c in zip(_bounds(ws), ws.counts.tolist())
         )
-        return HQPResult(x, found, backend)
+        return HQPResult(ws.y.copy(), found, "active-set")
+    if code > 0:
+        y = ws.y.copy()
+        backend = "active-set"
+    else:
+        scaled = [(A[a:b], lo, hi) for (a, b), (_, lo, hi) in zip(_bounds(ws), _views(ws))]
+        y, solvers = _cascade(scaled, rho, warm_start)
+        backend = "+".join(sorted(solvers)) or "least-squares"
+        _guess_state(ws, A, y)
+    x = y if L is None else np.asarray(np.linalg.solve(L.T, y), dtype=np.float64)
     # Slack and active rows are reported on the original matrices, at x.
-    return HQPResult(x, tuple(_report(J, lo, hi, x) for J, lo, hi in mats), backend)
+    return HQPResult(x, tuple(_report(J, lo, hi, x) for J, lo, hi in _views(ws)), backend)
+
+
+def _level_views(
+    ws: ActiveSetWorkspace, levels: Sequence[Level] | None
+) -> list[tuple[Array, Array, Array]]:
+    """The levels of ``ws`` as views, validated (a TaskprioError names a bad level and row)."""
+    mats = _views(ws)
+    _validate([Level(*m) for m in mats] if levels is None else levels)
+    return mats
+
+
+def _bounds(ws: ActiveSetWorkspace) -> list[tuple[int, int]]:
+    """(first row, end row) of each level of ``ws``."""
+    return list(itertools.pairwise(ws.offs.tolist()))
+
+
+def _views(ws: ActiveSetWorkspace) -> list[tuple[Array, Array, Array]]:
+    """Each level of ``ws`` as views (J, lower, upper) of its buffers."""
+    return [(ws.A[a:b], ws.lo[a:b], ws.hi[a:b]) for a, b in _bounds(ws)]
 
 
 def _as_arrays(levels: Sequence[Level]) -> list[tuple[Array, Array, Array]]:
@@ -754,27 +845,27 @@ def _as_arrays(levels: Sequence[Level]) -> list[tuple[Array, Array, Array]]:
     return out
 
 
-def _workspace(
-    mats: list[tuple[Array, Array, Array]], warm: HQPWarmStart | None
-) -> ActiveSetWorkspace:
-    """The fast path's buffers (the warm start's when the structure matches), rows copied in.
-
-    The returned ``mats`` views are replaced by views of the stacked buffers.
-    """
-    sizes = tuple(J.shape[0] for J, _, _ in mats)
-    n = mats[0][0].shape[1]
+def _workspace_for(sizes: tuple[int, ...], n: int, warm: HQPWarmStart | None) -> ActiveSetWorkspace:
+    """The fast path's buffers for this structure: the warm start's when it matches."""
     ws = None if warm is None else warm.active
     if ws is None or ws.sizes != sizes or ws.n != n:
         ws = ActiveSetWorkspace(sizes, n)
         if warm is not None:
             warm.active = ws
-    offs = ws.offs
+    return ws
+
+
+def _workspace(
+    mats: list[tuple[Array, Array, Array]], warm: HQPWarmStart | None
+) -> ActiveSetWorkspace:
+    """The fast path's buffers with the levels' rows copied in."""
+    ws = _workspace_for(tuple(J.shape[0] for J, _, _ in mats), mats[0][0].shape[1], warm)
+    offs = ws.offs.tolist()
     for k, (J, lo, hi) in enumerate(mats):
         a, b = offs[k], offs[k + 1]
         ws.A[a:b] = J
         ws.lo[a:b] = lo
         ws.hi[a:b] = hi
-        mats[k] = (ws.A[a:b], ws.lo[a:b], ws.hi[a:b])
     return ws
 
 
