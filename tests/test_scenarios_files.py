@@ -740,6 +740,11 @@ def test_a_wholebody_file_runs_as_the_python_construction(tmp_path: Path) -> Non
     [
         (('name = "talos"', 'name = "talos"\nq0 = [0.0]'), "robot.pose", "q0 or pose"),
         (('level = "torque"', 'level = "acceleration"'), "controller.level", "torque"),
+        (
+            ('level = "torque"', 'level = "torque"\ncompensation = "full"'),
+            "controller.compensation",
+            "whole-body",
+        ),
         (('frame = "left_sole_link"', 'frame = "left_shoe"'), "contacts[0].frame", "left_shoe"),
         (('body = "base_link"', 'body = "nobody"'), "pushes[0].body", "nobody"),
         (("off = 0.12", "off = 0.05"), "levels[2].tasks[0].schedule.off", "ramp"),

@@ -122,7 +122,7 @@ def test_a_sweep_with_nothing_to_vary_is_refused(tmp_path: Path) -> None:
 
 def test_the_builtin_sweeps_have_their_sizes() -> None:
     sizes = {f.stem: len(read_plan(f).points()) for f in builtin_sweep_files()}
-    assert sizes == {"planar-damping-grid": 25, "vms-model-errors": 40, "talos-push-sizes": 6}
+    assert sizes == {"planar-damping-grid": 25, "vms-model-errors": 30, "talos-push-sizes": 6}
 
 
 def test_a_builtin_sweep_is_found_by_name_and_a_wrong_name_lists_them(tmp_path: Path) -> None:

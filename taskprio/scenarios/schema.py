@@ -892,7 +892,7 @@ def validate(doc: Mapping[str, Any], *, file: str = "", locate: Any = None) -> S
     elif contacts:
         simulation["timestep"] = min(WHOLEBODY_TIMESTEP, simulation["dt"])
     if contacts:
-        _check_wholebody(ctx, robot, controller, simulation, sm)
+        _check_wholebody(ctx, robot, controller, simulation, sm, ct)
     if simulation["dt"] > simulation["duration"]:
         raise ctx.error("simulation.dt", "must not exceed simulation.duration")
     if controller["level"] == "torque" and simulation["plant"] == "kinematic":
@@ -972,8 +972,16 @@ def _check_wholebody(
     controller: Mapping[str, Any],
     simulation: Mapping[str, Any],
     sm: Mapping[str, Any],
+    ct: Mapping[str, Any],
 ) -> None:
     """A whole-body file: a floating base, torque level, the MuJoCo plant with the floor."""
+    for key in ("velocity_limit", "torque_limits", "compensation"):
+        if key in ct:
+            raise ctx.error(
+                f"controller.{key}",
+                "does not apply to a whole-body file (the whole-body controller clips to the "
+                "robot's torque limits and compensates the full dynamics)",
+            )
     if robot.get("floating_base") is False or "mjcf" in robot:
         raise ctx.error(
             "robot.floating_base",
