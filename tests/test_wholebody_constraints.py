@@ -469,3 +469,106 @@ def test_controller_keeps_forces_and_torques_within_limits() -> None:
         0.0, q0, np.zeros(robot.nv)
     )
     assert free.extras["saturated"][0] > 0  # the same stack without the levels clips
+
+
+# ----------------------------------------------------------------------------- retries
+def _failing_above(count: int, regularized_fails: bool):  # type: ignore[no-untyped-def]
+    """resolve_hqp that fails like a degenerate level QP for more than ``count`` levels."""
+    import taskprio.control.wholebody.constrained as constrained
+
+    real = constrained.resolve_hqp
+
+    def fake(levels, *, regularization=0.0, warm_start=None):  # type: ignore[no-untyped-def]
+        if len(levels) > count and (regularization == 0.0 or regularized_fails):
+            raise TaskprioError("levels[2]: neither daqp nor proxsuite solved the level QP")
+        return real(levels, regularization=regularization, warm_start=warm_start)
+
+    return fake
+
+
+@pytest.mark.parametrize("regularized_fails", [False, True])
+def test_a_failed_level_qp_is_retried_and_said(
+    regularized_fails: bool, rng: np.random.Generator, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """When the exact cascade fails, the damped one answers (backend '+retry-regularized',
+    slacks within 1e-5 of the exact ones); when that fails too, the hierarchy without its
+    lowest levels (the levels kept exact, the posture left to the least-norm choice)."""
+    import taskprio.control.wholebody.constrained as constrained
+
+    robot, contacts, _, Js, drift = _standing("talos", 0.2)
+    kw = _dynamics_kw(robot, Js, drift)
+    levels = _demanding_levels(robot, "talos", rng)
+    fc = force_constraints(robot, contacts)
+    args = {"force_constraints": fc, "relax_levels": 2, **kw}
+    exact = resolve_wholebody(levels, **args)
+    # Hierarchy: CoM, contact, hand, posture (4 levels): the posture is the one to drop.
+    monkeypatch.setattr(constrained, "resolve_hqp", _failing_above(3, regularized_fails))
+    got = resolve_wholebody(levels, **args)
+    if not regularized_fails:
+        assert got.backend.endswith("+retry-regularized")
+        for a, b in zip(got.levels, exact.levels):
+            assert abs(a.residual_norm - b.residual_norm) <= 1e-5 * (1.0 + b.residual_norm)
+    else:
+        assert got.backend.endswith("+retry-without-lowest-1")
+        for a, b in zip(got.levels[:2], exact.levels[:2]):
+            assert abs(a.residual_norm - b.residual_norm) <= 1e-9 * (1.0 + b.residual_norm)
+        assert got.levels[2].residual_norm >= exact.levels[2].residual_norm - 1e-9
+    rep = contact_report(robot, contacts, got.contact_forces)
+    assert rep.friction_violation.max() < 1e-6 * float(np.abs(got.contact_forces).max())
+    monkeypatch.setattr(constrained, "resolve_hqp", _failing_above(0, True))
+    with pytest.raises(TaskprioError, match="level QP"):
+        resolve_wholebody(levels, **args)
+
+
+# ----------------------------------------------------------------------------- study
+def test_talos_friction_reach_study_keeps_forces_in_the_cones() -> None:
+    """The registered study runs from its file; its forces stay in the cones and its torques
+    within the limits (a short run)."""
+    from taskprio.scenarios.contact_cases import talos_friction_reach
+    from taskprio.scenarios.studies import STUDIES
+
+    assert "talos_friction_reach" in STUDIES
+    traj, m = talos_friction_reach(duration=0.06)
+    assert m["friction_ratio_max"] <= 1.0 + 1e-6
+    assert m["torque_ratio_max"] <= 1.0 + 1e-9
+    assert m["normal_force_min"] >= MIN_NORMAL_FORCE - 1e-6
+    assert m["saturated_ticks"] == 0 and m["base_torque_max"] == 0.0
+    assert traj.extras["friction_ratio"].shape == (len(traj.t), 2)
+    with pytest.raises(TaskprioError, match="torque_scale"):
+        talos_friction_reach(duration=0.01, torque_scale=1.5)
+
+
+def test_set_based_joint_limits_are_one_sided_bounds_of_the_hierarchy() -> None:
+    """A knee inside its safety band with a posture driving it outward: with the constraint
+    levels the set-based rows are the bounds s J qddot <= s a (Moe et al. 2016's activation as
+    the inequality it stands for), kept exactly, and the rows at their bound are reported
+    active to the stack."""
+    from taskprio.tasks import JointLimitTask
+
+    robot, _, _, q0 = humanoid("talos")
+    contacts = foot_contacts("talos", friction=0.8)
+    q = q0.copy()
+    j = robot.joint_q_index("leg_left_4_joint")
+    upper = robot.model.upperPositionLimit[j]
+    q[j] = upper - 0.02  # inside the 0.05 rad band
+    robot.update(q)
+    target = q[7:].copy()
+    target[j - 7] = upper + 0.5
+    limits = JointLimitTask("joint_limits", robot, band=0.05)
+    stack = Stack([[limits], [ComTask("com", robot.com.copy())], [PostureTask("posture", target)]])
+    ctl = WholeBodyController(robot, stack, contacts, keep_forces_inside=True, relax_levels=2)
+    ctl(0.0, q, np.zeros(robot.nv))
+    res = ctl.last_result
+    assert res is not None and res.backend.startswith("hqp:")
+    robot.update(q, np.zeros(robot.nv))
+    problem = stack.build(robot, acceleration=True)
+    assert problem.modes is not None
+    rows = np.flatnonzero(problem.modes)
+    assert rows.size
+    s = problem.modes[rows].astype(float)
+    value = problem.J[rows] @ res.qddot
+    assert np.all(s * (value - problem.b[rows]) <= 1e-8 * (1.0 + np.abs(problem.b[rows])))
+    # The knee's row binds (the posture pushes it outward): its acceleration is at the bound.
+    v_col = robot.model.joints[robot.model.getJointId("leg_left_4_joint")].idx_v
+    knee = [r for r in rows if problem.J[r, v_col] != 0.0]
+    assert knee and np.isclose(problem.J[knee[0]] @ res.qddot, problem.b[knee[0]], atol=1e-8)
