@@ -11,7 +11,13 @@ Every function takes a :class:`~taskprio.sim.Trajectory` and returns a
 - :func:`torques`: applied torques with their limits (dynamic plants);
 - :func:`snapshots`: stick figures of a planar arm with the desired and actual paths;
 - :func:`tool_path`: desired and actual tool position against time (non-planar robots);
-- :func:`comparison`: one series of several runs on shared axes (the demo's comparison).
+- :func:`comparison`: one series of several runs on shared axes (the demo's comparison);
+- :func:`pair_distances`: the distance of each collision pair with :math:`d_s`, beside the
+  peers' (pink, mink) closest pair on the same reach;
+- :func:`joint_limits`: each joint's margin to its nearer position limit, beside the peers';
+- :func:`contact_forces`: each contact's friction ratio :math:`\|f_t\| / (\mu f_n)` against
+  the cone (1) and its normal force against 0;
+- :func:`torque_ratio`: the largest :math:`|\tau_i| / \tau_{max,i}` against 1.
 
 :func:`render_figures` writes the ones that apply as PNG; :func:`render_gif` writes an
 animation of the motion beside time-synchronised plots with a moving cursor.
@@ -20,7 +26,8 @@ animation of the motion beside time-synchronised plots with a moving cursor.
 from __future__ import annotations
 
 import io
-from collections.abc import Callable, Sequence
+import textwrap
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +38,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
+from taskprio.errors import TaskprioError
 from taskprio.report._io import write_bytes_atomic
 from taskprio.report._kinematics import (
     ACTUAL_PATH_KEYS,
@@ -55,6 +63,16 @@ MARGINS = {"left": 0.1, "right": 0.97, "bottom": 0.14, "top": 0.9}
 OUTSIDE_LEGEND_RIGHT = (0.74, 0.56)
 #: Floor drawn for a zero error on a log axis (a level met to machine precision).
 LOG_FLOOR = 1e-16
+#: Size of a two-panel figure [in] (the distances and margins, the contact forces).
+TALL_FIGSIZE = (8.0, 5.6)
+#: Colour of a bound (d_safe, a zero margin, a ratio of 1) and of the band beyond it.
+BOUND_COLOR = "#d62728"
+#: Colour and line style of each peer's curve, in the order the peers are listed.
+PEER_STYLES = (("#e377c2", "--"), ("#17becf", "-."), ("#8c564b", ":"))
+#: Characters per line of a note beside a figure (why a peer did not run).
+NOTE_WIDTH = 44
+#: Head room above the closest joint's largest margin in the zoom on the closest joint.
+MARGIN_ZOOM = 1.2
 
 _STYLE: dict[str, Any] = {
     "font.size": 9.5,
@@ -389,6 +407,347 @@ def comparison(
     return fig
 
 
+def _extra(traj: Trajectory, key: str) -> Array | None:
+    """``traj.extras[key]`` as a (T, n) array, None when the run did not record it.
+
+    Raises:
+        TaskprioError: the array has not one row per tick.
+    """
+    raw = traj.extras.get(key)
+    if raw is None:
+        return None
+    a = np.asarray(raw, dtype=float)
+    if a.ndim == 1:
+        a = a[:, None]
+    if a.ndim != 2 or a.shape[0] != len(traj):
+        raise TaskprioError(
+            f"extras[{key!r}] must be (T, n) with T = {len(traj)} ticks, got shape {a.shape}"
+        )
+    return a
+
+
+def _finite(a: Array) -> Array:
+    """``a`` with non-finite entries as NaN (drawn as gaps)."""
+    return np.where(np.isfinite(a), a, np.nan)
+
+
+def _peers(
+    traj: Trajectory, key: str, width: int, metrics: Mapping[str, Any] | None
+) -> tuple[list[tuple[str, Array]], list[tuple[str, str]]]:
+    """The peers run beside a case: their ``<peer>_<key>`` series and why others did not run.
+
+    Args:
+        traj: the run; a peer's series is ``traj.extras[f"{peer}_{key}"]`` (T, width).
+        key: the series' own name (``pair_distance``, ``limit_margin``).
+        width: its number of columns.
+        metrics: the run's metrics; ``metrics["extra"]["peers"][peer]["unavailable"]`` is
+            why a peer did not run.
+
+    Returns:
+        (peer, series) of every peer that ran, (peer, reason) of every peer that did not.
+    """
+    extra = (metrics or {}).get("extra")
+    info = extra.get("peers") if isinstance(extra, Mapping) else None
+    info = info if isinstance(info, Mapping) else {}
+    suffix = f"_{key}"
+    names = [str(p) for p in info] + [
+        k[: -len(suffix)]
+        for k in traj.extras
+        if k.endswith(suffix) and k[: -len(suffix)] not in info
+    ]
+    ran, missing = [], []
+    for peer in names:
+        series = _extra(traj, f"{peer}{suffix}")
+        entry = info.get(peer)
+        if series is not None:
+            if series.shape[1] != width:
+                raise TaskprioError(
+                    f"extras['{peer}{suffix}'] has {series.shape[1]} columns, "
+                    f"extras[{key!r}] has {width}"
+                )
+            ran.append((peer, series))
+        elif isinstance(entry, Mapping) and entry.get("unavailable"):
+            missing.append((peer, str(entry["unavailable"])))
+    return ran, missing
+
+
+def _bound_band(ax: Any, bound: float, label: str, *, above: bool) -> None:
+    """The bound as a dashed line and the side beyond it, up to the axes' edge, shaded.
+
+    Call it once the y limits are set: the band spans to the current edge, which it keeps.
+    """
+    lo, hi = ax.get_ylim()
+    if above:
+        ax.axhspan(bound, max(hi, bound), color=BOUND_COLOR, alpha=0.07, lw=0)
+    else:
+        ax.axhspan(min(lo, bound), bound, color=BOUND_COLOR, alpha=0.07, lw=0)
+    ax.axhline(bound, color=BOUND_COLOR, ls="--", lw=1.2, label=label)
+    ax.set_ylim(lo, hi)
+
+
+def _margin_figure(
+    traj: Trajectory,
+    ours: Array,
+    labels: Sequence[str],
+    peers: Sequence[tuple[str, Array]],
+    missing: Sequence[tuple[str, str]],
+    *,
+    bound: float,
+    bound_label: str,
+    zoom_top: float,
+    title: str,
+    ylabel: str,
+    what: str,
+    fmt: Callable[[float], str],
+) -> Figure:
+    """Each item's margin over time (top) and the smallest over items, ours and the peers'.
+
+    The bottom panel zooms on ``[min(0, lowest), zoom_top]`` (raised to show every run's
+    closest approach) so that a margin near the bound is visible; both panels draw the bound
+    dashed with the forbidden side (below it) shaded.
+
+    Args:
+        traj: the run.
+        ours: (T, n) our margin of each item (a pair's distance, a joint's limit margin).
+        labels: the n items' names.
+        peers: (peer, (T, n) margins) of the peers that ran.
+        missing: (peer, why it did not run), written on the figure.
+        bound: the value the margins must stay above.
+        bound_label: the bound's legend entry.
+        zoom_top: top of the zoomed panel.
+        title: the figure's title.
+        ylabel: the margins' axis label with units.
+        what: the items' noun for the legend ("pairs", "joints").
+        fmt: a margin with its unit, for the legend.
+    """
+    s = _stride(len(traj))
+    t = traj.t[s]
+    closest = [("ours", ours.min(axis=1))] + [(p, a.min(axis=1)) for p, a in peers]
+    lows = [float(np.min(c[np.isfinite(c)])) for _, c in closest if np.isfinite(c).any()]
+    upper = max([zoom_top, *(1.1 * x for x in lows)])
+    floor = min([bound, 0.0, *lows])
+    floor -= 0.04 * (upper - floor)
+    with _rc():
+        fig = _figure(2, 1, size=TALL_FIGSIZE)
+        fig.subplots_adjust(hspace=0.35, right=0.66)
+        top, bottom = fig.axes
+        bottom.sharex(top)
+        for i, label in enumerate(labels):
+            top.plot(t, _finite(ours[s, i]), lw=1.0, label=label)
+        top.plot(t, _finite(closest[0][1][s]), color="k", lw=1.8, label=f"ours: closest of {what}")
+        top.set_ylim(bottom=floor)
+        _bound_band(top, bound, bound_label, above=False)
+        for k, (who, series) in enumerate(closest):
+            color, ls = ("k", "-") if k == 0 else PEER_STYLES[(k - 1) % len(PEER_STYLES)]
+            finite = series[np.isfinite(series)]
+            low = fmt(float(finite.min())) if finite.size else "no finite value"
+            below = int(np.count_nonzero(finite < bound))
+            note = f"min {low}" + (f", {below} ticks below" if below else "")
+            bottom.plot(t, _finite(series[s]), color=color, ls=ls, lw=1.6, label=f"{who} ({note})")
+        bottom.set_ylim(floor, upper)
+        _bound_band(bottom, bound, bound_label, above=False)
+        if missing:
+            # under the legend, outside the axes: the note never hides a curve
+            bottom.text(
+                1.01,
+                0.0,
+                "\n".join(textwrap.fill(f"{p} not run: {why}", NOTE_WIDTH) for p, why in missing),
+                transform=bottom.transAxes,
+                va="bottom",
+                fontsize=7.5,
+                color="#b00020",
+            )
+        top.set_ylabel(ylabel)
+        top.set_title(title)
+        bottom.set_title(
+            f"closest of {what} at each tick, ours beside the peers (zoom)", fontsize=9.5
+        )
+        bottom.set_ylabel(ylabel)
+        bottom.set_xlabel("time [s]")
+        for ax in (top, bottom):
+            ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7.5)
+        _partial_note(fig, traj)
+    return fig
+
+
+def pair_distances(traj: Trajectory, *, metrics: Mapping[str, Any] | None = None) -> Figure | None:
+    r"""The distance of each collision pair against time, with :math:`d_s`, or None.
+
+    Draws ``extras["pair_distance"]`` (T, P): the smallest distance :math:`d_p(t)` [m] of each
+    pair named in ``meta["pairs"]`` (``"body|obstacle"``), with the safety distance
+    :math:`d_s` = ``meta["d_safe"]`` [m] that the velocity damper of Faverjon and Tournassoud
+    keeps (dashed; shaded below). The lower panel compares :math:`\min_p d_p(t)` with each
+    peer's, ``extras["<peer>_pair_distance"]`` measured on its own configurations, zoomed on
+    :math:`[0, d_i]` (``meta["d_influence"]``, the damper's range).
+
+    Args:
+        traj: the run.
+        metrics: its metrics; a peer that did not run is named on the figure with the reason
+            in ``metrics["extra"]["peers"][peer]["unavailable"]``.
+
+    Raises:
+        TaskprioError: ``meta["pairs"]`` does not name every column, or a peer's series has
+            another width.
+    """
+    ours = _extra(traj, "pair_distance")
+    if ours is None:
+        return None
+    pairs = [str(p) for p in traj.meta.get("pairs", [])] or [
+        f"pair {i + 1}" for i in range(ours.shape[1])
+    ]
+    if len(pairs) != ours.shape[1]:
+        raise TaskprioError(
+            f"meta['pairs'] names {len(pairs)} pairs, extras['pair_distance'] has "
+            f"{ours.shape[1]} columns"
+        )
+    d_safe = float(traj.meta.get("d_safe", 0.0))
+    d_influence = float(traj.meta.get("d_influence", 5.0 * d_safe))
+    peers, missing = _peers(traj, "pair_distance", ours.shape[1], metrics)
+    return _margin_figure(
+        traj,
+        ours,
+        [p.replace("|", " – ") for p in pairs],
+        peers,
+        missing,
+        bound=d_safe,
+        bound_label=rf"$d_s$ = {1e3 * d_safe:g} mm",
+        zoom_top=max(d_influence, 2.0 * d_safe),
+        title="Collision pairs: distance against the safety distance $d_s$",
+        ylabel="distance [m]",
+        what="pairs",
+        fmt=lambda x: f"{1e3 * x:.1f} mm",
+    )
+
+
+def joint_limits(traj: Trajectory, *, metrics: Mapping[str, Any] | None = None) -> Figure | None:
+    r"""Each joint's margin to its nearer position limit against time, with 0, or None.
+
+    Draws ``extras["limit_margin"]`` (T, nv): :math:`\min(q_i - q_{i,min}, q_{i,max} - q_i)`
+    [rad for revolute joints, m for prismatic ones], negative beyond a limit (shaded). The
+    lower panel compares the smallest margin over joints with each peer's
+    (``extras["<peer>_limit_margin"]``), zoomed on the range of those (:data:`MARGIN_ZOOM`
+    times their largest value).
+
+    Args:
+        traj: the run.
+        metrics: its metrics (a peer that did not run is named with the reason).
+
+    Raises:
+        TaskprioError: a peer's series has another width than ours.
+    """
+    ours = _extra(traj, "limit_margin")
+    if ours is None:
+        return None
+    names = [str(n) for n in traj.meta.get("joint_names", [])]
+    if len(names) != ours.shape[1]:
+        names = [f"joint {i + 1}" for i in range(ours.shape[1])]
+    peers, missing = _peers(traj, "limit_margin", ours.shape[1], metrics)
+    closest = np.concatenate([a.min(axis=1) for a in [ours, *(p for _, p in peers)]])
+    closest = closest[np.isfinite(closest)]
+    return _margin_figure(
+        traj,
+        ours,
+        names,
+        peers,
+        missing,
+        bound=0.0,
+        bound_label="limit (margin 0)",
+        zoom_top=MARGIN_ZOOM * float(closest.max()) if closest.size else 1.0,
+        title="Joint position limits: margin to the nearer limit, against 0",
+        ylabel="margin [rad | m]",
+        what="joints",
+        fmt=lambda x: f"{x:.3g}",
+    )
+
+
+def contact_forces(traj: Trajectory) -> Figure | None:
+    r"""Each contact's force against its friction cone and against 0, or None.
+
+    Top: the friction ratio :math:`\|f_t\| / (\mu f_n)` (``extras["friction_ratio"]``,
+    (T, n_c), :math:`\mu` = ``meta["friction"]``) against the cone's boundary 1 (shaded
+    outside; a gap where :math:`f_n \le 0`, where the ratio is undefined). Bottom: the normal
+    force :math:`f_n = n^T f` [N] (``extras["normal_force"]``, (T, n_c), > 0 pushes the robot
+    up) against 0 (shaded below: the contact would pull).
+
+    Raises:
+        TaskprioError: the normal forces are recorded for another number of contacts.
+    """
+    ratio = _extra(traj, "friction_ratio")
+    if ratio is None:
+        return None
+    fn = _extra(traj, "normal_force")
+    if fn is not None and fn.shape[1] != ratio.shape[1]:
+        raise TaskprioError(
+            f"extras['normal_force'] has {fn.shape[1]} contacts, "
+            f"extras['friction_ratio'] has {ratio.shape[1]}"
+        )
+    mu = traj.meta.get("friction")
+    facets = traj.meta.get("facets")
+    cone = "friction cone" + (rf" ($\mu$ = {float(mu):g})" if mu is not None else "")
+    if facets is not None:
+        cone += f", {int(facets)}-face pyramids"
+    s = _stride(len(traj))
+    with _rc():
+        fig = _figure(2 if fn is not None else 1, 1, size=TALL_FIGSIZE)
+        fig.subplots_adjust(hspace=0.35, right=0.72)
+        ax = fig.axes[0]
+        for i in range(ratio.shape[1]):
+            r = _finite(ratio[:, i])
+            peak = float(np.nanmax(r)) if np.isfinite(r).any() else float("nan")
+            ax.plot(traj.t[s], r[s], label=f"contact {i + 1} (max {peak:.3g})")
+        peak = float(np.nanmax(_finite(ratio))) if np.isfinite(ratio).any() else 0.0
+        ax.set_ylim(0.0, max(1.15, 1.05 * peak))
+        _bound_band(ax, 1.0, "cone boundary (1)", above=True)
+        ax.set_ylabel(r"$\|f_t\| / (\mu f_n)$ [1]")
+        ax.set_title(f"Contact forces against the {cone}")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        if fn is not None:
+            axn = fig.axes[1]
+            axn.sharex(ax)
+            for i in range(fn.shape[1]):
+                axn.plot(traj.t[s], fn[s, i], label=f"contact {i + 1} (min {fn[:, i].min():.4g} N)")
+            # 0 in view with a margin below it: the unilateral bound is what the panel shows
+            axn.set_ylim(bottom=min(0.0, float(fn.min())) - 0.05 * float(np.abs(fn).max()))
+            _bound_band(axn, 0.0, "0 (unilateral)", above=False)
+            axn.set_ylabel("normal force $f_n$ [N]")
+            axn.set_title("normal forces against 0", fontsize=9.5)
+            axn.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        fig.axes[-1].set_xlabel("time [s]")
+        _partial_note(fig, traj)
+    return fig
+
+
+def torque_ratio(traj: Trajectory) -> Figure | None:
+    r"""The largest :math:`|\tau_i| / \tau_{max,i}` of the commanded torques against 1, or None.
+
+    Draws ``extras["torque_ratio"]`` (T, 1): the largest ratio over the actuated joints of the
+    torque the hierarchy commands, before any clipping, to the controller's limit (a fraction
+    ``meta["torque_scale"]`` of the robot's where the run says so); above 1 is shaded.
+    """
+    ratio = _extra(traj, "torque_ratio")
+    if ratio is None:
+        return None
+    if ratio.shape[1] != 1:
+        raise TaskprioError(f"extras['torque_ratio'] must be (T, 1), got shape {ratio.shape}")
+    r = _finite(ratio[:, 0])
+    scale = traj.meta.get("torque_scale")
+    limit = r"$\tau_{max}$" + (f" = {float(scale):g} × the robot's limits" if scale else "")
+    s = _stride(len(traj))
+    with _rc():
+        fig = _figure()
+        ax = fig.axes[0]
+        peak = float(np.nanmax(r)) if np.isfinite(r).any() else 0.0
+        ax.plot(traj.t[s], r[s], color="k", label=f"commanded, before clipping (max {peak:.3g})")
+        ax.set_ylim(0.0, max(1.15, 1.05 * peak))
+        _bound_band(ax, 1.0, "limit (1)", above=True)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel(r"$\max_i |\tau_i| / \tau_{max,i}$ [1]")
+        ax.set_title(f"Largest joint torque against its limit ({limit})")
+        ax.legend(loc="best")
+        _partial_note(fig, traj)
+    return fig
+
+
 def figure_png(fig: Figure) -> bytes:
     """Render a figure to PNG bytes."""
     buf = io.BytesIO()
@@ -401,13 +760,21 @@ def figures_for(
     model: Any | None = None,
     *,
     torque_limits: Array | None = None,
+    metrics: Mapping[str, Any] | None = None,
 ) -> dict[str, Figure]:
     """The figures that apply to a run, keyed by file name (``fig_*.png``).
+
+    Besides the figures every run gets, a run that records them gets
+    ``fig_pair_distances.png`` (``extras["pair_distance"]``), ``fig_joint_limits.png``
+    (``extras["limit_margin"]``), ``fig_contact_forces.png`` (``extras["friction_ratio"]``)
+    and ``fig_torque_ratio.png`` (``extras["torque_ratio"]``).
 
     Args:
         traj: the run.
         model: its ``pin.Model``, for the stick figures of a planar arm.
         torque_limits: per-joint limits [N m] drawn on the torque figure.
+        metrics: the run's metrics (``metrics.json``): the reason a peer of a comparison did
+            not run is written on its figures.
     """
     figs: dict[str, Figure] = {
         "fig_task_errors.png": task_errors(traj),
@@ -427,6 +794,14 @@ def figures_for(
         path_fig = tool_path(traj)
         if path_fig is not None:
             figs["fig_tool_path.png"] = path_fig
+    for name, fig in (
+        ("fig_pair_distances.png", pair_distances(traj, metrics=metrics)),
+        ("fig_joint_limits.png", joint_limits(traj, metrics=metrics)),
+        ("fig_contact_forces.png", contact_forces(traj)),
+        ("fig_torque_ratio.png", torque_ratio(traj)),
+    ):
+        if fig is not None:
+            figs[name] = fig
     return figs
 
 
@@ -436,11 +811,12 @@ def render_figures(
     model: Any | None = None,
     *,
     torque_limits: Array | None = None,
+    metrics: Mapping[str, Any] | None = None,
 ) -> dict[str, Path]:
     """Write the figures of :func:`figures_for` as PNG files (atomically) into ``out_dir``."""
     out = Path(out_dir)
     paths = {}
-    for name, fig in figures_for(traj, model, torque_limits=torque_limits).items():
+    for name, fig in figures_for(traj, model, torque_limits=torque_limits, metrics=metrics).items():
         paths[name] = write_bytes_atomic(out / name, figure_png(fig))
     return paths
 
