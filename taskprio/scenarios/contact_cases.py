@@ -77,7 +77,7 @@ def talos_friction_reach(
     robot: str = "talos",
     duration: float = 3.0,
     *,
-    friction: float = 0.15,
+    friction: float = 0.05,
     facets: int = 4,
     torque_scale: float = 0.6,
     reach_forward: float = 0.35,

@@ -54,7 +54,7 @@ STUDIES: tuple[Study, ...] = (
         ("talos",),
         (
             Field("simulation.duration", "positive", 3.0, help="simulated time [s]"),
-            Field("contacts.friction", "positive", 0.15, help="the controller's friction"),
+            Field("contacts.friction", "positive", 0.05, help="the controller's friction"),
             Field("contacts.facets", "count", 4, help="faces of each friction pyramid (>= 3)"),
             Field(
                 "controller.torque_scale",

@@ -134,9 +134,9 @@ class ConstrainedSolution:
             :math:`B_k Z_0` after the task levels above (as the recursion reports them) and
             the residual :math:`J_k \ddot q - a_k` over the rows kept.
         active: per task row, True for an equality row and for a set-based row at its bound.
-        force_slack: the contact level's largest violation [N or N m] (0 when the forces
-            can stay inside).
-        torque_slack: the torque level's largest violation [N m].
+        force_slack: the largest violation of a contact row [N or N m] by the answer (0
+            when the forces can stay inside; round-off of about 1e-12 relative otherwise).
+        torque_slack: the largest excess of a torque over its limit [N m].
         backend: ``resolve_hqp``'s backend (``"recursion"``, ``"least-squares"``,
             ``"daqp"``, ``"daqp+proxsuite"``).
     """
@@ -291,15 +291,21 @@ def solve_constrained(
         residuals.append(res_k)
     norms = [float(np.linalg.norm(B[r])) for r in spans]
 
-    def worst(what: str) -> float:
-        return float(np.max(np.abs(res.levels[at[what]].slack), initial=0.0)) if what in at else 0.0
-
+    gamma = T @ u
+    # The violations measured on the answer (also for a level a retry left out).
+    force_slack = torque_slack = 0.0
+    if contact is not None and constraints is not None:
+        f = fac.force_map @ gamma + fac.force_offset
+        force_slack = float(np.max(constraints.matrix @ f - constraints.bound, initial=0.0))
+    if torque is not None and torque_limits is not None:
+        excess = np.abs(gamma) - torque_limits
+        torque_slack = float(np.max(excess[np.isfinite(excess)], initial=0.0))
     return ConstrainedSolution(
         z,
-        T @ u,
+        gamma,
         _diagnostics(blocks, norms, residuals, J.shape[1]),
         active,
-        worst("contact"),
-        worst("torque"),
+        max(force_slack, 0.0),
+        max(torque_slack, 0.0),
         res.backend + retried,
     )
