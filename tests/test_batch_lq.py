@@ -19,14 +19,18 @@ from taskprio.hierarchy.batch import resolve_velocity_batch
 from taskprio.hierarchy.batch_lq import (
     FALLBACK,
     KAPPA_MAX,
+    fast_int_size,
     fast_recursion,
     fast_workspace_size,
+    lq_applies,
     lq_rows,
     sigma_min_certified,
 )
 from taskprio.hierarchy.engine.kernel import recursion_ws, workspace_size
+from taskprio.hierarchy.engine.policies import policy_row
+from taskprio.hierarchy.reference import LOST_DIRECTION_TOL
 from taskprio.hierarchy.solve import plan
-from taskprio.inverses import Damped, Pinv, VariableDamping
+from taskprio.inverses import Damped, LowIsotropic, Pinv, VariableDamping
 from taskprio.jit import HAVE_NUMBA
 
 pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="the batch kernels need numba")
@@ -54,7 +58,7 @@ def _both(J: np.ndarray, b: np.ndarray, sizes: tuple[int, ...], policy: object) 
                 Q,
                 wq,
                 np.empty(fast_workspace_size(M, n)),
-                np.empty(2 * n, dtype=np.int64),
+                np.empty(fast_int_size(M, n), dtype=np.int64),
             )
         else:
             st = recursion_ws(
@@ -88,46 +92,59 @@ def _agree(fast: tuple, engine: tuple) -> None:
     assert np.max(np.abs(N - N_e)) <= TOL  # the same projector, another basis
 
 
+def _lq_level(A: np.ndarray, policy: object) -> bool:
+    """Whether an unprojected level A takes the LQ path (first level: no noise)."""
+    m = A.shape[0]
+    L, Qh = np.zeros((m, m)), np.zeros(A.shape)
+    if not lq_rows(A, m, L, Qh):
+        return False
+    sigma = sigma_min_certified(L, m, np.empty(m), np.empty(m), np.empty((m, m)))
+    tol = LOST_DIRECTION_TOL * np.linalg.norm(A)
+    return bool(lq_applies(sigma, float(np.linalg.norm(A)), tol, policy_row(policy)))
+
+
 @pytest.mark.parametrize(
-    "policy", [Pinv(), VariableDamping(eps=1e-3, lambda_max=0.1)], ids=["pinv", "variable"]
+    "policy",
+    [Pinv(), VariableDamping(eps=1e-3, lambda_max=0.1), Damped(damping=0.05)],
+    ids=["pinv", "variable", "damped"],
 )
 def test_fast_path_equals_the_engine(policy: object) -> None:
+    """Random, rank-deficient, frozen and ill-conditioned levels, posture or not."""
     rng = np.random.default_rng(21)
-    taken = 0
+    J, b = mixed_batch(rng, 200)
+    J[1::2, :6] *= 10.0 ** rng.uniform(-2, 2, size=(100, 1, 1))  # the level scales differ
+    lq = back = 0
     for i in range(200):
-        J = rng.normal(size=(18, 9))
-        if i % 2:
-            J[9:] = np.eye(9) * (0.5 + i / 100)  # a posture level (scaled identity)
-        J[:6] *= 10.0 ** rng.uniform(-2, 2)  # the level scales differ
-        b = rng.normal(size=18)
-        fast, engine = _both(J, b, SIZES, policy)
-        if fast[0] == FALLBACK:
-            assert engine[0] >= 0
+        fast, engine = _both(J[i], b[i], SIZES, policy)
+        if fast[0] == FALLBACK:  # an ill-conditioned level under an LQ level: the engine's
+            back += 1
+            assert engine[0] >= 0 and _lq_level(J[i, :6], policy)
             continue
-        taken += 1
         _agree(fast, engine)
-    assert taken > 150  # well-conditioned random levels take the fast path
+        lq += _lq_level(J[i, :6], policy)
+    assert back < 20
+    if isinstance(policy, Damped):
+        assert lq == 0  # damped levels keep the SVD
+    else:
+        assert lq > 20  # the well-conditioned random first levels take the LQ path
 
 
 def test_fast_path_falls_back_where_it_must() -> None:
     rng = np.random.default_rng(22)
-    J, b = mixed_batch(rng, 16)  # kinds: random, rank-deficient, frozen, kappa 3e7
-    for i in range(16):
-        fast, engine = _both(J[i], b[i], SIZES, Pinv())
-        if i % 4 == 0:
-            continue  # random: either path
-        assert fast[0] == FALLBACK, i
-    J0, b0 = J[0], b[0]
-    for policy in (Damped(damping=0.1), VariableDamping(eps=50.0, lambda_max=0.3)):
-        assert _both(J0, b0, SIZES, policy)[0][0] == FALLBACK  # damped levels
-    u, _, vt = np.linalg.svd(J0[:6], full_matrices=False)
-    ill = J0.copy()
-    ill[:6] = (u * np.array([1.0, 1.0, 1.0, 1.0, 1.0, 0.5 / KAPPA_MAX])) @ vt  # kappa > max
-    assert _both(ill, b0, SIZES, Pinv())[0][0] == FALLBACK
-    bad = J0.copy()
+    J, b = mixed_batch(rng, 4)
+    pol = LowIsotropic(eps=0.5, lambda_max=0.1, beta=0.01)
+    assert _both(J[0], b[0], SIZES, pol)[0][0] == FALLBACK
+    few = np.vstack([J[0, :8], np.eye(9)[1:]])  # a posture of 8 of the 9 joints
+    assert _both(few, b[0, :16], (6, 2, 8), Pinv())[0][0] == FALLBACK
+    bad = J[0].copy()
     bad[3, 3] = 1e200  # the engine refuses it (NONFINITE), the fast path leaves it
-    fast, engine = _both(bad, b0, SIZES, Pinv())
+    fast, engine = _both(bad, b[0], SIZES, Pinv())
     assert fast[0] == FALLBACK and engine[0] < 0
+    u, _, vt = np.linalg.svd(J[0, :6], full_matrices=False)
+    ill = (u * np.array([1.0, 1.0, 1.0, 1.0, 1.0, 0.5 / KAPPA_MAX])) @ vt
+    assert not _lq_level(ill, Pinv()) and _lq_level(J[0, :6], Pinv())  # kappa above the max
+    near = VariableDamping(eps=float(np.linalg.svd(J[0, :6], compute_uv=False)[-1]), lambda_max=0.1)
+    assert not _lq_level(J[0, :6], near)  # sigma_min at the edge of the singular region
 
 
 def test_lq_rows_against_numpy_qr() -> None:

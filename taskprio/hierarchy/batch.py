@@ -29,7 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from taskprio.errors import TaskprioError
 from taskprio.hierarchy.batch_jax import solve_batch_jax
-from taskprio.hierarchy.batch_lq import fast_batch_kernel, fast_workspace_size
+from taskprio.hierarchy.batch_lq import fast_batch_kernel, fast_int_size, fast_workspace_size
 from taskprio.hierarchy.engine.kernel import (
     HAND_OVER,
     NONFINITE,
@@ -513,7 +513,7 @@ def _run_kernel(
             np.empty((chunks, Mq, n)),
             np.empty((chunks, Mq)),
             np.empty((chunks, fast_workspace_size(M, n))),
-            np.empty((chunks, 2 * n), dtype=np.int64),
+            np.empty((chunks, fast_int_size(M, n)), dtype=np.int64),
         )
         return status
     batch_kernel(

@@ -1,14 +1,15 @@
 r"""A faster path of the engine's recursion for well-conditioned levels, for the batch.
 
-:func:`fast_recursion` answers a problem exactly as the engine's
-:func:`~taskprio.hierarchy.engine.kernel.recursion_ws` does (Nakamura's recursion, exact
-projector, policies :class:`~taskprio.inverses.Pinv` and
-:class:`~taskprio.inverses.VariableDamping` outside its singular region), but replaces the
-Jacobi SVD of a level by an LQ factorisation when the level's conditioning allows it; it
-returns :data:`FALLBACK` as soon as a level does not qualify, and the caller then runs the
-engine on the whole problem. There is no second recursion: the level order, thresholds,
-diagnostics and projector updates are the engine's, and the cases below give the engine's
-numbers to round-off.
+:func:`fast_recursion` answers a Nakamura problem with an exact projector as the engine's
+:func:`~taskprio.hierarchy.engine.kernel.recursion_ws` does, level by level with the engine's
+own kernels (:func:`~taskprio.hierarchy.engine.kernel.project`,
+:func:`~taskprio.hierarchy.engine.svd.svd_into`, the policy filters), but replaces the Jacobi
+SVD of a generic level by an LQ factorisation where the level's conditioning and policy allow
+it (full rank, well conditioned, :class:`~taskprio.inverses.Pinv` or
+:class:`~taskprio.inverses.VariableDamping` outside its singular region), and writes a full
+posture level without any decomposition. The level order, thresholds, diagnostics and
+projector updates are the engine's rules (:mod:`taskprio.hierarchy.reference`); the LQ path
+gives the engine's numbers to round-off (below).
 
 **Generic level** (:math:`m \le n` rows). With :math:`J_p = J_k N_{k-1}` (the engine's
 :func:`~taskprio.hierarchy.engine.kernel.project`), Gram-Schmidt applied twice to its rows
@@ -48,9 +49,18 @@ selection level with no unselected joint, whose projected Jacobian :math:`c\,N` 
 singular values c (n - r times) and 0: the update is :math:`h\,N\,c\,(b - c\,x)` with
 :math:`h = f(c)/c`, no decomposition.
 
-Anything else (a tall level, a rank-deficient, frozen, damped or ill-conditioned level, other
-methods, projectors or policies, a selection of fewer joints, non-finite entries) falls back
-to the engine.
+A generic level outside these conditions (tall, rank-deficient, with frozen directions,
+damped, ill-conditioned) takes the engine's SVD path, written as the engine writes it. Below
+an LQ level the projector is the engine's up to round-off in another basis, which a lower
+level amplifies by its own conditioning: a lower level that inverts a direction with
+:math:`\|J_p\|_F / \sigma >` :data:`KAPPA_MAX` sends the problem back to the engine (so every
+level that inverts anything on a projector from the LQ path is one of condition at most
+:data:`KAPPA_MAX`, and the answers agree to :math:`n\epsilon\,` :data:`KAPPA_MAX` per level).
+Only a singular value of a lower level lying within that round-off of a threshold could be
+decided otherwise than by the engine. A
+problem with low-isotropic damping, an empty level, a selection of fewer joints than the
+robot has, or a non-finite entry gets :data:`FALLBACK`: the caller runs the engine's
+``recursion_ws`` on it.
 """
 
 from __future__ import annotations
@@ -65,13 +75,15 @@ from taskprio.hierarchy.engine.kernel import (
     TINY,
     all_finite,
     apply_n,
+    count_above,
     frobenius,
     level_residual,
     project,
     recursion_ws,
     selection_scale,
 )
-from taskprio.hierarchy.engine.policies import PINV, VARIABLE, kept_filter
+from taskprio.hierarchy.engine.policies import LOW_ISOTROPIC, PINV, VARIABLE, kept_filter
+from taskprio.hierarchy.engine.svd import svd_into, svd_scratch
 from taskprio.hierarchy.reference import LOST_DIRECTION_TOL, NOISE_MARGIN
 from taskprio.inverses import DEFAULT_RCOND
 from taskprio.jit import CACHE, HAVE_NUMBA, numba
@@ -134,45 +146,68 @@ def forward(L: Array, m: int, y: Array, out: Array) -> None:
         out[i] = acc / L[i, i]
 
 
-def backward_t(L: Array, m: int, y: Array, out: Array) -> None:
-    """out[:m] = L^{-T} y."""
-    for i in range(m - 1, -1, -1):
-        acc = y[i]
-        for j in range(i + 1, m):
-            acc -= L[j, i] * out[j]
-        out[i] = acc / L[i, i]
-
-
 def sigma_min_certified(L: Array, m: int, u: Array, w: Array, G: Array) -> float:
     """sigma_min(L) by inverse iteration on L L^T, refined and certified; -1.0 if not.
 
-    See the module docstring (1.); u, w (m) and G (m x m) are scratch.
+    See the module docstring (1.); u, w (m) and G (m x m) are scratch. u is left as the
+    converged direction.
     """
-    for i in range(m):
-        u[i] = 1.0 / (i + 1.0)  # an unstructured start (the certificate catches a bad one)
-    prev = math.inf
-    sigma = -1.0
-    for _it in range(MAX_ITERATIONS):
-        forward(L, m, u, w)
-        backward_t(L, m, w, u)
-        acc = 0.0
+    # X = L^{-1} (lower triangular) in G: the iteration u <- X^T X u then costs two
+    # triangular products, no division (X is accurate for the kappa <= KAPPA_MAX accepted;
+    # sigma itself is refined from L below).
+    for j in range(m):
         for i in range(m):
-            acc += u[i] * u[i]
+            G[i, j] = 0.0
+        G[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, m):
+            acc = 0.0
+            for t in range(j, i):
+                acc += L[i, t] * G[t, j]
+            G[i, j] = -acc / L[i, i]
+    # Start on the coordinate with the largest diagonal entry of G^{-1} = X^T X (the
+    # certificate catches a start without a component on the smallest direction).
+    best = -1.0
+    jb = 0
+    for j in range(m):
+        acc = 0.0
+        for i in range(j, m):
+            acc += G[i, j] * G[i, j]
+        if acc > best:
+            best = acc
+            jb = j
+    for i in range(m):
+        u[i] = 1.0 if i == jb else 0.0
+    prev = 0.0
+    for _it in range(MAX_ITERATIONS):
+        rho = 0.0  # the Rayleigh quotient u^T X^T X u = ||X u||^2 -> 1 / sigma_min^2
+        for i in range(m):
+            acc = 0.0
+            for t in range(i + 1):
+                acc += G[i, t] * u[t]
+            w[i] = acc
+            rho += acc * acc
+        acc = 0.0
+        for t in range(m):
+            v = 0.0
+            for i in range(t, m):
+                v += G[i, t] * w[i]
+            u[t] = v
+            acc += v * v
         inv = 1.0 / math.sqrt(acc)
         for i in range(m):
             u[i] *= inv
-        acc = 0.0
-        for j in range(m):  # ||L^T u||
-            t = 0.0
-            for i in range(j, m):
-                t += L[i, j] * u[i]
-            acc += t * t
-        sigma = math.sqrt(acc)
-        if abs(prev - sigma) <= 4.0 * m * EPS * sigma:
+        if abs(rho - prev) <= 4.0 * m * EPS * rho:
             break
-        prev = sigma
+        prev = rho
     else:
         return -1.0
+    acc = 0.0
+    for j in range(m):  # sigma = ||L^T u||, from L itself
+        v = 0.0
+        for i in range(j, m):
+            v += L[i, j] * u[i]
+        acc += v * v
+    sigma = math.sqrt(acc)
     # Certificate: G - sigma^2 (1 - CERTIFICATE) I positive definite (Cholesky in place).
     shift = sigma * sigma * (1.0 - CERTIFICATE)
     for i in range(m):
@@ -200,7 +235,25 @@ def sigma_min_certified(L: Array, m: int, u: Array, w: Array, G: Array) -> float
 def fast_workspace_size(M: int, n: int) -> int:
     """Length of the float64 workspace of :func:`fast_recursion` (M rows on n columns)."""
     Mq = max(M, 1)
-    return 2 * Mq * n + 2 * Mq * Mq + 6 * Mq + 2 * n
+    R, C, fsvd, _ = svd_scratch(Mq, n)
+    return 3 * Mq * n + 2 * Mq * Mq + 7 * Mq + 2 * n + 2 * R * C + fsvd
+
+
+def fast_int_size(M: int, n: int) -> int:
+    """Length of the int64 workspace of :func:`fast_recursion`."""
+    return 2 * n + svd_scratch(max(M, 1), n)[3]
+
+
+def lq_applies(sigma: float, fro: float, tol: float, pol: Array) -> bool:
+    """Whether a level whose certified sigma_min is ``sigma`` takes the LQ path (docstring)."""
+    clear = sigma * (1.0 - DECISION_MARGIN)
+    if not sigma > 0.0 or fro > KAPPA_MAX * sigma or not clear > tol:
+        return False
+    code = int(pol[0])
+    if code == PINV:
+        return clear > pol[1] * fro
+    # Variable damping outside its singular region is the exact inverse (DEFAULT_RCOND).
+    return code == VARIABLE and clear > pol[1] and clear > DEFAULT_RCOND * fro
 
 
 def fast_recursion(
@@ -219,17 +272,19 @@ def fast_recursion(
 
     Writes x (n), diag (L, 3) and the removed directions Q, wq as
     :func:`~taskprio.hierarchy.engine.kernel.recursion_ws` does, and returns the count r of
-    removed directions, or :data:`FALLBACK` (nothing meaningful then). ``fws`` has
-    :func:`fast_workspace_size` entries, ``iws`` at least 2 n.
+    removed directions, or :data:`FALLBACK` (nothing meaningful then). ``fws`` and ``iws``
+    have :func:`fast_workspace_size` and :func:`fast_int_size` entries.
     """
     M, n = J.shape
     if not all_finite(J, b):
         return FALLBACK  # the engine names the bad entry (NONFINITE)
     L_levels = offs.shape[0] - 1
     Mq = max(M, 1)
+    R, C, fsvd, _ = svd_scratch(Mq, n)
     Jp = fws[: Mq * n].reshape(Mq, n)
     Qh = fws[Mq * n : 2 * Mq * n].reshape(Mq, n)
-    o = 2 * Mq * n
+    vt = fws[2 * Mq * n : 3 * Mq * n].reshape(Mq, n)
+    o = 3 * Mq * n
     Lm = fws[o : o + Mq * Mq].reshape(Mq, Mq)
     G = fws[o + Mq * Mq : o + 2 * Mq * Mq].reshape(Mq, Mq)
     o += 2 * Mq * Mq
@@ -239,13 +294,19 @@ def fast_recursion(
     w = fws[o + 3 * Mq : o + 4 * Mq]
     s = fws[o + 4 * Mq : o + 5 * Mq]
     f = fws[o + 5 * Mq : o + 6 * Mq]
-    o += 6 * Mq
+    uty = fws[o + 6 * Mq : o + 7 * Mq]
+    o += 7 * Mq
     v1 = fws[o : o + n]
     v2 = fws[o + n : o + 2 * n]
+    o += 2 * n
+    svdm = fws[o : o + 2 * R * C].reshape(2 * R, C)
+    fs = fws[o + 2 * R * C : o + 2 * R * C + fsvd]
     cols = iws[:n]
     mark = iws[n : 2 * n]
+    iw = iws[2 * n :]
     r = 0
     noise = 0.0
+    lq_seen = False
     for t in range(n):
         x[t] = 0.0
     for k in range(L_levels):
@@ -253,15 +314,16 @@ def fast_recursion(
         bk = b[offs[k] : offs[k + 1]]
         m = Jk.shape[0]
         pol = pols[k]
-        code = int(pol[0])
-        if m == 0 or m > n or (code != PINV and code != VARIABLE):
+        if m == 0 or int(pol[0]) == LOW_ISOTROPIC:
             return FALLBACK
         if r == n:  # no freedom left: the engine's rank-0 level
             diag[k, 0] = 0.0
             diag[k, 1] = 0.0
             diag[k, 2] = 0
             continue
-        c = selection_scale(Jk, cols, mark) if k == L_levels - 1 and 2 * m > n else -1.0
+        c = -1.0
+        if k == L_levels - 1 and 2 * m > n and m <= n:
+            c = selection_scale(Jk, cols, mark)
         if c > 0.0:
             if m != n:
                 return FALLBACK
@@ -291,39 +353,59 @@ def fast_recursion(
             diag[k, 1] = math.sqrt(lam2)
             diag[k, 2] = rank
             continue
-        # ----- generic level on the LQ path -----
+        # ----- generic level: LQ where it applies, else the engine's SVD of J_k N -----
         project(Jk, Q, wq, r, Jp)
-        if not lq_rows(Jp, m, Lm, Qh):
-            return FALLBACK
-        sigma = sigma_min_certified(Lm, m, u, w, G)
-        if sigma <= 0.0:
-            return FALLBACK
-        fro = frobenius(Jp[:m])
-        norm = max(frobenius(Jk), TINY)
-        tol = max(LOST_DIRECTION_TOL, noise / NOISE_MARGIN) * norm
-        clear = sigma * (1.0 - DECISION_MARGIN)
-        if fro > KAPPA_MAX * sigma or not clear > tol:
-            return FALLBACK
-        if code == PINV:
-            if not clear > pol[1] * fro:
-                return FALLBACK
-        elif not (clear > pol[1] and clear > DEFAULT_RCOND * fro):
-            return FALLBACK  # inside the singular region of variable damping: damped
         level_residual(Jk, bk, x, y)
-        forward(Lm, m, y, z)
-        for i in range(m):
-            g = z[i]
-            for t in range(n):
-                x[t] += g * Qh[i, t]
-        diag[k, 0] = sigma
-        diag[k, 1] = 0.0
-        diag[k, 2] = m
-        if k == L_levels - 1:
+        norm = max(frobenius(Jk), TINY)
+        floor = max(LOST_DIRECTION_TOL, noise) * norm
+        tol = max(LOST_DIRECTION_TOL, noise / NOISE_MARGIN) * norm
+        fro = frobenius(Jp[:m])
+        sigma = -1.0
+        if m <= n and lq_rows(Jp, m, Lm, Qh):
+            # sigma_min(L) <= min |L_ii|: a level that fails the conditioning test on the
+            # diagonal alone (a lost direction) goes to the SVD without the iteration.
+            dmin = Lm[0, 0]
+            for i in range(1, m):
+                dmin = min(dmin, Lm[i, i])
+            if fro <= KAPPA_MAX * dmin:
+                sigma = sigma_min_certified(Lm, m, u, w, G)
+        if lq_applies(sigma, fro, tol, pol):  # the LQ path of the module docstring
+            forward(Lm, m, y, z)
+            for i in range(m):
+                g = z[i]
+                for t in range(n):
+                    x[t] += g * Qh[i, t]
+            rank = m
+            smallest = sigma
+            basis = Qh
+            lq_seen = True
+            diag[k, 0] = sigma
+            diag[k, 1] = 0.0
+        else:
+            kk = svd_into(Jp[:m], y, True, False, s, vt, uty, svdm[:R], svdm[R:], fs, iw)
+            rank = count_above(s, kk, floor)
+            used = count_above(s, kk, tol)
+            if lq_seen and used > 0 and fro > KAPPA_MAX * s[used - 1]:
+                # The projector of an LQ level differs from the engine's by round-off, which
+                # this level's inverse would amplify beyond 1e-12: the engine answers.
+                return FALLBACK
+            lam2 = kept_filter(s, used, pol, f)
+            for i in range(used):
+                g = f[i] * uty[i]
+                for t in range(n):
+                    x[t] += g * vt[i, t]
+            smallest = s[rank - 1] if rank > 0 else 0.0
+            basis = vt
+            diag[k, 0] = s[kk - 1] if rank == kk else 0.0
+            diag[k, 1] = math.sqrt(lam2)
+        diag[k, 2] = rank
+        if k == L_levels - 1 or rank == 0:
             continue
-        noise += n * EPS * fro / sigma
-        for i in range(m):
+        # The removed directions and the round-off they leave, as the engine.
+        noise += n * EPS * fro / smallest
+        for i in range(rank):
             for t in range(n):
-                Q[r, t] = Qh[i, t]
+                Q[r, t] = basis[i, t]
             wq[r] = 1.0
             r += 1
     return r
@@ -384,9 +466,10 @@ if HAVE_NUMBA:
     _jit = numba.jit(nopython=True, nogil=True, cache=CACHE)
     lq_rows = _jit(lq_rows)
     forward = _jit(forward)
-    backward_t = _jit(backward_t)
     sigma_min_certified = _jit(sigma_min_certified)
     fast_workspace_size = _jit(fast_workspace_size)
+    fast_int_size = _jit(fast_int_size)
+    lq_applies = _jit(lq_applies)
     fast_recursion = _jit(fast_recursion)
     fast_batch_kernel = numba.jit(nopython=True, nogil=True, parallel=True, cache=CACHE)(
         fast_batch_kernel
