@@ -13,8 +13,15 @@ level may never trade a higher level's optimal slack for its own. :math:`w_k^*` 
 least-norm point of a convex set); x is not, and the answer is the least-norm one,
 :math:`x = \arg\min_{x \in S_L} x^T W x` (W = I without a weight).
 
-**Solver: a cascade of small QPs on a shrinking null space** (the structure of Kanoun et al.
-2011 and Escande et al. 2014, each level's QP solved by daqp). Every feasible set is kept as
+**Fast path: a certified active set.** :func:`resolve_hqp` first guesses the active rows
+(the previous call's, kept in an :class:`HQPWarmStart`), solves the equality hierarchy they
+make with the engine's recursion and certifies the answer level by level by the KKT
+conditions, changing the guess until it certifies (:mod:`taskprio.hierarchy.hqp_active`);
+a warm control tick costs one recursion. What it cannot certify goes to the cascade below,
+which :func:`resolve_hqp_cascade` runs alone (the reference of the tests).
+
+**Fallback: a cascade of small QPs on a shrinking null space** (the structure of Kanoun et
+al. 2011 and Escande et al. 2014, each level's QP solved by daqp). Every feasible set is kept as
 :math:`x = x_0 + Z z` with Z an orthonormal basis of the null space of the *pinned* rows (the
 equality rows of the levels above and the rows they violate by more than :data:`PIN_TOL`; a
 row with :math:`w^*_{k,i} \neq 0` takes the value :math:`J_{k,i} x = u_{k,i} + w^*_{k,i}` (or
@@ -74,8 +81,13 @@ Array = NDArray[np.float64]
 IndexArray = NDArray[np.intp]
 
 #: Hierarchies the active-set fast path may solve per call before the problem goes to the
-#: cascade: this many plus one per inequality row (a warm tick needs one or two).
+#: cascade: this many plus two per inequality row (each may join and leave once; a warm tick
+#: needs one or two).
 FAST_BASE_ITERATIONS = 8
+
+#: Factor on that cap for a last attempt of the fast path when the cascade fails (daqp and
+#: proxsuite both give up on some degenerate level QPs that an active set still certifies).
+FAST_LAST_ATTEMPT = 10
 
 #: Relative violation above which an inequality row is pinned (eliminated from the free
 #: space) rather than kept as an inequality widened by its slack: far above the QP's
@@ -213,7 +225,8 @@ class HQPResult:
     Attributes:
         x: the least-norm (least W-norm) lexicographic optimum, shape (n,).
         levels: per level, its slack and active rows.
-        backend: the path that solved it: ``"recursion"`` (equalities only, through
+        backend: the path that solved it: ``"active-set"`` (the certified fast path of
+            :mod:`taskprio.hierarchy.hqp_active`), ``"recursion"`` (equalities only, through
             :func:`taskprio.hierarchy.resolve_velocity`), ``"least-squares"`` (bounds none of
             which could bind: SVD least squares per level), ``"daqp"`` (a cascade of daqp
             QPs) or ``"daqp+proxsuite"`` (proxsuite took over a QP daqp's active set could not
@@ -769,10 +782,25 @@ def _solve(
         return HQPResult(x, tuple(_report(J, lo, hi, x) for J, lo, hi in mats), "recursion")
     A = ws.A if L is None else np.ascontiguousarray(_right_solve(ws.A, L))
     code = -1
+    cap = FAST_BASE_ITERATIONS + 2 * bounded
     if fast and rho == 0.0:
-        code = ws.solve(A, FAST_BASE_ITERATIONS + bounded)
+        code = ws.solve(A, cap)
         if code == BAD_INPUT:
             _level_views(ws, levels)  # names the level and the row
+    if code <= 0:
+        scaled = [(A[a:b], lo, hi) for (a, b), (_, lo, hi) in zip(_bounds(ws), _views(ws))]
+        try:
+            y, solvers = _cascade(scaled, rho, warm_start)
+        except TaskprioError:
+            if not (fast and rho == 0.0):
+                raise
+            ws.state[:] = INACTIVE
+            code = ws.solve(A, FAST_LAST_ATTEMPT * cap)
+            if code <= 0:
+                raise
+        else:
+            backend = "+".join(sorted(solvers)) or "least-squares"
+            _guess_state(ws, A, y)
     if code > 0 and L is None:
         # Views of fresh copies: the workspace is overwritten by the next call.
         slack, active = ws.slack.copy(), ws.active.copy()
@@ -784,11 +812,6 @@ def _solve(
     if code > 0:
         y = ws.y.copy()
         backend = "active-set"
-    else:
-        scaled = [(A[a:b], lo, hi) for (a, b), (_, lo, hi) in zip(_bounds(ws), _views(ws))]
-        y, solvers = _cascade(scaled, rho, warm_start)
-        backend = "+".join(sorted(solvers)) or "least-squares"
-        _guess_state(ws, A, y)
     x = y if L is None else np.asarray(np.linalg.solve(L.T, y), dtype=np.float64)
     # Slack and active rows are reported on the original matrices, at x.
     return HQPResult(x, tuple(_report(J, lo, hi, x) for J, lo, hi in _views(ws)), backend)

@@ -12,8 +12,9 @@ Karush-Kuhn-Tucker conditions of each level's convex problem, which are sufficie
 1. **Primal.** Every inactive row holds its bounds; every active row's residual
    :math:`r_i = J_i y - \text{target}_i` is zero or on its violated side (an upper-active row
    with :math:`r_i < 0` would pay a slack it need not pay). The first level that fails
-   changes its active rows (violated rows join, rows inside their bound leave) and the
-   hierarchy is solved again.
+   changes one row, its largest violation relative to the row's norm (a violated row joins,
+   a row inside its bound leaves; rows changed together compete in the level's least squares
+   and can leave together, a cycle), and the hierarchy is solved again.
 2. **Dual.** Level k minimises the differentiable convex :math:`f_k(y) = \|w_k(y)\|^2`,
    :math:`w_k = J_k y - \mathrm{clip}(J_k y, l_k, u_k)`, :math:`\nabla f_k = 2 J_k^T w_k`, on
    :math:`S_{k-1}`. At y its active constraints are the rows of the levels above that are
@@ -28,15 +29,20 @@ Karush-Kuhn-Tucker conditions of each level's convex problem, which are sufficie
    With P the projector onto the complement of span(F) (an orthonormal basis built by
    modified Gram-Schmidt, twice), :math:`\nu_S` is the least-squares solution of
    :math:`P S^T \nu_S = -P J_k^T w_k`; the residual must vanish (the recursion's own
-   least-squares optimality) and the signs hold. The last problem, the least norm
+   least-squares optimality) and the signs hold. At a degenerate vertex (rows of S dependent
+   after the projection, or more of them than free directions) the multipliers are not
+   unique and a basic solution may have a wrong sign where another has none: there they are
+   the non-negative least-squares solution (NNLS, Lawson and Hanson 1974, ch. 23) of the
+   sign-adjusted system. The last problem, the least norm
    :math:`\min \tfrac12\|y\|^2` on :math:`S_L`, is checked the same way with gradient y.
    A wrong sign releases the worst such row and the hierarchy is solved again.
 
 A certified y is the lexicographic optimum of :func:`~taskprio.hierarchy.resolve_hqp`; a
 guess that does not certify within the iteration cap (degenerate active sets whose
 multipliers are not unique, cycling) is reported as such and the caller falls back to the
-exact cascade of QPs. The arithmetic is O(M n) per check plus the engine's recursion on the
-active rows, with no allocation (every buffer is a view of :class:`ActiveSetWorkspace`).
+exact cascade of QPs. Per solve: the engine's recursion on the active rows, O(M n) for the
+primal check and, only when S is not empty, O(n^2 (|F| + |S|)) for the dual one; nothing is
+allocated (every buffer is a view of the workspace of :class:`ActiveSetWorkspace`).
 """
 
 from __future__ import annotations
