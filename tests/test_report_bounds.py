@@ -247,6 +247,9 @@ def test_no_bound_figure_for_a_run_without_their_arrays(
     assert not (PANDA_FIGURES | TALOS_FIGURES) & set(figures.figures_for(plain))
     assert figures.pair_distances(plain) is None and figures.joint_limits(plain) is None
     assert figures.contact_forces(plain) is None and figures.torque_ratio(plain) is None
+    empty = dataclasses.replace(plain, extras=dict(plain.extras), meta={**traj.meta, "pairs": []})
+    empty.extras["pair_distance"] = np.zeros((len(traj), 0))  # a collision task of no pair
+    assert figures.pair_distances(empty) is None
     # a whole-body run without friction ratios gets its torque ratio only
     wb, _, _ = talos
     extras = {k: v for k, v in wb.extras.items() if k != "friction_ratio"}

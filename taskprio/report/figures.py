@@ -585,12 +585,15 @@ def pair_distances(traj: Trajectory, *, metrics: Mapping[str, Any] | None = None
         metrics: its metrics; a peer that did not run is named on the figure with the reason
             in ``metrics["extra"]["peers"][peer]["unavailable"]``.
 
+    Returns:
+        The figure, None when the run records no ``pair_distance`` (or no pair).
+
     Raises:
         TaskprioError: ``meta["pairs"]`` does not name every column, or a peer's series has
             another width.
     """
     ours = _extra(traj, "pair_distance")
-    if ours is None:
+    if ours is None or ours.shape[1] == 0:
         return None
     pairs = [str(p) for p in traj.meta.get("pairs", [])] or [
         f"pair {i + 1}" for i in range(ours.shape[1])
@@ -632,11 +635,14 @@ def joint_limits(traj: Trajectory, *, metrics: Mapping[str, Any] | None = None) 
         traj: the run.
         metrics: its metrics (a peer that did not run is named with the reason).
 
+    Returns:
+        The figure, None when the run records no ``limit_margin`` (or no joint).
+
     Raises:
         TaskprioError: a peer's series has another width than ours.
     """
     ours = _extra(traj, "limit_margin")
-    if ours is None:
+    if ours is None or ours.shape[1] == 0:
         return None
     names = [str(n) for n in traj.meta.get("joint_names", [])]
     if len(names) != ours.shape[1]:
@@ -668,6 +674,9 @@ def contact_forces(traj: Trajectory) -> Figure | None:
     outside; a gap where :math:`f_n \le 0`, where the ratio is undefined). Bottom: the normal
     force :math:`f_n = n^T f` [N] (``extras["normal_force"]``, (T, n_c), > 0 pushes the robot
     up) against 0 (shaded below: the contact would pull).
+
+    Returns:
+        The figure (one panel without normal forces), None without ``friction_ratio``.
 
     Raises:
         TaskprioError: the normal forces are recorded for another number of contacts.
@@ -723,6 +732,12 @@ def torque_ratio(traj: Trajectory) -> Figure | None:
     Draws ``extras["torque_ratio"]`` (T, 1): the largest ratio over the actuated joints of the
     torque the hierarchy commands, before any clipping, to the controller's limit (a fraction
     ``meta["torque_scale"]`` of the robot's where the run says so); above 1 is shaded.
+
+    Returns:
+        The figure, None when the run records no ``torque_ratio``.
+
+    Raises:
+        TaskprioError: ``torque_ratio`` is not one value per tick.
     """
     ratio = _extra(traj, "torque_ratio")
     if ratio is None:
