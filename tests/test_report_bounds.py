@@ -204,11 +204,13 @@ def test_contact_figure_draws_the_friction_ratio_against_1_and_normal_forces_aga
     force = traj.extras["contact_wrench"][..., :3]
     fn = force[..., 2]
     ft = np.hypot(force[..., 0], force[..., 1])
-    assert np.all(fn > 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        expected = np.where(fn > 0.0, ft / (mu * fn), np.nan)  # a gap where f_n <= 0
+    assert np.isfinite(expected).any()
     drawn, normals = lines(ratio_ax), lines(normal_ax)
     for i in range(force.shape[1]):
         (label,) = [k for k in drawn if k.startswith(f"contact {i + 1} (")]
-        np.testing.assert_allclose(drawn[label], ft[:, i] / (mu * fn[:, i]), rtol=1e-12)
+        np.testing.assert_allclose(drawn[label], expected[:, i], rtol=1e-12)
         (label,) = [k for k in normals if k.startswith(f"contact {i + 1} (")]
         np.testing.assert_allclose(normals[label], fn[:, i], rtol=1e-12)
     np.testing.assert_array_equal(drawn["cone boundary (1)"], [1.0, 1.0])
