@@ -128,7 +128,17 @@ class _LevelErrors:
     @property
     def error_norms(self) -> Array:
         """Norm of each level's error (0.0 for an inactive level), shape (L,)."""
-        return np.array([float(np.linalg.norm(e)) for e in self.errors])
+        return np.array([math.sqrt(float(e.dot(e))) for e in self.errors])
+
+    @property
+    def sigma_mins(self) -> Array:
+        """Per level, the smallest kept singular value of its diagnostics, shape (L,)."""
+        return np.array([d.sigma_min for d in self.levels])  # type: ignore[attr-defined]
+
+    @property
+    def dampings(self) -> Array:
+        """Per level, the damping factor of its diagnostics, shape (L,)."""
+        return np.array([d.damping for d in self.levels])  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True)
@@ -190,22 +200,56 @@ class CompiledVelocityResult(StackVelocityResult):
     def __delattr__(self, name: str) -> None:
         raise FrozenInstanceError(f"cannot delete field {name!r}")
 
-    def _parts(self) -> tuple[Array, Array, Array, NDArray[np.bool_], NDArray[np.int64]]:
-        """(diag (L, 3), residuals (M,), errors (M,), active rows (M,), level row offsets)."""
-        out, n, offs = self.__dict__["_raw"]
-        L, M = len(offs) - 1, int(offs[-1])
-        diag = out[n : n + 3 * L].reshape(L, 3)
-        o = n + 3 * L
-        return diag, out[o : o + M], out[o + M : o + 2 * M], out[o + 2 * M :] != 0.0, offs
+    def _parts(
+        self,
+    ) -> tuple[Array, Array, Array, NDArray[np.bool_], list[int], bool]:
+        """The kernel's output decoded once per result.
+
+        (diag (L, 3), residuals (M,), errors (M,), active rows (M,), level row offsets,
+        whether every row is active).
+        """
+        d = self.__dict__
+        got: tuple[Array, Array, Array, NDArray[np.bool_], list[int], bool] | None = d.get(
+            "_decoded"
+        )
+        if got is None:
+            out, n, offs = d["_raw"]
+            L, M = len(offs) - 1, int(offs[-1])
+            o = n + 3 * L
+            act = out[o + 2 * M :] != 0.0
+            got = (
+                out[n:o].reshape(L, 3),
+                out[o : o + M],
+                out[o + M : o + 2 * M],
+                act,
+                offs.tolist(),
+                bool(act.all()),
+            )
+            d["_decoded"] = got
+        return got
+
+    @property
+    def sigma_mins(self) -> Array:
+        """Per level, the smallest kept singular value, read from the kernel's output."""
+        if self.__dict__["_raw"] is None:
+            return super().sigma_mins
+        return self._parts()[0][:, 0].copy()
+
+    @property
+    def dampings(self) -> Array:
+        """Per level, the damping factor, read from the kernel's output."""
+        if self.__dict__["_raw"] is None:
+            return super().dampings
+        return self._parts()[0][:, 1].copy()
 
     @property
     def levels(self) -> tuple[LevelDiagnostics, ...]:
         """Per level, its diagnostics (decoded from the kernel's output on first read)."""
         got = self.__dict__.get("_levels")
         if got is None:
-            diag, res, _, act, offs = self._parts()
+            diag, res, _, act, offs, every = self._parts()
             got = tuple(
-                LevelDiagnostics(d[0], d[1], int(d[2]), _rows(res, act, offs, k))
+                LevelDiagnostics(d[0], d[1], int(d[2]), _rows(res, act, offs, k, every))
                 for k, d in enumerate(diag.tolist())
             )
             self.__dict__["_levels"] = got
@@ -216,16 +260,16 @@ class CompiledVelocityResult(StackVelocityResult):
         """Per level, the task errors of its active rows (decoded on first read)."""
         got = self.__dict__.get("_errors")
         if got is None:
-            _, _, errs, act, offs = self._parts()
-            got = tuple(_rows(errs, act, offs, k) for k in range(len(offs) - 1))
+            _, _, errs, act, offs, every = self._parts()
+            got = tuple(_rows(errs, act, offs, k, every) for k in range(len(offs) - 1))
             self.__dict__["_errors"] = got
         return got
 
 
-def _rows(a: Array, active: NDArray[np.bool_], offs: NDArray[np.int64], k: int) -> Array:
-    """The entries of level k of ``a`` (per row) on its active rows."""
-    sl = slice(int(offs[k]), int(offs[k + 1]))
-    return a[sl] if active[sl].all() else a[sl][active[sl]]
+def _rows(a: Array, active: NDArray[np.bool_], offs: list[int], k: int, every: bool) -> Array:
+    """The entries of level k of ``a`` (per row) on its active rows (all of them: ``every``)."""
+    sl = slice(offs[k], offs[k + 1])
+    return a[sl] if every else a[sl][active[sl]]
 
 
 _EMPTY = np.zeros(0)

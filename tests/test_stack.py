@@ -218,3 +218,32 @@ def test_acceleration_case_nakamura_pinv_diverges_and_says_when():
     assert traj.partial and "generalized speed exceeds" in traj.stop_reason
     assert 0.0 < met["diverged_at"] < 20.0
     assert np.all(np.isfinite(traj.q)) and np.all(np.isfinite(traj.command))
+
+
+@pytest.mark.parametrize("in_band", [False, True])
+def test_per_level_arrays_of_a_result_match_its_levels(panda, in_band):
+    """error_norms, sigma_mins and dampings, read from the compiled tick's output, are the
+    norms of the reference's errors and the reference's per-level diagnostics (some candidate
+    rows of the limit level inactive, or every row active)."""
+    q = Q_PANDA.copy()
+    if in_band:
+        q[3] = panda.position_limits[1][3] - 0.01  # joint 4 in its upper band
+    _, pose = _panda_stack(panda, q)
+    limits = JointLimitTask("limits", panda, band=0.1)
+    rest = PostureTask("posture", panda.neutral(), kp=1.0)
+    got = {}
+    for backend in ("auto", "reference"):
+        stack = Stack([limits, pose, rest], backend=backend)
+        panda.update(q)
+        got[backend] = stack.velocity(panda)
+    fast, ref = got["auto"], got["reference"]
+    assert type(fast).__name__ == "CompiledVelocityResult" and fast.backend == "compiled"
+    assert ref.backend == "reference"
+    norms = [np.sqrt(np.sum(np.square(e))) for e in ref.errors]
+    np.testing.assert_allclose(fast.error_norms, norms, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(fast.sigma_mins, [d.sigma_min for d in ref.levels], rtol=1e-10)
+    np.testing.assert_array_equal(fast.dampings, [d.damping for d in ref.levels])
+    np.testing.assert_array_equal(ref.sigma_mins, [d.sigma_min for d in ref.levels])
+    for a, b in zip(fast.errors, ref.errors):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    assert (fast.levels[0].residual.size >= 1) == in_band

@@ -14,8 +14,6 @@ optionally M-weighted; a dynamic plant receives :math:`\tau = M \ddot q + h`.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -48,21 +46,6 @@ def _velocity_limit(value: ArrayLike, nv: int) -> Array:
         i = int(bad[0])
         raise TaskprioError(VELOCITY_LIMIT_VALUE.format(index=i, value=float(raw[i])))
     return raw.copy()
-
-
-def _diagnostics(result: object) -> tuple[Array, Array]:
-    """Per level, the smallest kept singular value and the damping of a stack result."""
-    levels = result.levels  # type: ignore[attr-defined]
-    return (np.array([d.sigma_min for d in levels]), np.array([d.damping for d in levels]))
-
-
-def _error_norms(errors: tuple[Array, ...]) -> Array:
-    """Per level, the Euclidean norm of its task errors (0.0 for a level without rows).
-
-    The result's ``error_norms``, as one dot product per level (a control tick pays no
-    general-purpose norm call).
-    """
-    return np.array([math.sqrt(float(e.dot(e))) for e in errors])
 
 
 class CLIK:
@@ -110,8 +93,7 @@ class CLIK:
             scale = 1.0 / ratio if ratio > 1.0 else 1.0
             qdot = qdot * scale
             extras["velocity_scale"] = np.array(scale)
-        sigma, damping = _diagnostics(res)
-        return ControlOutput(qdot, _error_norms(res.errors), sigma, damping, extras)
+        return ControlOutput(qdot, res.error_norms, res.sigma_mins, res.dampings, extras)
 
     def step(self, q: ArrayLike, dt: float, t: float = 0.0) -> tuple[Array, ControlOutput]:
         """One CLIK step: command at (t, q), then integrate on the manifold for dt seconds."""
@@ -146,5 +128,4 @@ class AccelerationController:
         self.robot.update(q, v)
         weight = self.robot.mass_matrix if self.weighted else None
         res = self.stack.acceleration(self.robot, weight=weight)
-        sigma, damping = _diagnostics(res)
-        return ControlOutput(res.qddot, _error_norms(res.errors), sigma, damping)
+        return ControlOutput(res.qddot, res.error_norms, res.sigma_mins, res.dampings)

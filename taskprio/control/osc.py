@@ -117,8 +117,8 @@ class TorqueStackController:
         return ControlOutput(
             command=sent,
             level_error=res.error_norms,
-            sigma_min=np.array([d.sigma_min for d in res.levels]),
-            damping=np.array([d.damping for d in res.levels]),
+            sigma_min=res.sigma_mins,
+            damping=res.dampings,
             extras=extras,
         )
 
