@@ -136,6 +136,13 @@ def test_fast_path_falls_back_where_it_must() -> None:
     assert _both(J[0], b[0], SIZES, pol)[0][0] == FALLBACK
     few = np.vstack([J[0, :8], np.eye(9)[1:]])  # a posture of 8 of the 9 joints
     assert _both(few, b[0, :16], (6, 2, 8), Pinv())[0][0] == FALLBACK
+    offs, pols = plan((Pinv(),) * 3, SIZES)
+    with pytest.raises(ValueError, match="workspace too small"):
+        fast_recursion(
+            J[0], b[0], offs, pols, np.zeros(9), np.zeros((3, 3)), np.zeros((18, 9)),
+            np.zeros(18), np.empty(fast_workspace_size(18, 9) - 1),
+            np.empty(fast_int_size(18, 9), dtype=np.int64),
+        )  # fmt: skip
     bad = J[0].copy()
     bad[3, 3] = 1e200  # the engine refuses it (NONFINITE), the fast path leaves it
     fast, engine = _both(bad, b[0], SIZES, Pinv())

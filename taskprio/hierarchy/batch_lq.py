@@ -276,6 +276,8 @@ def fast_recursion(
     have :func:`fast_workspace_size` and :func:`fast_int_size` entries.
     """
     M, n = J.shape
+    if fws.shape[0] < fast_workspace_size(M, n) or iws.shape[0] < fast_int_size(M, n):
+        raise ValueError("fast_recursion workspace too small")
     if not all_finite(J, b):
         return FALLBACK  # the engine names the bad entry (NONFINITE)
     L_levels = offs.shape[0] - 1
