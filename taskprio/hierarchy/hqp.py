@@ -55,6 +55,7 @@ independent quadprog cascade are in ``docs/hqp.md``.
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -769,7 +770,7 @@ def _solve(
     """
     n = ws.n
     rho = float(regularization)
-    if not np.isfinite(rho) or rho < 0.0:
+    if not math.isfinite(rho) or rho < 0.0:
         raise TaskprioError(f"regularization must be finite and >= 0, got {regularization!r}")
     L = None if weight is None else as_spd(weight, "weight", size=n)
     bounded = int(np.count_nonzero(ws.lo != ws.hi))
@@ -851,21 +852,22 @@ def _as_arrays(levels: Sequence[Level]) -> list[tuple[Array, Array, Array]]:
         if type(level) is not Level:
             return _validate(levels)
         J, lo, hi = level.J, level.lower, level.upper
-        if not (
-            type(J) is np.ndarray
-            and J.dtype == np.float64
-            and J.ndim == 2
-            and J.shape[0] > 0
-            and J.shape[1] > 0
-            and (n < 0 or J.shape[1] == n)
-        ):
+        if type(J) is not np.ndarray or type(lo) is not np.ndarray or type(hi) is not np.ndarray:
             return _validate(levels)
-        n = J.shape[1]
-        for v in (lo, hi):
-            if not (type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (J.shape[0],)):
-                return _validate(levels)
-        out.append((J, lo, hi))  # type: ignore[arg-type]
+        if J.dtype is not _F64 or lo.dtype is not _F64 or hi.dtype is not _F64:
+            return _validate(levels)
+        shape = J.shape
+        if len(shape) != 2 or not shape[0] or not shape[1] or (n >= 0 and shape[1] != n):
+            return _validate(levels)
+        if lo.shape != shape[:1] or hi.shape != shape[:1]:
+            return _validate(levels)
+        n = shape[1]
+        out.append((J, lo, hi))
     return out
+
+
+#: The float64 dtype (a singleton: compared by identity, the cheap test of the fast path).
+_F64 = np.dtype(np.float64)
 
 
 def _workspace_for(sizes: tuple[int, ...], n: int, warm: HQPWarmStart | None) -> ActiveSetWorkspace:
@@ -883,12 +885,9 @@ def _workspace(
 ) -> ActiveSetWorkspace:
     """The fast path's buffers with the levels' rows copied in."""
     ws = _workspace_for(tuple(J.shape[0] for J, _, _ in mats), mats[0][0].shape[1], warm)
-    offs = ws.offs.tolist()
-    for k, (J, lo, hi) in enumerate(mats):
-        a, b = offs[k], offs[k + 1]
-        ws.A[a:b] = J
-        ws.lo[a:b] = lo
-        ws.hi[a:b] = hi
+    np.concatenate([J for J, _, _ in mats], out=ws.A)
+    np.concatenate([lo for _, lo, _ in mats], out=ws.lo)
+    np.concatenate([hi for _, _, hi in mats], out=ws.hi)
     return ws
 
 
