@@ -34,7 +34,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from taskprio._validation import as_matrix, as_spd
+from taskprio._validation import as_matrix, as_spd, positive
 from taskprio.batch import StackVelocityBatchResult, stack_velocity_batch
 from taskprio.compiled import Program
 from taskprio.errors import TaskprioError, UnknownNameError
@@ -523,6 +523,31 @@ class Stack:
 
     def __getitem__(self, name: str) -> Task:
         return self.task(name)
+
+    @property
+    def has_bounds(self) -> bool:
+        """Whether a level holds a bound task (the stack is then solved by resolve_hqp)."""
+        return any(self._bounds)
+
+    def check_period(self, dt: float | None, who: str = "the controller") -> float | None:
+        """The control period ``dt`` [s] a controller passes to every solve, validated.
+
+        None is accepted for a stack without bound tasks (its solves do not use it).
+
+        Raises:
+            TaskprioError: ``dt`` not finite and > 0, or None for a stack with bound tasks
+                (their velocity-level position limits divide by it), naming ``who``.
+        """
+        if dt is None:
+            if any(self._bounds):
+                bounded = (b for level in self._bounds for b in level)
+                names = [str(getattr(b, "name", type(b).__name__)) for b in bounded]
+                raise TaskprioError(
+                    f"{who}: the stack holds bound tasks ({', '.join(names)}); pass the control "
+                    "period dt [s]"
+                )
+            return None
+        return positive(dt, f"{who}: dt")
 
     def check(self, robot: Robot) -> None:
         """Raise early if a task or bound task names a frame or joint the robot lacks."""

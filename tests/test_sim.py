@@ -389,3 +389,73 @@ def test_clik_outputs_are_the_stack_result_per_level(seed):
     np.testing.assert_allclose(out.level_error, norms, rtol=1e-10, atol=1e-14)
     np.testing.assert_allclose(out.sigma_min, [d.sigma_min for d in ref.levels], rtol=1e-9)
     np.testing.assert_allclose(out.damping, [d.damping for d in ref.levels], rtol=1e-9)
+
+
+def _limited_stack(robot, bound: bool):
+    """Joint 4 of the Panda driven 0.3 rad past its upper limit (level 2), posture below;
+    with ``bound`` the joint position limits are a bound level on top."""
+    from taskprio.stack import Stack
+    from taskprio.tasks import JointPositionLimits, JointTask, PostureTask
+
+    hi = robot.position_limits[1][robot.joint_q_index("panda_joint4")]
+    push = JointTask("push", "panda_joint4", hi + 0.3, kp=20.0, kd=9.0)
+    rest = PostureTask("posture", robot.neutral(), kp=1.0, kd=2.0)
+    levels: list[Any] = [push, rest]
+    if bound:
+        levels.insert(0, JointPositionLimits(robot, gain=0.5))
+    return Stack(levels)
+
+
+def _limit_excess(robot, traj) -> float:
+    """Largest excursion of the recorded configurations past the model's position limits."""
+    lo, hi = robot.position_limits
+    fin = np.isfinite(lo) & np.isfinite(hi)
+    q = traj.q[:, fin]
+    return float(max(np.max(q - hi[fin]), np.max(lo[fin] - q)))
+
+
+@pytest.mark.parametrize("kind", ["clik", "torque"])
+def test_controllers_hold_bound_joint_limits_in_closed_loop(kind):
+    """CLIK (kinematic plant) and the torque controller (rigid-body plant, semi-implicit
+    Euler) with JointPositionLimits on top pass the control period to the stack: the
+    recorded joints stay inside the model's limits while the same stack without the limit
+    level drives joint 4 past its upper limit."""
+    from taskprio.control import CLIK, TorqueStackController
+
+    robot = Robot.from_example_robot_data("panda")
+    q0 = robot.neutral()
+    q0[:7] = [0.0, -0.3, 0.0, -0.4, 0.0, 1.5, 0.7]
+    dt = 0.01
+
+    def run(bound: bool):
+        stack = _limited_stack(robot, bound)
+        if kind == "clik":
+            ctrl: Any = CLIK(robot, stack, dt=dt)
+            plant: Any = KinematicPlant(robot)
+        else:
+            ctrl = TorqueStackController(robot, stack, torque_limits=None, dt=dt)
+            plant = RigidBodyPlant(robot, integrator="euler")
+        return simulate(robot, ctrl, q0, dt=dt, duration=1.5, plant=plant)
+
+    free, held = run(False), run(True)
+    assert _limit_excess(robot, free) > 0.05  # the task alone leaves the limits
+    assert _limit_excess(robot, held) <= 1e-9
+    j4 = robot.joint_q_index("panda_joint4")
+    hi = robot.position_limits[1][j4]
+    assert held.q[-1, j4] > hi - 0.05  # pressed against the limit, not stopped far from it
+
+
+def test_controllers_refuse_a_bound_stack_without_a_period():
+    from taskprio.control import CLIK, AccelerationController, TorqueStackController
+
+    robot = Robot.from_example_robot_data("panda")
+    for make in (
+        lambda s: CLIK(robot, s),
+        lambda s: AccelerationController(robot, s),
+        lambda s: TorqueStackController(robot, s),
+    ):
+        with pytest.raises(TaskprioError, match="pass the control period dt"):
+            make(_limited_stack(robot, True))
+        with pytest.raises(TaskprioError, match="dt must be finite and > 0"):
+            CLIK(robot, _limited_stack(robot, True), dt=-1.0)
+        make(_limited_stack(robot, False))  # no bound task: no period needed

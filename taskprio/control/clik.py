@@ -62,16 +62,28 @@ class CLIK:
             refused). The command is scaled down uniformly (direction kept, so priorities are
             kept) when a joint would exceed its bound; the scale is reported in
             ``extras["velocity_scale"]``.
+        dt: the control period [s], passed to every solve; required when the stack holds
+            bound tasks (e.g. :class:`~taskprio.tasks.JointPositionLimits`: their velocity
+            bounds are the distance to the limit divided by dt).
 
     Raises:
         TaskprioError: ``velocity_limit`` of the wrong length, NaN, zero or negative
-            (:data:`VELOCITY_LIMIT_SIZE`, :data:`VELOCITY_LIMIT_VALUE`).
+            (:data:`VELOCITY_LIMIT_SIZE`, :data:`VELOCITY_LIMIT_VALUE`); a bad ``dt``, or
+            none for a stack with bound tasks.
     """
 
     command_kind: CommandKind = "velocity"
 
-    def __init__(self, robot: Robot, stack: Stack, *, velocity_limit: ArrayLike | None = None):
+    def __init__(
+        self,
+        robot: Robot,
+        stack: Stack,
+        *,
+        velocity_limit: ArrayLike | None = None,
+        dt: float | None = None,
+    ):
         stack.check(robot)
+        self.dt = stack.check_period(dt, "CLIK")
         warm_up()  # compile or load the resolver kernels before the first tick
         self.robot = robot
         self.stack = stack
@@ -83,9 +95,13 @@ class CLIK:
 
     def __call__(self, t: float, q: Array, v: Array) -> ControlOutput:
         """Joint velocity for the measured configuration q at time t (v is not used)."""
+        return self._command(t, q, self.dt)
+
+    def _command(self, t: float, q: Array, dt: float | None) -> ControlOutput:
+        """The command at (t, q), the stack solved for the control period dt."""
         self.stack.update_references(t)
         self.robot.update(q)
-        res = self.stack.velocity(self.robot)
+        res = self.stack.velocity(self.robot, dt=dt)
         qdot = res.qdot
         extras: dict[str, Array] = {}
         if self.velocity_limit is not None:
@@ -96,9 +112,12 @@ class CLIK:
         return ControlOutput(qdot, res.error_norms, res.sigma_mins, res.dampings, extras)
 
     def step(self, q: ArrayLike, dt: float, t: float = 0.0) -> tuple[Array, ControlOutput]:
-        """One CLIK step: command at (t, q), then integrate on the manifold for dt seconds."""
+        """One CLIK step: command at (t, q), then integrate on the manifold for dt seconds.
+
+        The stack is solved for this ``dt`` (bound tasks included).
+        """
         qq = self.robot.check_configuration(q)
-        out = self(t, qq, np.zeros(self.robot.nv))
+        out = self._command(t, qq, self.stack.check_period(dt, "CLIK.step"))
         return self.robot.integrate(qq, out.command, dt), out
 
 
@@ -110,12 +129,20 @@ class AccelerationController:
         stack: the priority levels.
         weighted: use the mass matrix as the weight of every inverse (dynamically consistent
             null spaces).
+        dt: the control period [s], passed to every solve; required when the stack holds
+            bound tasks.
+
+    Raises:
+        TaskprioError: a bad ``dt``, or none for a stack with bound tasks.
     """
 
     command_kind: CommandKind = "acceleration"
 
-    def __init__(self, robot: Robot, stack: Stack, *, weighted: bool = False) -> None:
+    def __init__(
+        self, robot: Robot, stack: Stack, *, weighted: bool = False, dt: float | None = None
+    ) -> None:
         stack.check(robot)
+        self.dt = stack.check_period(dt, "AccelerationController")
         warm_up()  # compile or load the resolver kernels before the first tick
         self.robot = robot
         self.stack = stack
@@ -127,5 +154,5 @@ class AccelerationController:
         self.stack.update_references(t)
         self.robot.update(q, v)
         weight = self.robot.mass_matrix if self.weighted else None
-        res = self.stack.acceleration(self.robot, weight=weight)
+        res = self.stack.acceleration(self.robot, weight=weight, dt=self.dt)
         return ControlOutput(res.qddot, res.error_norms, res.sigma_mins, res.dampings)

@@ -71,6 +71,13 @@ class TorqueStackController:
         torque_limits: ``"model"`` (the robot's effort limits, default), None (no limits) or
             an array/scalar of limits [N m, N].
         compensation: ``"full"`` (h = C v + g, default) or ``"gravity"`` (g only).
+        dt: the control period [s], passed to every solve; required when the stack holds
+            bound tasks (e.g. :class:`~taskprio.tasks.JointPositionLimits`,
+            :class:`~taskprio.tasks.TorqueLimits`).
+
+    Raises:
+        TaskprioError: an unknown ``compensation``, bad limits, a bad ``dt`` or none for a
+            stack with bound tasks.
     """
 
     command_kind: CommandKind = "torque"
@@ -82,12 +89,14 @@ class TorqueStackController:
         *,
         torque_limits: ArrayLike | str | None = "model",
         compensation: Compensation = "full",
+        dt: float | None = None,
     ) -> None:
         if compensation not in COMPENSATIONS:
             raise TaskprioError(
                 f"compensation {compensation!r} unknown; modes are: {', '.join(COMPENSATIONS)}"
             )
         stack.check(robot)
+        self.dt = stack.check_period(dt, type(self).__name__)
         self.robot = robot
         self.stack = stack
         self.compensation = compensation
@@ -103,7 +112,7 @@ class TorqueStackController:
         robot = self.robot
         robot.update(q, v)
         self.stack.update_references(t)
-        res = self.stack.torque(robot)
+        res = self.stack.torque(robot, dt=self.dt)
         tau = res.tau
         if self.compensation == "gravity":
             # The hierarchy compensated h; keep only its gravity part.
