@@ -282,3 +282,17 @@ def test_figures_refuse_arrays_that_do_not_match_their_labels(
     one = {**wb.extras, "normal_force": wb.extras["normal_force"][:, :1]}
     with pytest.raises(TaskprioError, match=r"extras\['normal_force'\] has 1 contacts"):
         figures.contact_forces(dataclasses.replace(wb, extras=one))
+
+
+def test_a_run_without_the_constraint_levels_says_so_on_its_figures(
+    talos: tuple[Trajectory, Robot, dict[str, Any]],
+) -> None:
+    traj, _, _ = talos
+    assert traj.meta["constraints"] is True
+    free = dataclasses.replace(traj, meta={**traj.meta, "constraints": False})
+    note = "constraint levels off: forces reported, torques clipped"
+    for draw in (figures.contact_forces, figures.torque_ratio):
+        on, off = draw(traj), draw(free)
+        assert on is not None and off is not None
+        assert note not in on.axes[0].get_title()
+        assert off.axes[0].get_title() == f"{on.axes[0].get_title()}\n{note}"

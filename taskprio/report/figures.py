@@ -666,6 +666,12 @@ def joint_limits(traj: Trajectory, *, metrics: Mapping[str, Any] | None = None) 
     )
 
 
+def _constraints_off(traj: Trajectory) -> str:
+    """A title's note for a run whose controller had its constraint levels switched off."""
+    off = traj.meta.get("constraints") is False
+    return "\nconstraint levels off: forces reported, torques clipped" if off else ""
+
+
 def contact_forces(traj: Trajectory) -> Figure | None:
     r"""Each contact's force against its friction cone and against 0, or None.
 
@@ -673,7 +679,8 @@ def contact_forces(traj: Trajectory) -> Figure | None:
     (T, n_c), :math:`\mu` = ``meta["friction"]``) against the cone's boundary 1 (shaded
     outside; a gap where :math:`f_n \le 0`, where the ratio is undefined). Bottom: the normal
     force :math:`f_n = n^T f` [N] (``extras["normal_force"]``, (T, n_c), > 0 pushes the robot
-    up) against 0 (shaded below: the contact would pull).
+    up) against 0 (shaded below: the contact would pull). A run with ``meta["constraints"]``
+    false (the contact and torque levels off) says so in the title.
 
     Returns:
         The figure (one panel without normal forces), None without ``friction_ratio``.
@@ -695,10 +702,11 @@ def contact_forces(traj: Trajectory) -> Figure | None:
     cone = "friction cone" + (rf" ($\mu$ = {float(mu):g})" if mu is not None else "")
     if facets is not None:
         cone += f", {int(facets)}-face pyramids"
+    off = _constraints_off(traj)
     s = _stride(len(traj))
     with _rc():
         fig = _figure(2 if fn is not None else 1, 1, size=TALL_FIGSIZE)
-        fig.subplots_adjust(hspace=0.35, right=0.72)
+        fig.subplots_adjust(hspace=0.35, right=0.72, top=0.86 if off else MARGINS["top"])
         ax = fig.axes[0]
         for i in range(ratio.shape[1]):
             r = _finite(ratio[:, i])
@@ -708,7 +716,7 @@ def contact_forces(traj: Trajectory) -> Figure | None:
         ax.set_ylim(0.0, max(1.15, 1.05 * peak))
         _bound_band(ax, 1.0, "cone boundary (1)", above=True)
         ax.set_ylabel(r"$\|f_t\| / (\mu f_n)$ [1]")
-        ax.set_title(f"Contact forces against the {cone}")
+        ax.set_title(f"Contact forces against the {cone}{off}")
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
         if fn is not None:
             axn = fig.axes[1]
@@ -731,7 +739,8 @@ def torque_ratio(traj: Trajectory) -> Figure | None:
 
     Draws ``extras["torque_ratio"]`` (T, 1): the largest ratio over the actuated joints of the
     torque the hierarchy commands, before any clipping, to the controller's limit (a fraction
-    ``meta["torque_scale"]`` of the robot's where the run says so); above 1 is shaded.
+    ``meta["torque_scale"]`` of the robot's where the run says so); above 1 is shaded, and
+    a run with ``meta["constraints"]`` false says so in the title.
 
     Returns:
         The figure, None when the run records no ``torque_ratio``.
@@ -747,9 +756,11 @@ def torque_ratio(traj: Trajectory) -> Figure | None:
     r = _finite(ratio[:, 0])
     scale = traj.meta.get("torque_scale")
     limit = r"$\tau_{max}$" + (f" = {float(scale):g} × the robot's limits" if scale else "")
+    off = _constraints_off(traj)
     s = _stride(len(traj))
     with _rc():
         fig = _figure()
+        fig.subplots_adjust(top=0.8 if off else MARGINS["top"])  # room for the note's line
         ax = fig.axes[0]
         peak = float(np.nanmax(r)) if np.isfinite(r).any() else 0.0
         ax.plot(traj.t[s], r[s], color="k", label=f"commanded, before clipping (max {peak:.3g})")
@@ -757,7 +768,7 @@ def torque_ratio(traj: Trajectory) -> Figure | None:
         _bound_band(ax, 1.0, "limit (1)", above=True)
         ax.set_xlabel("time [s]")
         ax.set_ylabel(r"$\max_i |\tau_i| / \tau_{max,i}$ [1]")
-        ax.set_title(f"Largest joint torque against its limit ({limit})")
+        ax.set_title(f"Largest joint torque against its limit ({limit}){off}")
         ax.legend(loc="best")
         _partial_note(fig, traj)
     return fig
