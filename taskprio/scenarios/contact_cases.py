@@ -84,6 +84,7 @@ def talos_friction_reach(
     switch_on: float = 0.3,
     ramp: float = 0.6,
     constraints: bool = True,
+    relax_levels: int | None = None,
     progress: Any = None,
 ) -> tuple[Trajectory, dict[str, Any]]:
     r"""Talos reaches beyond its toes with friction cones and torque limits as levels.
@@ -99,6 +100,8 @@ def talos_friction_reach(
         ramp: over this long [s].
         constraints: the contact and torque levels (False: forces only reported, torques
             clipped).
+        relax_levels: task levels below the constraint levels (None: every level but the
+            joint limits; 3: hand and posture, the balance above the constraints).
         progress: ``progress(t, duration)`` after every tick, or None.
 
     Returns:
@@ -129,7 +132,7 @@ def talos_friction_reach(
         keep_forces_inside=constraints,
         limit_torques=constraints,
         friction_facets=facets,
-        relax_levels=len(stack) - 1,  # the constraint levels right below the joint limits
+        relax_levels=len(stack) - 1 if relax_levels is None else relax_levels,
     )
     ctrl.switch("left_hand", True, start=switch_on, duration=ramp)
     plant = ContactPlant(rb, contacts, timestep=MUJOCO_DT)
