@@ -63,6 +63,7 @@ from taskprio.hierarchy import (
 __all__ = [
     "DEGENERATE_RETRY_REGULARIZATION",
     "RETRY_MARK",
+    "RETRY_REGULARIZATIONS",
     "ConstrainedSolution",
     "constraint_levels",
     "solve_constrained",
@@ -77,8 +78,10 @@ Array = NDArray[np.float64]
 #: task level below the contact level is infeasible, its pinned rows fix the total contact
 #: wrench, and more contact rows are active than the free space has directions (a strong
 #: push or a fast reach with low friction). The damped hierarchy moves the slack of the
-#: level above by about 1e-5 relative.
+#: level above by about 1e-5 relative at 1e-8. Measured on a G1 push (9 failed ticks): 3 were
+#: answered at 1e-8, 4 at 1e-6, 1 at 1e-4, hence the next damping factors when one fails.
 DEGENERATE_RETRY_REGULARIZATION = 1e-8
+RETRY_REGULARIZATIONS = (DEGENERATE_RETRY_REGULARIZATION, 1e-6, 1e-4)
 
 #: What the backend of a retried solve contains (``"hqp:daqp+retry-regularized"``).
 RETRY_MARK = "+retry-"
@@ -164,7 +167,7 @@ def _resolve(
 ) -> tuple[HQPResult, str]:
     """``resolve_hqp`` of the levels, with the retries of a degenerate vertex.
 
-    Exact first; then damped (:data:`DEGENERATE_RETRY_REGULARIZATION`); then exact without the
+    Exact first; then damped (:data:`RETRY_REGULARIZATIONS`, in turn); then exact without the
     lowest levels, one more at a time: the levels kept are still solved exactly, those left
     out get the least-norm choice among the optima of the others. The second value says
     which retry answered (empty for the exact solve).
@@ -179,12 +182,11 @@ def _resolve(
         if "solved the level QP" not in str(e):
             raise
         failure = e
-    try:
-        return resolve_hqp(
-            levels, regularization=DEGENERATE_RETRY_REGULARIZATION
-        ), f"{RETRY_MARK}regularized"
-    except TaskprioError as e:
-        failure = e
+    for rho in RETRY_REGULARIZATIONS:
+        try:
+            return resolve_hqp(levels, regularization=rho), f"{RETRY_MARK}regularized"
+        except TaskprioError as e:
+            failure = e
     for kept in range(len(levels) - 1, 0, -1):
         try:
             return resolve_hqp(levels[:kept]), f"{RETRY_MARK}without-lowest-{len(levels) - kept}"
