@@ -1,4 +1,4 @@
-r"""Compiled velocity tick of a :class:`~taskprio.stack.Stack` of built-in tasks.
+r"""Compiled velocity and torque ticks of a :class:`~taskprio.stack.Stack` of built-in tasks.
 
 For a stack whose tasks are all of the kinds below, :meth:`Stack.velocity` runs one numba
 function per tick that writes every task's Jacobian rows, errors and velocity targets
@@ -32,6 +32,18 @@ Inputs are read where Pinocchio keeps them, without copies:
 * ``data.com[0]`` and ``data.Jcom`` after ``pinocchio.jacobianCenterOfMass(model, data,
   False)`` (the call :attr:`taskprio.Robot.com_jacobian` makes), for a stack with a CoM task.
 
+The same kernel is the torque tick of :meth:`Stack.torque <taskprio.stack.Stack.torque>`
+for frame, position, orientation, posture and joint tasks (:meth:`Program.build` with
+``acceleration``): the rows are the acceleration rows of
+:meth:`taskprio.tasks.Task.acceleration_target`, the drift :math:`\dot J v` of each frame
+is Pinocchio's classical acceleration at :math:`\ddot q = 0` (read per tick by
+:meth:`taskprio.Robot.frame_drift_by_id`), the levels are solved on :math:`J L^{-T}` with
+the Cholesky factor of M (:attr:`taskprio.Robot.mass_cholesky`) by the engine's triangular
+solves, and :math:`\tau = L L^T \ddot q + h` is written after the other outputs, as
+:func:`taskprio.hierarchy.resolve` and :func:`taskprio.hierarchy.torque.torque_result` do;
+``tests/test_compiled_torque.py`` checks it against ``backend="reference"`` and Pinocchio's
+RNEA. CoM tasks and set-based limits at torque level take the Python path.
+
 The kernel is compiled on first use and cached by numba (:func:`warm_up` compiles ahead of
 the first tick). Orientation errors are :math:`\log_{SO(3)}(R_d R^T)` by :func:`_log3`, the
 map of ``pinocchio.log3`` (equal to 1e-15 up to 2.8 rad; nearer :math:`\pi` the axis comes
@@ -54,6 +66,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from taskprio.hierarchy.engine.kernel import solve_ws, workspace_size
+from taskprio.hierarchy.engine.triangular import rows_times_inverse_transpose, solve_transpose
 from taskprio.hierarchy.solve import plan
 from taskprio.inverses import InversePolicy
 from taskprio.jit import HAVE_NUMBA, njit
@@ -72,9 +85,10 @@ _EXCLUDED = 2
 # Columns of the task table: kind, frame id, axes (-2 world, -1 the frame's own, else a frame
 # id), first row in the stacked buffers, rows, position of the selected rows in ``code``,
 # offset of the parameters in P, position and count of the support columns in ``code``
-# (posture: the offset of the joints in its target; limits: the v indices), q index, v index.
-_KIND, _FRAME, _AXES, _ROW0, _ROWS, _SEL, _PAR, _SUP, _NSUP, _IQ, _IV = range(11)
-_COLUMNS = 11
+# (posture: the offset of the joints in its target; limits: the v indices), q index, v index,
+# row of the frame's drift in ``D`` and offset of the derivative gains in P (acceleration rows).
+_KIND, _FRAME, _AXES, _ROW0, _ROWS, _SEL, _PAR, _SUP, _NSUP, _IQ, _IV, _DRIFT, _KD = range(13)
+_COLUMNS = 13
 _WORLD, _LOCAL = -2, -1
 #: Status of a posture target whose base quaternion is not unit (the Python path raises).
 _BAD_TARGET = 3
@@ -159,8 +173,15 @@ def _program(
     damped: bool,
     out: Array,
     ws: Array,
+    acc: bool,
+    v: Array,
+    D: Array,
+    Lc: Array,
+    h: Array,
+    A: Array,
+    z: Array,
 ) -> int:
-    """Write every task's rows (J, b, errors E) and resolve.
+    r"""Write every task's rows (J, b, errors E) and resolve.
 
     Returns 0, or a negative status when the call must take the Python path.
 
@@ -176,6 +197,16 @@ def _program(
     x, diag as :func:`taskprio.hierarchy.engine.kernel.solve_ws` with the workspace ``ws``,
     and res = J x - b, written into ``out`` = [x (n), diag (3 L), res (M), errors (M),
     active (M)].
+
+    With ``acc`` the rows are acceleration rows at velocity ``v`` and the solve is M-weighted
+    (a torque tick): the table's ``_KD`` column points at m derivative gains K_d and m
+    feed-forward accelerations in P, ``D`` holds per frame task the drift
+    :math:`\dot J v` (6,) in world-aligned axes (row ``_DRIFT``), and the targets are those of
+    :meth:`taskprio.tasks.Task.acceleration_target`,
+    :math:`a = w \ddot x_d + K_d (w \dot x_d - w J v) + K_p w e - w \dot J v`. With the
+    lower Cholesky factor ``Lc`` of M (M = L L^T) the levels are solved on
+    :math:`A = J L^{-T}` (into ``A``, z into ``z``), :math:`\ddot q = L^{-T} z` is x and
+    :math:`\tau = L (L^T \ddot q) + h` follows the active rows in ``out`` (n more entries).
     """
     for i in range(P.shape[0]):
         if not math.isfinite(P[i]):
@@ -206,6 +237,7 @@ def _program(
     act = out[n + 3 * L + 2 * M :]
     for i in range(M):
         modes[i] = 0
+        res[i] = 0.0  # with acc: each row's weighted drift until the residuals are written
         for j in range(n):
             J[i, j] = 0.0
     R = np.empty((3, 3))
@@ -213,6 +245,7 @@ def _program(
     Rerr = np.empty((3, 3))
     e6 = np.zeros(6)
     v6 = np.zeros(6)
+    d6 = np.zeros(6)
     w3 = np.empty(3)
     for t in range(tab.shape[0]):
         kind = tab[t, _KIND]
@@ -256,6 +289,14 @@ def _program(
                         Rt[i, j] = F[a, 3 * i + j]  # (R_a^T)[i, j] = R_a[j, i]
                 _rotate_blocks(Rt, e6)
             off = 3 if kind == _ORIENTATION else 0
+            if acc:
+                dr = tab[t, _DRIFT]
+                for i in range(6):
+                    d6[i] = D[dr, i]
+                if rotate:
+                    _rotate_blocks(Rt, d6)
+                for i in range(m):
+                    res[row0 + i] = w * d6[idx[s0 + i] + off]
             for i in range(m):
                 e = w * e6[idx[s0 + i] + off]
                 E[row0 + i] = e
@@ -317,21 +358,74 @@ def _program(
                 b[row0 + i] = w * P[ff + i] + P[kp + i] * e
                 J[row0 + i, iv + i] = w
     norms = np.zeros(L)
+    if acc:
+        _acceleration_targets(tab, P, J, E, res, v, b)
+        S = A[:M]
+        rows_times_inverse_transpose(J, Lc, S)
+        xs = z
+    else:
+        S = J
+        xs = x
     status: int = solve_ws(
-        J, b, offs, pols, norms, modes, method, damped, x, diag, active, Qb, wq, ws, Jc, bc, offc
+        S, b, offs, pols, norms, modes, method, damped, xs, diag, active, Qb, wq, ws, Jc, bc, offc
     )
     if status < 0:
         return status
+    if acc:
+        solve_transpose(Lc, z, x)
+        tau = out[n + 3 * L + 3 * M :]
+        for i in range(n):  # z <- L^T qddot, then tau = L z + h
+            acc_i = 0.0
+            for k in range(i, n):
+                acc_i += Lc[k, i] * x[k]
+            z[i] = acc_i
+        for i in range(n):
+            acc_i = 0.0
+            for k in range(i + 1):
+                acc_i += Lc[i, k] * z[k]
+            acc_i += h[i]
+            if not math.isfinite(acc_i):
+                return -1  # a degenerate mass matrix: the Python path names it
+            tau[i] = acc_i
     for i in range(M):
-        acc = 0.0
+        acc_r = 0.0
         for j in range(n):
-            acc += J[i, j] * x[j]
-        res[i] = acc - b[i]
+            acc_r += J[i, j] * x[j]
+        res[i] = acc_r - b[i]
         act[i] = active[i]
     return 0
 
 
+def _acceleration_targets(
+    tab: IntArray, P: Array, J: Array, E: Array, drift: Array, v: Array, b: Array
+) -> None:
+    r"""The acceleration targets of every task row, written into ``b``.
+
+    :math:`b = w \ddot x_d + K_d (w \dot x_d - J v) + K_p E - drift`.
+
+    J and E are the weighted rows and errors, ``drift`` the weighted :math:`\dot J v` per row
+    (zero for joint tasks); P and the table as in :func:`_program`. The order of operations of
+    :meth:`taskprio.tasks.Task.fill` at acceleration level.
+    """
+    n = J.shape[1]
+    for t in range(tab.shape[0]):
+        first = tab[t, _ROW0]
+        rows = tab[t, _ROWS]
+        w = P[tab[t, _PAR]]
+        gain = tab[t, _PAR] + 1
+        vel = gain + rows
+        kd = tab[t, _KD]
+        for i in range(rows):
+            r = first + i
+            xdot = 0.0
+            for j in range(n):
+                xdot += J[r, j] * v[j]
+            a = P[kd + i] * (w * P[vel + i] - xdot) + w * P[kd + rows + i]
+            b[r] = a + P[gain + i] * E[r] - drift[r]
+
+
 _log3 = njit(_log3)
+_acceleration_targets = njit(_acceleration_targets)
 _rotate_blocks = njit(_rotate_blocks)
 _program_numba: Any = njit(_program) if HAVE_NUMBA else None
 
@@ -385,6 +479,12 @@ _FRAME_KINDS: dict[type, int] = {
 }
 _FRAME_TARGET_SIZES: dict[type, int] = {FrameTask: 12, PositionTask: 3, OrientationTask: 9}
 _KINDS = frozenset({*_FRAME_KINDS, ComTask, PostureTask, JointTask, JointLimitTask})
+#: The kinds of the torque tick (acceleration rows from the frames' drift; joint tasks).
+_TORQUE_KINDS = frozenset({*_FRAME_KINDS, PostureTask, JointTask})
+#: The weight and bias of a velocity tick (unread): the kernel's argument types of a torque tick.
+_NO_WEIGHT = np.zeros((1, 1))
+_NO_BIAS = np.zeros(1)
+_NO_BIAS.flags.writeable = False
 
 
 def _vector_space_joints(robot: Robot) -> bool:
@@ -400,17 +500,23 @@ class _Binding:
     """One task's slot in the program: what it copies into P per tick and what it checks.
 
     P[par] holds the weight, then m gains, m feed-forward velocities and the target, whose
-    arrays ``copies`` pairs with the task attributes they are copied from. ``fixed`` reads
-    the attributes the program's structure was built from (their values: ``fixed_values``).
+    arrays ``copies`` pairs with the task attributes they are copied from; a program of
+    acceleration rows then holds m derivative gains and m feed-forward accelerations.
+    ``fixed`` reads the attributes the program's structure was built from (their values:
+    ``fixed_values``).
     """
 
     __slots__ = (
+        "aff",
+        "aff_src",
         "copies",
         "ff",
         "ff_src",
         "fixed",
         "fixed_values",
         "held",
+        "kd",
+        "kd_value",
         "kp",
         "kp_value",
         "m",
@@ -421,7 +527,9 @@ class _Binding:
         "weight",
     )
 
-    def __init__(self, task: Task, m: int, par: int, P: Array, target_size: int, row0: int) -> None:
+    def __init__(
+        self, task: Task, m: int, par: int, P: Array, target_size: int, row0: int, kd: int
+    ) -> None:
         self.task = task
         self.m = m
         self.row0 = row0
@@ -432,6 +540,11 @@ class _Binding:
         self.ff = P[par + 1 + m : par + 1 + 2 * m]
         self.ff_src: object = False  # never a task's feed-forward: copied on the first tick
         target = P[par + 1 + 2 * m : par + 1 + 2 * m + target_size]
+        #: Acceleration rows (kd >= 0): m derivative gains and m feed-forward accelerations.
+        self.kd = P[kd : kd + m] if kd >= 0 else None
+        self.kd_value = math.nan
+        self.aff = P[kd + m : kd + 2 * m] if kd >= 0 else None
+        self.aff_src: object = False
         self.copies: tuple[tuple[Array, str], ...]
         # Only a posture target may change size (and with it the program's structure).
         self.sized = type(task) is PostureTask
@@ -481,6 +594,7 @@ class Program:
         method: int,
         damped: bool,
         has_com: bool,
+        drift_frames: list[int] | None = None,
     ) -> None:
         self.robot = robot
         self.data = robot.data
@@ -510,6 +624,15 @@ class Program:
         self.Jw = robot.data.J
         self.com = robot.data.com[0]
         self.Jcom = robot.data.Jcom
+        #: Acceleration rows and an M-weighted solve (a torque tick): the frames whose drift
+        #: is read per tick into D, the scratch A = J L^-T and z, and tau after the output.
+        self.acceleration = drift_frames is not None
+        self.drift_frames = drift_frames or []
+        self.D = np.zeros((max(len(self.drift_frames), 1), 6))
+        self.A = np.empty((Mq if self.acceleration else 1, n))
+        self.z = np.empty(n)
+        if self.acceleration:
+            self.out_size += n
 
     @classmethod
     def build(
@@ -519,15 +642,21 @@ class Program:
         method: str,
         policies: tuple[InversePolicy, ...],
         projector: str,
+        acceleration: bool = False,
     ) -> Program | None:
         """The program of ``levels`` on ``robot``, or None when a part is not supported.
 
-        ``method`` and ``projector`` are valid, as the Stack checks them.
+        ``method`` and ``projector`` are valid, as the Stack checks them. With
+        ``acceleration`` the program is the torque tick of :meth:`taskprio.Stack.torque`
+        (acceleration rows, the weight M; frame, posture and joint tasks only).
         """
         if _program_numba is None:
             return None
         tasks = [t for level in levels for t in level]
-        if not tasks or any(type(t) not in _KINDS for t in tasks):
+        kinds = _TORQUE_KINDS if acceleration else _KINDS
+        if not tasks or any(type(t) not in kinds for t in tasks):
+            return None
+        if acceleration and not robot.has_mass:
             return None
         if any(type(t) is ComTask for t in tasks) and not robot.has_mass:
             return None
@@ -548,7 +677,8 @@ class Program:
         tab = np.zeros((len(tasks), _COLUMNS), dtype=np.int64)
         sizes: list[int] = []
         bindings: list[_Binding] = []
-        n_par = sum(1 + 2 * m + size for _, m, size, _ in layouts)
+        n_par = sum((4 if acceleration else 2) * m + 1 + size for _, m, size, _ in layouts)
+        drift_frames: list[int] = []
         P = np.zeros(n_par + 4 * len(levels))
         row0 = 0
         par = 0
@@ -567,6 +697,8 @@ class Program:
                     fid = robot.frame_id(t.frame)  # type: ignore[attr-defined]
                     axes = t.axes  # type: ignore[attr-defined]
                     tab[i, _FRAME] = fid
+                    tab[i, _DRIFT] = len(drift_frames)
+                    drift_frames.append(fid)
                     tab[i, _AXES] = (
                         _WORLD
                         if axes == "world"
@@ -595,9 +727,11 @@ class Program:
                 elif kind == _JOINT:
                     tab[i, _IQ] = robot.joint_q_index(t.joint)  # type: ignore[attr-defined]
                     tab[i, _IV] = robot.joint_v_index(t.joint)  # type: ignore[attr-defined]
-                bindings.append(_Binding(t, m, par, P, target_size, row0))
+                kd = par + 1 + 2 * m + target_size if acceleration else -1
+                tab[i, _KD] = kd
+                bindings.append(_Binding(t, m, par, P, target_size, row0, kd))
                 row0 += m
-                par += 1 + 2 * m + target_size
+                par += 1 + (4 if acceleration else 2) * m + target_size
                 i += 1
             sizes.append(row0 - start)
         offs, pols = plan(policies, tuple(sizes))
@@ -619,6 +753,7 @@ class Program:
             0 if method == "nakamura" else 1,
             projector == "damped",
             any(type(t) is ComTask for t in tasks),
+            drift_frames if acceleration else None,
         )
 
     def _gather(self) -> bool:
@@ -635,19 +770,17 @@ class Program:
             if w != bnd.weight:
                 P[bnd.par] = w
                 bnd.weight = w
-            kp = t.kp
-            if kp.ndim == 0:
-                k = float(kp)
-                if k != bnd.kp_value:
-                    bnd.kp[...] = k
-                    bnd.kp_value = k
-            else:
-                bnd.kp[...] = t.row_gain(kp, bnd.m)
-                bnd.kp_value = math.nan
+            bnd.kp_value = _copy_gain(t, t.kp, bnd.kp, bnd.kp_value)
             ffv = t.velocity_feedforward
             if ffv is not bnd.ff_src:
                 bnd.ff[...] = 0.0 if ffv is None else t.feedforward_rows(ffv, bnd.m)
                 bnd.ff_src = ffv
+            if bnd.kd is not None:
+                bnd.kd_value = _copy_gain(t, t.kd, bnd.kd, bnd.kd_value)
+                ffa = t.acceleration_feedforward
+                if ffa is not bnd.aff_src:
+                    bnd.aff[...] = 0.0 if ffa is None else t.feedforward_rows(ffa, bnd.m)  # type: ignore[index]
+                    bnd.aff_src = ffa
             held = bnd.held
             for j, (dst, name) in enumerate(bnd.copies):
                 src = getattr(t, name)
@@ -663,7 +796,8 @@ class Program:
         """One tick at the robot's cached state.
 
         Returns [x (n), diag (3 L: sigma_min, damping, rank per level), residuals J x - b
-        (M), errors (M), active rows (M)] in one fresh array; None when the kernel hands the
+        (M), errors (M), active rows (M)] (a torque program: x is qddot, then tau (n)) in one
+        fresh array; None when the kernel hands the
         call to the Python path (a problem for the reference, a bad target); False when the
         program no longer matches the robot or the tasks (rebuild it).
         """
@@ -671,6 +805,14 @@ class Program:
             return False
         if self.has_com:
             pin.jacobianCenterOfMass(robot.model, self.data, False)
+        if self.acceleration:
+            D = self.D
+            for k, fid in enumerate(self.drift_frames):
+                D[k] = robot.frame_drift_by_id(fid)
+            Lc = np.ascontiguousarray(robot.mass_cholesky)
+            h = robot.nonlinear_effects
+        else:
+            Lc, h = _NO_WEIGHT, _NO_BIAS
         out = np.empty(self.out_size)
         status = _program_numba(
             self.code,
@@ -686,8 +828,30 @@ class Program:
             self.damped,
             out,
             self.ws,
+            self.acceleration,
+            robot.v,
+            self.D,
+            Lc,
+            h,
+            self.A,
+            self.z,
         )
         return out if status == 0 else None
+
+
+def _copy_gain(task: Task, gain: Array, dst: Array, last: float) -> float:
+    """Copy a task's gain (scalar or per row) into ``dst`` (its m rows in P).
+
+    ``last`` is the scalar copied last (NaN: none, or a vector); returns the new one, so an
+    unchanged scalar gain is not copied again.
+    """
+    if gain.ndim == 0:
+        k = float(gain)
+        if k != last:
+            dst[...] = k
+        return k
+    dst[...] = task.row_gain(gain, dst.shape[0])
+    return math.nan
 
 
 def _layout(robot: Robot, t: Task) -> tuple[int, int, int, list[int]]:

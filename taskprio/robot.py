@@ -522,8 +522,12 @@ class Robot:
             acc = pin.getFrameAcceleration(self.model, self.data, fid, rf)
         return np.array(acc.vector)
 
-    def _frame_drift_lwa(self, fid: int) -> Array:
-        """:meth:`frame_drift` in ``local_world_aligned`` by frame id (tasks' fast path)."""
+    def frame_drift_by_id(self, fid: int) -> Array:
+        r""":meth:`frame_drift` in ``local_world_aligned`` by frame id, shape (6,).
+
+        The classical acceleration of the frame origin [m/s^2] and the angular acceleration
+        [rad/s^2] at :math:`\ddot q = 0`, world-aligned axes (the tasks' per-tick path).
+        """
         self._ensure_motion()
         return np.array(
             pin.getFrameClassicalAcceleration(
@@ -555,10 +559,14 @@ class Robot:
             self._cache["M"] = _read_only(m)
         return self._cache["M"]  # type: ignore[return-value]
 
-    def _mass_cholesky(self) -> Array:
-        """Lower Cholesky factor L of :attr:`mass_matrix` (M = L L^T), read-only.
+    @property
+    def mass_cholesky(self) -> Array:
+        """Lower Cholesky factor L of :attr:`mass_matrix` (M = L L^T), (nv, nv), read-only.
 
-        Cached until the next update.
+        LAPACK ``potrf`` on M (upper triangle zero); cached until the next :meth:`update`.
+
+        Raises:
+            TaskprioError: a robot without masses, or M not positive definite.
         """
         got = self._cache.get("L")
         if got is None:

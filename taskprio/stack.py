@@ -6,7 +6,8 @@ returns a frozen :class:`~taskprio.hierarchy.Problem` (stacked J, targets, sizes
 each task, errors, policies, method, projector, weight, set-based rows);
 :func:`taskprio.hierarchy.resolve` solves it on the stack's ``backend``. For a velocity-level
 stack of built-in tasks, :meth:`Stack.velocity` runs the compiled tick of
-:mod:`taskprio.compiled` instead: one numba call that writes the rows and resolves them.
+:mod:`taskprio.compiled` instead: one numba call that writes the rows and resolves them; a
+torque-level stack of frame, posture and joint tasks, :meth:`Stack.torque` likewise.
 
 Set-based tasks (:class:`taskprio.tasks.JointLimitTask`) contribute candidate rows: every
 guarded joint inside its safety band. The engine keeps a candidate only when the solution
@@ -29,7 +30,7 @@ import math
 from collections.abc import Collection, Iterable, Sequence
 from dataclasses import FrozenInstanceError, dataclass
 from itertools import accumulate
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -59,6 +60,7 @@ from taskprio.robot import Robot
 from taskprio.tasks.base import Task, TaskTerms
 
 Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 
 @runtime_checkable
@@ -166,33 +168,14 @@ class StackTorqueResult(_LevelErrors, TorqueResult):
     errors: tuple[Array, ...] = ()
 
 
-class CompiledVelocityResult(StackVelocityResult):
-    """A :class:`StackVelocityResult` of the compiled tick (:mod:`taskprio.compiled`).
+class _CompiledOutput:
+    """The lazy per-level decode of a compiled tick's output (see :mod:`taskprio.compiled`).
 
-    It is read from the kernel's output ``raw`` = (out, n, offs), out = [qdot (n), diag (3 L),
-    residuals (M), errors (M), active (M)]: its per-level diagnostics and errors (over the
-    active rows) are built on first read. Given ``levels`` and ``errors`` (as
-    :func:`dataclasses.replace` passes them) it holds those.
+    ``raw`` = (out, n, offs), out = [x (n), diag (3 L), residuals (M), errors (M), active (M),
+    ...]: the per-level diagnostics and errors (over the active rows) are built on first read;
+    without ``raw`` the result holds the ``levels`` and ``errors`` it was given (as
+    :func:`dataclasses.replace` passes them).
     """
-
-    def __init__(
-        self,
-        qdot: Array,
-        levels: tuple[LevelDiagnostics, ...] | None = None,
-        backend: str = "compiled",
-        handed_over: bool = False,
-        errors: tuple[Array, ...] | None = None,
-        *,
-        raw: tuple[Array, int, NDArray[np.int64]] | None = None,
-    ) -> None:
-        d = self.__dict__
-        d["qdot"] = qdot
-        d["backend"] = backend
-        d["handed_over"] = handed_over
-        d["_raw"] = raw
-        if raw is None:
-            d["_levels"] = () if levels is None else tuple(levels)
-            d["_errors"] = () if errors is None else tuple(errors)
 
     def __setattr__(self, name: str, value: object) -> None:
         raise FrozenInstanceError(f"cannot assign to field {name!r}")
@@ -216,7 +199,7 @@ class CompiledVelocityResult(StackVelocityResult):
             out, n, offs = d["_raw"]
             L, M = len(offs) - 1, int(offs[-1])
             o = n + 3 * L
-            act = out[o + 2 * M :] != 0.0
+            act = out[o + 2 * M : o + 3 * M] != 0.0
             got = (
                 out[n:o].reshape(L, 3),
                 out[o : o + M],
@@ -232,14 +215,14 @@ class CompiledVelocityResult(StackVelocityResult):
     def sigma_mins(self) -> Array:
         """Per level, the smallest kept singular value, read from the kernel's output."""
         if self.__dict__["_raw"] is None:
-            return super().sigma_mins
+            return super().sigma_mins  # type: ignore[misc]
         return self._parts()[0][:, 0].copy()
 
     @property
     def dampings(self) -> Array:
         """Per level, the damping factor, read from the kernel's output."""
         if self.__dict__["_raw"] is None:
-            return super().dampings
+            return super().dampings  # type: ignore[misc]
         return self._parts()[0][:, 1].copy()
 
     @property
@@ -256,7 +239,7 @@ class CompiledVelocityResult(StackVelocityResult):
         return got
 
     @property
-    def errors(self) -> tuple[Array, ...]:  # type: ignore[override]
+    def errors(self) -> tuple[Array, ...]:
         """Per level, the task errors of its active rows (decoded on first read)."""
         got = self.__dict__.get("_errors")
         if got is None:
@@ -264,6 +247,65 @@ class CompiledVelocityResult(StackVelocityResult):
             got = tuple(_rows(errs, act, offs, k, every) for k in range(len(offs) - 1))
             self.__dict__["_errors"] = got
         return got
+
+
+class CompiledVelocityResult(_CompiledOutput, StackVelocityResult):  # type: ignore[override]
+    """A :class:`StackVelocityResult` of the compiled tick (:mod:`taskprio.compiled`).
+
+    It is read from the kernel's output ``raw`` = (out, n, offs), out = [qdot (n), diag (3 L),
+    residuals (M), errors (M), active (M)]: its per-level diagnostics and errors (over the
+    active rows) are built on first read. Given ``levels``, ``backend``, ``handed_over`` and
+    ``errors`` (as :func:`dataclasses.replace` passes them) it holds those.
+    """
+
+    def __init__(
+        self,
+        qdot: Array,
+        *fields: Any,
+        raw: tuple[Array, int, IntArray] | None = None,
+        **named: Any,
+    ) -> None:
+        self.__dict__["qdot"] = qdot
+        _hold(self, raw, *fields, **named)
+
+
+class CompiledTorqueResult(_CompiledOutput, StackTorqueResult):  # type: ignore[override]
+    r"""A :class:`StackTorqueResult` of the compiled torque tick (:mod:`taskprio.compiled`).
+
+    ``raw`` as for :class:`CompiledVelocityResult`, with qddot first and tau after the active
+    rows; its per-level diagnostics (residuals :math:`J_k \ddot q - a_k`) and errors are
+    built on first read; the other fields as for :class:`CompiledVelocityResult`.
+    """
+
+    def __init__(
+        self,
+        tau: Array,
+        qddot: Array,
+        *fields: Any,
+        raw: tuple[Array, int, IntArray] | None = None,
+        **named: Any,
+    ) -> None:
+        self.__dict__["tau"] = tau
+        self.__dict__["qddot"] = qddot
+        _hold(self, raw, *fields, **named)
+
+
+def _hold(
+    res: _CompiledOutput,
+    raw: tuple[Array, int, IntArray] | None,
+    levels: tuple[LevelDiagnostics, ...] | None = None,
+    backend: str = "compiled",
+    handed_over: bool = False,
+    errors: tuple[Array, ...] | None = None,
+) -> None:
+    """Store a compiled result's fields (its levels and errors when there is no ``raw``)."""
+    d = res.__dict__
+    d["backend"] = backend
+    d["handed_over"] = handed_over
+    d["_raw"] = raw
+    if raw is None:
+        d["_levels"] = () if levels is None else tuple(levels)
+        d["_errors"] = () if errors is None else tuple(errors)
 
 
 def _rows(a: Array, active: NDArray[np.bool_], offs: list[int], k: int, every: bool) -> Array:
@@ -415,8 +457,8 @@ class Stack:
         rebuilt on first use.
         """
         state = self.__dict__.copy()
-        state["_program"] = None
-        state["_no_program"] = None
+        state["_program"] = state["_torque_program"] = None
+        state["_no_program"] = state["_no_torque_program"] = None
         return state
 
     # ----------------------------------------------------------------- structure
@@ -424,6 +466,8 @@ class Stack:
         """Forget the compiled tick and the policies (structure or settings changed)."""
         self._program: Program | None = None
         self._no_program: Robot | None = None  # the robot a program could not be built for
+        self._torque_program: Program | None = None  # the same for Stack.torque
+        self._no_torque_program: Robot | None = None
         self._policies = None
 
     def _changed(self) -> None:
@@ -738,26 +782,50 @@ class Stack:
         )
 
     # ----------------------------------------------------------------- public solves
-    def _compiled_velocity(self, robot: Robot) -> StackVelocityResult | None:
-        """The compiled tick of :mod:`taskprio.compiled`, or None for the Python path."""
-        prog = self._program
+    def _run_program(self, robot: Robot, acceleration: bool) -> tuple[Array, Program] | None:
+        """One tick of the stack's compiled program, or None for the Python path.
+
+        The velocity tick, or with ``acceleration`` the torque tick.
+        """
+        prog = self._torque_program if acceleration else self._program
         out = False if prog is None else prog.run(robot)
         if out is False:  # no program yet, or one of another robot or task structure
-            if robot is self._no_program:
+            if robot is (self._no_torque_program if acceleration else self._no_program):
                 return None
             prog = Program.build(
-                robot, self._levels, self._method, self.policies(), self._projector
+                robot, self._levels, self._method, self.policies(), self._projector, acceleration
             )
-            self._program = prog
+            if acceleration:
+                self._torque_program = prog
+                self._no_torque_program = robot if prog is None else None
+            else:
+                self._program = prog
+                self._no_program = robot if prog is None else None
             if prog is None:
-                self._no_program = robot
                 return None
             out = prog.run(robot)
         if prog is None or not isinstance(out, np.ndarray):
             return None
         for task, flags in prog.set_based:
             task.set_active(out[flags] != 0.0)  # type: ignore[attr-defined]
+        return out, prog
+
+    def _compiled_velocity(self, robot: Robot) -> StackVelocityResult | None:
+        """The compiled tick of :mod:`taskprio.compiled`, or None for the Python path."""
+        got = self._run_program(robot, False)
+        if got is None:
+            return None
+        out, prog = got
         return CompiledVelocityResult(out[: robot.nv], raw=(out, robot.nv, prog.offs))
+
+    def _compiled_torque(self, robot: Robot) -> StackTorqueResult | None:
+        """The compiled torque tick of :mod:`taskprio.compiled`, or None for the Python path."""
+        got = self._run_program(robot, True)
+        if got is None:
+            return None
+        out, prog = got
+        n = robot.nv
+        return CompiledTorqueResult(out[-n:], out[:n], raw=(out, n, prog.offs))
 
     def velocity(
         self, robot: Robot, *, weight: ArrayLike | None = None, dt: float | None = None
@@ -902,6 +970,12 @@ class Stack:
         least :math:`\ddot q^T M \ddot q` among the lexicographic optima); ``dt`` [s] is then
         required and ``backend`` is ``"hqp:"`` and the HQP's path.
 
+        A stack of frame, posture and joint tasks (no bound task, no user policy, backend not
+        ``"reference"``) runs the compiled torque tick of :mod:`taskprio.compiled`: one numba
+        call writes the acceleration rows from Pinocchio's data, solves them on
+        :math:`J L^{-T}` (:attr:`Robot.mass_cholesky <taskprio.robot.Robot.mass_cholesky>`)
+        and returns :math:`\tau = M \ddot q + h` (a :class:`CompiledTorqueResult`).
+
         Raises:
             TaskprioError: such a stack, an empty stack, a robot without masses, a stack with
                 bound tasks and no ``dt``.
@@ -912,6 +986,10 @@ class Stack:
                 f"'nakamura', projector 'exact'); this stack has method {self._method!r} and "
                 f"projector {self._projector!r}"
             )
+        if self._backend != "reference" and not any(self._bounds):
+            fast = self._compiled_torque(robot)
+            if fast is not None:
+                return fast
         M, h = robot.mass_matrix, robot.nonlinear_effects
         if any(self._bounds):
             hqp, bound_problem, diags = self._hqp(robot, True, M, dt)

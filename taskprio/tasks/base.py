@@ -167,6 +167,14 @@ class Task(ABC):
         """
         return self._ff_velocity
 
+    @property
+    def acceleration_feedforward(self) -> Array | None:
+        r"""The reference acceleration :math:`\ddot x_d` set with the target (None: zero).
+
+        In the task's full coordinates (before a mask).
+        """
+        return self._ff_acceleration
+
     def feedforward_rows(self, full: Array | None, m: int) -> Array:
         """Feed-forward ``full`` mapped to the task's m rows (subclasses with masks override)."""
         if full is None:

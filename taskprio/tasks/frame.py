@@ -216,7 +216,7 @@ class PositionTask(_FrameTask):
         fid, _ = self._ids(robot)
         J = _jacobian(robot, fid)[:3]
         p = robot.data.oMf[fid].translation
-        d = robot._frame_drift_lwa(fid)[:3] if drift else None
+        d = robot.frame_drift_by_id(fid)[:3] if drift else None
         return self._finish(robot, self.target - p, J, d)
 
 
@@ -257,7 +257,7 @@ class OrientationTask(_FrameTask):
         R = robot.data.oMf[fid].rotation
         e = np.asarray(pin.log3(self.target @ R.T))
         J = _jacobian(robot, fid)[3:]
-        d = robot._frame_drift_lwa(fid)[3:] if drift else None
+        d = robot.frame_drift_by_id(fid)[3:] if drift else None
         return self._finish(robot, e, J, d)
 
 
@@ -299,7 +299,7 @@ class FrameTask(_FrameTask):
         e = np.empty(6)
         np.subtract(self.target_position, M.translation, out=e[:3])
         e[3:] = pin.log3(self.target_rotation @ M.rotation.T)
-        d = robot._frame_drift_lwa(fid) if drift else None
+        d = robot.frame_drift_by_id(fid) if drift else None
         return self._finish(robot, e, _jacobian(robot, fid), d)
 
 
