@@ -3,7 +3,16 @@ r"""Case studies of contact and actuation constraints as levels of the hierarchy
 :func:`talos_friction_reach`: Talos (example-robot-data) stands on both feet (6-D flat-foot
 contacts, MuJoCo floor) and reaches forward with the left hand, beyond its toes, on a floor
 the controller believes slippery (friction coefficient ``friction``) and with joint torques
-limited to a fraction of the robot's (``torque_scale``). The hierarchy of
+limited to a fraction of the robot's (``torque_scale``).
+
+Measured with mu = 0.05: without the constraint levels (2 s, 60 % of the torques, clipped)
+the controller's forces reach 1.60 mu f_n (12.9 N outside the cone); with them (1.2 s, the
+robot's torque limits) the largest ratio is 1.0000 (the cone binds), the smallest normal
+force 376 N, the largest torque 0.60 of its limit, foot slip 0.35 mm, the hand within 32 mm
+of its target, 2 of 601 ticks retried. With
+60 % of the torques and the constraints on top of the balance, more than 10 % of the solves
+hit the degenerate vertices of ``solve_constrained`` and the robot falls; see
+``docs/wholebody.md``. The hierarchy of
 :class:`~taskprio.control.wholebody.WholeBodyController` (highest first):
 
 1. set-based joint limits;
@@ -79,7 +88,7 @@ def talos_friction_reach(
     *,
     friction: float = 0.05,
     facets: int = 4,
-    torque_scale: float = 0.6,
+    torque_scale: float = 1.0,
     reach_forward: float = 0.35,
     switch_on: float = 0.3,
     ramp: float = 0.6,

@@ -59,7 +59,7 @@ STUDIES: tuple[Study, ...] = (
             Field(
                 "controller.torque_scale",
                 "positive",
-                0.6,
+                1.0,
                 help="torque limits as a fraction of the robot's (<= 1)",
             ),
             Field(
