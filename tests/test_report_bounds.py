@@ -296,3 +296,26 @@ def test_a_run_without_the_constraint_levels_says_so_on_its_figures(
         assert on is not None and off is not None
         assert note not in on.axes[0].get_title()
         assert off.axes[0].get_title() == f"{on.axes[0].get_title()}\n{note}"
+
+
+def test_a_ratio_far_beyond_its_bound_is_drawn_on_a_log_axis_with_the_bound(
+    talos: tuple[Trajectory, Robot, dict[str, Any]],
+) -> None:
+    traj, _, _ = talos
+    plain = figures.torque_ratio(traj)
+    assert plain is not None and plain.axes[0].get_yscale() == "linear"
+    wild = dataclasses.replace(traj, extras=dict(traj.extras))
+    wild.extras["torque_ratio"] = traj.extras["torque_ratio"] * 1e4
+    wild.extras["friction_ratio"] = traj.extras["friction_ratio"] * 1e4
+    cases = (
+        (figures.torque_ratio, "torque_ratio", "limit (1)"),
+        (figures.contact_forces, "friction_ratio", "cone boundary (1)"),
+    )
+    for draw, key, bound in cases:
+        fig = draw(wild)
+        assert fig is not None
+        ax = fig.axes[0]
+        assert ax.get_yscale() == "log"
+        lo, hi = ax.get_ylim()
+        assert lo < 1.0 < np.max(wild.extras[key]) <= hi  # the bound and the peak in view
+        np.testing.assert_array_equal(lines(ax)[bound], [1.0, 1.0])

@@ -69,6 +69,11 @@ TALL_FIGSIZE = (8.0, 5.6)
 BOUND_COLOR = "#d62728"
 #: Colour and line style of each peer's curve, in the order the peers are listed.
 PEER_STYLES = (("#e377c2", "--"), ("#17becf", "-."), ("#8c564b", ":"))
+#: Largest ratio drawn on a linear axis; a run beyond it (far outside its bound) gets a log
+#: axis, on which the bound 1 stays visible beside the excursion.
+RATIO_LOG_ABOVE = 10.0
+#: Lowest ratio shown on such a log axis.
+RATIO_LOG_FLOOR = 1e-3
 #: Characters per line of a note beside a figure (why a peer did not run).
 NOTE_WIDTH = 44
 #: Head room above the closest joint's largest margin in the zoom on the closest joint.
@@ -485,6 +490,17 @@ def _bound_band(ax: Any, bound: float, label: str, *, above: bool) -> None:
     ax.set_ylim(lo, hi)
 
 
+def _ratio_axis(ax: Any, ratio: Array) -> None:
+    """The y axis of a ratio to its bound 1: linear from 0, log beyond :data:`RATIO_LOG_ABOVE`."""
+    finite = ratio[np.isfinite(ratio)]
+    peak = float(finite.max()) if finite.size else 0.0
+    if peak > RATIO_LOG_ABOVE:
+        ax.set_yscale("log")
+        ax.set_ylim(RATIO_LOG_FLOOR, 2.0 * peak)
+    else:
+        ax.set_ylim(0.0, max(1.15, 1.05 * peak))
+
+
 def _margin_figure(
     traj: Trajectory,
     ours: Array,
@@ -680,7 +696,8 @@ def contact_forces(traj: Trajectory) -> Figure | None:
     outside; a gap where :math:`f_n \le 0`, where the ratio is undefined). Bottom: the normal
     force :math:`f_n = n^T f` [N] (``extras["normal_force"]``, (T, n_c), > 0 pushes the robot
     up) against 0 (shaded below: the contact would pull). A run with ``meta["constraints"]``
-    false (the contact and torque levels off) says so in the title.
+    false (the contact and torque levels off) says so in the title; ratios beyond
+    :data:`RATIO_LOG_ABOVE` are drawn on a log axis.
 
     Returns:
         The figure (one panel without normal forces), None without ``friction_ratio``.
@@ -712,8 +729,7 @@ def contact_forces(traj: Trajectory) -> Figure | None:
             r = _finite(ratio[:, i])
             peak = float(np.nanmax(r)) if np.isfinite(r).any() else float("nan")
             ax.plot(traj.t[s], r[s], label=f"contact {i + 1} (max {peak:.3g})")
-        peak = float(np.nanmax(_finite(ratio))) if np.isfinite(ratio).any() else 0.0
-        ax.set_ylim(0.0, max(1.15, 1.05 * peak))
+        _ratio_axis(ax, ratio)
         _bound_band(ax, 1.0, "cone boundary (1)", above=True)
         ax.set_ylabel(r"$\|f_t\| / (\mu f_n)$ [1]")
         ax.set_title(f"Contact forces against the {cone}{off}")
@@ -740,7 +756,8 @@ def torque_ratio(traj: Trajectory) -> Figure | None:
     Draws ``extras["torque_ratio"]`` (T, 1): the largest ratio over the actuated joints of the
     torque the hierarchy commands, before any clipping, to the controller's limit (a fraction
     ``meta["torque_scale"]`` of the robot's where the run says so); above 1 is shaded, and
-    a run with ``meta["constraints"]`` false says so in the title.
+    a run with ``meta["constraints"]`` false says so in the title. Ratios beyond
+    :data:`RATIO_LOG_ABOVE` are drawn on a log axis.
 
     Returns:
         The figure, None when the run records no ``torque_ratio``.
@@ -764,7 +781,7 @@ def torque_ratio(traj: Trajectory) -> Figure | None:
         ax = fig.axes[0]
         peak = float(np.nanmax(r)) if np.isfinite(r).any() else 0.0
         ax.plot(traj.t[s], r[s], color="k", label=f"commanded, before clipping (max {peak:.3g})")
-        ax.set_ylim(0.0, max(1.15, 1.05 * peak))
+        _ratio_axis(ax, r)
         _bound_band(ax, 1.0, "limit (1)", above=True)
         ax.set_xlabel("time [s]")
         ax.set_ylabel(r"$\max_i |\tau_i| / \tau_{max,i}$ [1]")
