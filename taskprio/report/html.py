@@ -30,6 +30,13 @@ CAPTIONS = {
     "desired (dashed) and actual (red) tool paths.",
     "fig_tool_path.png": "Tool position per axis: desired (dashed) and actual.",
     "animation.gif": "The motion with time-synchronised task errors and joint speed.",
+    "fig_pair_distances.png": "Distance of each collision pair; dashed: d_safe (shaded below). "
+    "Below: the closest pair, ours beside pink's and mink's.",
+    "fig_joint_limits.png": "Margin of each joint to its nearer position limit, against 0; "
+    "below: the closest joint, ours beside the peers'.",
+    "fig_contact_forces.png": "Friction ratio |f_t|/(mu f_n) per contact against the cone (1); "
+    "normal forces against 0.",
+    "fig_torque_ratio.png": "Largest commanded |tau_i|/tau_max,i (before clipping) against 1.",
 }
 #: Caption of the comparison figures (``fig_compare_*``).
 COMPARISON_CAPTION = "The same quantity for every run of the group, on shared axes."

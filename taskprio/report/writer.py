@@ -121,7 +121,10 @@ def write_run(
         traj.save(out.path("trajectory.npz"))
         write_json_atomic(out.path("metrics.json"), metrics)
         figs = F.figures_for(
-            traj, robot.model if matches else None, torque_limits=robot.torque_limits
+            traj,
+            robot.model if matches else None,
+            torque_limits=robot.torque_limits,
+            metrics=metrics,
         )
         pngs = {name: F.figure_png(fig) for name, fig in figs.items()}
         for name, data in pngs.items():
@@ -240,7 +243,7 @@ def write_comparison(
         sections = []
         scenes = []
         for label, traj, robot, m in runs:
-            figs = F.figures_for(traj, robot.model, torque_limits=robot.torque_limits)
+            figs = F.figures_for(traj, robot.model, torque_limits=robot.torque_limits, metrics=m)
             sections.append(RunSection(label, m, {n: F.figure_png(f) for n, f in figs.items()}, {}))
             scenes.append(build_scene(robot, traj, label=label))
         page = render_report(
