@@ -41,7 +41,7 @@ A certified y is the lexicographic optimum of :func:`~taskprio.hierarchy.resolve
 guess that does not certify within the iteration cap (degenerate active sets whose
 multipliers are not unique, cycling) is reported as such and the caller falls back to the
 exact cascade of QPs. Per solve: the engine's recursion on the active rows, O(M n) for the
-primal check and, only when S is not empty, O(n^2 (|F| + |S|)) for the dual one; nothing is
+primal check and, only when S is not empty, :math:`O(n^2 (|F| + |S|))` for the dual one; nothing is
 allocated (every buffer is a view of the workspace of :class:`ActiveSetWorkspace`).
 """
 
@@ -542,16 +542,11 @@ class ActiveSetWorkspace:
 
     Kept by :class:`taskprio.hierarchy.HQPWarmStart` between the calls of a control loop, so
     that a tick copies its rows into preallocated arrays and starts from the previous tick's
-    certified active set.
-
-    Attributes:
-        sizes: rows per level.
-        n: columns.
-        A, lo, hi: the stacked levels (M, n), (M,), (M,).
-        offs: level offsets (L + 1,).
-        state: the active set of the last call, per row (INACTIVE, UPPER, LOWER, EQUALITY).
-        y, slack, active, counts: outputs of :func:`solve_active`.
-        fw, iw: its float and int workspaces.
+    certified active set. It holds ``sizes`` (rows per level) and ``n`` (columns); the stacked
+    levels ``A`` (M, n), ``lo`` and ``hi`` (M,) and their offsets ``offs`` (L + 1,); ``state``,
+    the active set of the last call per row (INACTIVE, UPPER, LOWER, EQUALITY); the outputs
+    ``y``, ``slack``, ``active`` and ``counts`` of :func:`solve_active`; and its float and int
+    workspaces ``fw`` and ``iw``.
     """
 
     def __init__(self, sizes: tuple[int, ...], n: int) -> None:
