@@ -10,7 +10,7 @@ from numpy.typing import ArrayLike, NDArray
 from taskprio.errors import TaskprioError
 
 
-def _real_array(value: ArrayLike, name: str, what: str) -> NDArray[np.float64]:
+def real_array(value: ArrayLike, name: str, what: str) -> NDArray[np.float64]:
     """``value`` as a float array; ragged, non-numeric or complex input raises naming ``name``."""
     try:
         raw = np.asarray(value)
@@ -26,7 +26,7 @@ def _real_array(value: ArrayLike, name: str, what: str) -> NDArray[np.float64]:
 
 def as_matrix(value: ArrayLike, name: str, *, cols: int | None = None) -> NDArray[np.float64]:
     """Return ``value`` as a finite 2-D float array, or raise naming ``name``."""
-    a = _real_array(value, name, "matrix")
+    a = real_array(value, name, "matrix")
     if a.ndim != 2:
         raise TaskprioError(f"{name} must be 2-D, got shape {a.shape}")
     if cols is not None and a.shape[1] != cols:
@@ -49,7 +49,7 @@ def as_vector(value: ArrayLike, name: str, *, size: int | None = None) -> NDArra
         and math.isfinite(value.dot(value))  # NaN, inf (or overflow: then the full check)
     ):
         return value
-    a = _real_array(value, name, "vector")
+    a = real_array(value, name, "vector")
     if a.ndim == 0:
         a = a.reshape(1)
     if a.ndim != 1:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from taskprio._validation import real_array
 from taskprio.errors import TaskprioError
 from taskprio.hierarchy.batch_jax import solve_batch_jax
 from taskprio.hierarchy.batch_lq import fast_batch_kernel, fast_int_size, fast_workspace_size
@@ -233,16 +234,7 @@ if HAVE_NUMBA:
 
 def _real(value: ArrayLike, name: str, ndim: int, shape: str) -> Array:
     """``value`` as a C-contiguous float64 array of ``ndim`` dimensions, or a TaskprioError."""
-    try:
-        raw = np.asarray(value)
-    except (TypeError, ValueError) as e:  # ragged nested sequences
-        raise TaskprioError(f"{name} must be a real array of shape {shape}: {e}") from e
-    if np.iscomplexobj(raw):
-        raise TaskprioError(f"{name} must be real, got complex entries")
-    try:
-        a = np.ascontiguousarray(raw, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise TaskprioError(f"{name} must be a real array of shape {shape}: {e}") from e
+    a = np.ascontiguousarray(real_array(value, name, f"array of shape {shape}"))
     if a.ndim != ndim:
         raise TaskprioError(f"{name} must have shape {shape}, got shape {a.shape}")
     # A read-only array would make numba compile (and cache) a second kernel for its type.
