@@ -43,15 +43,14 @@ from taskprio.hierarchy import (
     AccelerationResult,
     HQPResult,
     HQPWarmStart,
-    Level,
     LevelDiagnostics,
     Problem,
     Solution,
     TorqueResult,
     VelocityResult,
     resolve,
-    resolve_hqp,
 )
+from taskprio.hierarchy.hqp import resolve_hqp_stacked
 from taskprio.hierarchy.problem import check_backend, check_method
 from taskprio.hierarchy.solve import cholesky
 from taskprio.hierarchy.torque import torque_result
@@ -376,8 +375,6 @@ class Stack:
         #: Per level, its bound tasks (solved with resolve_hqp, see :meth:`velocity`).
         self._bounds: list[list[BoundTask]] = []
         self._warm = HQPWarmStart()
-        #: The HQP levels' buffers (J, lower, upper) of the last structure, by its row counts.
-        self._hqp_buffers: dict[tuple[object, ...], list[tuple[Array, Array, Array]]] = {}
         self._policies: tuple[InversePolicy, ...] | None = None
         self._changed()
         for level in levels:
@@ -897,38 +894,33 @@ class Stack:
         problem = self._problem(robot, acceleration, weight, None)
         offs = [0, *accumulate(problem.sizes)]
         J_all, b_all = problem.J, problem.b
-        levels: list[Level] = []
-        index: list[int] = []
-        rows: list[list[tuple[Array, Array, Array]]] = []
-        counts: list[int] = []
-        for k, bounded in enumerate(self._bounds):
-            got = [bound_rows(bt, robot, dt, acceleration=acceleration) for bt in bounded]
-            rows.append(got)
-            counts.append(offs[k + 1] - offs[k] + sum(J.shape[0] for J, _, _ in got))
-        key = (acceleration, robot.nv, *counts)
-        buffers = self._hqp_buffers.get(key)
-        if buffers is None:
-            buffers = [(np.empty((m, robot.nv)), np.empty(m), np.empty(m)) for m in counts]
-            self._hqp_buffers = {key: buffers}  # one structure per tick in a control loop
-        for k, (got, (Jk, lo, hi)) in enumerate(zip(rows, buffers)):
-            if not Jk.shape[0]:
-                continue
-            a, r = offs[k], offs[k + 1] - offs[k]
-            index.append(k)
-            if not got:  # tasks only: the problem's rows as they are
-                b0 = b_all[a : a + r]
-                levels.append(Level(J_all[a : a + r], b0, b0))
-                continue
-            Jk[:r] = J_all[a : a + r]
-            lo[:r] = hi[:r] = b_all[a : a + r]
-            for Jb, lb, ub in got:
-                m = Jb.shape[0]
-                Jk[r : r + m], lo[r : r + m], hi[r : r + m] = Jb, lb, ub
-                r += m
-            levels.append(Level(Jk, lo, hi))
-        if not levels:
+        rows = [
+            [bound_rows(bt, robot, dt, acceleration=acceleration) for bt in bounded]
+            for bounded in self._bounds
+        ]
+        counts = [
+            offs[k + 1] - offs[k] + sum(Jb.shape[0] for Jb, _, _ in got)
+            for k, got in enumerate(rows)
+        ]
+        index = [k for k, m in enumerate(counts) if m]
+        if not index:
             raise TaskprioError("the stack has no rows at this state: nothing to resolve")
-        res = resolve_hqp(levels, weight=problem.weight, warm_start=self._warm)
+        # The levels are written straight into the warm start's stacked buffers: nothing else
+        # is copied and no Level is built (resolve_hqp_stacked).
+        J, lo, hi = self._warm.rows([counts[k] for k in index], robot.nv)
+        r = 0
+        for k in index:
+            a, m = offs[k], offs[k + 1] - offs[k]
+            J[r : r + m] = J_all[a : a + m]
+            lo[r : r + m] = hi[r : r + m] = b_all[a : a + m]
+            r += m
+            for Jb, lb, ub in rows[k]:
+                m = Jb.shape[0]
+                J[r : r + m], lo[r : r + m], hi[r : r + m] = Jb, lb, ub
+                r += m
+        res = resolve_hqp_stacked(
+            J, lo, hi, [counts[k] for k in index], weight=problem.weight, warm_start=self._warm
+        )
         diags = [LevelDiagnostics(math.nan, 0.0, 0, _EMPTY)] * len(self._bounds)
         for k, lev in zip(index, res.levels):
             diags[k] = LevelDiagnostics(math.nan, 0.0, int(lev.active.size), lev.slack)
