@@ -323,3 +323,116 @@ def test_case_study_is_registered_and_its_file_runs() -> None:
     assert result.trajectory.meta["scenario"] == "panda-collision-reach"
     np.testing.assert_array_equal(result.trajectory.q, direct.q)
     assert set(result.extra["peers"]) == set(hc.PEERS)
+
+
+def _per_pair_rows(
+    robot: Robot, ca: CollisionAvoidance
+) -> tuple[np.ndarray, np.ndarray, list[tuple[float, np.ndarray, np.ndarray, np.ndarray]]]:
+    """The rows pair by pair, independently of the module's batched pass: a fresh coal
+    ``distance`` call per pair on placements from ``pin.updateGeometryPlacements``, and point
+    Jacobians from ``pin.getJointJacobian`` (local-world-aligned) transported to the witness
+    point, :math:`J_p = J_v - [p - o_j]_\\times J_\\omega`."""
+    gmodel, _ = ca.geometry(robot)
+    gdata = gmodel.createData()
+    pin.updateGeometryPlacements(robot.model, robot.data, gmodel, gdata)
+    request = coal.DistanceRequest()
+    request.gjk_initial_guess = coal.GJKInitialGuess.DefaultGuess
+    request.gjk_convergence_criterion = coal.GJKConvergenceCriterion.DualityGap
+    request.gjk_convergence_criterion_type = coal.GJKConvergenceCriterionType.Absolute
+    request.gjk_tolerance = 1e-10
+    request.gjk_max_iterations = 1000
+    request.epa_tolerance = 1e-10
+
+    def point_jacobian(joint: int, p: np.ndarray) -> np.ndarray:
+        if joint == 0:
+            return np.zeros((3, robot.nv))
+        Jj = pin.getJointJacobian(robot.model, robot.data, joint, pin.LOCAL_WORLD_ALIGNED)
+        r = p - robot.data.oMi[joint].translation
+        return Jj[:3] - pin.skew(r) @ Jj[3:]
+
+    rows, lower, states = [], [], []
+    for pair in gmodel.collisionPairs:
+        g1, g2 = gmodel.geometryObjects[pair.first], gmodel.geometryObjects[pair.second]
+        M1, M2 = gdata.oMg[pair.first], gdata.oMg[pair.second]
+        res = coal.DistanceResult()
+        coal.distance(
+            g1.geometry,
+            coal.Transform3s(M1.rotation, M1.translation),
+            g2.geometry,
+            coal.Transform3s(M2.rotation, M2.translation),
+            request,
+            res,
+        )
+        d = float(res.min_distance)
+        p1, p2 = np.array(res.getNearestPoint1()), np.array(res.getNearestPoint2())
+        n = (p1 - p2) / np.linalg.norm(p1 - p2) if d > 1e-9 else -np.array(res.normal)
+        rows.append(n @ (point_jacobian(g1.parentJoint, p1) - point_jacobian(g2.parentJoint, p2)))
+        span = ca.d_influence - ca.d_safe
+        lower.append(-ca.gain * (d - ca.d_safe) / span if d < ca.d_influence else -np.inf)
+        states.append((d, p1, p2, n))
+    return np.array(rows), np.array(lower), states
+
+
+def _penetrating_panda(robot: Robot) -> CollisionAvoidance:
+    """Primitive links, static obstacles and a ball around link 4 (always penetrating)."""
+    tilted = pin.SE3(pin.utils.rpyToMatrix(0.3, 0.2, 0.0), np.array([0.45, 0.35, 0.5]))
+    return CollisionAvoidance(
+        [
+            ("panda_hand", "table"),
+            ("panda_link5", "pole"),
+            ("panda_hand", "panda_link1"),
+            ("panda_link5", "panda_link1"),
+            ("panda_link3", "ball"),
+            ("panda_hand", "big"),
+        ],
+        D_SAFE,
+        0.5,
+        GAIN,
+        obstacles=[
+            Obstacle("table", "box", (1.0, 1.0, 0.05), [0.5, 0.0, -0.05]),
+            Obstacle("pole", "capsule", (0.04, 1.0), tilted),
+            Obstacle("ball", "sphere", (0.1,), [0.3, -0.3, 0.6]),
+            Obstacle("big", "sphere", (2.0,), [0.0, 0.0, 0.3]),  # holds the whole arm
+        ],
+        geometry_model=_primitive_panda(robot),
+    )
+
+
+@pytest.mark.parametrize("model", ["primitives", "meshes"])
+def test_rows_equal_the_per_pair_computation(panda: Robot, model: str) -> None:
+    """The batched pass (one computeDistances, joint Jacobians masked) gives the rows, bounds
+    and states of a per-pair computation to 1e-12, separated, touching and penetrating pairs
+    alike, on random configurations and on the same configuration twice."""
+    if model == "primitives":
+        ca = _penetrating_panda(panda)
+    else:
+        ca = CollisionAvoidance(
+            [("panda_hand", "panda_link1"), ("panda_link7", "table"), ("panda_link5", "pole")],
+            D_SAFE,
+            0.5,
+            GAIN,
+            obstacles=[
+                Obstacle("table", "box", (1.0, 1.0, 0.05), [0.5, 0.0, -0.05]),
+                Obstacle("pole", "capsule", (0.03, 0.8), [0.4, 0.2, 0.4]),
+            ],
+        )
+    rng = np.random.default_rng(7)
+    signs = set()
+    for _ in range(25):
+        q = panda.random_configuration(rng)
+        panda.update(q)
+        for _ in range(2):  # a repeated call gives the same rows (no history in GJK)
+            J, lower, upper = ca.bounds(panda, dt=0.01)
+            J_ref, lower_ref, states_ref = _per_pair_rows(panda, ca)
+            np.testing.assert_allclose(J, J_ref, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(np.isinf(lower), np.isinf(lower_ref))
+            finite = np.isfinite(lower)
+            np.testing.assert_allclose(lower[finite], lower_ref[finite], rtol=0, atol=1e-12)
+            assert np.all(upper == np.inf)
+            for s, (d, p1, p2, n) in zip(ca.states, states_ref, strict=True):
+                np.testing.assert_allclose(s.distance, d, rtol=0, atol=1e-12)
+                np.testing.assert_allclose(s.point1, p1, rtol=0, atol=1e-12)
+                np.testing.assert_allclose(s.point2, p2, rtol=0, atol=1e-12)
+                np.testing.assert_allclose(s.normal, n, rtol=0, atol=1e-12)
+                signs.add(bool(np.sign(d) > 0))
+    assert signs == {True, False} if model == "primitives" else True in signs

@@ -26,6 +26,7 @@ a pose in the world). Each pair of geometry objects gives one row.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -164,14 +165,7 @@ class CollisionAvoidance:
             o.placement()
         self._given_model = geometry_model
         self._built: tuple[pin.Model, pin.GeometryModel, pin.GeometryData] | None = None
-        request = coal.DistanceRequest()
-        request.gjk_initial_guess = coal.GJKInitialGuess.DefaultGuess
-        request.gjk_convergence_criterion = coal.GJKConvergenceCriterion.DualityGap
-        request.gjk_convergence_criterion_type = coal.GJKConvergenceCriterionType.Absolute
-        request.gjk_tolerance = GJK_TOLERANCE
-        request.gjk_max_iterations = GJK_MAX_ITERATIONS
-        request.epa_tolerance = GJK_TOLERANCE
-        self._request = request
+        self._row_data: _Rows | None = None
         self.states: list[PairState] = []
 
     # ------------------------------------------------------------------ geometry
@@ -248,43 +242,45 @@ class CollisionAvoidance:
             gmodel.addCollisionPair(pair)
 
     # ------------------------------------------------------------------ rows
-    def _distance(
-        self, gmodel: pin.GeometryModel, gdata: pin.GeometryData, i: int, j: int
-    ) -> coal.DistanceResult:
-        """The coal distance between two placed geometry objects (the module's request)."""
-        placements = []
-        for idx in (i, j):
-            M = gdata.oMg[idx]
-            placements.append(coal.Transform3s(M.rotation, M.translation))
-        result = coal.DistanceResult()
-        coal.distance(
-            gmodel.geometryObjects[i].geometry,
-            placements[0],
-            gmodel.geometryObjects[j].geometry,
-            placements[1],
-            self._request,
-            result,
-        )
-        return result
+    def _rows(self, robot: Robot) -> _Rows:
+        """The per-row constants of the built model (names, joint masks), built once.
 
-    @staticmethod
-    def _point_jacobian(robot: Robot, joint: int, point: Array) -> Array:
-        r"""Linear Jacobian (3, nv) of the material point at ``point`` (world) of a joint's body.
-
-        :math:`J_p = J_v - [p - o_j]_\times J_\omega` (world axes).
+        Every pair's distance request gets the module's GJK settings (default initial guess,
+        absolute duality gap ``GJK_TOLERANCE``), so d depends on the configuration only.
         """
-        if joint == 0:
-            return np.zeros((3, robot.nv))
-        Jj = pin.getJointJacobian(robot.model, robot.data, joint, pin.LOCAL_WORLD_ALIGNED)
-        Jj = np.asarray(Jj).reshape(6, robot.nv)
-        r = point - robot.data.oMi[joint].translation
-        return np.asarray(Jj[:3] - pin.skew(r) @ Jj[3:], dtype=np.float64)
+        gmodel, gdata = self.geometry(robot)
+        rows = self._row_data
+        if rows is not None and rows.gdata is gdata:
+            return rows
+        for request in gdata.distanceRequests:
+            request.gjk_initial_guess = coal.GJKInitialGuess.DefaultGuess
+            request.gjk_convergence_criterion = coal.GJKConvergenceCriterion.DualityGap
+            request.gjk_convergence_criterion_type = coal.GJKConvergenceCriterionType.Absolute
+            request.gjk_tolerance = GJK_TOLERANCE
+            request.gjk_max_iterations = GJK_MAX_ITERATIONS
+            request.epa_tolerance = GJK_TOLERANCE
+        pairs = list(gmodel.collisionPairs)
+        objects = gmodel.geometryObjects
+        names = [(objects[p.first].name, objects[p.second].name) for p in pairs]
+        first = [_support_mask(robot, objects[p.first].parentJoint) for p in pairs]
+        second = [-_support_mask(robot, objects[p.second].parentJoint) for p in pairs]
+        rows = _Rows(gmodel, gdata, names, np.stack(first + second))
+        self._row_data = rows
+        return rows
 
     def bounds(self, robot: Robot, *, dt: float) -> tuple[Array, Array, Array]:
         r"""Rows :math:`-\xi (d - d_s)/(d_i - d_s) \le n^T (J_{p_1} - J_{p_2}) v \le \infty`.
 
+        The point Jacobians come from the joint Jacobians of the robot's last update
+        (world frame, ``data.J``: linear part the velocity of the body point at the world
+        origin), :math:`J_p = (J_v - [p]_\times J_\omega) S_j` with :math:`S_j` the 0/1 mask of
+        the columns supporting joint j, so that :math:`n^T J_p = (n^T J_v + (p \times n)^T
+        J_\omega) S_j`; the distances come from ``pin.computeDistance`` on the placements of one
+        ``pin.updateGeometryPlacements`` (the geometry data keeps its requests and results).
+
         Args:
-            robot: the robot at its cached configuration (placements from its last update).
+            robot: the robot at its cached configuration (placements and joint Jacobians from
+                its last update).
             dt: the control period [s] (> 0), checked only: the damper is a continuous-time
                 bound on :math:`\dot d` [m/s].
 
@@ -293,30 +289,69 @@ class CollisionAvoidance:
             on the rows farther apart than ``d_influence``.
         """
         positive(dt, "dt")
-        gmodel, gdata = self.geometry(robot)
+        rows = self._rows(robot)
+        gmodel, gdata = rows.gmodel, rows.gdata
         pin.updateGeometryPlacements(robot.model, robot.data, gmodel, gdata)
-        m = len(gmodel.collisionPairs)
-        J = np.zeros((m, robot.nv))
-        lower = np.full(m, -np.inf)
-        states = []
-        span = self.d_influence - self.d_safe
-        for k, pair in enumerate(gmodel.collisionPairs):
-            res = self._distance(gmodel, gdata, pair.first, pair.second)
-            g1 = gmodel.geometryObjects[pair.first]
-            g2 = gmodel.geometryObjects[pair.second]
-            d = float(res.min_distance)
-            p1 = np.array(res.getNearestPoint1(), dtype=np.float64)
-            p2 = np.array(res.getNearestPoint2(), dtype=np.float64)
-            if d > NORMAL_FROM_POINTS_MIN:
-                n = (p1 - p2) / np.linalg.norm(p1 - p2)
-            else:  # coal's normal points from the first object to the second
-                n = -np.array(res.normal, dtype=np.float64)
-            J[k] = n @ (
-                self._point_jacobian(robot, int(g1.parentJoint), p1)
-                - self._point_jacobian(robot, int(g2.parentJoint), p2)
-            )
-            if d < self.d_influence:
-                lower[k] = -self.gain * (d - self.d_safe) / span
-            states.append(PairState((g1.name, g2.name), d, p1, p2, n))
-        self.states = states
+        m = len(rows.names)
+        results = [pin.computeDistance(gmodel, gdata, k) for k in range(m)]
+        d = np.array([res.min_distance for res in results])
+        p1 = np.array([res.getNearestPoint1() for res in results])
+        p2 = np.array([res.getNearestPoint2() for res in results])
+        n = p1 - p2
+        apart = d > NORMAL_FROM_POINTS_MIN
+        if apart.all():
+            n /= np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
+        else:  # coal's normal points from the first object to the second
+            for k in range(m):
+                n[k] = n[k] / math.sqrt(n[k] @ n[k]) if apart[k] else -results[k].normal
+        # [n; p x n] per point, both points of every row stacked: (2m, 6) @ (6, nv).
+        points = np.concatenate((p1, p2))
+        normals = np.concatenate((n, n))
+        coefficients = np.concatenate((normals, _cross_rows(points, normals)), axis=1)
+        X = (coefficients @ robot.data.J) * rows.masks
+        J = X[:m] + X[m:]
+        lower = np.where(
+            d < self.d_influence,
+            -self.gain * (d - self.d_safe) / (self.d_influence - self.d_safe),
+            -np.inf,
+        )
+        self.states = [PairState(rows.names[k], float(d[k]), p1[k], p2[k], n[k]) for k in range(m)]
         return J, lower, np.full(m, np.inf)
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """Per-row constants of a built collision model.
+
+    Attributes:
+        gmodel: the collision model with the obstacles and pairs.
+        gdata: its data, whose distance requests carry the module's GJK settings.
+        names: per row, the two geometry objects.
+        masks: (2 rows, nv): on row k the 0/1 columns supporting the first object's joint,
+            on row rows + k minus those of the second object's joint.
+    """
+
+    gmodel: pin.GeometryModel
+    gdata: pin.GeometryData
+    names: list[tuple[str, str]]
+    masks: Array
+
+
+#: Index orders of the cross product's components: (a x b)_i = a_j b_k - a_k b_j.
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
+def _cross_rows(a: Array, b: Array) -> Array:
+    """Row-wise cross products of two (m, 3) arrays (``np.cross`` without its axis handling)."""
+    return a[:, _NEXT] * b[:, _PREV] - a[:, _PREV] * b[:, _NEXT]
+
+
+def _support_mask(robot: Robot, joint: int) -> Array:
+    """0/1 (nv,) mask of the velocity columns of the joints from the root to ``joint``."""
+    mask = np.zeros(robot.nv)
+    model = robot.model
+    while joint > 0:
+        jm = model.joints[joint]
+        mask[jm.idx_v : jm.idx_v + jm.nv] = 1.0
+        joint = model.parents[joint]
+    return mask
