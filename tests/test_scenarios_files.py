@@ -1027,8 +1027,18 @@ def test_broken_bound_files_are_located(
 
 
 # ----------------------------------------------------------------------------- underwater
-def _fossen_file(duration: float = 1.0) -> str:
-    """The BlueROV2 Heavy written out by its coefficients (Wu 2018), as a user would."""
+def _fossen_file(
+    duration: float = 1.0,
+    *,
+    study: str = "vehicle_dive",
+    name: str = "bluerov2_heavy",
+    level: str = "torque",
+    weight: bool = True,
+) -> str:
+    """The BlueROV2 Heavy written out by its coefficients (Wu 2018), as a user would.
+
+    ``weight=False`` leaves the weight out (its default, mass x 9.81 N).
+    """
     from taskprio.underwater import vehicles as V
 
     thrusters = "\n".join(
@@ -1040,25 +1050,25 @@ def _fossen_file(duration: float = 1.0) -> str:
     neg = [-x for x in V.BLUEROV2_ADDED], [-x for x in V.BLUEROV2_LINEAR]
     return f"""\
 [scenario]
-name = "my-rov-dive"
-study = "vehicle_dive"
+name = "my-rov"
+study = "{study}"
 
 [vehicle]
-name = "bluerov2_heavy"
+name = "{name}"
 mass = {V.BLUEROV2_MASS!r}
 inertia = {list(V.BLUEROV2_INERTIA)!r}
 r_g = {list(V.BLUEROV2_RG)!r}
 M_A = {neg[0]!r}
 D_linear = {neg[1]!r}
 D_quadratic = {[-x for x in V.BLUEROV2_QUADRATIC]!r}
-weight = {V.BLUEROV2_WEIGHT!r}
+{f"weight = {V.BLUEROV2_WEIGHT!r}" if weight else ""}
 buoyancy = {V.BLUEROV2_BUOYANCY!r}
 r_b = [0.0, 0.0, 0.0]
 ellipsoid = {list(V.BLUEROV2_SHAPE.semi_axes)!r}
 
 {thrusters}
 [controller]
-level = "torque"
+level = "{level}"
 
 [simulation]
 duration = {duration!r}
@@ -1066,6 +1076,16 @@ duration = {duration!r}
 [current]
 velocity = [0.1, -0.05, 0.0]
 """
+
+
+VMS_STUDIES = [("vms_inspection", "torque"), ("vms_inspection_kinematic", "velocity")]
+
+
+def _vms_file(study: str, level: str, duration: float = 0.3) -> str:
+    """The built-in vehicle-manipulator's hull by its coefficients (weight m x 9.81 N)."""
+    return _fossen_file(
+        duration, study=study, name="bluerov2_manipulator", level=level, weight=False
+    )
 
 
 def test_a_vehicle_by_its_coefficients_equals_the_python_one_and_dives(tmp_path: Path) -> None:
@@ -1126,15 +1146,93 @@ def test_a_vehicle_by_its_coefficients_equals_the_python_one_and_dives(tmp_path:
             "fields of a thruster",
         ),
         (("ellipsoid = ", "hull = "), "vehicle.hull", "fields of [vehicle] are"),
+        (("D_linear = [", "D_linear = [1.0, "), "vehicle.D_linear", "6 numbers"),
+        (("D_quadratic = [", "D_quadratic = [nan, "), "vehicle.D_quadratic", "finite"),
+        (("inertia = [0.16", "inertia = [-0.16"), "vehicle.inertia", "positive definite"),
+        (
+            (
+                "inertia = [0.16, 0.16, 0.16]",
+                "inertia = [[0.16, 0.01, 0], [0, 0.16, 0], [0, 0, 0.16]]",
+            ),
+            "vehicle.inertia",
+            "symmetric",
+        ),
+        (("r_g = [0.0, 0.0, 0.02]", "r_g = [0.0, 0.02]"), "vehicle.r_g", "3 numbers"),
     ],
 )
+@pytest.mark.parametrize("study", ["vehicle_dive", "vms_inspection", "vms_inspection_kinematic"])
 def test_broken_vehicle_files_are_located(
-    tmp_path: Path, edit: tuple[str, str], field: str, needle: str
+    tmp_path: Path, study: str, edit: tuple[str, str], field: str, needle: str
 ) -> None:
-    text = _fossen_file().replace(*edit, 1)
-    assert text != _fossen_file()
+    good = _fossen_file() if study == "vehicle_dive" else _vms_file(study, dict(VMS_STUDIES)[study])
+    text = good.replace(*edit, 1)
+    assert text != good
     path = write(tmp_path, text)
     with pytest.raises(ScenarioError) as info:
         file_scenario(path)
     assert info.value.field == field, info.value
     assert needle in info.value.problem and info.value.line is not None
+
+
+@pytest.mark.parametrize(("study", "level"), VMS_STUDIES)
+def test_a_vms_hull_by_its_coefficients_is_the_built_in_vehicle_manipulator(
+    tmp_path: Path, study: str, level: str
+) -> None:
+    import tomllib
+
+    from taskprio.scenarios.studies import validate_study
+    from taskprio.scenarios.vehicle_files import fossen_from_values
+    from taskprio.underwater import scenarios as us
+    from taskprio.underwater.current import Current
+    from taskprio.underwater.vehicles import bluerov2_manipulator, mount_arm
+
+    path = write(tmp_path, _vms_file(study, level))
+    run = validate_study(tomllib.loads(path.read_text()), file=str(path), locate=None)
+    water = Current([0.1, -0.05, 0.0])
+    mine = mount_arm(fossen_from_values(run.values["vehicle.fossen"], water))
+    theirs = bluerov2_manipulator(current=water)
+    assert (mine.nq, mine.nv, mine.n_thrusters) == (theirs.nq, theirs.nv, theirs.n_thrusters)
+    assert mine.robot.model.gravity == theirs.robot.model.gravity
+    rng = np.random.default_rng(11)
+    for scale in (1.0, 3.0):  # near rest and fast, arm folded anywhere in its range
+        q = theirs.robot.neutral()
+        q[:3] = rng.normal(size=3)
+        q[3:7] = rng.normal(size=4)
+        q[3:7] /= np.linalg.norm(q[3:7])
+        q[7:] = rng.uniform(-2.9, 2.9, size=4)
+        v = scale * rng.normal(size=theirs.nv)
+        a = rng.normal(size=theirs.nv)
+        for fn, args in (
+            ("mass_matrix", (q,)),
+            ("bias", (q, v)),
+            ("restoring", (q,)),
+            ("coriolis_matrix", (q, v)),
+            ("thruster_matrix", (q,)),
+            ("inverse_dynamics", (q, v, a)),
+        ):
+            np.testing.assert_allclose(
+                getattr(mine, fn)(*args), getattr(theirs, fn)(*args), rtol=0, atol=1e-12
+            )
+    for x, y in zip(mine.links, theirs.links, strict=True):
+        assert x.frame == y.frame and x.buoyancy == pytest.approx(y.buoyancy, abs=1e-12)
+        for key in ("added_mass", "linear_damping", "quadratic_damping", "center_of_buoyancy"):
+            np.testing.assert_allclose(getattr(x, key), getattr(y, key), rtol=0, atol=1e-12)
+    # The file's run is the built-in case's, tick by tick.
+    got = file_scenario(path).run(RunOptions())
+    case = getattr(us, study)
+    traj, _ = case(duration=0.3, current=(0.1, -0.05, 0.0))
+    assert not got.trajectory.partial and len(got.trajectory) == len(traj) > 10
+    np.testing.assert_allclose(got.trajectory.q, traj.q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.trajectory.tau, traj.tau, rtol=0, atol=1e-12)
+    assert np.ptp(traj.q[:, 7:]) > 0  # the arm moved: the comparison is not of rest states
+
+
+def test_a_vms_vehicle_must_carry_the_arm() -> None:
+    from taskprio.errors import TaskprioError
+    from taskprio.underwater.scenarios import vms_inspection
+    from taskprio.underwater.vehicles import bluerov2_heavy, bluerov2_manipulator, mount_arm
+
+    with pytest.raises(TaskprioError, match="single hull"):
+        mount_arm(bluerov2_manipulator())
+    with pytest.raises(TaskprioError, match="4-DoF arm"):
+        vms_inspection(duration=0.1, vehicle=lambda water: bluerov2_heavy(current=water))

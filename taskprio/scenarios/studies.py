@@ -13,9 +13,10 @@ file, the line and the field, with the fields the study takes. The tables::
     [scenario]    name, description?, study
     [robot]       name, floating_base? (whole body: true)     fixed base and whole body
     [vehicle]     name, links? (snake)                        underwater
-                  or Fossen's coefficients (vehicle_dive: mass, inertia | M_RB, r_g,
-                  M_A, D_linear, D_quadratic, weight?, buoyancy, r_b, ellipsoid?; see
-                  :mod:`taskprio.scenarios.vehicle_files`)
+                  or Fossen's coefficients of the hull (vehicle_dive, and with the
+                  built-in arm mounted vms_inspection, vms_inspection_kinematic:
+                  mass, inertia | M_RB, r_g, M_A, D_linear, D_quadratic, weight?,
+                  buoyancy, r_b, ellipsoid?; see :mod:`taskprio.scenarios.vehicle_files`)
     [[thrusters]] position, direction, min_thrust, max_thrust, name?
                                                               (a vehicle by coefficients)
     [controller]  level?, method?, inverse?, eps?, lambda_max?, damping?, beta?,
@@ -41,17 +42,32 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from taskprio.robot import Robot
 from taskprio.scenarios.schema import ScenarioError
 from taskprio.scenarios.study import CaseOutput, Field, Locate, Study, StudyRun
 from taskprio.scenarios.vehicle_files import FOSSEN_KEYS, fossen_from_values, validate_fossen
 
-__all__ = ["FOSSEN_STUDIES", "STUDIES", "Field", "Study", "StudyRun", "validate_study"]
+if TYPE_CHECKING:
+    from taskprio.underwater.scenarios import VehicleBuilder
 
-#: The studies whose ``[vehicle]`` may be given by Fossen's coefficients (a single hull).
-FOSSEN_STUDIES = ("vehicle_dive",)
+__all__ = [
+    "ARM_STUDIES",
+    "FOSSEN_STUDIES",
+    "STUDIES",
+    "Field",
+    "Study",
+    "StudyRun",
+    "validate_study",
+]
+
+#: The studies whose ``[vehicle]`` may be given by Fossen's coefficients: the hull alone
+#: (the dive) or the hull carrying the built-in arm (:data:`ARM_STUDIES`).
+FOSSEN_STUDIES = ("vehicle_dive", "vms_inspection", "vms_inspection_kinematic")
+#: The vehicle-manipulator studies: a hull by its coefficients gets the arm of
+#: :func:`taskprio.underwater.vehicles.mount_arm`.
+ARM_STUDIES = ("vms_inspection", "vms_inspection_kinematic")
 
 
 # ----------------------------------------------------------------------------- validation
@@ -311,14 +327,27 @@ def _nakamura_meta(robot: str, values: Mapping[str, Any]) -> dict[str, Any]:
     }
 
 
-def _underwater_model(robot: str, values: Mapping[str, Any]) -> Robot:
-    from taskprio.underwater import vehicles
+def _file_vehicle(case: str, coefficients: Mapping[str, Any]) -> VehicleBuilder:
+    """``vehicle(current)`` of a hull given by its coefficients (and the arm, for a VMS)."""
+    from taskprio.underwater.vehicles import mount_arm
 
-    if "vehicle.fossen" in values:
-        return fossen_from_values(values["vehicle.fossen"], None).robot
-    if robot == "eelume_snake":
-        return vehicles.eelume_snake(values["vehicle.links"]).robot
-    model: Robot = getattr(vehicles, robot)().robot
+    if case in ARM_STUDIES:
+        return lambda current: mount_arm(fossen_from_values(coefficients, current))
+    return lambda current: fossen_from_values(coefficients, current)
+
+
+def _underwater_model(case: str) -> Callable[[str, Mapping[str, Any]], Robot]:
+    def model(robot: str, values: Mapping[str, Any]) -> Robot:
+        from taskprio.underwater import vehicles
+        from taskprio.underwater.current import Current
+
+        if "vehicle.fossen" in values:
+            return _file_vehicle(case, values["vehicle.fossen"])(Current()).robot
+        if robot == "eelume_snake":
+            return vehicles.eelume_snake(values["vehicle.links"]).robot
+        built: Robot = getattr(vehicles, robot)().robot
+        return built
+
     return model
 
 
@@ -337,8 +366,7 @@ def _underwater(case: str, keywords: Mapping[str, str]) -> Callable[..., CaseOut
                 center_of_buoyancy=values.get("mismatch.center_of_buoyancy", (0.0, 0.0, 0.0)),
             )
         if "vehicle.fossen" in values:
-            coefficients = values["vehicle.fossen"]
-            kwargs["vehicle"] = lambda current: fossen_from_values(coefficients, current)
+            kwargs["vehicle"] = _file_vehicle(case, values["vehicle.fossen"])
         fn: Callable[..., CaseOutput] = getattr(us, case)
         return fn(duration=values["simulation.duration"], **kwargs)
 
@@ -437,7 +465,7 @@ def _underwater_study(case: str, vehicle: str, level: str, fields: tuple[Field, 
         fields,
         options,
         _underwater(case, _UNDERWATER_KEYWORDS),
-        _underwater_model,
+        _underwater_model(case),
         _underwater_meta,
     )
 

@@ -3,7 +3,11 @@ r"""Underwater vehicles described in a scenario file by Fossen's coefficient mat
 A ``[vehicle]`` table of an underwater study names a built-in vehicle (``name =
 "bluerov2_heavy"``) or gives the arguments of
 :func:`taskprio.underwater.vehicles.fossen_vehicle` (Fossen 2011, Eq. 10.1: body frame about
-the body origin, FRD axes, NED world)::
+the body origin, FRD axes, NED world) for the hull. In the vehicle-manipulator studies
+(``vms_inspection``, ``vms_inspection_kinematic``) the built-in 4-DoF arm is mounted on that
+hull (:func:`taskprio.underwater.vehicles.mount_arm`); Pinocchio has one gravity for every
+body, :math:`g = W / m`, so ``weight`` left out (:math:`m \cdot 9.81` N) keeps the arm's at
+9.81 m/s^2 as in the built-in ``bluerov2_manipulator``::
 
     [vehicle]
     name = "my-rov"                      # a label (default "vehicle")
@@ -181,6 +185,14 @@ def validate_fossen(vehicle: Mapping[str, Any], thrusters: Any, error: Error) ->
                 raise error(f"vehicle.{key}", "is required with mass and inertia")
         mass = _scalar(vehicle["mass"], "vehicle.mass", error, allow_zero=False)
         inertia = np.array(_square(vehicle["inertia"], "vehicle.inertia", error, 3))
+        if not np.allclose(inertia, inertia.T, rtol=0.0, atol=1e-12 * np.max(np.abs(inertia))):
+            raise error("vehicle.inertia", "must be symmetric (about the CG, body axes)")
+        eigenvalues = np.linalg.eigvalsh(inertia)
+        if not np.min(eigenvalues) > 0.0:
+            raise error(
+                "vehicle.inertia",
+                f"must be positive definite [kg m^2], got eigenvalues {eigenvalues.tolist()}",
+            )
         mrb = pin.Inertia(mass, np.array(r_g), inertia).matrix().tolist()
     weight = (
         _scalar(vehicle["weight"], "vehicle.weight", error, allow_zero=False)

@@ -11,6 +11,10 @@ r"""The three underwater case studies, each returning (Trajectory, metrics).
 3. :func:`vehicle_dive`: the BlueROV2 Heavy dives from 0.5 m to 5 m and turns to heading
    90 deg. Levels: roll/pitch > depth > heading > horizontal position.
 
+The vehicle cases take ``vehicle=`` another vehicle (a
+:func:`~taskprio.underwater.vehicles.fossen_vehicle` hull for the dive, the same hull with
+the arm of :func:`~taskprio.underwater.vehicles.mount_arm` for the vehicle-manipulator).
+
 Each simulates ``duration`` seconds (30 s by default) headless: the true model (with the
 current) in :class:`~taskprio.underwater.plant.UnderwaterPlant` with thruster saturation,
 the controller :class:`~taskprio.underwater.control.UnderwaterTaskController` on the exact
@@ -68,6 +72,7 @@ from taskprio.underwater.vehicles import bluerov2_heavy, bluerov2_manipulator, e
 
 __all__ = [
     "PLANTS",
+    "VehicleBuilder",
     "run",
     "snake_head_hold",
     "vehicle_dive",
@@ -293,9 +298,25 @@ VMS_ARM0 = (0.0, 0.6, -1.2, 0.0)
 VMS_TARGET_OFFSET = (0.10, 0.05, 0.05)
 
 
-def _vms_setup(current: Sequence[float]) -> tuple[UnderwaterModel, Array, pin.SE3]:
-    """The VMS in the current, its initial configuration and the inspection pose."""
-    true = bluerov2_manipulator(current=Current(np.asarray(current, float)))
+#: A vehicle of a case study built in a given current: ``vehicle(current) -> model``.
+VehicleBuilder = Callable[[Current], UnderwaterModel]
+
+
+def _vms_setup(
+    current: Sequence[float], vehicle: VehicleBuilder | None
+) -> tuple[UnderwaterModel, Array, pin.SE3]:
+    """The VMS in the current, its initial configuration and the inspection pose.
+
+    ``vehicle`` (None: the built-in :func:`bluerov2_manipulator`) must carry the 4-DoF arm
+    with its tip frame ``ee``, e.g. :func:`~taskprio.underwater.vehicles.mount_arm` on a hull.
+    """
+    water = Current(np.asarray(current, float))
+    true = bluerov2_manipulator(current=water) if vehicle is None else vehicle(water)
+    if true.nq != 7 + len(VMS_ARM0) or not true.robot.model.existFrame("ee"):
+        raise TaskprioError(
+            f"vehicle {true.name!r} must be a free flyer carrying the 4-DoF arm (nq = "
+            f"{7 + len(VMS_ARM0)}, tip frame 'ee'; see mount_arm), got nq = {true.nq}"
+        )
     robot = true.robot
     q0 = robot.neutral()
     q0[:3] = (0.0, 0.0, 5.0)
@@ -367,6 +388,7 @@ def vms_inspection(
     current: Sequence[float] = CROSS_CURRENT,
     plant: str = "underwater",
     model_error: ModelError | None = None,
+    vehicle: VehicleBuilder | None = None,
 ) -> tuple[Trajectory, dict[str, float]]:
     """Vehicle-manipulator end-effector hold in a cross current (see the module docstring).
 
@@ -376,12 +398,16 @@ def vms_inspection(
         current: the current in the NED world [m/s] (constant).
         plant: the true plant, ``"underwater"`` or ``"mujoco"``.
         model_error: perturbation of the true plant's parameters (``"underwater"`` only).
+        vehicle: ``vehicle(current) -> UnderwaterModel``, another vehicle-manipulator (the
+            4-DoF arm and its ``ee`` frame, e.g. :func:`~taskprio.underwater.vehicles.mount_arm`
+            on a :func:`~taskprio.underwater.vehicles.fossen_vehicle` hull) instead of the
+            built-in :func:`~taskprio.underwater.vehicles.bluerov2_manipulator`.
 
     Metrics: ``ee_position_error_m`` and ``ee_orientation_error_rad`` (steady state),
     ``ee_position_error_max_m``, ``roll_pitch_max_rad`` (steady state), plus the common
     ones.
     """
-    true, q0, target = _vms_setup(current)
+    true, q0, target = _vms_setup(current, vehicle)
     ee = FrameTask("ee_pose", "ee", target, kp=4.0)
     attitude = AttitudeTask("roll_pitch", "base", kp=4.0)
     heading = HeadingTask("heading", "base", 0.0, kp=1.0)
@@ -413,6 +439,7 @@ def vms_inspection_kinematic(
     plant: str = "underwater",
     model_error: ModelError | None = None,
     velocity_gain: float = DEFAULT_VELOCITY_GAIN,
+    vehicle: VehicleBuilder | None = None,
 ) -> tuple[Trajectory, dict[str, float]]:
     r"""The VMS inspection case with a kinematic-level stack and a low-level velocity loop.
 
@@ -431,6 +458,7 @@ def vms_inspection_kinematic(
         plant: ``"underwater"``, ``"mujoco"`` or ``"kinematic"``.
         model_error: perturbation of the true plant's parameters (``"underwater"`` only).
         velocity_gain: :math:`K_v` of the velocity loop [1/s].
+        vehicle: another vehicle-manipulator, as for :func:`vms_inspection`.
 
     Metrics: as :func:`vms_inspection`.
     """
@@ -438,7 +466,7 @@ def vms_inspection_kinematic(
         raise TaskprioError(
             f"plant {plant!r} unknown; plants are: {', '.join(KINEMATIC_CASE_PLANTS)}"
         )
-    true, q0, target = _vms_setup(current)
+    true, q0, target = _vms_setup(current, vehicle)
     k_ee, k_att, k_hdg, k_post = KINEMATIC_GAINS
     robot = Robot(true.robot.model, name=true.robot.name)
     stack = Stack(
@@ -599,7 +627,7 @@ def vehicle_dive(
     current: Sequence[float] = (0.0, 0.0, 0.0),
     plant: str = "underwater",
     model_error: ModelError | None = None,
-    vehicle: Callable[[Current], UnderwaterModel] | None = None,
+    vehicle: VehicleBuilder | None = None,
 ) -> tuple[Trajectory, dict[str, float]]:
     """BlueROV2 Heavy dive to 5 m and turn to heading 90 deg, holding x, y, roll, pitch.
 

@@ -40,6 +40,7 @@ __all__ = [
     "bluerov2_manipulator",
     "eelume_snake",
     "fossen_vehicle",
+    "mount_arm",
     "remus100",
 ]
 
@@ -295,34 +296,15 @@ ARM_MASS_RATIO = 1.5
 ARM_MOUNT = (0.20, 0.0, 0.15)
 
 
-def bluerov2_manipulator(
-    *, current: Current | None = None, rho: float = SEAWATER_DENSITY, gravity: float = 9.81
-) -> UnderwaterModel:
-    r"""BlueROV2 Heavy carrying a 4-DoF arm of cylinder links (nq = 11, nv = 10).
+def _add_arm(model: pin.Model, rho: float, gravity: float) -> list[LinkHydro]:
+    """Append the arm of :func:`bluerov2_manipulator` to the free-flyer body of ``model``.
 
-    The arm (ours, like a Reach Alpha 5 without its jaws) is mounted at
-    :data:`ARM_MOUNT` under the front of the hull: joint 1 about the body z axis (yaw),
-    joints 2 and 3 about y (pitch), joint 4 about x (wrist roll), links along x of radius
-    2.5 cm and lengths 0.10, 0.25, 0.20, 0.10 m, each 1.5 times as heavy as the water it
-    displaces, with strip-theory added mass and drag (:func:`cylinder_link`). Joint limits
-    +-170 deg, torque limits 20 N m. The vehicle is the BlueROV2 of :func:`bluerov2_heavy`
-    (its Fossen table on frame ``base``) with its eight thrusters.
+    Adds ``joint1`` .. ``joint4``, ``link1`` .. ``link4`` and the tip frame ``ee``, and
+    returns the links' hydrodynamics (weights and buoyancies with ``gravity`` [m/s^2]).
     """
-    rho, gravity = positive(rho, "rho"), positive(gravity, "gravity")
-    model = _vehicle_model("bluerov2_manipulator", _bluerov2_inertia(), gravity)
     parent = 1
     placement = pin.SE3(np.eye(3), np.asarray(ARM_MOUNT, float))
-    links: list[LinkHydro] = [
-        LinkHydro.from_sname(
-            "base",
-            added_mass=BLUEROV2_ADDED,
-            linear=BLUEROV2_LINEAR,
-            quadratic=BLUEROV2_QUADRATIC,
-            buoyancy=BLUEROV2_BUOYANCY,
-            shape=BLUEROV2_SHAPE,
-            name="hull",
-        )
-    ]
+    links: list[LinkHydro] = []
     for i, (axis, length) in enumerate(zip(ARM_AXES, ARM_LENGTHS), start=1):
         hydro = cylinder_link(
             f"link{i}", radius=ARM_RADIUS, length=length, rho=rho, gravity=gravity, n_strips=4
@@ -342,9 +324,85 @@ def bluerov2_manipulator(
             pin.FrameType.OP_FRAME,
         )
     )
+    return links
+
+
+def bluerov2_manipulator(
+    *, current: Current | None = None, rho: float = SEAWATER_DENSITY, gravity: float = 9.81
+) -> UnderwaterModel:
+    r"""BlueROV2 Heavy carrying a 4-DoF arm of cylinder links (nq = 11, nv = 10).
+
+    The arm (ours, like a Reach Alpha 5 without its jaws) is mounted at
+    :data:`ARM_MOUNT` under the front of the hull: joint 1 about the body z axis (yaw),
+    joints 2 and 3 about y (pitch), joint 4 about x (wrist roll), links along x of radius
+    2.5 cm and lengths 0.10, 0.25, 0.20, 0.10 m, each 1.5 times as heavy as the water it
+    displaces, with strip-theory added mass and drag (:func:`cylinder_link`). Joint limits
+    +-170 deg, torque limits 20 N m. The vehicle is the BlueROV2 of :func:`bluerov2_heavy`
+    (its Fossen table on frame ``base``) with its eight thrusters; its weight is
+    :math:`m g` (one gravity for every body). :func:`mount_arm` puts the same arm on
+    another hull.
+    """
+    rho, gravity = positive(rho, "rho"), positive(gravity, "gravity")
+    model = _vehicle_model("bluerov2_manipulator", _bluerov2_inertia(), gravity)
+    hull = LinkHydro.from_sname(
+        "base",
+        added_mass=BLUEROV2_ADDED,
+        linear=BLUEROV2_LINEAR,
+        quadratic=BLUEROV2_QUADRATIC,
+        buoyancy=BLUEROV2_BUOYANCY,
+        shape=BLUEROV2_SHAPE,
+        name="hull",
+    )
+    links = [hull, *_add_arm(model, rho, gravity)]
     robot = Robot(model, name="bluerov2_manipulator")
     return UnderwaterModel(
         robot, links, _bluerov2_thrusters(), current=current, name="bluerov2_manipulator"
+    )
+
+
+def mount_arm(
+    vehicle: UnderwaterModel, *, rho: float = SEAWATER_DENSITY, name: str | None = None
+) -> UnderwaterModel:
+    r"""The arm of :func:`bluerov2_manipulator` mounted on a single-hull vehicle.
+
+    ``vehicle`` is one rigid hull on a free flyer (frame ``base``), e.g. from
+    :func:`fossen_vehicle`; the result keeps its inertia, its hydrodynamics (Fossen table),
+    its thrusters and its current, and adds the 4-DoF arm at :data:`ARM_MOUNT` in the
+    hull's body frame (nq = 11, nv = 10, tip frame ``ee``). Pinocchio has one gravity for
+    every body, so the arm's weights and buoyancies use the hull's :math:`g = W / m`
+    (:func:`fossen_vehicle`); with :math:`W = m \cdot 9.81` N and the BlueROV2's
+    coefficients it is :func:`bluerov2_manipulator`.
+
+    Args:
+        vehicle: the hull (one free-flyer body, one :class:`LinkHydro` on ``base``).
+        rho: water density for the arm's buoyancy and added mass [kg/m^3].
+        name: robot name (default the vehicle's).
+
+    Raises:
+        TaskprioError: ``vehicle`` is not a single hull on a free flyer.
+    """
+    if not isinstance(vehicle, UnderwaterModel):
+        raise TaskprioError(f"vehicle must be an UnderwaterModel, got {type(vehicle).__name__}")
+    hull_model = vehicle.robot.model
+    if (
+        hull_model.njoints != 2
+        or hull_model.nq != 7
+        or [link.frame for link in vehicle.links] != ["base"]
+    ):
+        raise TaskprioError(
+            f"vehicle {vehicle.name!r} must be a single hull on a free flyer (frame 'base', "
+            f"one hydrodynamic link), got nq = {hull_model.nq} and links "
+            f"{[link.frame for link in vehicle.links]}"
+        )
+    label = vehicle.name if name is None else name
+    if not isinstance(label, str) or not label:
+        raise TaskprioError(f"name must be a non-empty string, got {label!r}")
+    rho = positive(rho, "rho")
+    gravity = float(hull_model.gravity.linear[2])
+    model = _vehicle_model(label, hull_model.inertias[1], gravity)
+    links = [vehicle.links[0], *_add_arm(model, rho, gravity)]
+    return UnderwaterModel(
+        Robot(model, name=label), links, vehicle.thrusters, current=vehicle.current, name=label
     )
 
 
