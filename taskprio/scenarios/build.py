@@ -45,9 +45,10 @@ Array = NDArray[np.float64]
 class PeriodStack(Stack):
     """A :class:`~taskprio.stack.Stack` that passes its control period ``dt`` [s] to every solve.
 
-    The controllers call ``stack.velocity(robot)`` (``acceleration``, ``torque``) without a
-    period; a stack holding bound tasks needs one (the velocity-level forms of position
-    limits divide by it). Without bound tasks the period is not used.
+    A stack holding bound tasks needs the period (the velocity-level forms of position limits
+    divide by it): a controller built on this stack without ``dt`` gets the file's period
+    (:meth:`check_period`), and so does a direct call without one. Without bound tasks the
+    period is not used.
 
     Args:
         levels: as :class:`~taskprio.stack.Stack`.
@@ -58,6 +59,10 @@ class PeriodStack(Stack):
     def __init__(self, levels: Sequence[Sequence[Any]], *, dt: float, **kwargs: Any) -> None:
         super().__init__(levels, **kwargs)
         self.dt = float(dt)
+
+    def check_period(self, dt: float | None, who: str = "the controller") -> float | None:
+        """:meth:`Stack.check_period` of this stack's period unless ``dt`` is given."""
+        return super().check_period(self.dt if dt is None else dt, who)
 
     def velocity(
         self, robot: Robot, *, weight: ArrayLike | None = None, dt: float | None = None
