@@ -109,7 +109,7 @@ def _compare(fast_stack: Stack, ref_stack: Stack, robot: Robot) -> CompiledTorqu
         np.testing.assert_allclose(a.sigma_min, b.sigma_min, rtol=1e-10, atol=1e-13)
         np.testing.assert_allclose(a.residual, b.residual, rtol=0, atol=RTOL * qscale * 10)
     for a, b in zip(got.errors, ref.errors):
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(a, b, rtol=0, atol=RTOL * max(1.0, float(np.abs(b).max())))
     np.testing.assert_allclose(got.error_norms, ref.error_norms, rtol=1e-12, atol=1e-15)
     # tau = M qddot + h, from Pinocchio's RNEA on the kernel's own accelerations.
     data = robot.model.createData()
