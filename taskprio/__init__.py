@@ -7,7 +7,13 @@ rigid-body, underwater and MuJoCo plants.
 
 from taskprio import inverses, models
 from taskprio.errors import SimulationDiverged, TaskprioError, UnknownNameError
-from taskprio.hierarchy import resolve_acceleration, resolve_torque, resolve_velocity
+from taskprio.hierarchy import (
+    Level,
+    resolve_acceleration,
+    resolve_hqp,
+    resolve_torque,
+    resolve_velocity,
+)
 from taskprio.inverses import Damped, InversePolicy, LowIsotropic, Pinv, VariableDamping
 from taskprio.robot import Robot
 from taskprio.sim import simulate
@@ -15,12 +21,17 @@ from taskprio.stack import Stack
 from taskprio.tasks import (
     AngularMomentumTask,
     Bounded,
+    CollisionAvoidance,
     ComTask,
     CriterionTask,
     FrameTask,
     GazeTask,
+    JointAccelerationLimits,
     JointLimitTask,
+    JointPositionLimits,
     JointTask,
+    JointVelocityLimits,
+    Obstacle,
     OrientationCone,
     OrientationTask,
     PositionTask,
@@ -28,6 +39,7 @@ from taskprio.tasks import (
     RelativeFrameTask,
     SupportPolygonCoM,
     Task,
+    TorqueLimits,
 )
 
 __version__ = "0.1.0"
@@ -35,15 +47,21 @@ __version__ = "0.1.0"
 __all__ = [
     "AngularMomentumTask",
     "Bounded",
+    "CollisionAvoidance",
     "ComTask",
     "CriterionTask",
     "Damped",
     "FrameTask",
     "GazeTask",
     "InversePolicy",
+    "JointAccelerationLimits",
     "JointLimitTask",
+    "JointPositionLimits",
     "JointTask",
+    "JointVelocityLimits",
+    "Level",
     "LowIsotropic",
+    "Obstacle",
     "OrientationCone",
     "OrientationTask",
     "Pinv",
@@ -56,12 +74,14 @@ __all__ = [
     "SupportPolygonCoM",
     "Task",
     "TaskprioError",
+    "TorqueLimits",
     "UnknownNameError",
     "VariableDamping",
     "__version__",
     "inverses",
     "models",
     "resolve_acceleration",
+    "resolve_hqp",
     "resolve_torque",
     "resolve_velocity",
     "simulate",
