@@ -86,9 +86,10 @@ def _say(console: Any, text: str, style: str = "") -> None:
 
 
 def _error(text: str) -> None:
+    """Print one error line on stderr, never wrapped (scripts read it whole)."""
     from rich.text import Text
 
-    _console(stderr=True).print(Text("error: ", style="red") + Text(text))
+    _console(stderr=True).print(Text("error: ", style="red") + Text(text), soft_wrap=True)
 
 
 class _Stop:

@@ -128,7 +128,9 @@ def test_pair_distance_figure_draws_every_pair_d_safe_and_the_peers_closest_pair
         assert f"min {1e3 * per_tick.min():.1f} mm" in label
         below = int(np.sum(per_tick < d_safe))
         assert (f", {below} ticks below" in label) == (below > 0)
-    assert "not run" not in texts(fig)
+    # A peer that did not run is named on the figure (the run's metrics reach it), no other.
+    for p in hqp_cases.PEERS:
+        assert (f"{p} not run" in texts(fig)) == (p not in ran)
 
 
 def test_a_peer_that_did_not_run_is_named_with_its_reason(
