@@ -10,23 +10,38 @@ Two fills, the same rows:
 * **Batched fill** (:class:`BatchFill`), for a stack of frame tasks in world axes
   (:class:`~taskprio.tasks.FrameTask`, :class:`~taskprio.tasks.PositionTask`,
   :class:`~taskprio.tasks.OrientationTask`, any mask), :class:`~taskprio.tasks.PostureTask`
-  and :class:`~taskprio.tasks.JointTask` on a robot whose joints are all vector-space joints
-  (nq = nv, no floating base). Per configuration only Pinocchio runs, in three calls:
-  :func:`pinocchio.computeJointJacobians` and :func:`pinocchio.updateFramePlacements`, whose
-  joint Jacobians ``data.J`` (6, nv) and frame placements ``data.oMf`` are copied into batch
-  arrays, and :func:`pinocchio.log3` of each orientation error. Everything else is NumPy
-  over the whole batch: the world-aligned frame Jacobian of frame f with origin p,
+  and :class:`~taskprio.tasks.JointTask` on a robot whose joints are 1-DoF revolute or
+  prismatic joints (:data:`CONSTANT_SUBSPACE_JOINTS`), after a free-flyer base or not. Per
+  configuration one Pinocchio call runs, :func:`pinocchio.forwardKinematics`, and the joint
+  placements :math:`{}^0M_j = (R_j, p_j)` the tasks need are copied out of ``data.oMi`` into
+  one (B, joints, 12) array. Everything else runs in numba over the whole batch, in parallel
+  (``prange``), from those placements and constants read once from the model:
 
-  .. math:: J_f = \begin{bmatrix} J_v + [\omega]_\times^T p \\ J_\omega \end{bmatrix}
-            \quad\text{i.e. column } c:\ [v_c + \omega_c \times p;\ \omega_c]
+  - the frame placement :math:`{}^0M_f = {}^0M_j\,{}^jM_f`: :math:`R_f = R_j R_{jf}`,
+    :math:`p_f = p_j + R_j p_{jf}` (what :func:`pinocchio.updateFramePlacements` computes);
+  - the joint Jacobian column of joint j for its motion subspace column
+    :math:`S = [S_v; S_\omega]` (constant in the joint's frame for these joints), the twist
+    at the world origin :math:`{}^0X_j S`: :math:`\omega_c = R_j S_\omega`,
+    :math:`v_c = R_j S_v + p_j \times \omega_c` (Pinocchio's ``data.J`` after
+    :func:`pinocchio.computeJointJacobians`);
+  - the world-aligned frame Jacobian, column c on the joints supporting the frame:
+    :math:`[v_c + \omega_c \times p_f;\ \omega_c]`, zero elsewhere (what
+    ``pinocchio.getFrameJacobian(..., LOCAL_WORLD_ALIGNED)`` returns);
+  - the errors :math:`e = p_d - p_f`, :math:`\log_{SO(3)}(R_d R_f^T)`, :math:`q_d - q` (the
+    joints after the base: :func:`pinocchio.difference` there is the subtraction), the
+    weighted rows :math:`w J`, errors :math:`w e` and targets
+    :math:`\dot x^* = w\,\dot x_d + K_p\, w\, e` with the task's weight w, gains and
+    feed-forward (the same for every configuration), in the order of operations of
+    :meth:`Task.fill <taskprio.tasks.Task.fill>`.
 
-  over the joints supporting f (what ``pinocchio.getFrameJacobian(...,
-  LOCAL_WORLD_ALIGNED)`` returns), the errors :math:`e = p_d - p`,
-  :math:`\log_{SO(3)}(R_d R^T)`, :math:`q_d - q`, and the targets
-  :math:`\dot x^* = w\,\dot x_d + K_p\, w\, e` with the task's weight w, gains and
-  feed-forward (the same for every configuration), as :meth:`Task.fill
-  <taskprio.tasks.Task.fill>` writes them. The layout (rows per task and level) is the one
-  :meth:`Stack.build <taskprio.stack.Stack.build>` gives at the first configuration.
+  The rotation vectors are Pinocchio's :func:`pinocchio.log3` of :math:`R_d R_f^T` (the
+  map the tasks' own fill uses), one call per configuration and orientation target between
+  the two compiled passes (the frame rotations, then the rows), the product formed by NumPy
+  as the tasks form it. Every operation is the one of Pinocchio and the tasks, in their
+  order, so the rows are those of ``Stack.build`` to the bit on the Panda (tested to 1e-14;
+  near :math:`\pi` ``log3`` turns rounding differences of R into 1e-11 differences of e).
+  The layout (rows per task and level) is the one :meth:`Stack.build
+  <taskprio.stack.Stack.build>` gives at the first configuration.
 * **Python fill**, for any other stack: one ``robot.update`` and one
   :meth:`~taskprio.stack.Stack.build` per configuration. Configurations whose stacks have the
   same rows per level (the same set-based rows inside their bands, for joint limits) form one
@@ -37,8 +52,9 @@ Two fills, the same rows:
 from __future__ import annotations
 
 import time
+import types
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pinocchio as pin
@@ -46,9 +62,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from taskprio.compiled import frame_placements_view
 from taskprio.errors import TaskprioError
-from taskprio.hierarchy.batch import BatchEntryError, solve_batch
+from taskprio.hierarchy.batch import CHUNKS_PER_THREAD, BatchEntryError, solve_batch
 from taskprio.hierarchy.problem import Problem
-from taskprio.robot import Robot
+from taskprio.jit import CACHE, HAVE_NUMBA, numba
+from taskprio.robot import QUATERNION_NORM_TOL, Robot
 from taskprio.tasks.base import Task
 from taskprio.tasks.frame import FrameTask, OrientationTask, PositionTask
 from taskprio.tasks.joint import JointTask, PostureTask
@@ -59,14 +76,40 @@ if TYPE_CHECKING:  # taskprio.stack imports this module for Stack.velocity_batch
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-#: The frame tasks of the batched fill: the rows of their 6-D [position; orientation]
-#: output that they have before their mask.
+#: The joints of the batched fill after an optional free-flyer base (Pinocchio's short
+#: names): one coordinate, one velocity, and a motion subspace constant in the joint frame.
+CONSTANT_SUBSPACE_JOINTS = frozenset(
+    {
+        "JointModelRX",
+        "JointModelRY",
+        "JointModelRZ",
+        "JointModelRevoluteUnaligned",
+        "JointModelPX",
+        "JointModelPY",
+        "JointModelPZ",
+        "JointModelPrismaticUnaligned",
+    }
+)
+
+#: The frame tasks of the batched fill: the first row of their 6-D [position; orientation]
+#: output and its size before their mask.
 _FRAME_OUTPUT: dict[type[Task], tuple[int, int]] = {
     FrameTask: (0, 6),
     PositionTask: (0, 3),
-    OrientationTask: (3, 6),
+    OrientationTask: (3, 3),
 }
 _BATCHED_KINDS = frozenset({*_FRAME_OUTPUT, PostureTask, JointTask})
+
+# Task kinds of the kernels and the columns of their task table: kind, first stacked row,
+# rows m, position of the task's indices in ``idx`` (frame: the selected rows of the 6-D
+# output; joint rows: (q index, v index) pairs), first support column and count, the row of
+# the frame's parent joint in the placements X, the orientation target's index (-1: none),
+# then offsets in the parameters P of the weight w, the m gains K_p, the m feed-forward
+# velocities, the target (a frame: its position (3); joint rows: one per row) and, for a
+# frame, its placement in the parent joint (R column-major (9), p (3)).
+_FRAME, _JOINTS = 0, 1
+_KIND, _ROW0, _ROWS, _IDX, _SUP, _NSUP, _XROW, _ROT, _W, _KP, _FF, _TG, _PLACE = range(13)
+_COLUMNS = 13
 
 
 @dataclass(frozen=True)
@@ -103,64 +146,151 @@ class StackVelocityBatchResult:
     fill: str = "python"
 
 
-@dataclass(frozen=True)
-class _FrameRows:
-    """A frame task's part of the batched fill (see :class:`BatchFill`)."""
+# --------------------------------------------------------------------------- kernels
+def _frame_origin(Xi: Array, a: int, P: Array, o: int, out: Array) -> None:
+    r"""Frame origin :math:`p_f = p_j + R_j p_{jf}` [m] into ``out`` (3,).
 
-    task: Task
-    row0: int
-    frame: int  # the frame id
-    rows: IntArray  # selected rows of the 6-D [position; orientation] output
-    support: Array  # (nv,) 1.0 on the joints between the root and the frame, else 0.0
-    orientation: int  # index in the fill's orientation targets, or -1
-
-
-@dataclass(frozen=True)
-class _JointRows:
-    """A posture or joint task's part of the batched fill: rows e_j^T on the joints ``iv``."""
-
-    row0: int
-    iv: IntArray  # the v (and q: vector-space joints) index of each row
-    target: Array  # the target configuration (posture) or joint position [rad, m]
+    ``Xi[a]`` is the parent joint's placement (R column-major, p), ``P[o : o + 12]`` the
+    frame's placement in the joint (the same layout).
+    """
+    for r in range(3):
+        out[r] = Xi[a, 9 + r] + (
+            Xi[a, r] * P[o + 9] + Xi[a, 3 + r] * P[o + 10] + Xi[a, 6 + r] * P[o + 11]
+        )
 
 
-@dataclass(frozen=True)
-class _Targets:
-    """The constants of a task's velocity targets w xdot_d + K_p w e (module docstring)."""
+def _frame_rotations(X: Array, tab: IntArray, P: Array, out: Array, chunks: int) -> None:
+    r""":math:`R_f^T` of the frame of every orientation target at every configuration.
 
-    rows: slice
-    weight: float
-    kp: Array | float  # one gain per row, or one for all
-    feedforward: Array  # w-less feed-forward velocity per row
+    ``out`` (B, K, 3, 3); :math:`R_f = R_j R_{jf}` (module docstring), the product
+    :func:`pinocchio.updateFramePlacements` forms (to the bit, tested). The batch is cut
+    into ``chunks`` runs of configurations, in parallel.
+    """
+    B = X.shape[0]
+    step = (B + chunks - 1) // chunks
+    for c in numba.prange(chunks):
+        for i in range(c * step, min(B, (c + 1) * step)):
+            Xi = X[i]
+            for t in range(tab.shape[0]):
+                k = tab[t, _ROT]
+                if k < 0:
+                    continue
+                a = tab[t, _XROW]
+                o = tab[t, _PLACE]
+                for r in range(3):
+                    for s in range(3):
+                        out[i, k, s, r] = (
+                            Xi[a, r] * P[o + 3 * s]
+                            + Xi[a, 3 + r] * P[o + 3 * s + 1]
+                            + Xi[a, 6 + r] * P[o + 3 * s + 2]
+                        )
 
 
-def _frame_rows(robot: Robot, task: Task, rows: slice, orientation: int) -> _FrameRows | None:
-    """The batched fill of a frame task in world axes, or None if its rows do not match."""
-    lo, hi = _FRAME_OUTPUT[type(task)]
-    sel = np.asarray(task.selected_rows, dtype=np.int64) + lo  # type: ignore[attr-defined]
-    if sel.shape[0] != rows.stop - rows.start or (sel >= hi).any():
-        return None
+def _rows(
+    X: Array,
+    Q: Array,
+    logs: Array,
+    tab: IntArray,
+    idx: IntArray,
+    cols: IntArray,
+    S: Array,
+    P: Array,
+    J: Array,
+    b: Array,
+    chunks: int,
+) -> None:
+    r"""Every task's weighted rows ``J`` (B, M, nv) and targets ``b`` (B, M), in parallel.
+
+    Per configuration i: X[i] the joint placements, Q[i] the configuration, logs[i] (K, 3)
+    the rotation vectors of the orientation targets; the task table, indices and parameters
+    P as laid out at the table's columns. A support column s of a frame task is Jacobian
+    column ``cols[s, 0]`` of the joint whose placement is X row ``cols[s, 1]``, with motion
+    subspace column S[s] = [S_v; S_w] (module docstring for the formulas). The batch is cut
+    into ``chunks`` runs of configurations, in parallel.
+    """
+    B, M, n = J.shape
+    step = (B + chunks - 1) // chunks
+    for c in numba.prange(chunks):
+        pf = np.empty(3)
+        v6 = np.empty(6)
+        for i in range(c * step, min(B, (c + 1) * step)):
+            Xi = X[i]
+            Ji = J[i]
+            bi = b[i]
+            for r in range(M):
+                for j in range(n):
+                    Ji[r, j] = 0.0
+            for t in range(tab.shape[0]):
+                row0, m, s0 = tab[t, _ROW0], tab[t, _ROWS], tab[t, _IDX]
+                w, kp, ff, tg = P[tab[t, _W]], tab[t, _KP], tab[t, _FF], tab[t, _TG]
+                if tab[t, _KIND] == _FRAME:
+                    a = tab[t, _XROW]
+                    k = tab[t, _ROT]
+                    _frame_origin(Xi, a, P, tab[t, _PLACE], pf)
+                    for r in range(m):
+                        ax = idx[s0 + r]
+                        e = P[tg + ax] - pf[ax] if ax < 3 else logs[i, k, ax - 3]
+                        bi[row0 + r] = w * P[ff + r] + P[kp + r] * (w * e)
+                    for s in range(tab[t, _SUP], tab[t, _SUP] + tab[t, _NSUP]):
+                        x = cols[s, 1]
+                        # omega_c = R_j S_w, v_c = R_j S_v + p_j x omega_c (R column-major).
+                        for r in range(3):
+                            v6[3 + r] = (
+                                Xi[x, r] * S[s, 3]
+                                + Xi[x, 3 + r] * S[s, 4]
+                                + (Xi[x, 6 + r] * S[s, 5])
+                            )
+                        ox, oy, oz = v6[3], v6[4], v6[5]
+                        px, py, pz = Xi[x, 9], Xi[x, 10], Xi[x, 11]
+                        for r in range(3):
+                            v6[r] = (
+                                Xi[x, r] * S[s, 0]
+                                + Xi[x, 3 + r] * S[s, 1]
+                                + (Xi[x, 6 + r] * S[s, 2])
+                            )
+                        v6[0] += py * oz - pz * oy
+                        v6[1] += pz * ox - px * oz
+                        v6[2] += px * oy - py * ox
+                        # The frame origin's velocity: v_c + omega_c x p_f.
+                        v6[0] += oy * pf[2] - oz * pf[1]
+                        v6[1] += oz * pf[0] - ox * pf[2]
+                        v6[2] += ox * pf[1] - oy * pf[0]
+                        col = cols[s, 0]
+                        for r in range(m):
+                            Ji[row0 + r, col] = w * v6[idx[s0 + r]]
+                else:
+                    for r in range(m):
+                        e = P[tg + r] - Q[i, idx[s0 + 2 * r]]
+                        bi[row0 + r] = w * P[ff + r] + P[kp + r] * (w * e)
+                        Ji[row0 + r, idx[s0 + 2 * r + 1]] = w
+
+
+_kernels: Any = None
+if HAVE_NUMBA:
+    # numba keys the cache of these kernels on this file; they call no kernel of another.
+    _frame_origin = numba.jit(nopython=True, nogil=True, cache=CACHE)(_frame_origin)
+    _kernels = (
+        numba.jit(nopython=True, nogil=True, parallel=True, cache=CACHE)(_frame_rotations),
+        numba.jit(nopython=True, nogil=True, parallel=True, cache=CACHE)(_rows),
+    )
+
+
+def _joint_placements_view(data: pin.Data) -> Array | None:
+    """A live (njoints, 12) view of ``data.oMi`` (row j: R_j column-major, p_j), or None.
+
+    :func:`taskprio.compiled.frame_placements_view` reads and verifies the layout of the
+    placements named ``oMf`` of the object it is given; here they are the joints'.
+    """
+    return frame_placements_view(types.SimpleNamespace(oMf=data.oMi))
+
+
+def _batched_robot(robot: Robot) -> bool:
+    """Whether every joint after an optional free-flyer base is in CONSTANT_SUBSPACE_JOINTS."""
     model = robot.model
-    fid = robot.frame_id(task.frame)  # type: ignore[attr-defined]
-    support = np.zeros(robot.nv)
-    for j in model.supports[model.frames[fid].parentJoint]:
-        if j > 0:
-            iv = int(model.joints[j].idx_v)
-            support[iv : iv + model.joints[j].nv] = 1.0
-    return _FrameRows(task, rows.start, fid, sel, support, orientation if hi == 6 else -1)
-
-
-def _joint_rows(robot: Robot, task: Task, rows: slice) -> _JointRows | None:
-    """The batched fill of a posture or joint task, or None if its rows do not match."""
-    target = np.array(task.target, dtype=np.float64)  # type: ignore[attr-defined]
-    if type(task) is JointTask:
-        iv = np.array([robot.joint_v_index(task.joint)], dtype=np.int64)
-        target = np.full(robot.nq, float(target[0]))
-    else:
-        iv = np.arange(robot.nv, dtype=np.int64)
-    if target.shape != (robot.nq,) or iv.shape[0] != rows.stop - rows.start:
-        return None
-    return _JointRows(rows.start, iv, target)
+    first = 2 if robot.floating_base else 1
+    return all(
+        model.joints[j].shortname() in CONSTANT_SUBSPACE_JOINTS for j in range(first, model.njoints)
+    )
 
 
 @dataclass(frozen=True)
@@ -168,24 +298,33 @@ class BatchFill:
     """The rows of a stack of frame, posture and joint tasks at B configurations.
 
     Build it with :meth:`plan` (None when the stack or robot is outside the supported kinds
-    of the module docstring); :meth:`fill` then writes J (B, M, nv) and b (B, M) with
-    Pinocchio per configuration and NumPy over the batch.
+    of the module docstring); :meth:`fill` then writes J (B, M, nv) and b (B, M): one
+    Pinocchio call and one copy per configuration, the rows by the compiled kernels.
 
     Attributes:
         robot: the robot whose model and data fill the rows.
         first: the stack's problem at the robot's state when planned (its layout is used).
-        frames: the frame tasks' parts.
-        rotations: the orientation targets R_d, in the order of ``_FrameRows.orientation``.
-        joints: the posture and joint tasks' parts.
-        targets: per task, the constants of its velocity targets.
+        rotations: the orientation targets R_d (K, 3, 3), in the order of the task table.
+        joints: the joints whose placements are copied per configuration:
+            ``data.oMi[joints.start : joints.stop]``.
+        table: the task table (T, 9), int64 (columns in this module's source).
+        indices: the tasks' selected output rows and (q, v) index pairs, int64.
+        supports: per support column of a frame task, (Jacobian column, row of its joint in
+            the copied placements) (S, 2), int64.
+        subspaces: per support column, its joint's motion subspace column [S_v; S_w] (S, 6).
+        parameters: the tasks' weights, gains, feed-forward velocities, targets and frame
+            placements in their parent joints, float64.
     """
 
     robot: Robot
     first: Problem
-    frames: list[_FrameRows]
-    rotations: list[Array]
-    joints: list[_JointRows]
-    targets: list[_Targets]
+    rotations: Array
+    joints: slice
+    table: IntArray
+    indices: IntArray
+    supports: IntArray
+    subspaces: Array
+    parameters: Array
 
     @classmethod
     def plan(cls, stack: Stack, robot: Robot) -> BatchFill | None:
@@ -196,125 +335,145 @@ class BatchFill:
         """
         tasks = stack.tasks
         if (
-            not tasks
+            _kernels is None
+            or not tasks
             or any(type(t) not in _BATCHED_KINDS for t in tasks)
             or any(getattr(t, "axes", "world") != "world" for t in tasks)
-            or robot.floating_base
-            or robot.nq != robot.nv
-            or robot.data.J.ndim != 2
-            or frame_placements_view(robot.data) is None
+            or not _batched_robot(robot)
+            or _joint_placements_view(robot.data) is None
         ):
             return None
         first = stack.build(robot)
         if first.modes is not None:
             return None
-        frames: list[_FrameRows] = []
+        model = robot.model
+        tab = np.zeros((len(tasks), _COLUMNS), dtype=np.int64)
+        idx: list[int] = []
+        sup: list[tuple[int, int]] = []  # (Jacobian column, joint id) until the slab is known
+        subspaces: list[Array] = []
+        pars: list[Array] = []
         rotations: list[Array] = []
-        joints: list[_JointRows] = []
-        targets: list[_Targets] = []
-        for t in tasks:
+        parents: list[int] = []
+        par = 0
+        for i, t in enumerate(tasks):
             rows = first.rows[t.name]
             m = rows.stop - rows.start
-            if type(t) in _FRAME_OUTPUT:
-                fr = _frame_rows(robot, t, rows, len(rotations))
-                if fr is None:
-                    return None
-                if fr.orientation >= 0:
-                    R = t.target if type(t) is OrientationTask else t.target_rotation  # type: ignore[attr-defined]
-                    rotations.append(np.array(R, dtype=np.float64))
-                frames.append(fr)
-            else:
-                jr = _joint_rows(robot, t, rows)
-                if jr is None:
-                    return None
-                joints.append(jr)
+            tab[i, _ROW0], tab[i, _ROWS], tab[i, _IDX] = rows.start, m, len(idx)
+            tab[i, _ROT] = -1
             ffv = t.velocity_feedforward
             ff = np.zeros(m) if ffv is None else np.asarray(t.feedforward_rows(ffv, m))
-            targets.append(_Targets(rows, float(t.weight), t.row_gain(t.kp, m), ff))
-        return cls(robot, first, frames, rotations, joints, targets)
+            head = [np.array([float(t.weight)]), np.broadcast_to(t.row_gain(t.kp, m), (m,)), ff]
+            if type(t) in _FRAME_OUTPUT:
+                lo, size = _FRAME_OUTPUT[type(t)]
+                sel = np.asarray(t.selected_rows, dtype=np.int64) + lo  # type: ignore[attr-defined]
+                if sel.shape[0] != m or (sel >= lo + size).any():
+                    return None
+                idx.extend(int(r) for r in sel)
+                fid = robot.frame_id(t.frame)  # type: ignore[attr-defined]
+                frame = model.frames[fid]
+                parents.append(int(frame.parentJoint))
+                tab[i, _KIND], tab[i, _XROW] = _FRAME, int(frame.parentJoint)
+                tab[i, _SUP] = len(sup)
+                for j in model.supports[frame.parentJoint]:
+                    if j == 0:
+                        continue
+                    S = np.asarray(robot.data.joints[j].S, dtype=np.float64).reshape(6, -1)
+                    for k in range(model.joints[j].nv):
+                        sup.append((int(model.joints[j].idx_v) + k, int(j)))
+                        subspaces.append(S[:, k])
+                tab[i, _NSUP] = len(sup) - tab[i, _SUP]
+                target = np.zeros(3)
+                if type(t) is FrameTask:
+                    target = np.asarray(t.target_position, dtype=np.float64)
+                elif type(t) is PositionTask:
+                    target = np.asarray(t.target, dtype=np.float64)
+                if (sel >= 3).any():
+                    tab[i, _ROT] = len(rotations)
+                    R = t.target if type(t) is OrientationTask else t.target_rotation  # type: ignore[attr-defined]
+                    rotations.append(np.array(R, dtype=np.float64))
+                placement = frame.placement
+                jMf = np.concatenate([placement.rotation.ravel(order="F"), placement.translation])
+                block = [*head, target, jMf]
+            else:
+                if type(t) is JointTask:
+                    iq = [robot.joint_q_index(t.joint)]
+                    iv = [robot.joint_v_index(t.joint)]
+                    target = np.asarray(t.target, dtype=np.float64)
+                else:  # a posture: the joints after the base (Stack.build checked its size)
+                    iq0, iv0 = (7, 6) if robot.floating_base else (0, 0)
+                    iq, iv = list(range(iq0, iq0 + m)), list(range(iv0, iv0 + m))
+                    target = np.asarray(t.target, dtype=np.float64)[-m:]  # type: ignore[attr-defined]
+                if len(iq) != m or target.shape != (m,):
+                    return None
+                tab[i, _KIND] = _JOINTS
+                idx.extend(k for pair in zip(iq, iv) for k in pair)
+                block = [*head, target]
+            starts = par + np.cumsum([0] + [p.shape[0] for p in block[:-1]])
+            tab[i, _W : _W + len(block)] = starts
+            pars.append(np.concatenate(block))
+            par += pars[-1].shape[0]
+        used = parents + [j for _, j in sup]
+        joints = slice(min(used), max(used) + 1) if used else slice(0, 1)
+        tab[:, _XROW] -= joints.start
+        supports = np.array([(c, j - joints.start) for c, j in sup], dtype=np.int64).reshape(-1, 2)
+        return cls(
+            robot,
+            first,
+            np.array(rotations, dtype=np.float64).reshape(-1, 3, 3),
+            joints,
+            tab,
+            np.array(idx, dtype=np.int64),
+            supports,
+            np.array(subspaces, dtype=np.float64).reshape(-1, 6),
+            np.concatenate(pars) if pars else np.zeros(0),
+        )
 
     def fill(self, Q: Array) -> tuple[Array, Array]:
         """The stacked rows J (B, M, nv) and velocity targets b (B, M) at configurations Q.
 
-        Q (B, nq) holds valid configurations. Leaves ``robot.data`` at the last one (the
-        caller restores the robot).
+        Q (B, nq) holds valid configurations, C-contiguous. Leaves ``robot.data`` at the
+        last one's joint placements (the caller restores the robot).
         """
         robot = self.robot
         model, data = robot.model, robot.data
-        B = Q.shape[0]
-        nv = robot.nv
-        M = self.first.J.shape[0]
-        Jd = data.J
-        view = frame_placements_view(data)
+        view = _joint_placements_view(data)
         if view is None:  # pragma: no cover - checked by plan on the same data
-            raise TaskprioError("Pinocchio's frame placements are not laid out as planned")
-        Jw = np.empty((B, 6, nv))
-        F = np.empty((B, view.shape[0], 12))
-        jacobians = pin.computeJointJacobians
-        placements = pin.updateFramePlacements
-        for i in range(B):
-            jacobians(model, data, Q[i])
-            placements(model, data)
-            Jw[i] = Jd
-            F[i] = view
-        # The rows are assembled batch-last, (M, nv, B): every NumPy operation then runs over
-        # contiguous runs of B entries instead of rows of nv.
-        JT = np.zeros((M, nv, B))
-        ET = np.empty((M, B))
-        Jt = np.ascontiguousarray(Jw.transpose(1, 2, 0))  # (6, nv, B)
-        v, w = Jt[:3], Jt[3:]
-        logs = self._orientation_errors(F)
-        six = np.empty((6, nv, B))
-        err = np.empty((6, B))
-        for fr in self.frames:
-            p = np.ascontiguousarray(F[:, fr.frame, 9:].T)  # (3, B) frame origin, world [m]
-            # Column c: [v_c + omega_c x p; omega_c], zero off the frame's supporting joints.
-            six[0] = v[0] + w[1] * p[2] - w[2] * p[1]
-            six[1] = v[1] + w[2] * p[0] - w[0] * p[2]
-            six[2] = v[2] + w[0] * p[1] - w[1] * p[0]
-            six[3:] = w
-            six *= fr.support[:, None]
-            if fr.rows[0] < 3:
-                err[:3] = self._target_position(fr.task)[:, None] - p
-            if fr.orientation >= 0:
-                err[3:] = logs[fr.orientation]
-            m = fr.rows.shape[0]
-            JT[fr.row0 : fr.row0 + m] = six[fr.rows]
-            ET[fr.row0 : fr.row0 + m] = err[fr.rows]
-        for jr in self.joints:
-            m = jr.iv.shape[0]
-            ET[jr.row0 : jr.row0 + m] = jr.target[jr.iv, None] - Q[:, jr.iv].T
-            JT[np.arange(jr.row0, jr.row0 + m), jr.iv] = 1.0
-        bT = np.empty((M, B))
-        for tg in self.targets:
-            rows, wt = tg.rows, tg.weight
-            if wt != 1.0:
-                JT[rows] *= wt
-                ET[rows] *= wt
-            gain = tg.kp[:, None] if isinstance(tg.kp, np.ndarray) else tg.kp
-            bT[rows] = wt * tg.feedforward[:, None] + gain * ET[rows]
-        return np.ascontiguousarray(JT.transpose(2, 0, 1)), np.ascontiguousarray(bT.T)
-
-    def _orientation_errors(self, F: Array) -> Array:
-        r""":math:`\log_{SO(3)}(R_d R^T)` per orientation target and configuration (k, 3, B)."""
-        B = F.shape[0]
-        out = np.empty((len(self.rotations), B, 3))
-        log3 = pin.log3
-        for k, Rd in enumerate(self.rotations):
-            fr = next(f for f in self.frames if f.orientation == k)
-            # F stores R column-major: R[r, c] = F[3 c + r], so F[:9] reshaped is R^T.
-            Rt = F[:, fr.frame, :9].reshape(B, 3, 3)
-            Rerr = np.ascontiguousarray(Rd @ Rt)
-            for i in range(B):
-                out[k, i] = log3(Rerr[i])
-        return out.transpose(0, 2, 1)
-
-    @staticmethod
-    def _target_position(task: Task) -> Array:
-        """The position target of a frame task [m]."""
-        if type(task) is FrameTask:
-            return np.asarray(task.target_position)
-        return np.asarray(task.target)  # type: ignore[attr-defined]
+            raise TaskprioError("Pinocchio's joint placements are not laid out as planned")
+        src = view[self.joints]
+        B = Q.shape[0]
+        X = np.empty((B, src.shape[0], 12))
+        kinematics = pin.forwardKinematics
+        for i, q in enumerate(Q):
+            kinematics(model, data, q)
+            X[i] = src
+        frame_rotations, rows = _kernels
+        chunks = max(1, min(B, CHUNKS_PER_THREAD * numba.get_num_threads()))
+        K = self.rotations.shape[0]
+        logs = np.empty((B, K, 3))
+        if K:
+            Rt = np.empty((B, K, 3, 3))
+            frame_rotations(X, self.table, self.parameters, Rt, chunks)
+            log3 = pin.log3
+            for k in range(K):
+                # R_d R_f^T as the tasks form it (a NumPy product: the same bits).
+                logs[:, k] = [log3(R) for R in np.matmul(self.rotations[k], Rt[:, k])]
+        M, n = self.first.J.shape
+        J = np.empty((B, M, n))
+        b = np.empty((B, M))
+        rows(
+            X,
+            Q,
+            logs,
+            self.table,
+            self.indices,
+            self.supports,
+            self.subspaces,
+            self.parameters,
+            J,
+            b,
+            chunks,
+        )
+        return J, b
 
 
 def _configurations(robot: Robot, Q: ArrayLike) -> Array:
@@ -330,12 +489,18 @@ def _configurations(robot: Robot, Q: ArrayLike) -> Array:
             f"Q must be a real array of shape (B, nq) = (B, {robot.nq}) with B >= 1, got {got}"
         )
     Qa = np.ascontiguousarray(Qa)
-    if robot.nq == robot.nv and not robot.floating_base:
-        # Vector-space joints: a configuration is valid when it is finite; the first bad row
-        # gets the robot's own message.
-        bad = np.flatnonzero(~np.isfinite(Qa).all(axis=1))
-        if bad.size:
-            robot.check_configuration(Qa[int(bad[0])], f"Q[{int(bad[0])}]")
+    if robot.nq - robot.nv == int(robot.floating_base):
+        # Every unit-norm block adds a coordinate (nq = nv + 1 for each): here the only one is
+        # a free-flyer base's quaternion q[3:7]. A row is valid when it is finite and that
+        # quaternion has unit norm; the rows that fail (or come within 1e-9 of the tolerance,
+        # where the rounding of the norm could decide) get the robot's own check and message.
+        bad = ~np.isfinite(Qa).all(axis=1)
+        if robot.floating_base:
+            quat = Qa[:, 3:7]
+            norm = np.sqrt(np.einsum("ij,ij->i", quat, quat))
+            bad |= ~(np.abs(norm - 1.0) <= QUATERNION_NORM_TOL * (1.0 - 1e-9))
+        for k in np.flatnonzero(bad):
+            robot.check_configuration(Qa[k], f"Q[{k}]")
     else:
         for i in range(Qa.shape[0]):
             robot.check_configuration(Qa[i], f"Q[{i}]")
