@@ -17,7 +17,9 @@ Every function takes a :class:`~taskprio.sim.Trajectory` and returns a
 - :func:`joint_limits`: each joint's margin to its nearer position limit, beside the peers';
 - :func:`contact_forces`: each contact's friction ratio :math:`\|f_t\| / (\mu f_n)` against
   the cone (1) and its normal force against 0;
-- :func:`torque_ratio`: the largest :math:`|\tau_i| / \tau_{max,i}` against 1.
+- :func:`torque_ratio`: the largest :math:`|\tau_i| / \tau_{max,i}` against 1;
+- :func:`thrusts`: each thruster's planned thrust against its limits, beside the run
+  without the thrust level.
 
 :func:`render_figures` writes the ones that apply as PNG; :func:`render_gif` writes an
 animation of the motion beside time-synchronised plots with a moving cursor.
@@ -791,6 +793,108 @@ def torque_ratio(traj: Trajectory) -> Figure | None:
     return fig
 
 
+def _thrust_limits(traj: Trajectory, p: int) -> tuple[Array, Array] | None:
+    """``meta["thrust_min"]``, ``meta["thrust_max"]`` as (p,) arrays, None when not recorded.
+
+    Raises:
+        TaskprioError: limits recorded for another number of thrusters.
+    """
+    lo, hi = traj.meta.get("thrust_min"), traj.meta.get("thrust_max")
+    if lo is None or hi is None:
+        return None
+    out = []
+    for key, value in (("thrust_min", lo), ("thrust_max", hi)):
+        a = np.array(
+            np.broadcast_to(np.asarray(value, dtype=float), (p,))
+            if np.ndim(value) == 0
+            else np.asarray(value, dtype=float)
+        )
+        if a.shape != (p,):
+            raise TaskprioError(f"meta[{key!r}] has {a.size} entries for {p} thrusters")
+        out.append(a)
+    return out[0], out[1]
+
+
+def _thrust_panel(
+    ax: Any, traj: Trajectory, thrust: Array, limits: tuple[Array, Array] | None
+) -> None:
+    """Each thruster's thrust against time, with its limits (one band when they are shared)."""
+    s = _stride(len(traj))
+    # the bound's red is kept for the limits
+    colors = [c for c in _STYLE["axes.prop_cycle"].by_key()["color"] if c != BOUND_COLOR]
+    for j in range(thrust.shape[1]):
+        u = _finite(thrust[:, j])
+        ax.plot(traj.t[s], u[s], color=colors[j % len(colors)], lw=1.1, label=f"T{j + 1}")
+    if limits is None:
+        return
+    lo, hi = limits
+    finite = thrust[np.isfinite(thrust)]
+    top = max(float(hi.max()), float(finite.max()) if finite.size else 0.0)
+    bottom = min(float(lo.min()), float(finite.min()) if finite.size else 0.0)
+    pad = 0.08 * max(top - bottom, 1.0)
+    ax.set_ylim(bottom - pad, top + pad)
+    if np.all(lo == lo[0]) and np.all(hi == hi[0]):
+        _bound_band(ax, float(hi[0]), f"$u_{{max}}$ = {hi[0]:g} N", above=True)
+        _bound_band(ax, float(lo[0]), f"$u_{{min}}$ = {lo[0]:g} N", above=False)
+        return
+    for j in range(thrust.shape[1]):
+        for bound in (lo[j], hi[j]):
+            ax.axhline(bound, color=colors[j % len(colors)], ls="--", lw=0.9)
+
+
+def thrusts(traj: Trajectory) -> Figure | None:
+    r"""Each thruster's planned thrust against its limits, and the run without the level, or None.
+
+    Top: ``extras["commanded_thrust"]`` (T, p) [N], the thrusts the controller planned
+    (:math:`u = P S \tau`, before the plant's allocator), against
+    ``meta["thrust_min"]``/``meta["thrust_max"]`` (shaded beyond). Bottom, when recorded:
+    the same reach's planned thrusts with the thrust level switched the other way
+    (``extras["free_commanded_thrust"]``: without it; ``"bounded_commanded_thrust"``: with
+    it), on the same axes.
+
+    Returns:
+        The figure, None when the run records no ``commanded_thrust``.
+
+    Raises:
+        TaskprioError: the other run's thrusts or the limits are for another number of
+            thrusters.
+    """
+    ours = _extra(traj, "commanded_thrust")
+    if ours is None:
+        return None
+    p = ours.shape[1]
+    limits = _thrust_limits(traj, p)
+    other, other_label = None, ""
+    for key, label in (
+        ("free_commanded_thrust", "without the thrust level (the plant's allocator saturates)"),
+        ("bounded_commanded_thrust", "with the thrust level on top"),
+    ):
+        got = _extra(traj, key)
+        if got is not None:
+            if got.shape[1] != p:
+                raise TaskprioError(f"extras[{key!r}] has {got.shape[1]} thrusters, not {p}")
+            other, other_label = got, label
+    bounded = traj.meta.get("thrust_limits")
+    title = "with the thrust level on top" if bounded is not False else "without the thrust level"
+    with _rc():
+        fig = _figure(2 if other is not None else 1, 1, size=TALL_FIGSIZE)
+        fig.subplots_adjust(hspace=0.4, right=0.8)
+        ax = fig.axes[0]
+        _thrust_panel(ax, traj, ours, limits)
+        ax.set_ylabel("thrust [N]")
+        ax.set_title(f"Planned thrust per thruster, {title}")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0))
+        if other is not None:
+            axo = fig.axes[1]
+            axo.sharex(ax)
+            _thrust_panel(axo, traj, other, limits)
+            axo.set_ylabel("thrust [N]")
+            axo.set_title(f"the same reach {other_label}", fontsize=9.5)
+        fig.axes[-1].set_xlabel("time [s]")
+        _partial_note(fig, traj)
+    return fig
+
+
 def figure_png(fig: Figure) -> bytes:
     """Render a figure to PNG bytes."""
     buf = io.BytesIO()
@@ -810,7 +914,8 @@ def figures_for(
     Besides the figures every run gets, a run that records them gets
     ``fig_pair_distances.png`` (``extras["pair_distance"]``), ``fig_joint_limits.png``
     (``extras["limit_margin"]``), ``fig_contact_forces.png`` (``extras["friction_ratio"]``)
-    and ``fig_torque_ratio.png`` (``extras["torque_ratio"]``).
+    ``fig_torque_ratio.png`` (``extras["torque_ratio"]``) and ``fig_thrusts.png``
+    (``extras["commanded_thrust"]``).
 
     Args:
         traj: the run.
@@ -842,6 +947,7 @@ def figures_for(
         ("fig_joint_limits.png", joint_limits(traj, metrics=metrics)),
         ("fig_contact_forces.png", contact_forces(traj)),
         ("fig_torque_ratio.png", torque_ratio(traj)),
+        ("fig_thrusts.png", thrusts(traj)),
     ):
         if fig is not None:
             figs[name] = fig

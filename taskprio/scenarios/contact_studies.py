@@ -8,11 +8,12 @@ Each :class:`~taskprio.scenarios.study.Study` in :data:`STUDIES` joins the regis
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from taskprio.robot import Robot
 from taskprio.scenarios.study import CaseOutput, Field, Study
+from taskprio.underwater.vehicles import BLUEROV2_THRUST_LIMITS
 
 #: Scenario field -> keyword of :func:`~taskprio.scenarios.contact_cases.talos_friction_reach`.
 _FRICTION_REACH_KEYWORDS = {
@@ -43,6 +44,37 @@ def _humanoid(robot: str, values: Mapping[str, Any]) -> Robot:
 
 def _meta(robot: str, values: Mapping[str, Any]) -> dict[str, Any]:
     return {"robot": robot, "plant": "mujoco", "method": "hqp", "inverse": "lexicographic"}
+
+
+def _thruster_limits(robot: str, values: Mapping[str, Any], progress: Any) -> CaseOutput:
+    from taskprio.scenarios import vms_cases
+
+    optional = {"reach": "reach.offset", "current": "current.velocity"}
+    return vms_cases.vms_thruster_limits(
+        duration=values["simulation.duration"],
+        thrust_limits=values["controller.thrust_limits"],
+        thrust_min=values["thrust.min"],
+        thrust_max=values["thrust.max"],
+        compare=values["comparison.unbounded"],
+        **{kw: values[p] for kw, p in optional.items() if p in values},
+    )
+
+
+def _check_thrust_limits(values: Mapping[str, Any], error: Callable[[str, str], Exception]) -> None:
+    """``thrust.min <= thrust.max``, located at ``thrust.min``."""
+    lo, hi = values["thrust.min"], values["thrust.max"]
+    if lo > hi:
+        raise error("thrust.min", f"must be <= thrust.max = {hi!r} N, got {lo!r} N")
+
+
+def _vehicle_manipulator(robot: str, values: Mapping[str, Any]) -> Robot:
+    from taskprio.underwater.vehicles import bluerov2_manipulator
+
+    return bluerov2_manipulator().robot
+
+
+def _vms_meta(robot: str, values: Mapping[str, Any]) -> dict[str, Any]:
+    return {"robot": robot, "plant": "underwater", "method": "hqp", "inverse": "lexicographic"}
 
 
 #: The studies this module contributes, in the order ``taskprio list`` shows them.
@@ -76,5 +108,49 @@ STUDIES: tuple[Study, ...] = (
         _friction_reach,
         _humanoid,
         _meta,
+    ),
+    Study(
+        "vms_thruster_limits",
+        "underwater",
+        "torque",
+        ("bluerov2_manipulator",),
+        (
+            Field("simulation.duration", "positive", 10.0, help="simulated time [s]"),
+            Field(
+                "controller.thrust_limits",
+                "bool",
+                True,
+                help="the thrust level on top (false: the same stack without it)",
+            ),
+            Field(
+                "thrust.min",
+                "number",
+                BLUEROV2_THRUST_LIMITS[0],
+                help="lower thrust limit of every thruster [N]",
+            ),
+            Field(
+                "thrust.max",
+                "number",
+                BLUEROV2_THRUST_LIMITS[1],
+                help="upper thrust limit of every thruster [N]",
+            ),
+            Field(
+                "reach.offset",
+                "vector3",
+                help="end-effector target from the tip's start, NED world [m]",
+            ),
+            Field("current.velocity", "vector3", help="current, NED world [m/s]"),
+            Field(
+                "comparison.unbounded",
+                "bool",
+                True,
+                help="also run the other variant (with or without the thrust level)",
+            ),
+        ),
+        {"duration": "simulation.duration"},
+        _thruster_limits,
+        _vehicle_manipulator,
+        _vms_meta,
+        _check_thrust_limits,
     ),
 )

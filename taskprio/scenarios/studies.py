@@ -189,6 +189,8 @@ def validate_study(doc: Mapping[str, Any], *, file: str, locate: Locate | None) 
             values[f.path] = _check(f, content[key], error)
         elif f.default is not None:
             values[f.path] = f.default
+    if study.check is not None:
+        study.check(values, error)
     return StudyRun(study, robot, values)
 
 

@@ -64,6 +64,9 @@ class Study:
         call: ``call(robot, values, progress) -> (Trajectory, metrics)``.
         model: ``model(robot, values) -> Robot`` for figures and the replay.
         meta: ``meta(robot, values) -> dict`` recorded in the trajectory's metadata.
+        check: ``check(values, error)``, the study's own checks across fields (e.g. a lower
+            limit above an upper one), run after the fields are validated; it raises
+            ``error(field_path, problem)``, located like every other error. None: none.
     """
 
     name: str
@@ -75,6 +78,7 @@ class Study:
     call: Callable[[str, Mapping[str, Any], Any], CaseOutput]
     model: Callable[[str, Mapping[str, Any]], Robot]
     meta: Callable[[str, Mapping[str, Any]], dict[str, Any]]
+    check: Callable[[Mapping[str, Any], Callable[[str, str], Exception]], None] | None = None
 
     @property
     def robot_table(self) -> str:
