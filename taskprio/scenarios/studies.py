@@ -29,6 +29,7 @@ file, the line and the field, with the fields the study takes. The tables::
     [reach]       forward?, gaze?                             (reach)
     [squat]       depth?, period?                             (squat)
     [current]     velocity?                                   (underwater, NED [m/s])
+    [thrust]      min?, max?                                  (vms_thruster_limits [N])
     [mismatch]    added_mass?, damping?, buoyancy?, center_of_buoyancy?
                                                               (the true plant against the
                                                               controller's model)

@@ -13,7 +13,7 @@ with :math:`b = C\zeta + D\zeta + g`. Its first six rows
 frame, which the thrusters alone produce: :math:`\tau_0 = B_0(q)\,u`, :math:`B_0 = S B(q)`
 (6 x p) with :math:`B(q)` the thruster map of :mod:`taskprio.underwater.thrusters`; for
 thrusters on the hull :math:`B_0` is the thruster configuration matrix with columns
-:math:`[e_j; r_j \times e_j]` (Fossen 2011, §11.2). The thrusts u [N] come from the
+:math:`[e_j; r_j \times e_j]` (Fossen 2011, Ch. 12). The thrusts u [N] come from the
 allocation's unsaturated stage (:class:`~taskprio.underwater.allocation.ThrustAllocator`,
 Fossen 2011, §12.3.2), the weighted least-norm map
 
