@@ -210,6 +210,18 @@ def test_the_figure_shows_the_thrusts_against_their_limits_and_the_run_without()
     del traj.extras["free_commanded_thrust"]
     fig = thrusts(traj)
     assert fig is not None and len(fig.axes) == 1
+    # limits of their own per thruster: a dashed pair each; one number: every thruster
+    traj.meta["thrust_min"] = [-40.0 - j for j in range(8)]
+    fig = thrusts(traj)
+    assert fig is not None
+    assert len([ln for ln in fig.axes[0].get_lines() if ln.get_linestyle() == "--"]) == 16
+    traj.meta["thrust_min"] = -30.0
+    fig = thrusts(traj)
+    assert fig is not None
+    assert min(float(ln.get_ydata()[0]) for ln in fig.axes[0].get_lines()[8:]) == -30.0
+    traj.meta["thrust_min"] = [-40.0, -40.0]
+    with pytest.raises(TaskprioError, match="2 entries for 8 thrusters"):
+        thrusts(traj)
     del traj.extras["commanded_thrust"]
     assert thrusts(traj) is None
 

@@ -796,6 +796,8 @@ def torque_ratio(traj: Trajectory) -> Figure | None:
 def _thrust_limits(traj: Trajectory, p: int) -> tuple[Array, Array] | None:
     """``meta["thrust_min"]``, ``meta["thrust_max"]`` as (p,) arrays, None when not recorded.
 
+    A number stands for every thruster.
+
     Raises:
         TaskprioError: limits recorded for another number of thrusters.
     """
@@ -804,11 +806,9 @@ def _thrust_limits(traj: Trajectory, p: int) -> tuple[Array, Array] | None:
         return None
     out = []
     for key, value in (("thrust_min", lo), ("thrust_max", hi)):
-        a = np.array(
-            np.broadcast_to(np.asarray(value, dtype=float), (p,))
-            if np.ndim(value) == 0
-            else np.asarray(value, dtype=float)
-        )
+        a = np.asarray(value, dtype=float)
+        if a.ndim == 0:
+            a = np.full(p, float(a))
         if a.shape != (p,):
             raise TaskprioError(f"meta[{key!r}] has {a.size} entries for {p} thrusters")
         out.append(a)
