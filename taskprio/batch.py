@@ -307,7 +307,9 @@ class BatchFill:
         rotations: the orientation targets R_d (K, 3, 3), in the order of the task table.
         joints: the joints whose placements are copied per configuration:
             ``data.oMi[joints.start : joints.stop]``.
-        table: the task table (T, 9), int64 (columns in this module's source).
+        placements: a live, read-only view of those placements in ``robot.data`` (one row
+            per joint: R column-major, p), contiguous.
+        table: the task table (T, 13), int64 (columns in this module's source).
         indices: the tasks' selected output rows and (q, v) index pairs, int64.
         supports: per support column of a frame task, (Jacobian column, row of its joint in
             the copied placements) (S, 2), int64.
@@ -320,6 +322,7 @@ class BatchFill:
     first: Problem
     rotations: Array
     joints: slice
+    placements: Array
     table: IntArray
     indices: IntArray
     supports: IntArray
@@ -340,8 +343,10 @@ class BatchFill:
             or any(type(t) not in _BATCHED_KINDS for t in tasks)
             or any(getattr(t, "axes", "world") != "world" for t in tasks)
             or not _batched_robot(robot)
-            or _joint_placements_view(robot.data) is None
         ):
+            return None
+        view = _joint_placements_view(robot.data)
+        if view is None:
             return None
         first = stack.build(robot)
         if first.modes is not None:
@@ -414,6 +419,8 @@ class BatchFill:
             par += pars[-1].shape[0]
         used = parents + [j for _, j in sup]
         joints = slice(min(used), max(used) + 1) if used else slice(0, 1)
+        if not view[joints].flags.c_contiguous:
+            return None  # the copy per configuration is one block of memory
         tab[:, _XROW] -= joints.start
         supports = np.array([(c, j - joints.start) for c, j in sup], dtype=np.int64).reshape(-1, 2)
         return cls(
@@ -421,6 +428,7 @@ class BatchFill:
             first,
             np.array(rotations, dtype=np.float64).reshape(-1, 3, 3),
             joints,
+            view[joints],
             tab,
             np.array(idx, dtype=np.int64),
             supports,
@@ -434,18 +442,20 @@ class BatchFill:
         Q (B, nq) holds valid configurations, C-contiguous. Leaves ``robot.data`` at the
         last one's joint placements (the caller restores the robot).
         """
-        robot = self.robot
-        model, data = robot.model, robot.data
-        view = _joint_placements_view(data)
-        if view is None:  # pragma: no cover - checked by plan on the same data
-            raise TaskprioError("Pinocchio's joint placements are not laid out as planned")
-        src = view[self.joints]
+        model, data = self.robot.model, self.robot.data
+        src = self.placements
         B = Q.shape[0]
         X = np.empty((B, src.shape[0], 12))
+        # One forwardKinematics and one copy of the joint placements per configuration: the
+        # copy as a memoryview slice, the cheapest call from Python (a quarter of the loop
+        # less than a NumPy assignment, measured).
+        dst = X.data.cast("B")
+        block = src.data.cast("B")
+        size = src.nbytes
         kinematics = pin.forwardKinematics
         for i, q in enumerate(Q):
             kinematics(model, data, q)
-            X[i] = src
+            dst[i * size : (i + 1) * size] = block
         frame_rotations, rows = _kernels
         chunks = max(1, min(B, CHUNKS_PER_THREAD * numba.get_num_threads()))
         K = self.rotations.shape[0]
