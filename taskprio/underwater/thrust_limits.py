@@ -154,6 +154,7 @@ class ThrustLimits:
         self._map = np.zeros((p, BASE_ROWS))
         self._perp = np.zeros((BASE_ROWS, 0))
         self._state: tuple[Array, Array] | None = None
+        self._b0 = np.zeros((BASE_ROWS, p))
         self._mass = np.zeros((0, 0))
         self._bias = np.zeros(0)
 
@@ -161,7 +162,13 @@ class ThrustLimits:
         return f"ThrustLimits({self.model.name!r}, lower={self.lower}, upper={self.upper})"
 
     def base_matrix(self, q: ArrayLike) -> Array:
-        r""":math:`B_0(q)` (6, p): the base wrench [N; N m] per newton of each thruster."""
+        r""":math:`B_0(q)` (6, p): the base wrench [N; N m] per newton of each thruster.
+
+        At the configuration of the last :meth:`update` it is that update's (a copy).
+        """
+        state = self._state
+        if state is not None and np.array_equal(np.asarray(q), state[0]):
+            return self._b0.copy()
         return np.asarray(self.model.thruster_matrix(q)[:BASE_ROWS], dtype=np.float64)
 
     def _maps(self, b0: Array) -> tuple[Array, Array]:
@@ -199,6 +206,7 @@ class ThrustLimits:
             raise TaskprioError(f"{self.name}: mass must be ({nv}, {nv}), got {m.shape}")
         self._mass = m
         self._bias = as_vector(bias, f"{self.name}: bias", size=nv).copy()
+        self._b0 = np.asarray(self.model.thruster_matrix(robot.q)[:BASE_ROWS], dtype=np.float64)
         self._state = (robot.q.copy(), robot.v.copy())
 
     def bounds(self, robot: Robot, *, dt: float) -> tuple[Array, Array, Array]:
@@ -226,7 +234,7 @@ class ThrustLimits:
                 f"{self.name}: call update(robot, mass, bias) at the robot's state before "
                 "resolving (the rows need the underwater model's M and b)"
             )
-        pmap, perp = self._maps(self.base_matrix(robot.q))
+        pmap, perp = self._maps(self._b0)
         m0, b0 = self._mass[:BASE_ROWS], self._bias[:BASE_ROWS]
         thrust_rows = pmap @ m0
         offset = pmap @ b0
