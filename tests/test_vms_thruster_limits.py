@@ -300,5 +300,11 @@ def test_bad_thrust_limits_and_controllers_are_refused() -> None:
         )
     with pytest.raises(TaskprioError, match="ThrustLimits on the controller's model"):
         ThrustLimitedController(bluerov2_manipulator(), [[task]], thrust_limits=limits, dt=0.01)
+    with pytest.raises(TaskprioError, match=r"bound_level must be in 0\.\.1, got 2"):
+        ThrustLimitedController(model, [[task]], thrust_limits=limits, dt=0.01, bound_level=2)
+    with pytest.raises(TaskprioError, match="non-empty list of non-empty task lists"):
+        ThrustLimitedController(model, [[]], thrust_limits=limits, dt=0.01)
+    with pytest.raises(TaskprioError, match="dt"):
+        ThrustLimitedController(model, [[task]], thrust_limits=limits, dt=0.0)
     with pytest.raises(TaskprioError, match="thrust_min <= thrust_max"):
         vms_thruster_limits(duration=0.01, thrust_min=1.0, thrust_max=0.0)

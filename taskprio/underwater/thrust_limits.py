@@ -33,8 +33,9 @@ vehicle's unactuated directions moving as the physics makes them.
 
 The level is always feasible when :math:`u_{min} \le 0 \le u_{max}`: :math:`S M` has full
 row rank, so some x gives :math:`\tau_0 = 0`, u = 0. A plant allocating with the same
-weights then receives a wrench its unsaturated stage meets within the limits (no
-saturation): the thrusts the hierarchy planned are the thrusts applied.
+weights and limits at least as wide then receives a wrench its unsaturated stage meets
+within the limits (no saturation): the thrusts the hierarchy planned are the thrusts
+applied, held over the control period.
 
 :class:`ThrustLimits` is that level (a bound task of :class:`taskprio.stack.Stack` on
 :math:`\dot v`, ``variable = "acceleration"``); :class:`ThrustLimitedController` resolves a
