@@ -31,8 +31,15 @@ saturated), ``roll_pitch_max_rad`` (after the first tick), ``ee_error_final_m``,
 ``ee_error_min_m``, ``roll_pitch_residual_max``, ``ee_residual_max`` and
 ``heading_arm_posture_residual_max`` (the largest norm of each task level's residual
 :math:`J_k \dot v - a_k` over the ticks [rad/s^2, m/s^2]: 0 where the level is kept),
-``controller_us_median``; with ``compare`` the same with a ``free_``
-prefix for the run without the level.
+``controller_us_median``; with ``compare`` the other run's under the prefix ``free_``
+(without the level) or ``bounded_`` (with it).
+
+Measured with the defaults (10 s): with the level the planned thrusts leave their limits by
+5.2e-11 N at most, the allocator never saturates, a thruster is at a limit for the first
+0.18 s, roll/pitch and the reach keep their targets at every tick (residual 0) while
+heading and posture give way, roll and pitch stay within 7.2 mrad; without it the
+thrusters are asked for up to 1.64 times their limits (29 N beyond), the allocator
+saturates for 0.18 s and roll or pitch reaches 30.6 mrad. Both bring the tip within 2 um.
 """
 
 from __future__ import annotations
