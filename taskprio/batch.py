@@ -53,7 +53,8 @@ from __future__ import annotations
 
 import time
 import types
-from dataclasses import dataclass
+import weakref
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -159,31 +160,27 @@ def _frame_origin(Xi: Array, a: int, P: Array, o: int, out: Array) -> None:
         )
 
 
-def _frame_rotations(X: Array, tab: IntArray, P: Array, out: Array, chunks: int) -> None:
+def _frame_rotations(X: Array, tab: IntArray, P: Array, out: Array) -> None:
     r""":math:`R_f^T` of the frame of every orientation target at every configuration.
 
     ``out`` (B, K, 3, 3); :math:`R_f = R_j R_{jf}` (module docstring), the product
-    :func:`pinocchio.updateFramePlacements` forms (to the bit, tested). The batch is cut
-    into ``chunks`` runs of configurations, in parallel.
+    :func:`pinocchio.updateFramePlacements` forms (to the bit, tested).
     """
-    B = X.shape[0]
-    step = (B + chunks - 1) // chunks
-    for c in numba.prange(chunks):
-        for i in range(c * step, min(B, (c + 1) * step)):
-            Xi = X[i]
-            for t in range(tab.shape[0]):
-                k = tab[t, _ROT]
-                if k < 0:
-                    continue
-                a = tab[t, _XROW]
-                o = tab[t, _PLACE]
-                for r in range(3):
-                    for s in range(3):
-                        out[i, k, s, r] = (
-                            Xi[a, r] * P[o + 3 * s]
-                            + Xi[a, 3 + r] * P[o + 3 * s + 1]
-                            + Xi[a, 6 + r] * P[o + 3 * s + 2]
-                        )
+    for i in range(X.shape[0]):
+        Xi = X[i]
+        for t in range(tab.shape[0]):
+            k = tab[t, _ROT]
+            if k < 0:
+                continue
+            a = tab[t, _XROW]
+            o = tab[t, _PLACE]
+            for r in range(3):
+                for s in range(3):
+                    out[i, k, s, r] = (
+                        Xi[a, r] * P[o + 3 * s]
+                        + Xi[a, 3 + r] * P[o + 3 * s + 1]
+                        + Xi[a, 6 + r] * P[o + 3 * s + 2]
+                    )
 
 
 def _rows(
@@ -270,7 +267,8 @@ if HAVE_NUMBA:
     # numba keys the cache of these kernels on this file; they call no kernel of another.
     _frame_origin = numba.jit(nopython=True, nogil=True, cache=CACHE)(_frame_origin)
     _kernels = (
-        numba.jit(nopython=True, nogil=True, parallel=True, cache=CACHE)(_frame_rotations),
+        # A few products per configuration: in parallel, the threads' start costs more.
+        numba.jit(nopython=True, nogil=True, cache=CACHE)(_frame_rotations),
         numba.jit(nopython=True, nogil=True, parallel=True, cache=CACHE)(_rows),
     )
 
@@ -291,6 +289,65 @@ def _batched_robot(robot: Robot) -> bool:
     return all(
         model.joints[j].shortname() in CONSTANT_SUBSPACE_JOINTS for j in range(first, model.njoints)
     )
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """A frame's constants in the batched fill, read from the model once per robot."""
+
+    parent: int  # the parent joint's id
+    columns: tuple[tuple[int, int], ...]  # (Jacobian column, joint id) of the supporting joints
+    subspaces: Array  # per column, its joint's motion subspace column [S_v; S_w] (., 6)
+    placement: Array  # the frame in its parent joint: R column-major (9), p (3)
+
+
+@dataclass
+class _RobotParts:
+    """What the batched fill reads from a robot's model and data, once per robot."""
+
+    data: pin.Data
+    placements: Array | None  # the view of data.oMi; None: not a robot of the batched fill
+    frames: dict[int, _Frame] = field(default_factory=dict)
+
+    def frame(self, robot: Robot, fid: int) -> _Frame:
+        """The constants of frame ``fid`` (computed on first use)."""
+        known = self.frames.get(fid)
+        if known is not None:
+            return known
+        model = robot.model
+        parent = int(model.frames[fid].parentJoint)
+        columns: list[tuple[int, int]] = []
+        subspaces: list[Array] = []
+        for j in model.supports[parent]:
+            if j == 0:
+                continue
+            S = np.asarray(self.data.joints[j].S, dtype=np.float64).reshape(6, -1)
+            for k in range(model.joints[j].nv):
+                columns.append((int(model.joints[j].idx_v) + k, int(j)))
+                subspaces.append(S[:, k])
+        M = model.frames[fid].placement
+        made = _Frame(
+            parent,
+            tuple(columns),
+            np.array(subspaces, dtype=np.float64).reshape(-1, 6),
+            np.concatenate([M.rotation.ravel(order="F"), M.translation]),
+        )
+        self.frames[fid] = made
+        return made
+
+
+#: Per robot (weakly held), its parts: a stack's plan reads the model once, not per call.
+_PARTS: weakref.WeakKeyDictionary[Robot, _RobotParts] = weakref.WeakKeyDictionary()
+
+
+def _robot_parts(robot: Robot) -> _RobotParts:
+    """The robot's parts, read again when its data object was replaced."""
+    parts = _PARTS.get(robot)
+    if parts is None or parts.data is not robot.data:
+        view = _joint_placements_view(robot.data) if _batched_robot(robot) else None
+        parts = _RobotParts(robot.data, view)
+        _PARTS[robot] = parts
+    return parts
 
 
 @dataclass(frozen=True)
@@ -342,20 +399,19 @@ class BatchFill:
             or not tasks
             or any(type(t) not in _BATCHED_KINDS for t in tasks)
             or any(getattr(t, "axes", "world") != "world" for t in tasks)
-            or not _batched_robot(robot)
         ):
             return None
-        view = _joint_placements_view(robot.data)
+        parts = _robot_parts(robot)
+        view = parts.placements
         if view is None:
             return None
         first = stack.build(robot)
         if first.modes is not None:
             return None
-        model = robot.model
         tab = np.zeros((len(tasks), _COLUMNS), dtype=np.int64)
         idx: list[int] = []
         sup: list[tuple[int, int]] = []  # (Jacobian column, joint id) until the slab is known
-        subspaces: list[Array] = []
+        subspaces: list[Array] = [np.zeros((0, 6))]
         pars: list[Array] = []
         rotations: list[Array] = []
         parents: list[int] = []
@@ -374,19 +430,12 @@ class BatchFill:
                 if sel.shape[0] != m or (sel >= lo + size).any():
                     return None
                 idx.extend(int(r) for r in sel)
-                fid = robot.frame_id(t.frame)  # type: ignore[attr-defined]
-                frame = model.frames[fid]
-                parents.append(int(frame.parentJoint))
-                tab[i, _KIND], tab[i, _XROW] = _FRAME, int(frame.parentJoint)
-                tab[i, _SUP] = len(sup)
-                for j in model.supports[frame.parentJoint]:
-                    if j == 0:
-                        continue
-                    S = np.asarray(robot.data.joints[j].S, dtype=np.float64).reshape(6, -1)
-                    for k in range(model.joints[j].nv):
-                        sup.append((int(model.joints[j].idx_v) + k, int(j)))
-                        subspaces.append(S[:, k])
-                tab[i, _NSUP] = len(sup) - tab[i, _SUP]
+                frame = parts.frame(robot, robot.frame_id(t.frame))  # type: ignore[attr-defined]
+                parents.append(frame.parent)
+                tab[i, _KIND], tab[i, _XROW] = _FRAME, frame.parent
+                tab[i, _SUP], tab[i, _NSUP] = len(sup), len(frame.columns)
+                sup.extend(frame.columns)
+                subspaces.append(frame.subspaces)
                 target = np.zeros(3)
                 if type(t) is FrameTask:
                     target = np.asarray(t.target_position, dtype=np.float64)
@@ -396,9 +445,7 @@ class BatchFill:
                     tab[i, _ROT] = len(rotations)
                     R = t.target if type(t) is OrientationTask else t.target_rotation  # type: ignore[attr-defined]
                     rotations.append(np.array(R, dtype=np.float64))
-                placement = frame.placement
-                jMf = np.concatenate([placement.rotation.ravel(order="F"), placement.translation])
-                block = [*head, target, jMf]
+                block = [*head, target, frame.placement]
             else:
                 if type(t) is JointTask:
                     iq = [robot.joint_q_index(t.joint)]
@@ -432,7 +479,7 @@ class BatchFill:
             tab,
             np.array(idx, dtype=np.int64),
             supports,
-            np.array(subspaces, dtype=np.float64).reshape(-1, 6),
+            np.concatenate(subspaces),
             np.concatenate(pars) if pars else np.zeros(0),
         )
 
@@ -462,7 +509,7 @@ class BatchFill:
         logs = np.empty((B, K, 3))
         if K:
             Rt = np.empty((B, K, 3, 3))
-            frame_rotations(X, self.table, self.parameters, Rt, chunks)
+            frame_rotations(X, self.table, self.parameters, Rt)
             log3 = pin.log3
             for k in range(K):
                 # R_d R_f^T as the tasks form it (a NumPy product: the same bits).

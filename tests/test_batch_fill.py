@@ -287,6 +287,18 @@ def test_rows_do_not_depend_on_the_thread_count(panda: Robot) -> None:
     assert np.array_equal(one[0], every[0]) and np.array_equal(one[1], every[1])
 
 
+def test_a_replaced_data_object_is_read_again() -> None:
+    """The model's constants are kept per robot; a new ``robot.data`` is viewed anew."""
+    robot = Robot.from_example_robot_data("panda")
+    stack = _rich_stack(robot)
+    Q = _configurations(robot, 8, 10)
+    _assert_rows_equal_build(stack, robot, Q)
+    robot.data = robot.model.createData()
+    _assert_rows_equal_build(stack, robot, Q)
+    twin = robot.copy()
+    _assert_rows_equal_build(_rich_stack(twin), twin, Q)
+
+
 def test_bad_configurations_name_the_first_bad_index() -> None:
     robot = models.snake(6, floating_base=True)
     stack = _floating_stack(robot)
