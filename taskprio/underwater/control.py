@@ -81,7 +81,7 @@ class _Allocation:
 
 
 class UnderwaterTaskController:
-    """Prioritized task stack at torque level on an underwater model, with allocation.
+    r"""Prioritized task stack at torque level on an underwater model, with allocation.
 
     Implements :class:`taskprio.sim.base.Controller` (``command_kind = "torque"``).
 
@@ -94,6 +94,12 @@ class UnderwaterTaskController:
             base rows are the resolved wrench).
         inverse: inverse policy of the hierarchy (``"pinv"`` or a
             :mod:`taskprio.inverses` policy), for ``levels`` given as lists.
+        dt: the control period [s]; required when a level holds a bound task (e.g.
+            :class:`taskprio.underwater.thrust_limits.ThrustLimits`, joint position limits):
+            such a stack is then solved as a strict hierarchy with inequalities
+            (:meth:`Stack.acceleration <taskprio.stack.Stack.acceleration>` with the weight
+            M, that is :func:`taskprio.hierarchy.resolve_hqp`), and
+            :math:`\tau = M \dot v + b`.
 
     Attributes:
         stack: the :class:`~taskprio.stack.Stack` of the levels.
@@ -109,6 +115,7 @@ class UnderwaterTaskController:
         *,
         allocator: ThrustAllocator | None = None,
         inverse: Any = "pinv",
+        dt: float | None = None,
     ) -> None:
         if isinstance(levels, Stack):
             stack = levels
@@ -121,6 +128,7 @@ class UnderwaterTaskController:
         self.model = model
         self.robot = Robot(model.robot.model, name=model.robot.name)
         stack.check(self.robot)
+        self.dt = stack.check_period(dt, "UnderwaterTaskController")
         self.stack = stack
         self.level_names = list(stack.level_names)
         self.allocator = allocator
@@ -146,17 +154,22 @@ class UnderwaterTaskController:
         dyn = self.model._terms(robot.q, robot.v, float(t), None)
         mass, bias = dyn.mass_matrix, dyn.bias
 
-        chol = cholesky(mass)
-        problem = self.stack.build(robot, acceleration=True, weight=mass)
-        sol = self.stack.solve(problem, chol=chol)
-        res = torque_result(sol, chol, bias)
-        diags = res.levels
+        if self.stack.has_bounds:
+            bounded = self.stack.acceleration(robot, weight=mass, dt=self.dt)
+            tau = mass @ bounded.qddot + bias
+            diags, errors = bounded.levels, bounded.errors
+        else:
+            chol = cholesky(mass)
+            problem = self.stack.build(robot, acceleration=True, weight=mass)
+            sol = self.stack.solve(problem, chol=chol)
+            res = torque_result(sol, chol, bias)
+            tau, diags, errors = res.tau, res.levels, Stack.errors(problem, sol)
         extras: dict[str, Array] = {}
-        command = self._allocation(q, res.tau, extras)
+        command = self._allocation(q, tau, extras)
         extras["controller_s"] = np.array([time.perf_counter() - start])
         return ControlOutput(
             command=command,
-            level_error=np.array([float(np.linalg.norm(e)) for e in Stack.errors(problem, sol)]),
+            level_error=np.array([float(np.linalg.norm(e)) for e in errors]),
             sigma_min=np.array([d.sigma_min for d in diags]),
             damping=np.array([d.damping for d in diags]),
             extras=extras,

@@ -165,3 +165,35 @@ def test_allocation_cache_follows_the_matrix_and_euler_terms_follow_the_state():
             _euler_rate_terms(robot, "base"), _euler_rate_terms_uncached(robot, "base")
         ):
             np.testing.assert_array_equal(got, want)
+
+
+def test_controller_solves_a_stack_with_bounds_as_a_strict_hierarchy():
+    """A bound level in the controller's stack is kept (resolve_hqp), not dropped: the
+    acceleration M^-1 (tau - b) of the command stays within the joint acceleration limits,
+    and the same tasks without the level exceed them; without dt the stack is refused."""
+    from taskprio.tasks import JointAccelerationLimits
+    from taskprio.underwater.control import UnderwaterTaskController
+
+    model = uw.bluerov2_manipulator()
+    robot = model.robot
+    amax = 0.5
+    q = robot.neutral()
+    q[2] = -2.0
+    v = np.zeros(robot.nv)
+
+    def tasks():
+        return [[AttitudeTask("rp")], [DepthTask("ee_depth", "ee", 1.0)]]
+
+    limits = JointAccelerationLimits(robot, amax)
+    with pytest.raises(TaskprioError, match="dt"):
+        UnderwaterTaskController(model, [[limits], *tasks()])
+    bounded = UnderwaterTaskController(model, [[limits], *tasks()], dt=0.01)
+    free = UnderwaterTaskController(model, tasks())
+    dyn = model.terms(q, v, 0.0)
+    accelerations = {}
+    for name, controller in (("bounded", bounded), ("free", free)):
+        out = controller(0.0, q, v)
+        accelerations[name] = np.linalg.solve(dyn.mass_matrix, out.command - dyn.bias)
+    joints = limits.v_indices
+    assert np.max(np.abs(accelerations["bounded"][joints])) <= amax + 1e-9
+    assert np.max(np.abs(accelerations["free"][joints])) > 2 * amax
