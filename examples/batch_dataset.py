@@ -3,9 +3,10 @@
 Draws N random configurations q of the Franka Panda and, for each, a hand target within 10 cm
 of where the hand is; the stack is "hand position to the target > posture" (strict priority,
 Nakamura's recursion, variable damping). The rows of all N samples are written at once by the
-stack's batched fill (:class:`taskprio.batch.BatchFill`: Pinocchio per configuration, the
-rows in NumPy over the batch); the hand's velocity target is :math:`K_p (x_d - x)`, so each
-sample's own target :math:`x_{d,i}` adds :math:`K_p (x_{d,i} - x_{d,0})` to the common one.
+stack's batched fill (:class:`taskprio.batch.BatchFill`: one Pinocchio forward kinematics
+per configuration, the rows by compiled kernels over the batch); the hand's velocity target
+is :math:`K_p (x_d - x)`, so each sample's own target :math:`x_{d,i}` adds
+:math:`K_p (x_{d,i} - x_{d,0})` to the common one.
 Then all N problems are solved by ``resolve_velocity_batch`` in parallel over the CPU's cores
 (``NUMBA_NUM_THREADS``). Prints the time of the fill and of the solve, checks a few samples
 against ``Stack.build`` with their own target and the single resolver, and with ``--out``
