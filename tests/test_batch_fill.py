@@ -13,10 +13,14 @@ are checked to go through the Python fill with the same answer.
 
 from __future__ import annotations
 
+from functools import cache
+
 import numba
 import numpy as np
 import pinocchio as pin
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from taskprio import models
 from taskprio.batch import BatchFill, stack_velocity_batch
@@ -354,3 +358,74 @@ def test_other_stacks_take_the_python_fill(panda: Robot, kind: str) -> None:
     for i, q in enumerate(Q):
         robot.update(q)
         assert np.allclose(res.qdot[i], stack.velocity(robot).qdot, rtol=1e-12, atol=1e-12)
+
+
+@cache
+def _fuzz_robot(name: str) -> Robot:
+    if name == "panda":
+        return Robot.from_example_robot_data("panda")
+    return models.snake(5, floating_base=name == "floating snake")
+
+
+@st.composite
+def _stacks(draw: st.DrawFn) -> tuple[Robot, Stack, np.ndarray]:
+    """A robot of the batched fill, a random stack of its kinds and four configurations."""
+    robot = _fuzz_robot(draw(st.sampled_from(["panda", "snake", "floating snake"])))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    frames = [f for f in robot.frame_names if f != "universe"]
+    robot.update(robot.random_configuration(rng))
+    tasks: list[FrameTask | PositionTask | OrientationTask | JointTask | PostureTask] = []
+    for k in range(draw(st.integers(1, 4))):
+        kind = draw(st.sampled_from(["pose", "position", "orientation", "joint", "posture"]))
+        frame = draw(st.sampled_from(frames))
+        size = {"pose": 6, "position": 3, "orientation": 3, "joint": 1}.get(kind, 0)
+        mask = draw(st.lists(st.booleans(), min_size=size, max_size=size)) if size > 1 else []
+        mask = mask if any(mask) else None
+        m = sum(mask) if mask else size if size else robot.nv - (6 if robot.floating_base else 0)
+        gain = rng.uniform(0.1, 5.0, size=m) if draw(st.booleans()) else rng.uniform(0.1, 5.0)
+        gains = {"kp": gain, "weight": draw(st.sampled_from([1.0, 0.3, 2.5]))}
+        # The frame's own rotation turned by an angle up to pi (pi itself included).
+        axis = rng.normal(size=3)
+        angle = draw(st.sampled_from([0.0, 1.0, 2.9, np.pi - 1e-3, np.pi]))
+        R = pin.exp3(angle * axis / np.linalg.norm(axis)) @ robot.frame_rotation(frame)
+        p = robot.frame_position(frame) + rng.normal(scale=0.1, size=3)
+        name = f"t{k}"
+        target: object
+        if kind == "pose":
+            task, target = FrameTask(name, frame, mask=mask, **gains), pin.SE3(R, p)
+        elif kind == "position":
+            task, target = PositionTask(name, frame, mask=mask, **gains), p
+        elif kind == "orientation":
+            task, target = OrientationTask(name, frame, mask=mask, **gains), R
+        elif kind == "joint":
+            joint = draw(st.sampled_from(robot.joint_names[:3]))
+            task, target = JointTask(name, joint, **gains), float(rng.uniform(-1, 1))
+        else:
+            q = robot.random_configuration(rng)
+            target = q[7:] if robot.floating_base and draw(st.booleans()) else q
+            task = PostureTask(name, target, **gains)
+        velocity = rng.normal(size=size or m) if draw(st.booleans()) else None
+        task.set_target(target, velocity=velocity)  # type: ignore[arg-type]
+        tasks.append(task)
+    levels = draw(st.integers(1, len(tasks)))
+    cut = np.array_split(np.arange(len(tasks)), levels)
+    stack = Stack([[tasks[i] for i in part] for part in cut])
+    return robot, stack, np.array([robot.random_configuration(rng) for _ in range(4)])
+
+
+def _check_random_stack(case: tuple[Robot, Stack, np.ndarray]) -> None:
+    robot, stack, Q = case
+    _assert_rows_equal_build(stack, robot, Q)
+
+
+@settings(max_examples=30, derandomize=True, deadline=None)
+@given(case=_stacks())
+def test_random_stacks_rows_equal_stack_build(case: tuple[Robot, Stack, np.ndarray]) -> None:
+    _check_random_stack(case)
+
+
+@pytest.mark.fuzz
+@settings(max_examples=5000, derandomize=False, deadline=None)
+@given(case=_stacks())
+def test_random_stacks_rows_equal_stack_build_fuzz(case: tuple[Robot, Stack, np.ndarray]) -> None:
+    _check_random_stack(case)
