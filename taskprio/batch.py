@@ -486,9 +486,10 @@ class BatchFill:
     def fill(self, Q: Array) -> tuple[Array, Array]:
         """The stacked rows J (B, M, nv) and velocity targets b (B, M) at configurations Q.
 
-        Q (B, nq) holds valid configurations, C-contiguous. Leaves ``robot.data`` at the
-        last one's joint placements (the caller restores the robot).
+        Q (B, nq) holds valid configurations (``stack_velocity_batch`` checks them). Leaves
+        ``robot.data`` at the last one's joint placements (the caller restores the robot).
         """
+        Q = np.ascontiguousarray(Q, dtype=np.float64)
         model, data = self.robot.model, self.robot.data
         src = self.placements
         B = Q.shape[0]
