@@ -57,6 +57,7 @@ on the Python path.
 from __future__ import annotations
 
 import ctypes
+import itertools
 import math
 import operator
 from typing import Any
@@ -74,6 +75,7 @@ from taskprio.robot import QUATERNION_NORM_TOL, Robot
 from taskprio.tasks.base import Task
 from taskprio.tasks.frame import FrameTask, OrientationTask, PositionTask
 from taskprio.tasks.joint import ComTask, JointLimitTask, JointTask, PostureTask
+from taskprio.tasks.limits import JointAccelerationLimits, JointPositionLimits, JointVelocityLimits
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -89,7 +91,11 @@ _EXCLUDED = 2
 # row of the frame's drift in ``D`` and offset of the derivative gains in P (acceleration rows).
 _KIND, _FRAME, _AXES, _ROW0, _ROWS, _SEL, _PAR, _SUP, _NSUP, _IQ, _IV, _DRIFT, _KD = range(13)
 _COLUMNS = 13
+#: Integers before the task table in ``code`` (see :func:`_program`).
+_HEADER = 6
 _WORLD, _LOCAL = -2, -1
+#: Kinds of the joint-limit rows of :func:`_bound_rows`.
+_POSITION_LIMIT, _VELOCITY_LIMIT, _ACCELERATION_LIMIT = range(3)
 #: Status of a posture target whose base quaternion is not unit (the Python path raises).
 _BAD_TARGET = 3
 
@@ -159,87 +165,49 @@ def _rotate_blocks(Rt: Array, v: Array) -> None:
             v[o + i] = Rt[i, 0] * a0 + Rt[i, 1] * a1 + Rt[i, 2] * a2
 
 
-def _program(
-    code: IntArray,
-    P: Array,
-    Jw: Array,
-    F: Array,
-    com: Array,
-    Jcom: Array,
+def _write_rows(
+    tab: IntArray,
+    inputs: tuple[IntArray, Array, Array, Array, Array, Array],
     q: Array,
-    W: Array,
-    Wi: IntArray,
-    method: int,
-    damped: bool,
-    out: Array,
-    ws: Array,
+    J: Array,
+    b: Array,
+    E: Array,
+    modes: IntArray,
+    drift: Array,
     acc: bool,
-    v: Array,
     D: Array,
-    Lc: Array,
-    h: Array,
-    A: Array,
-    z: Array,
 ) -> int:
-    r"""Write every task's rows (J, b, errors E) and resolve.
+    r"""Write the rows of every task of the table ``tab``: J, targets b, errors E.
 
-    Returns 0, or a negative status when the call must take the Python path.
+    The row writer of the compiled ticks (:func:`_program`) and of the bound stack's rows
+    (:func:`_bound_rows`). Task t (a row of ``tab``, the columns of the module's table) owns
+    rows ``row0 : row0 + m`` of J (n columns), b, E, ``modes`` and ``drift``, which are
+    written and nothing else: J zero outside the task's support, the row mode 0 (an equality
+    row; a joint limit's rows: their mode), and the drift (with ``acc``: a frame row's
+    weighted :math:`w \dot J v` from its frame's drift in ``D``, else zero).
+    ``inputs`` = (idx, P, Jw, F, com, Jcom) as the first arguments of :func:`_program`: idx
+    holds the selected rows and support columns the table points into (it is ``code``), P
+    the parameters (weight, m gains, m feed-forward velocities, the target). Per task of weight
+    w: rows :math:`w J_t`, errors :math:`w e_t`, velocity targets
+    :math:`w \dot x_d + K_p w e_t` (the acceleration targets are then written from these by
+    :func:`_acceleration_targets`).
 
-    ``code`` = [T, L, task table (T x 11), selected rows and support columns (indexed from
-    the table by their position in ``code``), level offsets (L + 1)]; ``P`` = [task
-    parameters, inverse policy rows (L x 4)]; ``W`` = [J, the engine's scratch Jc and Q (each
-    M x n), b, bc and wq (each M)], the buffers the rows are written to (M at least 1 in the
-    sizes); ``Wi`` = [row modes (M), active rows (M), scratch offsets (L + 1)]. Per task t
-    with weight w = P[par], gains K_p = P[par+1 : par+1+m],
-    feed-forward P[par+1+m : par+1+2m] and target from P[par+1+2m]: rows w J_t, errors w e_t,
-    targets w xdot_d + K_p w e_t (a joint limit: P[par+1+2m:] = lower and upper band edges,
-    the error towards the edge of the band the joint is in, the row a candidate there). Then
-    x, diag as :func:`taskprio.hierarchy.engine.kernel.solve_ws` with the workspace ``ws``,
-    and res = J x - b, written into ``out`` = [x (n), diag (3 L), res (M), errors (M),
-    active (M)].
-
-    With ``acc`` the rows are acceleration rows at velocity ``v`` and the solve is M-weighted
-    (a torque tick): the table's ``_KD`` column points at m derivative gains K_d and m
-    feed-forward accelerations in P, ``D`` holds per frame task the drift
-    :math:`\dot J v` (6,) in world-aligned axes (row ``_DRIFT``), and the targets are those of
-    :meth:`taskprio.tasks.Task.acceleration_target`,
-    :math:`a = w \ddot x_d + K_d (w \dot x_d - w J v) + K_p w e - w \dot J v`. With the
-    lower Cholesky factor ``Lc`` of M (M = L L^T) the levels are solved on
-    :math:`A = J L^{-T}` (into ``A``, z into ``z``), :math:`\ddot q = L^{-T} z` is x and
-    :math:`\tau = L (L^T \ddot q) + h` follows the active rows in ``out`` (n more entries).
+    Returns 0, -1 for a non-finite entry of P (a target, gain or feed-forward: the Python
+    path names it), or :data:`_BAD_TARGET` (a full posture target whose base quaternion is
+    not unit: the Python path raises).
     """
+    idx, P, Jw, F, com, Jcom = inputs
     for i in range(P.shape[0]):
         if not math.isfinite(P[i]):
-            return -1  # a non-finite target, gain or feed-forward: the Python path names it
-    T = code[0]
-    L = code[1]
-    tab = code[2 : 2 + T * _COLUMNS].reshape(T, _COLUMNS)
-    offs = code[code.shape[0] - L - 1 :]
-    pols = P[P.shape[0] - 4 * L :].reshape(L, 4)
-    idx = code
-    n = Jw.shape[1]
-    M = offs[L]
-    Mq = max(M, 1)
-    mats = W[: 3 * Mq * n].reshape(3 * Mq, n)
-    J = mats[:M]
-    Jc = mats[Mq : 2 * Mq]
-    Qb = mats[2 * Mq :]
-    b = W[3 * Mq * n : 3 * Mq * n + M]
-    bc = W[3 * Mq * n + Mq : 3 * Mq * n + 2 * Mq]
-    wq = W[3 * Mq * n + 2 * Mq :]
-    modes = Wi[:M]
-    active = Wi[Mq : Mq + M]
-    offc = Wi[2 * Mq :]
-    x = out[:n]
-    diag = out[n : n + 3 * L].reshape(L, 3)
-    res = out[n + 3 * L : n + 3 * L + M]
-    E = out[n + 3 * L + M : n + 3 * L + 2 * M]
-    act = out[n + 3 * L + 2 * M :]
-    for i in range(M):
-        modes[i] = 0
-        res[i] = 0.0  # with acc: each row's weighted drift until the residuals are written
-        for j in range(n):
-            J[i, j] = 0.0
+            return -1
+    n = J.shape[1]
+    for t in range(tab.shape[0]):
+        row0 = tab[t, _ROW0]
+        for i in range(row0, row0 + tab[t, _ROWS]):
+            modes[i] = 0
+            drift[i] = 0.0
+            for j in range(n):
+                J[i, j] = 0.0
     R = np.empty((3, 3))
     Rt = np.empty((3, 3))
     Rerr = np.empty((3, 3))
@@ -296,7 +264,7 @@ def _program(
                 if rotate:
                     _rotate_blocks(Rt, d6)
                 for i in range(m):
-                    res[row0 + i] = w * d6[idx[s0 + i] + off]
+                    drift[row0 + i] = w * d6[idx[s0 + i] + off]
             for i in range(m):
                 e = w * e6[idx[s0 + i] + off]
                 E[row0 + i] = e
@@ -357,6 +325,93 @@ def _program(
                 E[row0 + i] = e
                 b[row0 + i] = w * P[ff + i] + P[kp + i] * e
                 J[row0 + i, iv + i] = w
+    return 0
+
+
+def _program(
+    code: IntArray,
+    P: Array,
+    Jw: Array,
+    F: Array,
+    com: Array,
+    Jcom: Array,
+    q: Array,
+    W: Array,
+    Wi: IntArray,
+    out: Array,
+    v: Array,
+    Lc: Array,
+    h: Array,
+) -> int:
+    r"""Write every task's rows (J, b, errors E) and resolve.
+
+    Returns 0, or a negative status when the call must take the Python path.
+
+    ``code`` = [T, L, method (0 Nakamura, 1 Chiaverini), damped projector (0/1), acc (0/1),
+    number of drift frames, task table (T x 13), selected rows and support columns (indexed
+    from the table by their position in ``code``), level offsets (L + 1)]; ``P`` = [task
+    parameters, inverse policy rows (L x 4)]; ``W`` = [J, the engine's scratch Jc and Q (each
+    M x n), b, bc and wq (each M), the recursion's workspace ``ws``, the drifts D, the
+    scratch A and z of a torque tick], the buffers the rows are written to (M at least 1 in
+    the sizes); ``Wi`` = [row modes (M), active rows (M), scratch offsets (L + 1)]. Per task t
+    with weight w = P[par], gains K_p = P[par+1 : par+1+m],
+    feed-forward P[par+1+m : par+1+2m] and target from P[par+1+2m]: rows w J_t, errors w e_t,
+    targets w xdot_d + K_p w e_t (a joint limit: P[par+1+2m:] = lower and upper band edges,
+    the error towards the edge of the band the joint is in, the row a candidate there). Then
+    x, diag as :func:`taskprio.hierarchy.engine.kernel.solve_ws` with the workspace ``ws``,
+    and res = J x - b, written into ``out`` = [x (n), diag (3 L), res (M), errors (M),
+    active (M)].
+
+    With ``acc`` the rows are acceleration rows at velocity ``v`` and the solve is M-weighted
+    (a torque tick): the table's ``_KD`` column points at m derivative gains K_d and m
+    feed-forward accelerations in P, ``D`` holds per frame task the drift
+    :math:`\dot J v` (6,) in world-aligned axes (row ``_DRIFT``), and the targets are those of
+    :meth:`taskprio.tasks.Task.acceleration_target`,
+    :math:`a = w \ddot x_d + K_d (w \dot x_d - w J v) + K_p w e - w \dot J v`. With the
+    lower Cholesky factor ``Lc`` of M (M = L L^T) the levels are solved on
+    :math:`A = J L^{-T}` (into ``A``, z into ``z``), :math:`\ddot q = L^{-T} z` is x and
+    :math:`\tau = L (L^T \ddot q) + h` follows the active rows in ``out`` (n more entries).
+    """
+    T = code[0]
+    L = code[1]
+    method = code[2]
+    damped = code[3] != 0
+    acc = code[4] != 0
+    tab = code[_HEADER : _HEADER + T * _COLUMNS].reshape(T, _COLUMNS)
+    offs = code[code.shape[0] - L - 1 :]
+    pols = P[P.shape[0] - 4 * L :].reshape(L, 4)
+    n = Jw.shape[1]
+    M = offs[L]
+    Mq = max(M, 1)
+    mats = W[: 3 * Mq * n].reshape(3 * Mq, n)
+    J = mats[:M]
+    Jc = mats[Mq : 2 * Mq]
+    Qb = mats[2 * Mq :]
+    o = 3 * Mq * n
+    b = W[o : o + M]
+    bc = W[o + Mq : o + 2 * Mq]
+    wq = W[o + 2 * Mq : o + 3 * Mq]
+    o += 3 * Mq
+    size = workspace_size(M, n)
+    ws = W[o : o + size]
+    o += size
+    nd = max(code[5], 1)
+    D = W[o : o + 6 * nd].reshape(nd, 6)
+    o += 6 * nd
+    A = W[o : o + (Mq if acc else 1) * n].reshape(Mq if acc else 1, n)
+    o += (Mq if acc else 1) * n
+    z = W[o : o + n]
+    modes = Wi[:M]
+    active = Wi[Mq : Mq + M]
+    offc = Wi[2 * Mq :]
+    x = out[:n]
+    diag = out[n : n + 3 * L].reshape(L, 3)
+    res = out[n + 3 * L : n + 3 * L + M]
+    E = out[n + 3 * L + M : n + 3 * L + 2 * M]
+    act = out[n + 3 * L + 2 * M :]
+    wrote = _write_rows(tab, (code, P, Jw, F, com, Jcom), q, J, b, E, modes, res, acc, D)
+    if wrote != 0:
+        return wrote
     norms = np.zeros(L)
     if acc:
         _acceleration_targets(tab, P, J, E, res, v, b)
@@ -424,10 +479,78 @@ def _acceleration_targets(
             b[r] = a + P[gain + i] * E[r] - drift[r]
 
 
+def _bound_rows(
+    inputs: tuple[IntArray, Array, Array, Array, Array, Array],
+    q: Array,
+    v: Array,
+    A: Array,
+    lo: Array,
+    hi: Array,
+    E: Array,
+    lim: IntArray,
+    lpar: Array,
+    dt: float,
+) -> int:
+    r"""Write the rows of a bound stack's built-in tasks and joint limits into A, lo, hi.
+
+    The equality rows of the tasks (``inputs`` = (code, P, Jw, F, com, Jcom) as the first
+    arguments of :func:`_program`, ``code`` = [T, header, task table, selected rows and
+    support columns], P the tasks' parameters) by :func:`_write_rows`:
+    rows :math:`w J_t` of A, velocity targets as ``lo = hi``, errors :math:`w e_t` in E.
+    Each row r of ``lim`` = (row of A, kind, v index, q index) with ``lpar[r]`` = (a, c, g)
+    is a joint limit on :math:`v_i` (the unit row :math:`e_i^T`; :mod:`taskprio.tasks.limits`):
+
+    * position: :math:`(g/dt)(a - q_i) \le v_i \le (g/dt)(c - q_i)` (a, c the position
+      limits, g the gain);
+    * velocity: :math:`a \le v_i \le c` (:math:`\mp v_{max}`);
+    * acceleration: :math:`v_{0,i} - a\,dt \le v_i \le v_{0,i} + c\,dt` (a = c =
+      :math:`a_{max}`, :math:`v_0` the velocity ``v``).
+
+    Returns 0, -1 for a non-finite parameter, or :data:`_BAD_TARGET`; the rows other than
+    these are left as they are.
+    """
+    code = inputs[0]
+    T = code[0]
+    tab = code[_HEADER : _HEADER + T * _COLUMNS].reshape(T, _COLUMNS)
+    M, n = A.shape
+    modes = np.empty(M, dtype=np.int64)
+    drift = np.empty(M)
+    wrote = _write_rows(tab, inputs, q, A, lo, E, modes, drift, False, A)
+    if wrote != 0:
+        return wrote
+    for t in range(T):
+        row0 = tab[t, _ROW0]
+        for i in range(row0, row0 + tab[t, _ROWS]):
+            hi[i] = lo[i]
+    for r in range(lim.shape[0]):
+        row = lim[r, 0]
+        kind = lim[r, 1]
+        vi = lim[r, 2]
+        for j in range(n):
+            A[row, j] = 0.0
+        A[row, vi] = 1.0
+        a = lpar[r, 0]
+        c = lpar[r, 1]
+        if kind == _POSITION_LIMIT:
+            scale = lpar[r, 2] / dt
+            x = q[lim[r, 3]]
+            lo[row] = scale * (a - x)
+            hi[row] = scale * (c - x)
+        elif kind == _VELOCITY_LIMIT:
+            lo[row] = a
+            hi[row] = c
+        else:
+            lo[row] = v[vi] - a * dt
+            hi[row] = v[vi] + c * dt
+    return 0
+
+
 _log3 = njit(_log3)
 _acceleration_targets = njit(_acceleration_targets)
 _rotate_blocks = njit(_rotate_blocks)
+_write_rows = njit(_write_rows)
 _program_numba: Any = njit(_program) if HAVE_NUMBA else None
+_bound_rows_numba: Any = njit(_bound_rows) if HAVE_NUMBA else None
 
 
 # --------------------------------------------------------------------------- Pinocchio views
@@ -481,6 +604,14 @@ _FRAME_TARGET_SIZES: dict[type, int] = {FrameTask: 12, PositionTask: 3, Orientat
 _KINDS = frozenset({*_FRAME_KINDS, ComTask, PostureTask, JointTask, JointLimitTask})
 #: The kinds of the torque tick (acceleration rows from the frames' drift; joint tasks).
 _TORQUE_KINDS = frozenset({*_FRAME_KINDS, PostureTask, JointTask})
+#: The bound tasks whose rows :class:`RowWriter` writes, and the kind of their rows.
+_LIMIT_KINDS: dict[type, int] = {
+    JointPositionLimits: _POSITION_LIMIT,
+    JointVelocityLimits: _VELOCITY_LIMIT,
+    JointAccelerationLimits: _ACCELERATION_LIMIT,
+}
+#: The kinds of :class:`RowWriter`: the equality tasks of the velocity tick and the limits.
+_ROW_KINDS = frozenset({*_FRAME_KINDS, ComTask, PostureTask, JointTask, *_LIMIT_KINDS})
 #: The weight and bias of a velocity tick (unread): the kernel's argument types of a torque tick.
 _NO_WEIGHT = np.zeros((1, 1))
 _NO_BIAS = np.zeros(1)
@@ -500,7 +631,8 @@ class _Binding:
     """One task's slot in the program: what it copies into P per tick and what it checks.
 
     P[par] holds the weight, then m gains, m feed-forward velocities and the target, whose
-    arrays ``copies`` pairs with the task attributes they are copied from; a program of
+    parts ``targets`` are copied from the task attributes ``sources`` reads (in one call: a
+    tuple, or the one array when ``single``); a program of
     acceleration rows then holds m derivative gains and m feed-forward accelerations.
     ``fixed`` reads the attributes the program's structure was built from (their values:
     ``fixed_values``).
@@ -522,7 +654,10 @@ class _Binding:
         "m",
         "par",
         "row0",
+        "single",
         "sized",
+        "sources",
+        "targets",
         "task",
         "weight",
     )
@@ -545,23 +680,25 @@ class _Binding:
         self.kd_value = math.nan
         self.aff = P[kd + m : kd + 2 * m] if kd >= 0 else None
         self.aff_src: object = False
-        self.copies: tuple[tuple[Array, str], ...]
+        copies: tuple[tuple[Array, str], ...]
         # Only a posture target may change size (and with it the program's structure).
         self.sized = type(task) is PostureTask
         if type(task) is JointLimitTask:
-            self.copies = (
-                (target[:m], "lower_edges"),
-                (target[m:], "upper_edges"),
-            )
+            copies = ((target[:m], "lower_edges"), (target[m:], "upper_edges"))
         elif type(task) is FrameTask:
-            self.copies = (
+            copies = (
                 (target[:3], "target_position"),
                 (target[3:].reshape(3, 3), "target_rotation"),
             )
         elif type(task) is OrientationTask:
-            self.copies = ((target.reshape(3, 3), "target"),)
+            copies = ((target.reshape(3, 3), "target"),)
         else:
-            self.copies = ((target, "target"),)
+            copies = ((target, "target"),)
+        #: The (destination in P, task attribute) pairs of the target.
+        self.copies = copies
+        self.targets = tuple(dst for dst, _ in copies)
+        self.sources = operator.attrgetter(*(name for _, name in copies))
+        self.single = len(copies) == 1
         names = (
             ("frame", "axes")
             if type(task) in _FRAME_KINDS
@@ -573,14 +710,14 @@ class _Binding:
         self.fixed_values = self.fixed(task) if self.fixed is not None else None
         #: Per copy, the source last copied when it is an array no one can write (read-only
         #: and owning its data, as a joint limit's band edges): its values are in P already.
-        self.held: list[object] = [None] * len(self.copies)
+        self.held: list[object] = [None] * len(copies)
 
 
-class Program:
-    """The compiled tick of one stack structure on one robot (see the module docstring).
+class _Compiled:
+    """What the compiled ticks share: one robot's live arrays, the tasks' bindings, P.
 
-    Build it with :meth:`build` (None when the stack or robot is not supported); then
-    :meth:`run` per tick.
+    ``inputs`` = (code, P, data.J, the frame placements, data.com[0], data.Jcom), the first
+    arguments of the kernels.
     """
 
     def __init__(
@@ -590,47 +727,90 @@ class Program:
         code: IntArray,
         bindings: list[_Binding],
         P: Array,
-        offs: IntArray,
-        method: int,
-        damped: bool,
         has_com: bool,
-        drift_frames: list[int] | None = None,
     ) -> None:
         self.robot = robot
         self.data = robot.data
         self.frames = frames
-        self.code = code
         self.bindings = bindings
         self.P = P
+        self.code = code
+        self.has_com = has_com
+        self.Jw = robot.data.J
+        self.com = robot.data.com[0]
+        self.Jcom = robot.data.Jcom
+        self.inputs = (code, P, self.Jw, frames, self.com, self.Jcom)
+
+    def ready(self, robot: Robot) -> bool:
+        """Gather the tasks' values into P for a tick at the robot's cached state.
+
+        False when the program no longer matches the robot or the tasks (rebuild it).
+        """
+        if robot is not self.robot or robot.data is not self.data:
+            return False
+        if not gather(self.bindings, self.P):
+            return False
+        if self.has_com:
+            pin.jacobianCenterOfMass(robot.model, self.data, False)
+        return True
+
+
+class Program(_Compiled):
+    """The compiled tick of one stack structure on one robot (see the module docstring).
+
+    Build it with :meth:`build` (None when the stack or robot is not supported); then
+    :meth:`run` per tick.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        offs: IntArray,
+        method: int,
+        damped: bool,
+        frames: Array,
+        code: IntArray,
+        bindings: list[_Binding],
+        P: Array,
+        has_com: bool,
+        drift_frames: list[int] | None = None,
+    ) -> None:
         self.offs = offs
         self.method = method
         self.damped = damped
-        self.has_com = has_com
+        #: Acceleration rows and an M-weighted solve (a torque tick): the frames whose drift
+        #: is read per tick into D, the scratch A = J L^-T and z, and tau after the output.
+        self.acceleration = drift_frames is not None
+        self.drift_frames = drift_frames or []
+        code[:_HEADER] = (
+            code[0],
+            code[1],
+            method,
+            int(damped),
+            int(self.acceleration),
+            len(self.drift_frames),
+        )
+        super().__init__(robot, frames, code, bindings, P, has_com)
         M = int(offs[-1])
         Mq = max(M, 1)
         n = robot.nv
-        self.W = np.zeros(3 * Mq * n + 3 * Mq)
+        nd = max(len(self.drift_frames), 1)
+        na = Mq if self.acceleration else 1
+        size = int(workspace_size(M, n))
+        #: [J, Jc, Q, b, bc, wq, the recursion's workspace, D, A, z]: see :func:`_program`.
+        self.W = np.zeros(3 * Mq * n + 3 * Mq + size + 6 * nd + na * n + n)
         self.Wi = np.zeros(2 * Mq + len(offs), dtype=np.int64)
         #: The rows and targets of the last tick (views of the kernel's buffer ``W``).
         self.J = self.W[: M * n].reshape(M, n)
         self.b = self.W[3 * Mq * n : 3 * Mq * n + M]
-        self.ws = np.empty(workspace_size(M, n))  # the recursion's workspace
+        o = 3 * Mq * n + 3 * Mq + size
+        self.D = self.W[o : o + 6 * nd].reshape(nd, 6)
         self.out_size = n + 3 * (len(offs) - 1) + 3 * M
         #: The set-based tasks and where their active flags are in the output of :meth:`run`.
         o = n + 3 * (len(offs) - 1) + 2 * M
         self.set_based: list[tuple[Task, slice]] = [
             (b.task, slice(o + b.row0, o + b.row0 + b.m)) for b in bindings if b.task.set_based
         ]
-        self.Jw = robot.data.J
-        self.com = robot.data.com[0]
-        self.Jcom = robot.data.Jcom
-        #: Acceleration rows and an M-weighted solve (a torque tick): the frames whose drift
-        #: is read per tick into D, the scratch A = J L^-T and z, and tau after the output.
-        self.acceleration = drift_frames is not None
-        self.drift_frames = drift_frames or []
-        self.D = np.zeros((max(len(self.drift_frames), 1), 6))
-        self.A = np.empty((Mq if self.acceleration else 1, n))
-        self.z = np.empty(n)
         if self.acceleration:
             self.out_size += n
 
@@ -650,147 +830,39 @@ class Program:
         ``acceleration`` the program is the torque tick of :meth:`taskprio.Stack.torque`
         (acceleration rows, the weight M; frame, posture and joint tasks only).
         """
-        if _program_numba is None:
-            return None
         tasks = [t for level in levels for t in level]
         kinds = _TORQUE_KINDS if acceleration else _KINDS
         if not tasks or any(type(t) not in kinds for t in tasks):
             return None
-        if acceleration and not robot.has_mass:
-            return None
-        if any(type(t) is ComTask for t in tasks) and not robot.has_mass:
-            return None
-        if any(type(t) is PostureTask for t in tasks) and not _vector_space_joints(robot):
-            return None
-        data = robot.data
-        if data.J.ndim != 2 or data.Jcom.ndim != 2:
-            return None  # nv = 1: Pinocchio hands the Jacobians back as vectors
-        frames = frame_placements_view(data)
+        frames = _supported(robot, tasks, acceleration)
         if frames is None:
             return None
-        layouts = [_layout(robot, t) for t in tasks]
-        for t, (_, m, _, _) in zip(tasks, layouts):
-            if m < 0:  # a posture target of the wrong size: the task's own error, raised
-                t.compute(robot)  # here rather than remembered as "not compilable"
-        model = robot.model
-        idx: list[int] = []
-        tab = np.zeros((len(tasks), _COLUMNS), dtype=np.int64)
+        layouts = _layouts(robot, tasks)
+        rows0 = [0, *itertools.accumulate(m for _, m, _, _ in layouts)]
+        table = _Table(robot, tasks, layouts, rows0[:-1], acceleration, 4 * len(levels))
         sizes: list[int] = []
-        bindings: list[_Binding] = []
-        n_par = sum((4 if acceleration else 2) * m + 1 + size for _, m, size, _ in layouts)
-        drift_frames: list[int] = []
-        P = np.zeros(n_par + 4 * len(levels))
-        row0 = 0
-        par = 0
         i = 0
         for level in levels:
-            start = row0
-            for t in level:
-                kind, m, target_size, picked = layouts[i]
-                tab[i, _KIND] = kind
-                tab[i, _ROW0] = row0
-                tab[i, _ROWS] = m
-                tab[i, _SEL] = len(idx)
-                idx.extend(picked)
-                tab[i, _PAR] = par
-                if kind <= _ORIENTATION:
-                    fid = robot.frame_id(t.frame)  # type: ignore[attr-defined]
-                    axes = t.axes  # type: ignore[attr-defined]
-                    tab[i, _FRAME] = fid
-                    tab[i, _DRIFT] = len(drift_frames)
-                    drift_frames.append(fid)
-                    tab[i, _AXES] = (
-                        _WORLD
-                        if axes == "world"
-                        else _LOCAL
-                        if axes == "local"
-                        else robot.frame_id(axes)
-                    )
-                    joint = model.frames[fid].parentJoint
-                    cols = [
-                        int(model.joints[j].idx_v) + k
-                        for j in model.supports[joint]
-                        if j > 0
-                        for k in range(model.joints[j].nv)
-                    ]
-                    tab[i, _SUP] = len(idx)
-                    tab[i, _NSUP] = len(cols)
-                    idx.extend(cols)
-                elif kind == _POSTURE:
-                    tab[i, _IQ], tab[i, _IV] = (7, 6) if robot.floating_base else (0, 0)
-                    tab[i, _SUP] = target_size - m  # a full-size target starts with the base
-                elif kind == _LIMIT:
-                    vi = [int(i) for i in t.guarded_v_indices]  # type: ignore[attr-defined]
-                    tab[i, _SUP] = len(idx)
-                    tab[i, _NSUP] = len(vi)
-                    idx.extend(vi)
-                elif kind == _JOINT:
-                    tab[i, _IQ] = robot.joint_q_index(t.joint)  # type: ignore[attr-defined]
-                    tab[i, _IV] = robot.joint_v_index(t.joint)  # type: ignore[attr-defined]
-                kd = par + 1 + 2 * m + target_size if acceleration else -1
-                tab[i, _KD] = kd
-                bindings.append(_Binding(t, m, par, P, target_size, row0, kd))
-                row0 += m
-                par += 1 + (4 if acceleration else 2) * m + target_size
-                i += 1
-            sizes.append(row0 - start)
+            sizes.append(rows0[i + len(level)] - rows0[i])
+            i += len(level)
         offs, pols = plan(policies, tuple(sizes))
         if pols is None:
             return None  # a user policy: only the reference applies it
-        P[n_par:] = pols.ravel()
-        base = 2 + tab.size  # positions in ``code`` of the selected rows and support columns
-        tab[:, _SEL] += base
-        indexed = (tab[:, _KIND] <= _ORIENTATION) | (tab[:, _KIND] == _LIMIT)
-        tab[indexed, _SUP] += base
-        code = np.concatenate([[len(tasks), len(levels)], tab.ravel(), idx, offs]).astype(np.int64)
+        table.P[table.n_par :] = pols.ravel()
+        head = [len(tasks), len(levels)] + [0] * (_HEADER - 2)
+        code = np.concatenate([head, table.code, offs]).astype(np.int64)
         return cls(
             robot,
-            frames,
-            code,
-            bindings,
-            P,
             offs,
             0 if method == "nakamura" else 1,
             projector == "damped",
+            frames,
+            code,
+            table.bindings,
+            table.P,
             any(type(t) is ComTask for t in tasks),
-            drift_frames if acceleration else None,
+            table.drift_frames if acceleration else None,
         )
-
-    def _gather(self) -> bool:
-        """Copy every task's current target, gains, weight and feed-forward into P.
-
-        Returns False (P then partly updated, and unused) when a task's structure changed.
-        """
-        P = self.P
-        for bnd in self.bindings:
-            t = bnd.task
-            if bnd.fixed is not None and bnd.fixed(t) != bnd.fixed_values:
-                return False
-            w = t.weight
-            if w != bnd.weight:
-                P[bnd.par] = w
-                bnd.weight = w
-            bnd.kp_value = _copy_gain(t, t.kp, bnd.kp, bnd.kp_value)
-            ffv = t.velocity_feedforward
-            if ffv is not bnd.ff_src:
-                bnd.ff[...] = 0.0 if ffv is None else t.feedforward_rows(ffv, bnd.m)
-                bnd.ff_src = ffv
-            if bnd.kd is not None:
-                bnd.kd_value = _copy_gain(t, t.kd, bnd.kd, bnd.kd_value)
-                ffa = t.acceleration_feedforward
-                if ffa is not bnd.aff_src:
-                    bnd.aff[...] = 0.0 if ffa is None else t.feedforward_rows(ffa, bnd.m)  # type: ignore[index]
-                    bnd.aff_src = ffa
-            held = bnd.held
-            for j, (dst, name) in enumerate(bnd.copies):
-                src = getattr(t, name)
-                if src is held[j]:
-                    continue
-                if bnd.sized and src.shape != dst.shape:
-                    return False
-                dst[...] = src
-                held[j] = None if src.flags.writeable or not src.flags.owndata else src
-        return True
 
     def run(self, robot: Robot) -> Array | bool | None:
         """One tick at the robot's cached state.
@@ -801,10 +873,8 @@ class Program:
         call to the Python path (a problem for the reference, a bad target); False when the
         program no longer matches the robot or the tasks (rebuild it).
         """
-        if robot is not self.robot or robot.data is not self.data or not self._gather():
+        if not self.ready(robot):
             return False
-        if self.has_com:
-            pin.jacobianCenterOfMass(robot.model, self.data, False)
         if self.acceleration:
             D = self.D
             for k, fid in enumerate(self.drift_frames):
@@ -814,29 +884,172 @@ class Program:
         else:
             Lc, h = _NO_WEIGHT, _NO_BIAS
         out = np.empty(self.out_size)
-        status = _program_numba(
-            self.code,
-            self.P,
-            self.Jw,
-            self.frames,
-            self.com,
-            self.Jcom,
-            robot.q,
-            self.W,
-            self.Wi,
-            self.method,
-            self.damped,
-            out,
-            self.ws,
-            self.acceleration,
-            robot.v,
-            self.D,
-            Lc,
-            h,
-            self.A,
-            self.z,
-        )
+        status = _program_numba(*self.inputs, robot.q, self.W, self.Wi, out, robot.v, Lc, h)
         return out if status == 0 else None
+
+
+class RowWriter(_Compiled):
+    r"""The compiled rows of a bound stack's levels (:meth:`taskprio.Stack.velocity`).
+
+    One numba call (:func:`_bound_rows`, the row writer of the compiled tick) writes, straight
+    into the stacked buffers of :meth:`taskprio.hierarchy.HQPWarmStart.rows`, the equality
+    rows of the built-in tasks (velocity targets :math:`w \dot x_d + K_p w e` as lower =
+    upper) and the bound rows of the joint position, velocity and acceleration limits of
+    :mod:`taskprio.tasks.limits`; the rows of anything else are the caller's (a user task's
+    fill, a collision task's bounds). Build it with :meth:`build`, then :meth:`write` per
+    tick.
+
+    Attributes:
+        rows: per entry given to :meth:`build`, its rows in the stacked buffers.
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        frames: Array,
+        table: _Table,
+        limits: list[tuple[Any, int]],
+        rows: list[slice],
+        has_com: bool,
+    ) -> None:
+        head = [len(table.bindings)] + [0] * (_HEADER - 1)
+        code = np.concatenate([head, table.code]).astype(np.int64)
+        super().__init__(robot, frames, code, table.bindings, table.P, has_com)
+        self.rows = rows
+        self.M = rows[-1].stop if rows else 0
+        count = sum(len(lim.v_indices) for lim, _ in limits)
+        self.lim = np.zeros((count, 4), dtype=np.int64)
+        self.lpar = np.zeros((count, 3))
+        #: The position limits, their rows in ``lpar`` and the gain last copied there.
+        self.gains: list[list[Any]] = []
+        r = 0
+        for lim, row0 in limits:
+            kind = _LIMIT_KINDS[type(lim)]
+            m = len(lim.v_indices)
+            sl = slice(r, r + m)
+            self.lim[sl, 0] = np.arange(row0, row0 + m)
+            self.lim[sl, 1] = kind
+            self.lim[sl, 2] = lim.v_indices
+            if kind == _POSITION_LIMIT:
+                self.lim[sl, 3] = lim.q_indices
+                self.lpar[sl, 0] = lim.q_min
+                self.lpar[sl, 1] = lim.q_max
+                self.gains.append([lim, sl, math.nan])
+            elif kind == _VELOCITY_LIMIT:
+                self.lpar[sl, 0] = -lim.v_max
+                self.lpar[sl, 1] = lim.v_max
+            else:
+                self.lpar[sl, 0] = lim.a_max
+                self.lpar[sl, 1] = lim.a_max
+            r += m
+
+    @staticmethod
+    def covers(item: object) -> bool:
+        """Whether :meth:`build` writes the rows of ``item`` (a task or a bound task)."""
+        return type(item) in _ROW_KINDS
+
+    @classmethod
+    def build(cls, robot: Robot, entries: list[object]) -> RowWriter | None:
+        """The writer of ``entries`` on ``robot``, or None when the robot is not supported.
+
+        ``entries`` are in the order of their rows: the tasks and limits it
+        :meth:`covers`, and for every other part the number of rows its owner fills.
+        """
+        tasks = [e for e in entries if isinstance(e, Task)]
+        if any(not cls.covers(e) for e in entries if not isinstance(e, int)):
+            return None
+        frames = _supported(robot, tasks, False)
+        if frames is None:
+            return None
+        layouts = _layouts(robot, tasks)
+        sizes = iter(m for _, m, _, _ in layouts)
+        placed: list[tuple[Task, int]] = []
+        limits: list[tuple[Any, int]] = []
+        rows: list[slice] = []
+        row = 0
+        for e in entries:
+            if isinstance(e, Task):
+                placed.append((e, row))
+                m = next(sizes)
+            elif isinstance(e, int):
+                m = e
+            else:
+                limits.append((e, row))
+                m = len(e.v_indices)  # type: ignore[attr-defined]
+            rows.append(slice(row, row + m))
+            row += m
+        table = _Table(robot, tasks, layouts, [r for _, r in placed], False, 0)
+        has_com = any(type(t) is ComTask for t in tasks)
+        return cls(robot, frames, table, limits, rows, has_com)
+
+    def write(self, robot: Robot, A: Array, lo: Array, hi: Array, dt: float) -> Array | bool | None:
+        """Write the rows at the robot's cached state into A (M, n), lo and hi (M,).
+
+        ``dt`` [s] is the control period (> 0, checked by the caller). Returns the errors of
+        the task rows (a fresh (M,) array; other rows undefined); None when a value is bad
+        (a non-finite target: the Python path names it); False when the writer no longer
+        matches the robot or the tasks (rebuild it).
+        """
+        if not self.ready(robot):
+            return False
+        for entry in self.gains:
+            g = entry[0].gain
+            if g != entry[2]:
+                self.lpar[entry[1], 2] = g
+                entry[2] = g
+        E = np.empty(self.M)
+        status = _bound_rows_numba(
+            self.inputs, robot.q, robot.v, A, lo, hi, E, self.lim, self.lpar, float(dt)
+        )
+        return E if status == 0 else None
+
+
+def gather(bindings: list[_Binding], P: Array) -> bool:
+    """Copy every task's current target, gains, weight and feed-forward into P.
+
+    Returns False (P then partly updated, and unused) when a task's structure changed.
+    What a setter replaced is copied; arrays a user may edit in place (targets, gains) are
+    copied at every call, except those no one can write (read-only arrays owning their data).
+    """
+    for bnd in bindings:
+        t = bnd.task
+        fixed = bnd.fixed
+        if fixed is not None and fixed(t) != bnd.fixed_values:
+            return False
+        w = t.weight
+        if w != bnd.weight:
+            P[bnd.par] = w
+            bnd.weight = w
+        kp = t.kp
+        if kp.ndim:
+            bnd.kp[...] = t.row_gain(kp, bnd.m)
+            bnd.kp_value = math.nan
+        else:
+            k = float(kp)
+            if k != bnd.kp_value:
+                bnd.kp[...] = k
+                bnd.kp_value = k
+        ffv = t.velocity_feedforward
+        if ffv is not bnd.ff_src:
+            bnd.ff[...] = 0.0 if ffv is None else t.feedforward_rows(ffv, bnd.m)
+            bnd.ff_src = ffv
+        if bnd.kd is not None:
+            bnd.kd_value = _copy_gain(t, t.kd, bnd.kd, bnd.kd_value)
+            ffa = t.acceleration_feedforward
+            if ffa is not bnd.aff_src:
+                bnd.aff[...] = 0.0 if ffa is None else t.feedforward_rows(ffa, bnd.m)  # type: ignore[index]
+                bnd.aff_src = ffa
+        held = bnd.held
+        srcs = (bnd.sources(t),) if bnd.single else bnd.sources(t)
+        for j, dst in enumerate(bnd.targets):
+            src = srcs[j]
+            if src is held[j]:
+                continue
+            if bnd.sized and src.shape != dst.shape:
+                return False
+            dst[...] = src
+            held[j] = None if src.flags.writeable or not src.flags.owndata else src
+    return True
 
 
 def _copy_gain(task: Task, gain: Array, dst: Array, last: float) -> float:
@@ -878,6 +1091,116 @@ def _layout(robot: Robot, t: Task) -> tuple[int, int, int, list[int]]:
         return _POSTURE, -1, 0, []
     m = robot.nq - iq
     return _POSTURE, m, size, list(range(m))
+
+
+def _supported(robot: Robot, tasks: list[Task], acceleration: bool) -> Array | None:
+    """The live view of the frame placements when ``robot`` supports a program of ``tasks``.
+
+    None without numba, for a task kind the robot lacks the data of (a CoM or a torque tick
+    without masses, a posture of a robot with joints other than 1-DoF vector-space ones), or
+    for Pinocchio storage this module does not read.
+    """
+    if _program_numba is None:
+        return None
+    if acceleration and not robot.has_mass:
+        return None
+    if any(type(t) is ComTask for t in tasks) and not robot.has_mass:
+        return None
+    if any(type(t) is PostureTask for t in tasks) and not _vector_space_joints(robot):
+        return None
+    data = robot.data
+    if data.J.ndim != 2 or data.Jcom.ndim != 2:
+        return None  # nv = 1: Pinocchio hands the Jacobians back as vectors
+    return frame_placements_view(data)
+
+
+def _layouts(robot: Robot, tasks: list[Task]) -> list[tuple[int, int, int, list[int]]]:
+    """:func:`_layout` of each task; a posture target of the wrong size raises its error."""
+    layouts = [_layout(robot, t) for t in tasks]
+    for t, (_, m, _, _) in zip(tasks, layouts):
+        if m < 0:  # a posture target of the wrong size: the task's own error, raised
+            t.compute(robot)  # here rather than remembered as "not compilable"
+    return layouts
+
+
+class _Table:
+    """The kernel's description of tasks whose rows start at given rows.
+
+    ``code`` = [task table (T x 13), selected rows and support columns] (positions in the
+    table count from :data:`_HEADER`, the integers a caller puts first), ``P`` the parameter buffer
+    (``n_extra`` entries after the tasks' ``n_par``), ``bindings`` one per task, and
+    ``drift_frames`` the frames of the frame tasks (rows of ``D``).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        tasks: list[Task],
+        layouts: list[tuple[int, int, int, list[int]]],
+        rows0: list[int],
+        acceleration: bool,
+        n_extra: int,
+    ) -> None:
+        model = robot.model
+        idx: list[int] = []
+        tab = np.zeros((len(tasks), _COLUMNS), dtype=np.int64)
+        self.bindings: list[_Binding] = []
+        per_row = 4 if acceleration else 2
+        self.n_par = sum(per_row * m + 1 + size for _, m, size, _ in layouts)
+        self.drift_frames: list[int] = []
+        P = np.zeros(self.n_par + n_extra)
+        par = 0
+        for i, (t, (kind, m, target_size, picked), row0) in enumerate(zip(tasks, layouts, rows0)):
+            tab[i, _KIND] = kind
+            tab[i, _ROW0] = row0
+            tab[i, _ROWS] = m
+            tab[i, _SEL] = len(idx)
+            idx.extend(picked)
+            tab[i, _PAR] = par
+            if kind <= _ORIENTATION:
+                fid = robot.frame_id(t.frame)  # type: ignore[attr-defined]
+                axes = t.axes  # type: ignore[attr-defined]
+                tab[i, _FRAME] = fid
+                tab[i, _DRIFT] = len(self.drift_frames)
+                self.drift_frames.append(fid)
+                tab[i, _AXES] = (
+                    _WORLD
+                    if axes == "world"
+                    else _LOCAL
+                    if axes == "local"
+                    else robot.frame_id(axes)
+                )
+                joint = model.frames[fid].parentJoint
+                cols = [
+                    int(model.joints[j].idx_v) + k
+                    for j in model.supports[joint]
+                    if j > 0
+                    for k in range(model.joints[j].nv)
+                ]
+                tab[i, _SUP] = len(idx)
+                tab[i, _NSUP] = len(cols)
+                idx.extend(cols)
+            elif kind == _POSTURE:
+                tab[i, _IQ], tab[i, _IV] = (7, 6) if robot.floating_base else (0, 0)
+                tab[i, _SUP] = target_size - m  # a full-size target starts with the base
+            elif kind == _LIMIT:
+                vi = [int(i) for i in t.guarded_v_indices]  # type: ignore[attr-defined]
+                tab[i, _SUP] = len(idx)
+                tab[i, _NSUP] = len(vi)
+                idx.extend(vi)
+            elif kind == _JOINT:
+                tab[i, _IQ] = robot.joint_q_index(t.joint)  # type: ignore[attr-defined]
+                tab[i, _IV] = robot.joint_v_index(t.joint)  # type: ignore[attr-defined]
+            kd = par + 1 + 2 * m + target_size if acceleration else -1
+            tab[i, _KD] = kd
+            self.bindings.append(_Binding(t, m, par, P, target_size, row0, kd))
+            par += 1 + per_row * m + target_size
+        base = _HEADER + tab.size  # positions in ``code`` of the selected rows and columns
+        tab[:, _SEL] += base
+        indexed = (tab[:, _KIND] <= _ORIENTATION) | (tab[:, _KIND] == _LIMIT)
+        tab[indexed, _SUP] += base
+        self.code = np.concatenate([tab.ravel(), np.asarray(idx, dtype=np.int64)])
+        self.P = P
 
 
 _WARM = False

@@ -27,7 +27,7 @@ previous tick's active sets.
 from __future__ import annotations
 
 import math
-from collections.abc import Collection, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import FrozenInstanceError, dataclass
 from itertools import accumulate
 from typing import Any, Protocol, runtime_checkable
@@ -37,7 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import as_matrix, as_spd, positive
 from taskprio.batch import StackVelocityBatchResult, stack_velocity_batch
-from taskprio.compiled import Program
+from taskprio.compiled import Program, RowWriter
 from taskprio.errors import TaskprioError, UnknownNameError
 from taskprio.hierarchy import (
     AccelerationResult,
@@ -167,7 +167,25 @@ class StackTorqueResult(_LevelErrors, TorqueResult):
     errors: tuple[Array, ...] = ()
 
 
-class _CompiledOutput:
+class _Frozen:
+    """A result whose fields live in its ``__dict__``, some decoded on first read: no assignment."""
+
+    def _once(self, key: str, build: Callable[[], Any]) -> Any:
+        """``__dict__[key]``, built by ``build`` on first read."""
+        d = self.__dict__
+        got = d.get(key)
+        if got is None:
+            got = d[key] = build()
+        return got
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise FrozenInstanceError(f"cannot assign to field {name!r}")
+
+    def __delattr__(self, name: str) -> None:
+        raise FrozenInstanceError(f"cannot delete field {name!r}")
+
+
+class _CompiledOutput(_Frozen):
     """The lazy per-level decode of a compiled tick's output (see :mod:`taskprio.compiled`).
 
     ``raw`` = (out, n, offs), out = [x (n), diag (3 L), residuals (M), errors (M), active (M),
@@ -175,12 +193,6 @@ class _CompiledOutput:
     without ``raw`` the result holds the ``levels`` and ``errors`` it was given (as
     :func:`dataclasses.replace` passes them).
     """
-
-    def __setattr__(self, name: str, value: object) -> None:
-        raise FrozenInstanceError(f"cannot assign to field {name!r}")
-
-    def __delattr__(self, name: str) -> None:
-        raise FrozenInstanceError(f"cannot delete field {name!r}")
 
     def _parts(
         self,
@@ -290,8 +302,8 @@ class CompiledTorqueResult(_CompiledOutput, StackTorqueResult):  # type: ignore[
 
 
 def _hold(
-    res: _CompiledOutput,
-    raw: tuple[Array, int, IntArray] | None,
+    res: _Frozen,
+    raw: object,
     levels: tuple[LevelDiagnostics, ...] | None = None,
     backend: str = "compiled",
     handed_over: bool = False,
@@ -311,6 +323,45 @@ def _rows(a: Array, active: NDArray[np.bool_], offs: list[int], k: int, every: b
     """The entries of level k of ``a`` (per row) on its active rows (all of them: ``every``)."""
     sl = slice(offs[k], offs[k + 1])
     return a[sl] if every else a[sl][active[sl]]
+
+
+class _HQPOutput(_Frozen):
+    """The lazy per-level decode of a bound stack's compiled-rows tick (:class:`_BoundRows`).
+
+    ``raw`` = (HQP result, the stack levels with rows, the number of stack levels, the errors
+    of every row, per stack level the rows of its tasks): the diagnostics (one per stack
+    level, see :func:`_hqp_diagnostics`) and the task errors are built on first read; without
+    ``raw`` the result holds the ``levels`` and ``errors`` it was given.
+    """
+
+    @property
+    def levels(self) -> tuple[LevelDiagnostics, ...]:
+        """Per stack level, its diagnostics (built on first read)."""
+        raw = self.__dict__["_raw"]
+        got: tuple[LevelDiagnostics, ...] = self._once(
+            "_levels", lambda: _hqp_diagnostics(raw[0], raw[1], raw[2])
+        )
+        return got
+
+    @property
+    def errors(self) -> tuple[Array, ...]:
+        """Per stack level, its task errors (built on first read)."""
+        raw = self.__dict__["_raw"]
+        got: tuple[Array, ...] = self._once("_errors", lambda: tuple(raw[3][sl] for sl in raw[4]))
+        return got
+
+
+class BoundVelocityResult(_HQPOutput, StackVelocityResult):  # type: ignore[override]
+    """A :class:`StackVelocityResult` of a bound stack whose rows :class:`_BoundRows` wrote.
+
+    Its diagnostics and errors are built on first read (see :class:`_HQPOutput`); given
+    ``levels``, ``backend``, ``handed_over`` and ``errors`` (as :func:`dataclasses.replace`
+    passes them) it holds those.
+    """
+
+    def __init__(self, qdot: Array, *fields: Any, raw: Any = None, **named: Any) -> None:
+        self.__dict__["qdot"] = qdot
+        _hold(self, raw, *fields, **named)
 
 
 _EMPTY = np.zeros(0)
@@ -456,6 +507,7 @@ class Stack:
         state = self.__dict__.copy()
         state["_program"] = state["_torque_program"] = None
         state["_no_program"] = state["_no_torque_program"] = None
+        state["_bound_rows"] = state["_no_bound_rows"] = None
         return state
 
     # ----------------------------------------------------------------- structure
@@ -465,6 +517,8 @@ class Stack:
         self._no_program: Robot | None = None  # the robot a program could not be built for
         self._torque_program: Program | None = None  # the same for Stack.torque
         self._no_torque_program: Robot | None = None
+        self._bound_rows: _BoundRows | None = None  # the compiled rows of a bound stack
+        self._no_bound_rows: Robot | None = None
         self._policies = None
 
     def _changed(self) -> None:
@@ -839,9 +893,13 @@ class Stack:
         ``backend`` is ``"hqp:"`` followed by the HQP's path.
         """
         if any(self._bounds):
-            res, problem, diags = self._hqp(robot, False, weight, dt)
+            if weight is None and self._backend != "reference":
+                fast = self._compiled_bound_velocity(robot, dt)
+                if fast is not None:
+                    return fast
+            res, errors, diags = self._hqp(robot, False, weight, dt)
             backend = f"hqp:{res.backend}"
-            return StackVelocityResult(res.x, diags, backend, False, problem.errors)
+            return StackVelocityResult(res.x, diags, backend, False, errors)
         if weight is None and self._backend != "reference":
             fast = self._compiled_velocity(robot)
             if fast is not None:
@@ -871,26 +929,19 @@ class Stack:
 
     def _hqp(
         self, robot: Robot, acceleration: bool, weight: ArrayLike | None, dt: float | None
-    ) -> tuple[HQPResult, Problem, tuple[LevelDiagnostics, ...]]:
+    ) -> tuple[HQPResult, tuple[Array, ...], tuple[LevelDiagnostics, ...]]:
         """Resolve a stack with bound tasks by resolve_hqp (x = v, or with ``acceleration`` vdot).
 
         Level k is its tasks' rows as equalities (the Problem's rows: velocity targets, or
         acceleration targets minus the drift) followed by its bound tasks' rows (see
         :class:`BoundTask`); a level with no row is left out. Returns the HQP result, the
-        problem and one diagnostics entry per stack level (``rank``: the active rows,
-        ``residual``: the slack of every row, ``sigma_min`` NaN, ``damping`` 0).
+        task errors per stack level and one diagnostics entry per stack level (``rank``: the
+        active rows, ``residual``: the slack of every row, ``sigma_min`` NaN, ``damping`` 0).
+
+        :meth:`velocity` without a weight (backend not ``"reference"``) first tries
+        :meth:`_compiled_bound_velocity`.
         """
-        if dt is None:
-            call = "acceleration" if acceleration else "velocity"
-            raise TaskprioError(
-                "this stack holds bound tasks (limits, collision avoidance): pass the control "
-                f"period, stack.{call}(robot, dt=...)"
-            )
-        if any(t.set_based for t in self.tasks):
-            raise TaskprioError(
-                "set-based tasks and bound tasks in one stack: give the limits as bounds "
-                "(taskprio.tasks.JointPositionLimits) instead of a JointLimitTask"
-            )
+        dt = self._check_bound_solve(acceleration, dt)
         problem = self._problem(robot, acceleration, weight, None)
         offs = [0, *accumulate(problem.sizes)]
         J_all, b_all = problem.J, problem.b
@@ -921,10 +972,58 @@ class Stack:
         res = resolve_hqp_stacked(
             J, lo, hi, [counts[k] for k in index], weight=problem.weight, warm_start=self._warm
         )
-        diags = [LevelDiagnostics(math.nan, 0.0, 0, _EMPTY)] * len(self._bounds)
-        for k, lev in zip(index, res.levels):
-            diags[k] = LevelDiagnostics(math.nan, 0.0, int(lev.active.size), lev.slack)
-        return res, problem, tuple(diags)
+        return res, problem.errors, _hqp_diagnostics(res, index, len(self._bounds))
+
+    def _check_bound_solve(self, acceleration: bool, dt: float | None) -> float:
+        """The period ``dt`` of a solve of this bound stack; raises what it lacks."""
+        if dt is None:
+            call = "acceleration" if acceleration else "velocity"
+            raise TaskprioError(
+                "this stack holds bound tasks (limits, collision avoidance): pass the control "
+                f"period, stack.{call}(robot, dt=...)"
+            )
+        flat = self._flat
+        if flat is None:
+            flat = self._flat = [t for level in self._levels for t in level]
+        if any(t.set_based for t in flat):
+            raise TaskprioError(
+                "set-based tasks and bound tasks in one stack: give the limits as bounds "
+                "(taskprio.tasks.JointPositionLimits) instead of a JointLimitTask"
+            )
+        return dt
+
+    def _compiled_bound_velocity(
+        self, robot: Robot, dt: float | None
+    ) -> StackVelocityResult | None:
+        """:meth:`velocity` of a bound stack on the rows of :class:`_BoundRows`.
+
+        The rows are written by :class:`taskprio.compiled.RowWriter` straight into the warm
+        start's buffers (the built-in tasks and joint limits in one numba call, the other parts
+        by their own ``fill`` and :func:`bound_rows`) and solved by
+        :func:`~taskprio.hierarchy.hqp.resolve_hqp_stacked`: the problem :meth:`_hqp` solves,
+        its rows equal to the Python fills'. None when they cannot be written (no numba, a
+        robot the writer does not read, a bad value the Python path names).
+        """
+        period = positive(self._check_bound_solve(False, dt), "dt")
+        rows = self._bound_rows
+        for _attempt in range(2):
+            if rows is None or rows.writer.robot is not robot:
+                if self._no_bound_rows is robot:
+                    return None
+                rows = _BoundRows.build(self, robot, period)
+                self._bound_rows = rows
+                self._no_bound_rows = robot if rows is None else None
+                if rows is None:
+                    return None
+            got = rows.solve(robot, period, self._warm)
+            if got is None:
+                return None
+            if isinstance(got, tuple):
+                res, E = got
+                raw = (res, rows.index, len(self._bounds), E, rows.errors)
+                return BoundVelocityResult(res.x, raw=raw, backend=f"hqp:{res.backend}")
+            rows = None  # the tasks' structure changed: build the rows again
+        return None
 
     def acceleration(
         self, robot: Robot, *, weight: ArrayLike | None = None, dt: float | None = None
@@ -938,9 +1037,9 @@ class Stack:
         ``dt`` [s] is then required and ``backend`` is ``"hqp:"`` and the HQP's path.
         """
         if any(self._bounds):
-            res, problem, diags = self._hqp(robot, True, weight, dt)
+            res, errors, diags = self._hqp(robot, True, weight, dt)
             backend = f"hqp:{res.backend}"
-            return StackAccelerationResult(res.x, diags, backend, False, problem.errors)
+            return StackAccelerationResult(res.x, diags, backend, False, errors)
         problem = self._problem(robot, True, weight, None)
         sol = self.solve(problem, chol=_cholesky(problem))
         return StackAccelerationResult(
@@ -984,10 +1083,10 @@ class Stack:
                 return fast
         M, h = robot.mass_matrix, robot.nonlinear_effects
         if any(self._bounds):
-            hqp, bound_problem, diags = self._hqp(robot, True, M, dt)
+            hqp, errors, diags = self._hqp(robot, True, M, dt)
             tau = M @ hqp.x + h
             backend = f"hqp:{hqp.backend}"
-            return StackTorqueResult(tau, hqp.x, diags, backend, False, bound_problem.errors)
+            return StackTorqueResult(tau, hqp.x, diags, backend, False, errors)
         chol = cholesky(M)
         problem = self._problem(robot, True, M, None)
         sol = self.solve(problem, chol=chol)
@@ -1005,3 +1104,120 @@ def _cholesky(problem: Problem) -> Array | None:
     if problem.weight is None:
         return None
     return as_spd(problem.weight, "weight", size=problem.n)
+
+
+def _hqp_diagnostics(
+    res: HQPResult, index: Sequence[int], levels: int
+) -> tuple[LevelDiagnostics, ...]:
+    """One diagnostics entry per stack level of an HQP result on its levels with rows ``index``.
+
+    ``rank``: the level's active rows, ``residual``: the slack of each of its rows; an empty
+    entry for a level without rows.
+    """
+    diags = [_NO_ROWS] * levels
+    for k, lev in zip(index, res.levels):
+        diags[k] = LevelDiagnostics(math.nan, 0.0, int(lev.active.size), lev.slack)
+    return tuple(diags)
+
+
+_NO_ROWS = LevelDiagnostics(math.nan, 0.0, 0, _EMPTY)
+
+
+@dataclass
+class _BoundRows:
+    """The stacked rows of a bound stack at velocity level, one structure on one robot.
+
+    Level k of the HQP is the rows of its tasks then of its bound tasks (levels without rows
+    left out, ``index`` the stack levels kept, ``sizes`` their rows). ``writer``
+    (:class:`taskprio.compiled.RowWriter`) writes the built-in tasks' rows and the joint
+    limits' in one call; ``tasks`` are the other tasks with their rows (filled by their own
+    ``fill``), ``bounds`` the other bound tasks with theirs (:func:`bound_rows`), and
+    ``errors`` per stack level the rows of its tasks (their errors are read there).
+    """
+
+    writer: RowWriter
+    index: list[int]
+    sizes: tuple[int, ...]
+    tasks: list[tuple[Task, slice]]
+    bounds: list[tuple[BoundTask, slice]]
+    errors: list[slice]
+
+    @classmethod
+    def build(cls, stack: Stack, robot: Robot, dt: float) -> _BoundRows | None:
+        """The rows of ``stack`` on ``robot`` (None when the writer cannot be built)."""
+        entries: list[object] = []
+        own: list[tuple[int, Task | BoundTask]] = []
+        ends: list[tuple[int, int, int]] = []  # per level: first entry, task entries, end
+        for level, bounded in zip(stack._levels, stack._bounds):
+            first = len(entries)
+            for t in level:
+                if RowWriter.covers(t):
+                    entries.append(t)
+                    continue
+                m = t.fill_size(robot)
+                own.append((len(entries), t))
+                entries.append(t.evaluate(robot).dim if m is None else m)
+            tasks_end = len(entries)
+            for bt in bounded:
+                if RowWriter.covers(bt):
+                    entries.append(bt)
+                    continue
+                own.append((len(entries), bt))
+                entries.append(bound_rows(bt, robot, dt, acceleration=False)[0].shape[0])
+            ends.append((first, tasks_end, len(entries)))
+        writer = RowWriter.build(robot, entries)
+        if writer is None:
+            return None
+        rows = writer.rows
+        tasks = [(t, rows[i]) for i, t in own if isinstance(t, Task)]
+        bounds = [(b, rows[i]) for i, b in own if not isinstance(b, Task)]
+        index: list[int] = []
+        sizes: list[int] = []
+        errors: list[slice] = []
+        for k, (first, tasks_end, end) in enumerate(ends):
+            start = rows[first].start if end > first else 0
+            stop = rows[end - 1].stop if end > first else 0
+            task_stop = rows[tasks_end - 1].stop if tasks_end > first else start
+            errors.append(slice(start, task_stop))
+            if stop > start:
+                index.append(k)
+                sizes.append(stop - start)
+        if not sizes:
+            raise TaskprioError("the stack has no rows at this state: nothing to resolve")
+        return cls(writer, index, tuple(sizes), tasks, bounds, errors)
+
+    def solve(
+        self, robot: Robot, dt: float, warm: HQPWarmStart
+    ) -> tuple[HQPResult, Array] | bool | None:
+        """Write the rows into the warm start's buffers and resolve them (resolve_hqp_stacked).
+
+        Returns the result and the errors of every row (the task rows' are meaningful, see
+        ``errors``); False when the structure
+        changed (build the rows again), None when a value must be named by the Python path.
+        """
+        nv = robot.nv
+        A, lo, hi = warm.rows(self.sizes, nv)
+        E = self.writer.write(robot, A, lo, hi, dt)
+        if not isinstance(E, np.ndarray):
+            return E
+        v = robot.v
+        for t, sl in self.tasks:
+            m = t.fill_size(robot)
+            Jv, bv = A[sl], lo[sl]
+            if m is None:
+                terms = t.evaluate(robot)
+                if terms.jacobian.shape != Jv.shape or terms.error.shape != bv.shape:
+                    return False
+                t.write_terms(terms, Jv, bv, acceleration=False, v=v)
+                E[sl] = terms.error
+            elif m != bv.shape[0]:
+                return False
+            else:
+                E[sl] = t.fill(robot, Jv, bv, acceleration=False, v=v)
+            hi[sl] = bv
+        for bt, sl in self.bounds:
+            Jb, lb, ub = bound_rows(bt, robot, dt, acceleration=False)
+            if np.shape(Jb) != (sl.stop - sl.start, nv):
+                return False
+            A[sl], lo[sl], hi[sl] = Jb, lb, ub
+        return resolve_hqp_stacked(A, lo, hi, self.sizes, warm_start=warm), E

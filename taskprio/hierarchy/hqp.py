@@ -239,6 +239,33 @@ class HQPResult:
     backend: str
 
 
+class _ActiveSetResult(HQPResult):
+    """An :class:`HQPResult` of the fast path whose levels are built on first read.
+
+    It holds fresh copies of the fast path's answer (x, every row's slack, the active rows
+    per level); ``levels`` are views of them.
+    """
+
+    def __init__(self, x: Array, slack: Array, active: IndexArray, ws: ActiveSetWorkspace) -> None:
+        d = self.__dict__
+        d["x"] = x
+        d["backend"] = "active-set"
+        d["_parts"] = (slack, active, ws.offs.tolist(), ws.counts.tolist())
+
+    @property
+    def levels(self) -> tuple[HQPLevel, ...]:
+        """Per level, its slack and active rows (built on first read)."""
+        got: tuple[HQPLevel, ...] | None = self.__dict__.get("_levels")
+        if got is None:
+            slack, active, offs, counts = self.__dict__["_parts"]
+            got = tuple(
+                HQPLevel(slack[a:b], active[a : a + c])
+                for a, b, c in zip(offs[:-1], offs[1:], counts)
+            )
+            self.__dict__["_levels"] = got
+        return got
+
+
 @dataclass
 class HQPWarmStart:
     """Active sets and buffers of the previous solve, reused when the next has the same structure.
@@ -727,6 +754,18 @@ def resolve_hqp_stacked(
     Raises:
         TaskprioError: as :func:`resolve_hqp`, naming the level and row.
     """
+    warm = None if warm_start is None else warm_start.active
+    if (
+        warm is not None
+        and J is warm.A
+        and lower is warm.lo
+        and upper is warm.hi
+        and weight is None
+        and (sizes is warm.sizes or tuple(sizes) == warm.sizes)
+    ):
+        # The buffers of HQPWarmStart.rows for these sizes, filled in place: nothing to check
+        # or copy (their values are checked by the fast path's kernel).
+        return _solve(warm, None, None, 0.0, warm_start, True)
     sizes = tuple(int(m) for m in sizes)
     if not (
         isinstance(J, np.ndarray)
@@ -769,7 +808,7 @@ def _solve(
     messages of :func:`_validate`.
     """
     n = ws.n
-    rho = float(regularization)
+    rho = 0.0 if regularization == 0.0 else float(regularization)
     if not math.isfinite(rho) or rho < 0.0:
         raise TaskprioError(f"regularization must be finite and >= 0, got {regularization!r}")
     L = None if weight is None else as_spd(weight, "weight", size=n)
@@ -803,13 +842,8 @@ def _solve(
             backend = "+".join(sorted(solvers)) or "least-squares"
             _guess_state(ws, A, y)
     if code > 0 and L is None:
-        # Views of fresh copies: the workspace is overwritten by the next call.
-        slack, active = ws.slack.copy(), ws.active.copy()
-        found = tuple(
-            HQPLevel(slack[a:b], active[a : a + c])
-            for (a, b), c in zip(_bounds(ws), ws.counts.tolist())
-        )
-        return HQPResult(ws.y.copy(), found, "active-set")
+        # Fresh copies: the workspace is overwritten by the next call.
+        return _ActiveSetResult(ws.y.copy(), ws.slack.copy(), ws.active.copy(), ws)
     if code > 0:
         y = ws.y.copy()
         backend = "active-set"

@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from taskprio._validation import as_vector, positive
 from taskprio.errors import TaskprioError, UnknownNameError
+from taskprio.jit import njit
 from taskprio.robot import Robot
 
 Array = NDArray[np.float64]
@@ -131,9 +132,6 @@ class CollisionAvoidance:
         obstacles: static :class:`Obstacle` objects the pairs may name.
         geometry_model: the robot's collision geometry; by default it is read from the
             robot's URDF (collision elements) at the first :meth:`bounds` call.
-
-    Attributes:
-        states: per row, the :class:`PairState` of the last :meth:`bounds` call.
     """
 
     def __init__(
@@ -166,7 +164,20 @@ class CollisionAvoidance:
         self._given_model = geometry_model
         self._built: tuple[pin.Model, pin.GeometryModel, pin.GeometryData] | None = None
         self._row_data: _Rows | None = None
-        self.states: list[PairState] = []
+        #: (names, d, witness points (2 rows, 3), normals) of the last bounds() call.
+        self._last: tuple[list[tuple[str, str]], Array, Array, Array] | None = None
+
+    @property
+    def states(self) -> list[PairState]:
+        """Per row, the :class:`PairState` of the last :meth:`bounds` call (empty before one)."""
+        if self._last is None:
+            return []
+        names, d, points, n = self._last
+        m = d.shape[0]
+        return [
+            PairState(names[k], float(d[k]), points[k].copy(), points[m + k].copy(), n[k].copy())
+            for k in range(m)
+        ]
 
     # ------------------------------------------------------------------ geometry
     def geometry(self, robot: Robot) -> tuple[pin.GeometryModel, pin.GeometryData]:
@@ -264,7 +275,8 @@ class CollisionAvoidance:
         names = [(objects[p.first].name, objects[p.second].name) for p in pairs]
         first = [_support_mask(robot, objects[p.first].parentJoint) for p in pairs]
         second = [-_support_mask(robot, objects[p.second].parentJoint) for p in pairs]
-        rows = _Rows(gmodel, gdata, names, np.stack(first + second))
+        results = [gdata.distanceResults[k] for k in range(len(pairs))]
+        rows = _Rows(gmodel, gdata, names, np.stack(first + second), results)
         self._row_data = rows
         return rows
 
@@ -275,7 +287,7 @@ class CollisionAvoidance:
         (world frame, ``data.J``: linear part the velocity of the body point at the world
         origin), :math:`J_p = (J_v - [p]_\times J_\omega) S_j` with :math:`S_j` the 0/1 mask of
         the columns supporting joint j, so that :math:`n^T J_p = (n^T J_v + (p \times n)^T
-        J_\omega) S_j`; the distances come from ``pin.computeDistance`` on the placements of one
+        J_\omega) S_j`; the distances come from ``pin.computeDistances`` on the placements of one
         ``pin.updateGeometryPlacements`` (the geometry data keeps its requests and results).
 
         Args:
@@ -290,32 +302,35 @@ class CollisionAvoidance:
         """
         positive(dt, "dt")
         rows = self._rows(robot)
-        gmodel, gdata = rows.gmodel, rows.gdata
+        gmodel, gdata, results = rows.gmodel, rows.gdata, rows.results
         pin.updateGeometryPlacements(robot.model, robot.data, gmodel, gdata)
-        m = len(rows.names)
-        results = [pin.computeDistance(gmodel, gdata, k) for k in range(m)]
-        d = np.array([res.min_distance for res in results])
-        p1 = np.array([res.getNearestPoint1() for res in results])
-        p2 = np.array([res.getNearestPoint2() for res in results])
-        n = p1 - p2
-        apart = d > NORMAL_FROM_POINTS_MIN
-        if apart.all():
-            n /= np.sqrt(np.einsum("ij,ij->i", n, n))[:, None]
-        else:  # coal's normal points from the first object to the second
-            for k in range(m):
-                n[k] = n[k] / math.sqrt(n[k] @ n[k]) if apart[k] else -results[k].normal
-        # [n; p x n] per point, both points of every row stacked: (2m, 6) @ (6, nv).
-        points = np.concatenate((p1, p2))
-        normals = np.concatenate((n, n))
-        coefficients = np.concatenate((normals, _cross_rows(points, normals)), axis=1)
-        X = (coefficients @ robot.data.J) * rows.masks
-        J = X[:m] + X[m:]
-        lower = np.where(
-            d < self.d_influence,
-            -self.gain * (d - self.d_safe) / (self.d_influence - self.d_safe),
-            -np.inf,
+        pin.computeDistances(gmodel, gdata)  # every pair, into the results of ``rows``
+        m = len(results)
+        distances = [res.min_distance for res in results]
+        d = np.array(distances)
+        # The witness points, both points of every row stacked: (2m, 3).
+        first = [res.getNearestPoint1() for res in results]
+        points = np.array(first + [res.getNearestPoint2() for res in results])
+        n = np.zeros((m, 3))
+        if min(distances) <= NORMAL_FROM_POINTS_MIN:
+            for k, res in enumerate(results):
+                if distances[k] <= NORMAL_FROM_POINTS_MIN:
+                    n[k] = -res.normal  # coal's normal points from the first object to the second
+        J = np.empty((m, robot.nv))
+        lower = np.empty(m)
+        _damper_rows(
+            robot.data.J,
+            points,
+            d,
+            rows.masks,
+            self.d_safe,
+            self.d_influence,
+            self.gain,
+            n,
+            J,
+            lower,
         )
-        self.states = [PairState(rows.names[k], float(d[k]), p1[k], p2[k], n[k]) for k in range(m)]
+        self._last = (rows.names, d, points, n)
         return J, lower, np.full(m, np.inf)
 
 
@@ -329,21 +344,68 @@ class _Rows:
         names: per row, the two geometry objects.
         masks: (2 rows, nv): on row k the 0/1 columns supporting the first object's joint,
             on row rows + k minus those of the second object's joint.
+        results: per row, coal's distance result of its pair in ``gdata`` (a live reference:
+            ``pin.computeDistances`` writes it).
     """
 
     gmodel: pin.GeometryModel
     gdata: pin.GeometryData
     names: list[tuple[str, str]]
     masks: Array
+    results: list[coal.DistanceResult]
 
 
-#: Index orders of the cross product's components: (a x b)_i = a_j b_k - a_k b_j.
-_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
+def _damper_rows(
+    Jw: Array,
+    points: Array,
+    d: Array,
+    masks: Array,
+    d_safe: float,
+    d_influence: float,
+    gain: float,
+    n: Array,
+    J: Array,
+    lower: Array,
+) -> None:
+    r"""The velocity-damper rows of :meth:`CollisionAvoidance.bounds`, written into J and lower.
 
-
-def _cross_rows(a: Array, b: Array) -> Array:
-    """Row-wise cross products of two (m, 3) arrays (``np.cross`` without its axis handling)."""
-    return a[:, _NEXT] * b[:, _PREV] - a[:, _PREV] * b[:, _NEXT]
+    Per row k with witness points :math:`p_1` = ``points[k]``, :math:`p_2` =
+    ``points[m + k]`` (world frame [m]) and distance :math:`d_k`: the normal
+    :math:`n = (p_1 - p_2)/\|p_1 - p_2\|` when :math:`d_k >` :data:`NORMAL_FROM_POINTS_MIN`
+    (written into ``n[k]``; else ``n[k]`` holds coal's, given), the row
+    :math:`J_k = \sum_{s=1,2} ((n^T J_v + (p_s \times n)^T J_\omega) \circ \mathrm{mask}_s)`
+    on the joint Jacobians ``Jw`` = ``data.J`` (6, nv) (``masks`` row k: the first point's
+    supporting columns, row m + k minus the second's), and the bound
+    :math:`-\xi (d_k - d_s)/(d_i - d_s)` below :math:`d_i`, else :math:`-\infty`.
+    """
+    m = d.shape[0]
+    nv = Jw.shape[1]
+    for k in range(m):
+        if d[k] > NORMAL_FROM_POINTS_MIN:
+            nx = points[k, 0] - points[m + k, 0]
+            ny = points[k, 1] - points[m + k, 1]
+            nz = points[k, 2] - points[m + k, 2]
+            size = math.sqrt(nx * nx + ny * ny + nz * nz)
+            n[k, 0] = nx / size
+            n[k, 1] = ny / size
+            n[k, 2] = nz / size
+        nx, ny, nz = n[k, 0], n[k, 1], n[k, 2]
+        for j in range(nv):
+            J[k, j] = 0.0
+        for side in range(2):
+            r = side * m + k
+            px, py, pz = points[r, 0], points[r, 1], points[r, 2]
+            cx = py * nz - pz * ny  # p x n
+            cy = pz * nx - px * nz
+            cz = px * ny - py * nx
+            for j in range(nv):
+                lin = nx * Jw[0, j] + ny * Jw[1, j] + nz * Jw[2, j]
+                ang = cx * Jw[3, j] + cy * Jw[4, j] + cz * Jw[5, j]
+                J[k, j] += (lin + ang) * masks[r, j]
+        if d[k] < d_influence:
+            lower[k] = -gain * (d[k] - d_safe) / (d_influence - d_safe)
+        else:
+            lower[k] = -math.inf
 
 
 def _support_mask(robot: Robot, joint: int) -> Array:
@@ -355,3 +417,6 @@ def _support_mask(robot: Robot, joint: int) -> Array:
         mask[jm.idx_v : jm.idx_v + jm.nv] = 1.0
         joint = model.parents[joint]
     return mask
+
+
+_damper_rows = njit(_damper_rows)

@@ -31,6 +31,8 @@ Formulas (the velocity-level forms of pink and mink, with :math:`\Delta q = v\,d
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -86,6 +88,12 @@ def _per_joint(
     return rows, np.array(values[rows], dtype=np.float64)
 
 
+def _frozen(a: NDArray[Any]) -> NDArray[Any]:
+    """``a`` made read-only (an attribute the rows are built from, fixed at construction)."""
+    a.flags.writeable = False
+    return a
+
+
 def _time_step(dt: float) -> float:
     return positive(dt, "dt")
 
@@ -100,6 +108,10 @@ class JointPositionLimits:
 
     Attributes:
         v_indices: velocity index of each row.
+        q_indices: configuration index of each row (read-only).
+        q_min: lower position limit of each row [rad or m] (read-only).
+        q_max: upper position limit of each row [rad or m] (read-only).
+        gain: :math:`\gamma`, read at every :meth:`bounds` call.
     """
 
     def __init__(self, robot: Robot, *, gain: float = DEFAULT_POSITION_GAIN) -> None:
@@ -109,12 +121,11 @@ class JointPositionLimits:
         lo, hi = robot.position_limits
         q_idx, v_idx = _one_dof_joints(robot)
         finite = np.isfinite(lo[q_idx]) & np.isfinite(hi[q_idx])
-        self._q_index = q_idx[finite]
+        self.q_indices = _frozen(q_idx[finite])
         self.v_indices = v_idx[finite]
-        self._q_min = lo[self._q_index]
-        self._q_max = hi[self._q_index]
-        self._J = _selection(self.v_indices, robot.nv)
-        self._J.flags.writeable = False
+        self.q_min = _frozen(lo[self.q_indices])
+        self.q_max = _frozen(hi[self.q_indices])
+        self._J = _frozen(_selection(self.v_indices, robot.nv))
 
     def bounds(self, robot: Robot, *, dt: float) -> tuple[Array, Array, Array]:
         r"""Rows :math:`\gamma (q_{min} - q)/dt \le v_i \le \gamma (q_{max} - q)/dt` [rad/s].
@@ -122,11 +133,15 @@ class JointPositionLimits:
         Args:
             robot: the robot, at its cached configuration q.
             dt: the control period [s] (> 0).
+
+        Returns:
+            (J, lower, upper): J the constant selection rows (read-only, the same array at
+            every call), fresh bounds.
         """
         step = _time_step(dt)
-        q = robot.q[self._q_index]
+        q = robot.q[self.q_indices]
         scale = self.gain / step
-        return self._J.copy(), scale * (self._q_min - q), scale * (self._q_max - q)
+        return self._J, scale * (self.q_min - q), scale * (self.q_max - q)
 
 
 class JointVelocityLimits:
@@ -139,19 +154,23 @@ class JointVelocityLimits:
 
     Attributes:
         v_indices: velocity index of each row.
+        v_max: the speed limit of each row [rad/s, m/s] (read-only).
     """
 
     def __init__(self, robot: Robot, *, limits: ArrayLike | None = None) -> None:
-        self.v_indices, self._vmax = _per_joint(
-            robot, limits, robot.velocity_limits, "velocity limits"
-        )
-        self._J = _selection(self.v_indices, robot.nv)
-        self._J.flags.writeable = False
+        self.v_indices, v_max = _per_joint(robot, limits, robot.velocity_limits, "velocity limits")
+        self.v_max = _frozen(v_max)
+        self._J = _frozen(_selection(self.v_indices, robot.nv))
 
     def bounds(self, robot: Robot, *, dt: float) -> tuple[Array, Array, Array]:
-        r"""Rows :math:`-v_{max} \le v_i \le v_{max}`; dt (> 0) is checked, not used."""
+        r"""Rows :math:`-v_{max} \le v_i \le v_{max}`; dt (> 0) is checked, not used.
+
+        Returns:
+            (J, lower, upper): J the constant selection rows (read-only, the same array at
+            every call), fresh bounds.
+        """
         _time_step(dt)
-        return self._J.copy(), -self._vmax.copy(), self._vmax.copy()
+        return self._J, -self.v_max, self.v_max.copy()
 
 
 class JointAccelerationLimits:
@@ -166,19 +185,25 @@ class JointAccelerationLimits:
 
     Attributes:
         v_indices: velocity index of each row.
+        a_max: the acceleration limit of each row [rad/s^2, m/s^2] (read-only).
     """
 
     def __init__(self, robot: Robot, limits: ArrayLike) -> None:
-        self.v_indices, self._amax = _per_joint(robot, limits, None, "acceleration limits")
-        self._J = _selection(self.v_indices, robot.nv)
-        self._J.flags.writeable = False
+        self.v_indices, a_max = _per_joint(robot, limits, None, "acceleration limits")
+        self.a_max = _frozen(a_max)
+        self._J = _frozen(_selection(self.v_indices, robot.nv))
 
     def bounds(self, robot: Robot, *, dt: float) -> tuple[Array, Array, Array]:
-        r"""Rows :math:`v_0 - a_{max} dt \le v_i \le v_0 + a_{max} dt` at the cached velocity."""
+        r"""Rows :math:`v_0 - a_{max} dt \le v_i \le v_0 + a_{max} dt` at the cached velocity.
+
+        Returns:
+            (J, lower, upper): J the constant selection rows (read-only, the same array at
+            every call), fresh bounds.
+        """
         step = _time_step(dt)
         v0 = robot.v[self.v_indices]
-        reach = self._amax * step
-        return self._J.copy(), v0 - reach, v0 + reach
+        reach = self.a_max * step
+        return self._J, v0 - reach, v0 + reach
 
 
 class TorqueLimits:
