@@ -1216,6 +1216,10 @@ class _BoundRows:
                 E[sl] = t.fill(robot, Jv, bv, acceleration=False, v=v)
             hi[sl] = bv
         for bt, sl in self.bounds:
+            write = getattr(bt, "write_bounds", None)
+            if write is not None and bt.rows(robot) == sl.stop - sl.start:  # type: ignore[attr-defined]
+                write(robot, A[sl], lo[sl], hi[sl], dt=dt)
+                continue
             Jb, lb, ub = bound_rows(bt, robot, dt, acceleration=False)
             if np.shape(Jb) != (sl.stop - sl.start, nv):
                 return False

@@ -300,6 +300,23 @@ class CollisionAvoidance:
             (J, lower, upper), J of shape (pairs of geometry objects, nv); ``lower = -inf``
             on the rows farther apart than ``d_influence``.
         """
+        m = self.rows(robot)
+        J, lower, upper = np.empty((m, robot.nv)), np.empty(m), np.empty(m)
+        self.write_bounds(robot, J, lower, upper, dt=dt)
+        return J, lower, upper
+
+    def rows(self, robot: Robot) -> int:
+        """The number of rows of :meth:`bounds` on ``robot`` (one per pair of objects)."""
+        return len(self._rows(robot).names)
+
+    def write_bounds(
+        self, robot: Robot, J: Array, lower: Array, upper: Array, *, dt: float
+    ) -> None:
+        """:meth:`bounds` written into J (m, nv), lower and upper (m,) (C-contiguous float64).
+
+        For a caller that stacks the rows of several tasks in one buffer (a
+        :class:`~taskprio.Stack`): nothing is allocated for them.
+        """
         positive(dt, "dt")
         rows = self._rows(robot)
         gmodel, gdata, results = rows.gmodel, rows.gdata, rows.results
@@ -316,22 +333,18 @@ class CollisionAvoidance:
             for k, res in enumerate(results):
                 if distances[k] <= NORMAL_FROM_POINTS_MIN:
                     n[k] = -res.normal  # coal's normal points from the first object to the second
-        J = np.empty((m, robot.nv))
-        lower = np.empty(m)
         _damper_rows(
             robot.data.J,
             points,
             d,
             rows.masks,
-            self.d_safe,
-            self.d_influence,
-            self.gain,
+            (self.d_safe, self.d_influence, self.gain),
             n,
             J,
             lower,
+            upper,
         )
         self._last = (rows.names, d, points, n)
-        return J, lower, np.full(m, np.inf)
 
 
 @dataclass(frozen=True)
@@ -360,14 +373,15 @@ def _damper_rows(
     points: Array,
     d: Array,
     masks: Array,
-    d_safe: float,
-    d_influence: float,
-    gain: float,
+    damper: tuple[float, float, float],
     n: Array,
     J: Array,
     lower: Array,
+    upper: Array,
 ) -> None:
-    r"""The velocity-damper rows of :meth:`CollisionAvoidance.bounds`, written into J and lower.
+    r"""The velocity-damper rows of :meth:`CollisionAvoidance.bounds`, written into J and bounds.
+
+    ``damper`` = (:math:`d_s`, :math:`d_i`, :math:`\xi`); ``upper`` is :math:`+\infty`.
 
     Per row k with witness points :math:`p_1` = ``points[k]``, :math:`p_2` =
     ``points[m + k]`` (world frame [m]) and distance :math:`d_k`: the normal
@@ -378,9 +392,11 @@ def _damper_rows(
     supporting columns, row m + k minus the second's), and the bound
     :math:`-\xi (d_k - d_s)/(d_i - d_s)` below :math:`d_i`, else :math:`-\infty`.
     """
+    d_safe, d_influence, gain = damper
     m = d.shape[0]
     nv = Jw.shape[1]
     for k in range(m):
+        upper[k] = math.inf
         if d[k] > NORMAL_FROM_POINTS_MIN:
             nx = points[k, 0] - points[m + k, 0]
             ny = points[k, 1] - points[m + k, 1]
