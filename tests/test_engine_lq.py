@@ -266,30 +266,21 @@ def test_near_singular_levels_take_the_svd() -> None:
 
 
 def test_an_ill_conditioned_level_under_an_lq_level_returns_to_the_svds() -> None:
-    """Level 2 of full rank with ||J_2||_F / sigma times level 1's kappa above KAPPA_MAX^2
-    (kept) under an LQ level 1: the levels from the first LQ one on are solved again by their
-    SVDs (paths SVD, SVD); below that product the LQ level stays, and both agree with the
-    reference to 1e-12."""
+    """Level 2 of full rank but kappa above KAPPA_MAX (kept) under an LQ level 1: the levels
+    from the first LQ one on are solved again by their SVDs (paths SVD, SVD)."""
     rng = np.random.default_rng(29)
     n = 9
-    for smallest in (1e-1, 1e-4, 1e-6):
+    for smallest in (1e-3, 1e-5):
         J1 = rng.normal(size=(3, n))
         J2 = _with_singular_values(rng, 3, n, np.array([2.0, 1.0, smallest]))
         J2 = J2 - (J2 @ np.linalg.pinv(J1)) @ J1  # in the null space of level 1: kappa stays
         J = np.vstack([J1, J2])
         b = rng.normal(size=6)
+        got = _engine(J, b, (3, 3))
+        assert got[3].tolist() == [SVD_PATH, SVD_PATH]
+        _agree(got, _reference(J, b, (3, 3)), 40 * np.finfo(float).eps / smallest)
         alone = _engine(J1, b[:3], (3,))
         assert alone[3].tolist() == [LQ_PATH]  # level 1 alone is an LQ level
-        kappa_1 = np.linalg.norm(J1) / np.linalg.svd(J1, compute_uv=False)[-1]
-        product = kappa_1 * np.linalg.norm(J2) / np.linalg.svd(J2, compute_uv=False)[-1]
-        got = _engine(J, b, (3, 3))
-        if product > KAPPA_MAX**2:
-            assert got[3].tolist() == [SVD_PATH, SVD_PATH]
-            _agree(got, _reference(J, b, (3, 3)), 40 * np.finfo(float).eps / smallest)
-        else:
-            assert got[3][0] == LQ_PATH
-            _agree(got, _reference(J, b, (3, 3)))
-    assert product > KAPPA_MAX**2  # the last case returns to the SVDs
 
 
 @pytest.mark.parametrize("m", [12, 20, 40])

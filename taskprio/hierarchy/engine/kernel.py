@@ -37,11 +37,12 @@ diagnostics) with four changes of representation that make a control tick cheap:
    :math:`\sigma_{min}`, or for the last level with more rows than freedom left, the same on
    :math:`J_k Z` (Z an orthonormal basis of range(N)). Every other level takes its SVD
    (Jacobi, or LAPACK above :data:`~taskprio.hierarchy.engine.svd.JACOBI_MAX_ROWS`). When a
-   level below an LQ level would invert a direction with :math:`\|J_k\|_F / \sigma` times
-   the largest condition of the LQ levels above 100^2 (which would amplify the LQ projector's
-   round-off in another basis beyond 1e-12; the level's own norm, since the round-off enters
-   as :math:`J_k\,\delta N`), the levels from the first LQ one on are solved again by their
-   SVDs. Single solves, the compiled tick and the batch all run this one loop.
+   level below an LQ level would invert a direction of condition above 100 (which would
+   amplify the LQ projector's round-off in another basis beyond 1e-12), the levels from the
+   first LQ one on are solved again by their SVDs (the condition measured on the level's own
+   norm, :math:`\|J_k\|_F / \sigma`: the LQ projector's round-off enters as
+   :math:`J_k\,\delta N`). Single solves, the compiled tick and the batch all run this one
+   loop.
 
 Set-based rows (Moe et al. 2016) are activated inside the same call by :func:`solve_ws`: a
 row with mode +1 or -1 (its outward direction) joins its level only when the solution without
@@ -320,7 +321,6 @@ def recursion_paths(
     # The LQ paths: Nakamura's method with an exact projector only (module docstring of lq).
     allow_lq = method == 0 and not damped_projector
     k0 = -1  # the first level that took an LQ path, and the state above it
-    kappa_lq = 0.0  # the largest ||J_p||_F / sigma_min of the levels on an LQ path
     r0 = 0
     noise0 = 0.0
     r = 0
@@ -331,10 +331,9 @@ def recursion_paths(
     k = 0
     while k < L:
         if restart:
-            # A level below an LQ level inverts a direction with ||J_k|| / sigma times the
-            # LQ levels' kappa above KAPPA_MAX^2 (it would amplify the LQ projector's
-            # round-off, in another basis than the SVD's, beyond 1e-12): the levels from the
-            # first LQ one on again, by their SVDs.
+            # A level below an LQ level inverts a direction of ||J_k|| / sigma above
+            # KAPPA_MAX (it would amplify the LQ projector's round-off, in another basis than
+            # the SVD's, beyond 1e-12): the levels from the first LQ one on again, by SVDs.
             restart = False
             allow_lq = False
             for t in range(n):
@@ -343,7 +342,6 @@ def recursion_paths(
             noise = noise0
             k = k0
             k0 = -1
-            kappa_lq = 0.0
         Jk = J[offs[k] : offs[k + 1]]
         bk = b[offs[k] : offs[k + 1]]
         m = Jk.shape[0]
@@ -431,7 +429,7 @@ def recursion_paths(
                     sid[i] = -2
             rank = count_above(s, m, floor)
             used = count_above(s, m, tol)
-            if k0 >= 0 and used > 0 and kappa_lq * norm > KAPPA_MAX * KAPPA_MAX * s[used - 1]:
+            if k0 >= 0 and used > 0 and norm > KAPPA_MAX * s[used - 1]:
                 restart = True
                 continue
             lam2_p = kept_filter(s, used, pol, f)
@@ -499,7 +497,7 @@ def recursion_paths(
             Qb = ws[: p * m].reshape(p, m)  # Q_h, in Jbuf's block
             sigma = lq_sigma(W, p, fro, Lm, Qb, sJ, fJ, Gm)
             if lq_applies(sigma, fro, tol, pol):
-                if k0 >= 0 and kappa_lq * norm > KAPPA_MAX * KAPPA_MAX * sigma:
+                if k0 >= 0 and norm > KAPPA_MAX * sigma:
                     restart = True
                     continue
                 level_residual(Jk, bk, x, yk)
@@ -535,10 +533,9 @@ def recursion_paths(
             fro = frobenius(Jp)
             sigma = lq_sigma(Jp, m, fro, Lm, vt, sJ, fJ, Gm)
         if lq_applies(sigma, fro, tol, pol):
-            if k0 >= 0 and kappa_lq * norm > KAPPA_MAX * KAPPA_MAX * sigma:
+            if k0 >= 0 and norm > KAPPA_MAX * sigma:
                 restart = True
                 continue
-            kappa_lq = max(kappa_lq, fro / sigma)
             if k0 < 0:
                 k0 = k
                 r0 = r
@@ -571,7 +568,7 @@ def recursion_paths(
         used = count_above(s, kk, tol)
         if ambiguous(s, used, pol):
             return HAND_OVER
-        if k0 >= 0 and used > 0 and kappa_lq * norm > KAPPA_MAX * KAPPA_MAX * s[used - 1]:
+        if k0 >= 0 and used > 0 and norm > KAPPA_MAX * s[used - 1]:
             restart = True
             continue
         lam2_p = kept_filter(s, used, pol, f)

@@ -65,17 +65,12 @@ m x n level (LAPACK beyond the Jacobi size: a 32-row posture on 32 joints in the
 by a QR of m x p and r reflections.
 
 **Below an LQ level** the projector is the SVD path's up to round-off in another basis,
-:math:`\delta N` of order :math:`n\epsilon\kappa_{LQ}` (:math:`\kappa_{LQ}` the largest
-:math:`\|J_p\|_F / \sigma_{min}` of the LQ levels), which a lower level k amplifies as
+:math:`\delta N` of order :math:`n\epsilon\kappa_F`, which a lower level k amplifies as
 :math:`J_k\,\delta N` by :math:`\|J_k\|_F / \sigma` for each direction it inverts (its own
 norm: the error enters through the unprojected rows). The engine's loop therefore solves the
 levels from the first LQ one on again by their SVDs when a level below it would invert a
-direction with :math:`\kappa_{LQ}\|J_k\|_F / \sigma >` :data:`KAPPA_MAX`:math:`^2` (a
-kept singular value of the projection small against the level's scale: a near-singular
-configuration of that level). The bound :math:`n\epsilon\,` :data:`KAPPA_MAX`:math:`^2`
-on the relative change of such a level's step is pessimistic: a Panda stack at
-:math:`\kappa_{LQ}\|J_k\|_F / \sigma = 8.5\cdot 10^4` moved it by 1.9e-12, 90 times
-less than the bound.
+direction with :math:`\|J_k\|_F / \sigma >` :data:`KAPPA_MAX` (a kept singular value of the
+projection small against the level's scale: a near-singular configuration of that level).
 """
 
 from __future__ import annotations
