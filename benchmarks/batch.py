@@ -9,10 +9,6 @@ For each batch size B one row per thread count (1 and 2, through ``numba.set_num
   against B single ticks ``robot.update(q); stack.velocity(robot)`` (the compiled tick) in
   the same run.
 
-A line per batch size gives the share of each level's solves on each path of the engine's
-loop (:func:`taskprio.hierarchy.engine.kernel.recursion_paths`: certified LQ, SVD,
-selection, ...), the paths the batched solve takes problem by problem.
-
 With ``--jax`` a row ``jax`` times ``backend="jax"`` (after its compilation) on the same rows.
 
 Times are medians (and the 90th percentile) of ``--repeat`` runs after a warm-up (the batched
@@ -37,27 +33,6 @@ import numpy as np
 from taskprio.bench.scenarios import panda
 from taskprio.hierarchy import resolve_velocity
 from taskprio.hierarchy.batch import resolve_velocity_batch
-from taskprio.hierarchy.engine.kernel import (
-    BASIS_PATH,
-    LQ_PATH,
-    NO_FREEDOM,
-    NO_ROWS,
-    SELECTION_PATH,
-    SVD_PATH,
-    recursion_paths,
-    workspace_size,
-)
-from taskprio.hierarchy.solve import plan
-from taskprio.inverses import InversePolicy
-
-PATH_NAMES = {
-    SVD_PATH: "svd",
-    LQ_PATH: "lq",
-    BASIS_PATH: "basis",
-    SELECTION_PATH: "selection",
-    NO_FREEDOM: "no freedom",
-    NO_ROWS: "no rows",
-}
 
 
 def timed(fn: Callable[[], object], repeat: int) -> tuple[float, float, float]:
@@ -69,28 +44,6 @@ def timed(fn: Callable[[], object], repeat: int) -> tuple[float, float, float]:
         wall.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
     return float(np.median(wall)), float(np.percentile(wall, 90)), float(np.median(cpu))
-
-
-def path_shares(
-    J: np.ndarray, b: np.ndarray, sizes: tuple[int, ...], policies: tuple[InversePolicy, ...]
-) -> str:
-    """Per level, the share of the B problems on each path of the engine's loop."""
-    B, M, n = J.shape
-    L = len(sizes)
-    offs, pols = plan(tuple(policies), sizes)
-    x, diag = np.zeros(n), np.zeros((L, 3))
-    Q, wq, ws = np.zeros((M, n)), np.zeros(M), np.empty(workspace_size(M, n))
-    paths = np.zeros(L, dtype=np.int64)
-    counts = np.zeros((L, len(PATH_NAMES)), dtype=np.int64)
-    for i in range(B):
-        recursion_paths(J[i], b[i], offs, pols, np.zeros(L), 0, False, False, x, diag, Q, wq, ws,
-                        paths)  # fmt: skip
-        counts[np.arange(L), paths] += 1
-    return "; ".join(
-        f"level {k + 1}: "
-        + ", ".join(f"{PATH_NAMES[p]} {100 * c / B:.0f}%" for p, c in enumerate(counts[k]) if c)
-        for k in range(L)
-    )
 
 
 def rows(B: int, threads: list[int], repeat: int, jax: bool, rng: np.random.Generator) -> None:
@@ -121,7 +74,6 @@ def rows(B: int, threads: list[int], repeat: int, jax: bool, rng: np.random.Gene
     def batch() -> None:
         resolve_velocity_batch(J, b, sizes, inverse=policies)
 
-    print(f"B={B} paths: {path_shares(J, b, sizes, policies)}")
     ticks()  # warm-up: the compiled tick of this stack
     single = timed(singles, repeat)
     tick = timed(ticks, repeat)

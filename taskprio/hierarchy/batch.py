@@ -7,8 +7,7 @@ for reinforcement learning or dataset generation. The rows are given stacked,
 
 There is no second recursion here. The compiled backend runs the engine's own recursion
 (:func:`taskprio.hierarchy.engine.kernel.recursion_ws`, or
-:func:`~taskprio.hierarchy.engine.kernel.solve_ws` when some rows are set-based), with its
-certified LQ paths for well-conditioned levels (:mod:`taskprio.hierarchy.engine.lq`), once per
+:func:`~taskprio.hierarchy.engine.kernel.solve_ws` when some rows are set-based) once per
 problem inside one numba ``prange`` loop. The batch is split into chunks; every chunk is
 processed by one thread with its own workspace, so nothing is allocated per problem. The
 threads are numba's: ``NUMBA_NUM_THREADS`` (or the usual OpenMP/TBB variables) at start-up,
@@ -31,6 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from taskprio._validation import real_array
 from taskprio.errors import TaskprioError
 from taskprio.hierarchy.batch_jax import solve_batch_jax
+from taskprio.hierarchy.batch_lq import fast_batch_kernel, fast_int_size, fast_workspace_size
 from taskprio.hierarchy.engine.kernel import (
     HAND_OVER,
     NONFINITE,
@@ -490,6 +490,24 @@ def _run_kernel(
     status = np.empty(B, dtype=np.int64)
     act = np.empty((B, M) if set_based else (1, 1), dtype=np.int64)
     rows = (chunks, Mq) if set_based else (chunks, 1)
+    if not set_based and method == "nakamura" and projector == "exact":
+        # The LQ path for well-conditioned levels, the engine's recursion for the rest.
+        fast_batch_kernel(
+            J,
+            b,
+            offs,
+            pols,
+            x,
+            diag,
+            status,
+            np.empty(B, dtype=np.int64),
+            np.empty((chunks, workspace_size(M, n))),
+            np.empty((chunks, Mq, n)),
+            np.empty((chunks, Mq)),
+            np.empty((chunks, fast_workspace_size(M, n))),
+            np.empty((chunks, fast_int_size(M, n)), dtype=np.int64),
+        )
+        return status
     batch_kernel(
         J,
         b,

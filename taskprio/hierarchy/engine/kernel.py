@@ -2,7 +2,7 @@ r"""The engine's compiled recursion: strict priorities on stacked linear levels,
 
 It computes the recursion of :mod:`taskprio.hierarchy.reference` by its rules (per-level floor
 and trust thresholds, directions frozen between them, the same spectral filters, the same
-diagnostics) with four changes of representation that make a control tick cheap:
+diagnostics) with three changes of representation that make a control tick cheap:
 
 1. **Rank-sized projectors.** The null-space projector is never an n x n matrix:
 
@@ -31,19 +31,6 @@ diagnostics) with four changes of representation that make a control tick cheap:
    :math:`h_{rest}\, z + \sum_j (h_j - h_{rest}) F_j F_j^T z` with :math:`z = c N S^T y` and
    :math:`h = f(\sigma)/\sigma`. A posture level then costs :math:`O(n\,(r + n - m))`.
 
-4. **Certified LQ paths** (:mod:`taskprio.hierarchy.engine.lq`) for a level of full rank,
-   condition :math:`\|J_k N\|_F / \sigma_{min} \le 100` and the exact inverse (Nakamura's
-   method, exact projector): the Gram-Schmidt LQ of :math:`J_k N` with a certified
-   :math:`\sigma_{min}`, or for the last level with more rows than freedom left, the same on
-   :math:`J_k Z` (Z an orthonormal basis of range(N)). Every other level takes its SVD
-   (Jacobi, or LAPACK above :data:`~taskprio.hierarchy.engine.svd.JACOBI_MAX_ROWS`). When a
-   level below an LQ level would invert a direction of condition above 100 (which would
-   amplify the LQ projector's round-off in another basis beyond 1e-12), the levels from the
-   first LQ one on are solved again by their SVDs (the condition measured on the level's own
-   norm, :math:`\|J_k\|_F / \sigma`: the LQ projector's round-off enters as
-   :math:`J_k\,\delta N`). Single solves, the compiled tick and the batch all run this one
-   loop.
-
 Set-based rows (Moe et al. 2016) are activated inside the same call by :func:`solve_ws`: a
 row with mode +1 or -1 (its outward direction) joins its level only when the solution without
 it would move its output outward past its target by more than :data:`ACTIVATION_TOL`; the
@@ -61,23 +48,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from taskprio.hierarchy.engine.lq import (
-    KAPPA_MAX,
-    back_transpose,
-    forward,
-    householder_rows,
-    lq_applies,
-    lq_sigma,
-    reflect_back,
-    reflect_rows,
-)
-from taskprio.hierarchy.engine.policies import (
-    LOW_ISOTROPIC,
-    PINV,
-    VARIABLE,
-    ambiguous,
-    kept_filter,
-)
+from taskprio.hierarchy.engine.policies import LOW_ISOTROPIC, ambiguous, kept_filter
 from taskprio.hierarchy.engine.svd import order_desc, svd_into, svd_scratch
 from taskprio.hierarchy.reference import (
     ACTIVATION_TOL,
@@ -93,19 +64,6 @@ IntArray = NDArray[np.int64]
 NONFINITE = -1
 #: Status of a call that the reference must answer (see the module docstring).
 HAND_OVER = -2
-
-#: The path a level took (:func:`recursion_paths`): the SVD of J_k N (Jacobi, or LAPACK).
-SVD_PATH = 0
-#: The certified LQ of J_k N (:mod:`taskprio.hierarchy.engine.lq`).
-LQ_PATH = 1
-#: The last level on J_k Z, Z a basis of range(N) (:mod:`taskprio.hierarchy.engine.lq`).
-BASIS_PATH = 2
-#: A selection level (posture, joints, identity) without a decomposition of its own.
-SELECTION_PATH = 3
-#: A level with no freedom left under the higher ones (rank 0, nothing changes).
-NO_FREEDOM = 4
-#: A level without rows.
-NO_ROWS = 5
 
 #: A right singular vector of K = S_c N whose singular value tau is below this counts as one of
 #: the "rest" directions (sigma = c): it changes sigma by at most c tau^2 / 2 = 5e-17 c.
@@ -243,10 +201,10 @@ def workspace_size(M: int, n: int) -> int:
     """
     Mq = max(M, 1)
     R, C, fsvd, isvd = svd_scratch(Mq, n)
-    return 3 * Mq * n + 2 * R * C + 2 * Mq * Mq + 8 * Mq + 8 * n + fsvd + 4 * n + Mq + isvd
+    return 3 * Mq * n + 2 * R * C + 8 * Mq + 5 * n + fsvd + 4 * n + Mq + isvd
 
 
-def recursion_paths(
+def recursion_ws(
     J: Array,
     b: Array,
     offs: IntArray,
@@ -260,13 +218,21 @@ def recursion_paths(
     Q: Array,
     wq: Array,
     ws: Array,
-    paths: IntArray,
 ) -> int:
-    """:func:`recursion_ws`, writing the path each level took into ``paths``.
+    """The prioritized recursion of the module docstring on levels ``J[offs[k]:offs[k+1]]``.
 
-    ``paths[k]`` (when ``paths`` has an entry k) is one of :data:`SVD_PATH`,
-    :data:`LQ_PATH`, :data:`BASIS_PATH`, :data:`SELECTION_PATH`, :data:`NO_FREEDOM` or
-    :data:`NO_ROWS`; arguments and result as :func:`recursion_ws`.
+    Writes x (n,), diag (L, 3) = (sigma_min, lambda, rank) per level (a level without rows:
+    (inf, 0, 0)) and the directions removed from the null space: the first r rows of Q (at
+    least M x n) with their weights wq (M) (1 for the exact projector), N = I - Q^T diag(wq) Q.
+    ``norms[k] > 0`` is the norm the thresholds of level k are relative to (a level given in
+    the coordinates of a subspace keeps the scale of its full Jacobian); otherwise its
+    Frobenius norm. Every other buffer is a view of ``ws`` (float64, at least
+    :func:`workspace_size` (M, n) entries; overwritten): nothing is allocated per call or per
+    level, except by the LAPACK SVD of a level above :data:`JACOBI_MAX_ROWS`.
+
+    Returns r >= 0; :data:`NONFINITE` if J or b holds a non-finite entry or one of magnitude
+    2^499 or more; :data:`HAND_OVER` if
+    the call must go to the reference (:func:`ambiguous`). Nothing is meaningful unless r >= 0.
     """
     M, n = J.shape
     if ws.shape[0] < workspace_size(M, n):
@@ -274,24 +240,19 @@ def recursion_paths(
     if not all_finite(J, b):
         return NONFINITE
     L = offs.shape[0] - 1
-    npaths = paths.shape[0]
     Mq = max(M, 1)
     R, C, fsvd, isvd = svd_scratch(Mq, n)
     # The matrices, the float vectors, then the int64 ones (views of the tail). The matrices
-    # are row slices of reshaped blocks: a reshape costs a call, a slice nothing.
+    # are row slices of two reshaped blocks: a reshape costs a call, a slice nothing.
     mats = ws[: 3 * Mq * n].reshape(3 * Mq, n)
-    Jbuf = mats[:Mq]  # J_k N, or K = S_c N of a selection level, or J_k H (basis path)
-    vt = mats[Mq : 2 * Mq]  # V^T of J_k N (of K: F in its rows), or Q_h of the LQ path
-    vtJ = mats[2 * Mq :]  # V^T of J_k (chiaverini), or the Householder vectors of Q
+    Jbuf = mats[:Mq]  # J_k N, or K = S_c N of a selection level
+    vt = mats[Mq : 2 * Mq]  # V^T of J_k N (of K: F in its rows)
+    vtJ = mats[2 * Mq :]  # V^T of J_k (chiaverini)
     o = 3 * Mq * n
     svdm = ws[o : o + 2 * R * C].reshape(2 * R, C)
     Ws = svdm[:R]
     Zs = svdm[R:]
     o += 2 * R * C
-    lqm = ws[o : o + 2 * Mq * Mq].reshape(2 * Mq, Mq)
-    Lm = lqm[:Mq]  # L of the LQ paths
-    Gm = lqm[Mq:]  # their scratch G
-    o += 2 * Mq * Mq
     s = ws[o + Mq : o + 2 * Mq]
     f = ws[o + 2 * Mq : o + 3 * Mq]
     uty = ws[o + 3 * Mq : o + 4 * Mq]
@@ -305,10 +266,7 @@ def recursion_paths(
     dx = ws[o + 2 * n : o + 3 * n]
     sF = ws[o + 3 * n : o + 4 * n]
     hF = ws[o + 4 * n : o + 5 * n]
-    x0 = ws[o + 5 * n : o + 6 * n]  # x above the first level on an LQ path
-    beta = ws[o + 6 * n : o + 7 * n]  # the Householder coefficients of the basis path
-    ev = ws[o + 7 * n : o + 8 * n]
-    o += 8 * n
+    o += 5 * n
     fs = ws[o : o + fsvd]
     o += fsvd
     ints = ws[o : o + 4 * n + Mq + isvd].view(np.int64)
@@ -318,30 +276,11 @@ def recursion_paths(
     order = ints[3 * n : 4 * n]
     sid = ints[4 * n : 4 * n + Mq]
     iw = ints[4 * n + Mq :]
-    # The LQ paths: Nakamura's method with an exact projector only (module docstring of lq).
-    allow_lq = method == 0 and not damped_projector
-    k0 = -1  # the first level that took an LQ path, and the state above it
-    r0 = 0
-    noise0 = 0.0
     r = 0
     noise = 0.0
     for t in range(n):
         x[t] = 0.0
-    restart = False
-    k = 0
-    while k < L:
-        if restart:
-            # A level below an LQ level inverts a direction of ||J_k|| / sigma above
-            # KAPPA_MAX (it would amplify the LQ projector's round-off, in another basis than
-            # the SVD's, beyond 1e-12): the levels from the first LQ one on again, by SVDs.
-            restart = False
-            allow_lq = False
-            for t in range(n):
-                x[t] = x0[t]
-            r = r0
-            noise = noise0
-            k = k0
-            k0 = -1
+    for k in range(L):
         Jk = J[offs[k] : offs[k + 1]]
         bk = b[offs[k] : offs[k + 1]]
         m = Jk.shape[0]
@@ -350,9 +289,6 @@ def recursion_paths(
             diag[k, 0] = math.inf
             diag[k, 1] = 0.0
             diag[k, 2] = 0
-            if k < npaths:
-                paths[k] = NO_ROWS
-            k += 1
             continue
         if r == n and method == 0 and not damped_projector:
             # No freedom left (e.g. a posture level under 6 + 3 rows on 9 joints): the level
@@ -360,9 +296,6 @@ def recursion_paths(
             diag[k, 0] = 0.0
             diag[k, 1] = 0.0
             diag[k, 2] = 0
-            if k < npaths:
-                paths[k] = NO_FREEDOM
-            k += 1
             continue
         c = -1.0
         if (
@@ -429,9 +362,6 @@ def recursion_paths(
                     sid[i] = -2
             rank = count_above(s, m, floor)
             used = count_above(s, m, tol)
-            if k0 >= 0 and used > 0 and norm > KAPPA_MAX * s[used - 1]:
-                restart = True
-                continue
             lam2_p = kept_filter(s, used, pol, f)
             h_rest = 0.0
             for j in range(nF):
@@ -478,99 +408,18 @@ def recursion_paths(
             diag[k, 0] = s[m - 1] if rank == m else 0.0
             diag[k, 1] = math.sqrt(lam2)
             diag[k, 2] = rank
-            if k < npaths:
-                paths[k] = SELECTION_PATH
-            k += 1
             continue
-        # Only the exact inverse can take an LQ path (lq_applies): Pinv, VariableDamping.
-        lq_ok = allow_lq and (int(pol[0]) == PINV or int(pol[0]) == VARIABLE)
-        p = n - r
-        if lq_ok and k == L - 1 and m > p:
-            # ----- basis path (module docstring of lq): the last level on J_k Z -----
-            householder_rows(Q, r, vtJ, beta)
-            reflect_rows(Jk, m, vtJ, beta, r, Jbuf)
-            W = ws[Mq * n : Mq * n + p * m].reshape(p, m)  # (J_k Z)^T, in vt's block
-            for j in range(p):
-                for i in range(m):
-                    W[j, i] = Jbuf[i, r + j]
-            fro = frobenius(W)
-            Qb = ws[: p * m].reshape(p, m)  # Q_h, in Jbuf's block
-            sigma = lq_sigma(W, p, fro, Lm, Qb, sJ, fJ, Gm)
-            if lq_applies(sigma, fro, tol, pol):
-                if k0 >= 0 and norm > KAPPA_MAX * sigma:
-                    restart = True
-                    continue
-                level_residual(Jk, bk, x, yk)
-                for j in range(p):
-                    acc = 0.0
-                    for i in range(m):
-                        acc += Qb[j, i] * yk[i]
-                    uty[j] = acc
-                back_transpose(Lm, p, uty, utb)
-                for t in range(r):
-                    ev[t] = 0.0
-                for j in range(p):
-                    ev[r + j] = utb[j]
-                reflect_back(vtJ, beta, r, ev)
-                for t in range(n):
-                    x[t] += ev[t]
-                diag[k, 0] = sigma if p == min(m, n) else 0.0
-                diag[k, 1] = 0.0
-                diag[k, 2] = p
-                if k < npaths:
-                    paths[k] = BASIS_PATH
-                k += 1
-                continue
-        # ----- generic level: LQ where it applies (module docstring of lq), else the SVD -----
+        # ----- generic level -----
         Jp = Jbuf[:m]
         project(Jk, Q, wq, r, Jp)
         # The right-hand side rotated with the SVD: U^T (b_k - J_k x) (nakamura), or nothing.
         if method == 0:
             level_residual(Jk, bk, x, yk)
-        sigma = -1.0
-        fro = 0.0
-        if lq_ok and m <= p:  # more rows than freedom: not of full rank
-            fro = frobenius(Jp)
-            sigma = lq_sigma(Jp, m, fro, Lm, vt, sJ, fJ, Gm)
-        if lq_applies(sigma, fro, tol, pol):
-            if k0 >= 0 and norm > KAPPA_MAX * sigma:
-                restart = True
-                continue
-            if k0 < 0:
-                k0 = k
-                r0 = r
-                noise0 = noise
-                for t in range(n):
-                    x0[t] = x[t]
-            forward(Lm, m, yk, utb)
-            for i in range(m):
-                g = utb[i]
-                for t in range(n):
-                    x[t] += g * vt[i, t]
-            diag[k, 0] = sigma
-            diag[k, 1] = 0.0
-            diag[k, 2] = m
-            if k < npaths:
-                paths[k] = LQ_PATH
-            if k == L - 1:
-                k += 1
-                continue
-            noise += n * EPS * fro / sigma
-            for i in range(m):
-                for t in range(n):
-                    Q[r, t] = vt[i, t]
-                wq[r] = 1.0
-                r += 1
-            k += 1
-            continue
         kk = svd_into(Jp, yk, method == 0, lapack, s, vt, uty, Ws, Zs, fs, iw)
         rank = count_above(s, kk, floor)
         used = count_above(s, kk, tol)
         if ambiguous(s, used, pol):
             return HAND_OVER
-        if k0 >= 0 and used > 0 and norm > KAPPA_MAX * s[used - 1]:
-            restart = True
-            continue
         lam2_p = kept_filter(s, used, pol, f)
         if method == 0:
             lam2 = lam2_p
@@ -597,11 +446,8 @@ def recursion_paths(
         diag[k, 0] = s[kk - 1] if rank == kk else 0.0
         diag[k, 1] = math.sqrt(lam2)
         diag[k, 2] = rank
-        if k < npaths:
-            paths[k] = SVD_PATH
         removed = used if damped_projector else rank
         if k == L - 1 or removed == 0:
-            k += 1
             continue
         # Projector round-off of this level raises the lower levels' thresholds.
         noise += n * EPS * frobenius(Jp) / s[removed - 1]
@@ -619,59 +465,7 @@ def recursion_paths(
                     Q[r, t] = vt[i, t]
                 wq[r] = 1.0
                 r += 1
-        k += 1
     return r
-
-
-def recursion_ws(
-    J: Array,
-    b: Array,
-    offs: IntArray,
-    pols: Array,
-    norms: Array,
-    method: int,
-    damped_projector: bool,
-    lapack: bool,
-    x: Array,
-    diag: Array,
-    Q: Array,
-    wq: Array,
-    ws: Array,
-) -> int:
-    """The prioritized recursion of the module docstring on levels ``J[offs[k]:offs[k+1]]``.
-
-    Writes x (n,), diag (L, 3) = (sigma_min, lambda, rank) per level (a level without rows:
-    (inf, 0, 0)) and the directions removed from the null space: the first r rows of Q (at
-    least M x n) with their weights wq (M) (1 for the exact projector), N = I - Q^T diag(wq) Q.
-    ``norms[k] > 0`` is the norm the thresholds of level k are relative to (a level given in
-    the coordinates of a subspace keeps the scale of its full Jacobian); otherwise its
-    Frobenius norm. Every other buffer is a view of ``ws`` (float64, at least
-    :func:`workspace_size` (M, n) entries; overwritten): nothing is allocated per call or per
-    level, except by the LAPACK SVD of a level above :data:`JACOBI_MAX_ROWS`. Each level
-    takes the certified LQ path of :mod:`taskprio.hierarchy.engine.lq` where it applies, its
-    SVD elsewhere (:func:`recursion_paths` says which).
-
-    Returns r >= 0; :data:`NONFINITE` if J or b holds a non-finite entry or one of magnitude
-    2^499 or more; :data:`HAND_OVER` if
-    the call must go to the reference (:func:`ambiguous`). Nothing is meaningful unless r >= 0.
-    """
-    # No path record: an empty view of the workspace (nothing allocated).
-    return recursion_paths(
-        J,
-        b,
-        offs,
-        pols,
-        norms,
-        method,
-        damped_projector,
-        lapack,
-        x,
-        diag,
-        Q,
-        wq,
-        ws,
-        ws[:0].view(np.int64),
-    )
 
 
 def solve_ws(
@@ -773,6 +567,5 @@ selection_scale = njit(selection_scale)
 all_finite = njit(all_finite)
 count_above = njit(count_above)
 workspace_size = njit(workspace_size)
-recursion_paths = njit(recursion_paths)
 recursion_ws = njit(recursion_ws)
 solve_ws = njit(solve_ws)
